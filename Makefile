@@ -1,0 +1,29 @@
+# fedgrasp — set-up, tests, demo and benchmarks. Everything runs from .venv.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+TORCH_VERSION := 2.13.0
+
+.PHONY: install test demo bench clean
+
+install: $(STAMP)
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q torch==$(TORCH_VERSION)
+	$(PY) -m pip install -q -e '.[test]'
+	touch $(STAMP)
+
+test: install
+	$(PY) -m pytest -q
+
+demo: install
+	$(PY) -m scenarios.demo
+
+bench: install
+	$(PY) -m pytest -q -s tests/bench -p no:cacheprovider -o testpaths=tests/bench
+
+clean:
+	rm -rf $(VENV) build *.egg-info .pytest_cache

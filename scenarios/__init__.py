@@ -1,0 +1,1 @@
+"""PyBullet worlds for fedgrasp: the four scenarios, cameras, the gripper, demonstrations, datasets."""

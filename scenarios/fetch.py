@@ -1,0 +1,240 @@
+"""Download and install the YCB object set for PyBullet.
+
+``fetch_ycb(root)`` downloads an archive (by default the master-branch tarball of
+eleramp/pybullet-object-models), verifies it, and installs every ``Ycb*`` folder that
+holds a ``model.urdf`` as ``root/<name>/``. Downloads go to a hidden ``.part`` file
+beside ``root`` and resume with an HTTP Range request; unpacking happens in a
+temporary directory beside ``root`` and objects are moved into place by rename, so
+``root`` never holds a half-extracted object. User and network problems raise
+:class:`FetchError` with a one-line message.
+"""
+
+from __future__ import annotations
+
+import gzip
+import hashlib
+import http.client
+import os
+import re
+import shutil
+import tarfile
+import tempfile
+import urllib.error
+import urllib.request
+import zipfile
+import zlib
+from pathlib import Path, PurePosixPath
+
+from tqdm import tqdm
+
+DEFAULT_YCB_URL = "https://github.com/eleramp/pybullet-object-models/archive/refs/heads/master.tar.gz"
+_CHUNK = 1 << 16
+
+
+class FetchError(Exception):
+    """A download or install problem, with a one-line user-facing message."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__(" ".join(str(message).split()))
+
+
+class _ArchiveError(FetchError):
+    """The downloaded file itself is unusable (so it is not worth resuming)."""
+
+
+def fetch_ycb(root: Path, url: str = DEFAULT_YCB_URL, *, sha256: str | None = None,
+              progress: bool | None = None, timeout: float = 60.0, force: bool = False) -> list[str]:
+    """Download url, verify, install the Ycb* object folders under root; return the sorted object names installed.
+
+    Object folders already in root are kept (and left out of the result) unless force=True.
+    """
+    root = Path(root).expanduser().resolve()
+    _check_writable(root)
+    part = root.parent / f".{root.name}.download.part"
+    _download(url, part, timeout=timeout, progress=progress)
+    try:
+        if sha256:
+            _verify_sha256(part, sha256)
+        names = _unpack_and_install(part, root, force=force)
+    except _ArchiveError:
+        part.unlink(missing_ok=True)
+        raise
+    part.unlink(missing_ok=True)
+    return names
+
+
+def _check_writable(root: Path) -> None:
+    """Fail before downloading when root (or the folder it will be created in) is unusable."""
+    existing = next(p for p in (root, *root.parents) if p.exists())
+    if not existing.is_dir():
+        raise FetchError(f"{existing} exists and is not a directory")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise FetchError(f"cannot write to {existing}: permission denied")
+
+
+def _download(url: str, part: Path, *, timeout: float, progress: bool | None) -> None:
+    """Fetch url into part, resuming a previous partial download when the server allows it."""
+    offset = part.stat().st_size if part.is_file() else 0
+    headers = {"User-Agent": "fedgrasp-fetch", **({"Range": f"bytes={offset}-"} if offset else {})}
+    try:
+        with urllib.request.urlopen(urllib.request.Request(url, headers=headers), timeout=timeout) as response:
+            offset, expected = _resume_point(response, offset, part)
+            _stream(response, part, offset, expected, progress)
+    except urllib.error.HTTPError as e:
+        e.close()  # release the error response's socket
+        if e.code == 416 and offset:  # nothing left to send: the .part may already be complete
+            if _content_range_total(e.headers.get("Content-Range")) == offset:
+                return
+            part.unlink(missing_ok=True)
+            return _download(url, part, timeout=timeout, progress=progress)
+        raise FetchError(f"download failed: HTTP {e.code} {e.reason} for {url}") from None
+    except urllib.error.URLError as e:
+        if isinstance(e.reason, TimeoutError):
+            raise FetchError(f"timed out after {timeout:g}s waiting for {url}") from None
+        raise FetchError(f"cannot reach {url}: {e.reason}") from None
+    except TimeoutError:
+        raise FetchError(f"timed out after {timeout:g}s downloading {url}; run again to resume") from None
+    except (OSError, http.client.HTTPException) as e:
+        raise FetchError(f"download of {url} interrupted: {e}; run again to resume") from None
+    except ValueError as e:
+        raise FetchError(f"invalid URL {url!r}: {e}") from None
+    size = part.stat().st_size
+    if expected is not None and size != expected:
+        raise FetchError(f"download of {url} incomplete: got {size} of {expected} bytes; run again to resume")
+
+
+def _resume_point(response: http.client.HTTPResponse, offset: int, part: Path) -> tuple[int, int | None]:
+    """Return (bytes already on disk to keep, expected final size or None)."""
+    length = response.headers.get("Content-Length", "")
+    size = int(length) if length.isdigit() else None
+    if response.status != 206:
+        return 0, size
+    content_range = response.headers.get("Content-Range", "")
+    match = re.match(r"bytes (\d+)-", content_range)
+    if not match or int(match[1]) != offset:
+        part.unlink(missing_ok=True)
+        raise FetchError(f"server resumed at the wrong offset (asked for byte {offset}); run again")
+    total = _content_range_total(content_range)
+    return offset, total if total is not None else (None if size is None else offset + size)
+
+
+def _content_range_total(header: str | None) -> int | None:
+    match = re.search(r"/(\d+)\s*$", header or "")
+    return int(match[1]) if match else None
+
+
+def _stream(response: http.client.HTTPResponse, part: Path, offset: int,
+            expected: int | None, progress: bool | None) -> None:
+    part.parent.mkdir(parents=True, exist_ok=True)
+    disable = None if progress is None else not progress
+    with open(part, "ab" if offset else "wb") as out, tqdm(
+            total=expected, initial=offset, unit="B", unit_scale=True, unit_divisor=1024,
+            desc=part.name.removeprefix(".").removesuffix(".download.part"), disable=disable) as bar:
+        while chunk := response.read(_CHUNK):
+            out.write(chunk)
+            bar.update(len(chunk))
+
+
+def _verify_sha256(path: Path, expected: str) -> None:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(1 << 20):
+            digest.update(chunk)
+    expected, actual = expected.strip().lower(), digest.hexdigest()
+    if actual != expected:
+        raise _ArchiveError(f"checksum mismatch: expected sha256 {expected}, got {actual}")
+
+
+def _unpack_and_install(archive: Path, root: Path, *, force: bool) -> list[str]:
+    work: Path | None = None
+    try:
+        work = Path(tempfile.mkdtemp(prefix=f".{root.name}.", suffix=".tmp", dir=root.parent))
+        unpacked = work / "unpacked"
+        unpacked.mkdir()
+        _extract(archive, unpacked)
+        return _install(_find_objects(unpacked), work, root, force=force)
+    except OSError as e:
+        raise FetchError(f"cannot install into {root}: {e.strerror or e}") from None
+    finally:
+        if work is not None:
+            _rmtree(work)
+
+
+def _extract(archive: Path, dest: Path) -> None:
+    """Unpack a tar (any compression) or zip archive after checking every member is safe."""
+    try:
+        if tarfile.is_tarfile(archive):
+            with tarfile.open(archive) as tar:
+                members = tar.getmembers()
+                for member in members:
+                    _check_name(member.name)
+                    if not (member.isfile() or member.isdir()):
+                        raise _ArchiveError(f"refusing link or special file in archive: {member.name!r}")
+                # filter="data" exists from Python 3.11.4; members were checked above anyway
+                extra = {"filter": "data"} if hasattr(tarfile, "data_filter") else {}
+                tar.extractall(dest, members, **extra)
+        elif zipfile.is_zipfile(archive):
+            with zipfile.ZipFile(archive) as zf:
+                for info in zf.infolist():
+                    _check_name(info.filename)
+                    if (info.external_attr >> 16) & 0o170000 not in (0, 0o100000, 0o040000):
+                        raise _ArchiveError(f"refusing link or special file in archive: {info.filename!r}")
+                zf.extractall(dest)
+        else:
+            raise _ArchiveError(f"{archive.name} is not a tar or zip archive (corrupt download?)")
+    except (tarfile.TarError, zipfile.BadZipFile, EOFError, zlib.error, gzip.BadGzipFile) as e:
+        raise _ArchiveError(f"corrupt archive {archive.name}: {e}") from None
+    for folder, _, files in os.walk(dest):  # owner-writable, so replace/cleanup always work
+        os.chmod(folder, 0o755)
+        for name in files:
+            os.chmod(os.path.join(folder, name), 0o644)
+
+
+def _check_name(name: str) -> None:
+    path = PurePosixPath(name.replace("\\", "/"))
+    if path.is_absolute() or ".." in path.parts or (path.parts and ":" in path.parts[0]):
+        raise _ArchiveError(f"refusing unsafe path in archive: {name!r}")
+
+
+def _find_objects(tree: Path) -> dict[str, Path]:
+    objects: dict[str, Path] = {}
+    for urdf in sorted(tree.rglob("model.urdf")):
+        if urdf.parent.name.startswith("Ycb") and urdf.is_file():
+            objects.setdefault(urdf.parent.name, urdf.parent)
+    if not objects:
+        raise _ArchiveError("archive holds no Ycb* object folders with a model.urdf")
+    return objects
+
+
+def _install(objects: dict[str, Path], work: Path, root: Path, *, force: bool) -> list[str]:
+    """Move object folders into root by rename; returns the names placed there."""
+    if not root.exists():
+        staged = work / "objects"
+        staged.mkdir()
+        for name, src in objects.items():
+            os.replace(src, staged / name)
+        os.replace(staged, root)
+        return sorted(objects)
+    trash = work / "replaced"
+    trash.mkdir()
+    installed = []
+    for name, src in sorted(objects.items()):
+        target = root / name
+        if os.path.lexists(target):
+            if not force:
+                continue
+            os.replace(target, trash / name)
+        try:
+            os.replace(src, target)
+        except OSError:
+            if os.path.lexists(trash / name):
+                os.replace(trash / name, target)
+            raise
+        installed.append(name)
+    return installed
+
+
+def _rmtree(path: Path) -> None:
+    for folder, _, _ in os.walk(path):
+        os.chmod(folder, 0o755)
+    shutil.rmtree(path, ignore_errors=True)

@@ -1,0 +1,82 @@
+"""Rendering one scene of a scenario end to end: build, render every view, demonstrate grasps.
+
+`render_scene` is a pure function of its `SceneJob`, so scenes can be rendered in any order and
+in any process with identical results: each scene draws from its own seed sequence
+(dataset seed, scenario, scene index), and each job uses a fresh PyBullet client.
+"""
+
+from __future__ import annotations
+
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from scenarios.cameras import random_views, test_views
+from scenarios.demonstrations import demonstrate
+from scenarios.rendering import Renderer, sample_light
+from scenarios.scenario import build_scene, get_scenario
+from scenarios.world import World
+from scenarios.ycb import YcbLibrary
+from shared.dataset.scene import CameraView, SceneData
+from shared.dataset.writer import EncodedMessage, encode_scene
+from shared.geometry import CameraIntrinsics
+
+
+@dataclass(frozen=True)
+class SceneJob:
+    scenario: str
+    index: int
+    seed: int
+    views: int  # random views per scene (ignored when test_views)
+    width: int
+    height: int
+    test_views: bool = False
+    renderer: str = "tiny"
+    ycb_root: str | None = None
+    demonstrations: bool = True
+
+
+def scene_rng(seed: int, scenario: str, index: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence(entropy=seed, spawn_key=(zlib.crc32(scenario.encode()), index)))
+
+
+def render_scene(job: SceneJob) -> SceneData:
+    spec = get_scenario(job.scenario)
+    rng = scene_rng(job.seed, job.scenario, job.index)
+    ycb = YcbLibrary(Path(job.ycb_root)) if spec.object_set == "ycb" else None
+    world = World()
+    try:
+        objects = build_scene(world, spec, rng, ycb)
+        light = sample_light(rng)
+        views = test_views() if job.test_views else random_views(rng, job.views)
+        intrinsics = CameraIntrinsics.d415(job.width, job.height)
+        renderer = Renderer(world, job.renderer)
+        scene_views = []
+        for view in views:
+            pose = view.pose()
+            rgb, depth, ids = renderer.render(intrinsics, pose, light)
+            scene_views.append(CameraView(intrinsics, pose, rgb, depth, ids))
+        demos, tries = [], 0
+        if job.demonstrations:
+            for obj, rec in zip(list(world.objects), objects):
+                demo, n = demonstrate(world, obj, rec, ycb, rng)
+                tries += n
+                if demo is not None:
+                    demos.append(demo)
+        record = {
+            "scenario": job.scenario, "scene_index": job.index, "seed": job.seed,
+            "objects": objects, "light": light.to_record(), "views": [v.to_record() for v in views],
+            "demos": [{"object": d.object_index, "samples": len(d.trajectory)} for d in demos],
+            "demo_tries": tries, "renderer": job.renderer,
+        }
+        return SceneData(job.index, record, scene_views, demos)
+    finally:
+        world.close()
+
+
+def render_encoded(job: SceneJob) -> tuple[list[EncodedMessage], dict]:
+    """Worker entry point: the scene's MCAP messages (images PNG-encoded here) and its record."""
+    scene = render_scene(job)
+    return encode_scene(scene), scene.record

@@ -1,0 +1,79 @@
+"""Rendering a world from a calibrated camera: RGB, metric depth and per-pixel object ids."""
+
+from __future__ import annotations
+
+import logging
+import pkgutil
+from dataclasses import dataclass
+
+import numpy as np
+import pybullet
+
+from scenarios.world import TABLE_ID, World
+from shared.errors import UserError
+from shared.geometry import CameraIntrinsics, Pose
+from shared.geometry.camera import column_major, linearize_depth, opengl_view
+
+log = logging.getLogger(__name__)
+
+RENDER_NEAR, RENDER_FAR = 0.05, 3.0  # clip planes of the rasteriser (not the NeRF bounds)
+RENDERERS = ("tiny", "egl")
+
+
+@dataclass(frozen=True)
+class Light:
+    direction: tuple[float, float, float]  # unit vector towards the light
+    ambient: float = 0.6
+    diffuse: float = 0.35
+    specular: float = 0.05
+
+    def to_record(self) -> dict:
+        return {"direction": list(self.direction), "ambient": self.ambient, "diffuse": self.diffuse, "specular": self.specular}
+
+
+def sample_light(rng: np.random.Generator) -> Light:
+    """A random light direction in the upper hemisphere (elevation 30-85 deg)."""
+    elevation = np.radians(rng.uniform(30.0, 85.0))
+    azimuth = rng.uniform(-np.pi, np.pi)
+    d = (np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation))
+    return Light(direction=tuple(float(v) for v in d))
+
+
+class Renderer:
+    """Renders `world` with PyBullet's TinyRenderer (CPU, default) or the EGL plugin."""
+
+    def __init__(self, world: World, kind: str = "tiny"):
+        if kind not in RENDERERS:
+            raise UserError(f"unknown renderer {kind!r}; valid renderers: {', '.join(RENDERERS)}")
+        self.world = world
+        self.kind = kind
+        if kind == "egl":
+            loader = pkgutil.get_loader("eglRenderer")
+            plugin = world.p.loadPlugin(loader.get_filename(), "_eglRendererPlugin") if loader else -1
+            if plugin < 0:
+                raise UserError("the EGL renderer plugin does not load on this machine; use --renderer tiny")
+        self._flag = pybullet.ER_BULLET_HARDWARE_OPENGL if kind == "egl" else pybullet.ER_TINY_RENDERER
+
+    def raw(self, intrinsics: CameraIntrinsics, world_from_camera: Pose, light: Light):
+        """PyBullet's getCameraImage for this camera: (width, height, rgba, zbuffer, segmentation)."""
+        return self.world.p.getCameraImage(
+            intrinsics.width, intrinsics.height,
+            viewMatrix=column_major(opengl_view(world_from_camera)),
+            projectionMatrix=column_major(intrinsics.opengl_projection(RENDER_NEAR, RENDER_FAR)),
+            lightDirection=list(light.direction), lightAmbientCoeff=light.ambient,
+            lightDiffuseCoeff=light.diffuse, lightSpecularCoeff=light.specular, shadow=1,
+            renderer=self._flag,
+        )
+
+    def render(self, intrinsics: CameraIntrinsics, world_from_camera: Pose, light: Light):
+        """RGB (H, W, 3) uint8, depth (H, W) float32 metres (0: no surface), ids (H, W) uint8."""
+        w, h, rgba, zbuf, seg = self.raw(intrinsics, world_from_camera, light)
+        rgb = np.asarray(rgba, dtype=np.uint8).reshape(h, w, 4)[..., :3]
+        seg = np.asarray(seg, dtype=np.int64).reshape(h, w)
+        depth = linearize_depth(np.asarray(zbuf, dtype=np.float32).reshape(h, w), RENDER_NEAR, RENDER_FAR)
+        depth[seg < 0] = 0.0
+        lut = {self.world.table: TABLE_ID, **{o.body: o.index + 1 for o in self.world.objects}}
+        ids = np.zeros((h, w), dtype=np.uint8)
+        for body, value in lut.items():
+            ids[seg == body] = value
+        return np.ascontiguousarray(rgb), depth, ids

@@ -1,0 +1,228 @@
+"""YCB objects: where they live on disk, what their URDFs say, and render-ready meshes.
+
+Real downloads are often incomplete (see ../shared/assets/ycb/SOURCE.md), so a missing visual
+mesh falls back to the collision mesh and a missing texture to a plain per-object colour; each
+fallback is reported once per object. Full-size meshes are decimated, and textures downscaled,
+into a cache before use.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from scenarios.prisms import PALETTE
+from shared.errors import UserError
+
+log = logging.getLogger(__name__)
+
+YCB_ROOT_ENV = "FEDGRASP_YCB_ROOT"
+CACHE_ENV = "FEDGRASP_CACHE"
+VISUAL_FACES = 2000  # target triangle count of decimated visual meshes
+TEXTURE_SIZE = 512
+
+# Plain colours for objects whose texture is missing (approximate dominant colour of each item).
+FALLBACK_RGB: dict[str, tuple[float, float, float]] = {
+    "YcbChipsCan": (0.80, 0.20, 0.15), "YcbCrackerBox": (0.78, 0.16, 0.12),
+    "YcbFoamBrick": (0.85, 0.30, 0.25), "YcbGelatinBox": (0.80, 0.22, 0.25),
+    "YcbHammer": (0.42, 0.33, 0.25), "YcbMasterChefCan": (0.15, 0.35, 0.70),
+    "YcbMustardBottle": (0.95, 0.80, 0.10), "YcbPottedMeatCan": (0.20, 0.35, 0.65),
+    "YcbPowerDrill": (0.10, 0.55, 0.55), "YcbStrawberry": (0.85, 0.10, 0.15),
+    "YcbTomatoSoupCan": (0.75, 0.12, 0.10),
+}
+
+
+def cache_dir() -> Path:
+    base = os.environ.get(CACHE_ENV) or os.path.join(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache", "fedgrasp")
+    return Path(base)
+
+
+def default_ycb_root() -> Path:
+    return cache_dir() / "ycb"
+
+
+def resolve_ycb_root(arg: str | os.PathLike | None = None) -> Path:
+    """`--ycb-root` if given, else $FEDGRASP_YCB_ROOT, else the per-user cache; must hold objects."""
+    root = Path(arg or os.environ.get(YCB_ROOT_ENV) or default_ycb_root()).expanduser()
+    if not root.is_dir() or not any(root.glob("Ycb*/model.urdf")):
+        raise UserError(
+            f"no YCB objects under {root}; run 'scenarios fetch-ycb --root {root}' or point --ycb-root / ${YCB_ROOT_ENV} at them"
+        )
+    return root
+
+
+@dataclass(frozen=True)
+class YcbModel:
+    """What a YCB object's model.urdf and folder provide."""
+
+    name: str
+    mass: float
+    inertial_position: tuple[float, float, float]
+    lateral_friction: float
+    rolling_friction: float
+    collision_mesh: Path
+    visual_mesh: Path | None  # None: the file the URDF names is missing
+    texture: Path | None  # None: no texture_map.png
+    scale: tuple[float, float, float]
+
+
+def _floats(text: str | None, default: tuple[float, ...]) -> tuple[float, ...]:
+    return tuple(float(v) for v in text.split()) if text else default
+
+
+def read_model(folder: Path) -> YcbModel:
+    try:
+        link = ET.parse(folder / "model.urdf").getroot().find("link")
+        inertial = link.find("inertial")
+        contact = link.find("contact")
+        coll = link.find("collision/geometry/mesh")
+        vis = link.find("visual/geometry/mesh")
+    except (ET.ParseError, OSError, AttributeError) as e:
+        raise UserError(f"cannot read {folder / 'model.urdf'}: {e}") from None
+
+    def contact_value(tag: str, default: float) -> float:
+        node = contact.find(tag) if contact is not None else None
+        return float(node.get("value")) if node is not None else default
+
+    collision = folder / (coll.get("filename") if coll is not None else "collision_vhacd.obj")
+    if not collision.is_file():
+        raise UserError(f"YCB object {folder.name} has no collision mesh ({collision.name})")
+    visual = folder / vis.get("filename") if vis is not None else None
+    texture = folder / "texture_map.png"
+    return YcbModel(
+        name=folder.name,
+        mass=float(inertial.find("mass").get("value")),
+        inertial_position=_floats(inertial.find("origin").get("xyz") if inertial.find("origin") is not None else None, (0.0, 0.0, 0.0)),
+        lateral_friction=contact_value("lateral_friction", 1.0),
+        rolling_friction=contact_value("rolling_friction", 0.0),
+        collision_mesh=collision,
+        visual_mesh=visual if visual is not None and visual.is_file() else None,
+        texture=texture if texture.is_file() else None,
+        scale=_floats(coll.get("scale") if coll is not None else None, (1.0, 1.0, 1.0)),
+    )
+
+
+@dataclass(frozen=True)
+class RenderAsset:
+    """A render-ready visual: mesh file, optional texture and the colour to tint it with."""
+
+    mesh: Path
+    texture: Path | None
+    rgba: tuple[float, float, float, float]
+    fallbacks: tuple[str, ...]
+
+
+def _read_obj(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    verts, faces = [], []
+    for line in path.read_text(errors="replace").splitlines():
+        if line.startswith("v "):
+            verts.append([float(v) for v in line.split()[1:4]])
+        elif line.startswith("f "):
+            idx = [int(tok.split("/")[0]) for tok in line.split()[1:]]
+            idx = [i - 1 if i > 0 else len(verts) + i for i in idx]
+            faces.extend([idx[0], idx[k], idx[k + 1]] for k in range(1, len(idx) - 1))
+    return np.asarray(verts, dtype=np.float64), np.asarray(faces, dtype=np.int64)
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
+def _decimated_mesh(src: Path, out: Path) -> None:
+    import fast_simplification
+
+    verts, faces = _read_obj(src)
+    if len(faces) > VISUAL_FACES:
+        verts, faces = fast_simplification.simplify(verts, faces, target_reduction=1.0 - VISUAL_FACES / len(faces))
+    lines = [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in verts] + [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in faces]
+    _atomic_write(out, ("\n".join(lines) + "\n").encode())
+
+
+def _textured_mesh(src: Path, out: Path) -> None:
+    """Copy an OBJ keeping its UVs but not its material, so the full-size texture is never loaded."""
+    keep = [ln for ln in src.read_text(errors="replace").splitlines() if not ln.startswith(("mtllib", "usemtl"))]
+    _atomic_write(out, ("\n".join(keep) + "\n").encode())
+
+
+def _fallback_rgb(name: str, texture: Path | None) -> tuple[float, float, float]:
+    if texture is not None:  # a texture without a mesh to map it: use its mean colour
+        small = cv2.resize(cv2.imread(str(texture), cv2.IMREAD_COLOR), (64, 64), interpolation=cv2.INTER_AREA)
+        b, g, r = small.reshape(-1, 3).mean(0) / 255.0
+        return (float(r), float(g), float(b))
+    if name in FALLBACK_RGB:
+        return FALLBACK_RGB[name]
+    colours = list(PALETTE.values())
+    return colours[int(hashlib.sha1(name.encode()).hexdigest(), 16) % len(colours)]
+
+
+def render_asset(model: YcbModel, cache: Path | None = None) -> RenderAsset:
+    """Build (once, into the cache) the mesh and texture used to render `model`."""
+    key = hashlib.sha1(f"{model.collision_mesh.resolve()}|{model.visual_mesh}|{model.texture}|{VISUAL_FACES}|{TEXTURE_SIZE}".encode()).hexdigest()[:16]
+    folder = (cache or cache_dir()) / "ycb-render" / f"{model.name}-{key}"
+    folder.mkdir(parents=True, exist_ok=True)
+    fallbacks = []
+    textured = model.visual_mesh is not None and model.texture is not None
+    mesh = folder / "visual.obj"
+    if not mesh.exists():
+        if textured:
+            _textured_mesh(model.visual_mesh, mesh)
+        else:
+            _decimated_mesh(model.visual_mesh or model.collision_mesh, mesh)
+    if model.visual_mesh is None:
+        fallbacks.append("visual mesh missing: rendering the collision mesh")
+    texture = None
+    if textured:
+        texture = folder / "texture.png"
+        if not texture.exists():
+            img = cv2.imread(str(model.texture), cv2.IMREAD_COLOR)
+            ok, buf = cv2.imencode(".png", cv2.resize(img, (TEXTURE_SIZE, TEXTURE_SIZE), interpolation=cv2.INTER_AREA))
+            _atomic_write(texture, buf.tobytes())
+        rgba = (1.0, 1.0, 1.0, 1.0)
+    else:
+        fallbacks.append("texture missing or unusable: plain colour")
+        rgba = (*_fallback_rgb(model.name, model.texture), 1.0)
+    return RenderAsset(mesh, texture, rgba, tuple(fallbacks))
+
+
+class YcbLibrary:
+    """The YCB objects under one root; reports each object's fallbacks once."""
+
+    def __init__(self, root: Path, cache: Path | None = None):
+        self.root = Path(root)
+        self.cache = cache
+        self.names = sorted(p.parent.name for p in self.root.glob("Ycb*/model.urdf"))
+        self._models: dict[str, YcbModel] = {}
+        self._assets: dict[str, RenderAsset] = {}
+        self._vertices: dict[str, np.ndarray] = {}
+
+    def model(self, name: str) -> YcbModel:
+        if name not in self._models:
+            if name not in self.names:
+                raise UserError(f"YCB object {name!r} is not under {self.root}")
+            self._models[name] = read_model(self.root / name)
+        return self._models[name]
+
+    def asset(self, name: str) -> RenderAsset:
+        if name not in self._assets:
+            asset = render_asset(self.model(name), self.cache)
+            for reason in asset.fallbacks:
+                log.warning("YCB %s: %s", name, reason)
+            self._assets[name] = asset
+        return self._assets[name]
+
+    def vertices(self, name: str) -> np.ndarray:
+        """Collision-mesh vertices (N, 3) in the body frame (centre of mass at the origin)."""
+        if name not in self._vertices:
+            model = self.model(name)
+            verts, _ = _read_obj(model.collision_mesh)
+            self._vertices[name] = verts * np.asarray(model.scale) - np.asarray(model.inertial_position)
+        return self._vertices[name]

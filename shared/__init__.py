@@ -1,0 +1,1 @@
+"""fedgrasp's shared library: geometry, datasets, presets, errors (and later nerf/, grasp/)."""

@@ -1,0 +1,126 @@
+"""Writes scenes to a fedgrasp MCAP dataset, atomically (temporary name, then rename)."""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from mcap.writer import CompressionType, Writer
+from mcap_protobuf.schema import build_file_descriptor_set
+
+from shared.dataset import codec
+from shared.dataset import format as fmt
+from shared.dataset.scene import SceneData
+
+PROTO_TOPICS = {
+    fmt.TOPIC_TF: codec.FrameTransform,
+    fmt.TOPIC_CALIBRATION: codec.CameraCalibration,
+    fmt.TOPIC_RGB: codec.CompressedImage,
+    fmt.TOPIC_DEPTH: codec.CompressedImage,
+    fmt.TOPIC_IDS: codec.CompressedImage,
+    fmt.TOPIC_GRASP: codec.PoseInFrame,
+    fmt.TOPIC_TRAJECTORY: codec.PosesInFrame,
+}
+
+
+@dataclass(frozen=True)
+class EncodedMessage:
+    topic: str
+    log_time: int
+    data: bytes
+
+
+def encode_scene(scene: SceneData) -> list[EncodedMessage]:
+    """Serialise one scene (PNG-encodes its images); cheap to send between processes."""
+    if len(scene.views) > fmt.MAX_VIEWS:
+        raise ValueError(f"at most {fmt.MAX_VIEWS} views per scene")
+    i = scene.index
+    out = [EncodedMessage(fmt.TOPIC_SCENE, fmt.scene_start(i), json.dumps(scene.record, sort_keys=True).encode())]
+    for v, view in enumerate(scene.views):
+        t, frame = fmt.view_time(i, v), fmt.camera_frame(v)
+        msgs = {
+            fmt.TOPIC_TF: codec.transform_message(t, frame, view.world_from_camera),
+            fmt.TOPIC_CALIBRATION: codec.calibration_message(t, frame, view.intrinsics),
+            fmt.TOPIC_RGB: codec.image_message(t, frame, codec.encode_png(view.rgb)),
+            fmt.TOPIC_DEPTH: codec.image_message(t, frame, codec.encode_png(codec.depth_to_units(view.depth))),
+            fmt.TOPIC_IDS: codec.image_message(t, frame, codec.encode_png(view.ids)),
+        }
+        out.extend(EncodedMessage(topic, t, m.SerializeToString()) for topic, m in msgs.items())
+    for d, demo in enumerate(scene.demos):
+        t = fmt.demo_time(i, d)
+        out.append(EncodedMessage(fmt.TOPIC_GRASP, t, codec.grasp_message(t, demo.grasp).SerializeToString()))
+        out.append(EncodedMessage(fmt.TOPIC_TRAJECTORY, t, codec.trajectory_message(t, demo.trajectory).SerializeToString()))
+    return out
+
+
+class DatasetWriter:
+    """Context manager: `with DatasetWriter(path, info) as w: w.write(encode_scene(s))`.
+
+    The file appears at `path` only when the block ends without an exception.
+    """
+
+    def __init__(self, path: str | Path, info: dict[str, Any]):
+        self.path = Path(path)
+        self.info = dict(info)
+        self._tmp: Path | None = None
+        self._file = None
+        self._writer: Writer | None = None
+        self._channels: dict[str, int] = {}
+        self.scenes = 0
+        self.demos = 0
+        self.objects = 0
+
+    def __enter__(self) -> DatasetWriter:
+        fd, name = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=self.path.parent)
+        self._tmp = Path(name)
+        self._file = os.fdopen(fd, "wb")
+        return self
+
+    def _start(self, first_scene_bytes: int) -> Writer:
+        # Chunks of about one scene, so reading a scene decompresses little else.
+        writer = Writer(self._file, chunk_size=max(64 * 1024, first_scene_bytes), compression=CompressionType.ZSTD)
+        writer.start(profile="", library="fedgrasp")
+        scene_schema = writer.register_schema(
+            fmt.SCENE_SCHEMA_NAME, "jsonschema", json.dumps(fmt.SCENE_JSON_SCHEMA).encode()
+        )
+        self._channels[fmt.TOPIC_SCENE] = writer.register_channel(fmt.TOPIC_SCENE, "json", scene_schema)
+        schema_ids: dict[str, int] = {}
+        for topic, cls in PROTO_TOPICS.items():
+            name = cls.DESCRIPTOR.full_name
+            if name not in schema_ids:
+                data = build_file_descriptor_set(cls).SerializeToString()
+                schema_ids[name] = writer.register_schema(name, "protobuf", data)
+            self._channels[topic] = writer.register_channel(topic, "protobuf", schema_ids[name])
+        return writer
+
+    def write(self, messages: list[EncodedMessage], record: dict[str, Any]) -> None:
+        if self._writer is None:
+            self._writer = self._start(sum(len(m.data) for m in messages))
+        for m in messages:
+            self._writer.add_message(self._channels[m.topic], log_time=m.log_time, data=m.data, publish_time=m.log_time)
+        self.scenes += 1
+        self.demos += len(record.get("demos", []))
+        self.objects += len(record.get("objects", []))
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        try:
+            if exc_type is None:
+                if self._writer is None:
+                    raise ValueError("a dataset needs at least one scene")
+                summary = {**self.info, "scenes": self.scenes, "demos": self.demos, "objects": self.objects,
+                           "format_version": fmt.FORMAT_VERSION, "depth_scale": fmt.DEPTH_SCALE}
+                self._writer.add_metadata(fmt.METADATA_NAME, {k: json.dumps(v) for k, v in summary.items()})
+                self._writer.finish()
+                self._file.flush()
+                os.fsync(self._file.fileno())
+                self._file.close()
+                os.replace(self._tmp, self.path)
+        finally:
+            if self._file is not None and not self._file.closed:
+                self._file.close()
+            if self._tmp is not None and self._tmp.exists():
+                self._tmp.unlink()
