@@ -45,7 +45,8 @@ def scene_rng(seed: int, scenario: str, index: int) -> np.random.Generator:
 def render_scene(job: SceneJob) -> SceneData:
     spec = get_scenario(job.scenario)
     rng = scene_rng(job.seed, job.scenario, job.index)
-    ycb = YcbLibrary(Path(job.ycb_root)) if spec.object_set == "ycb" else None
+    # Fallbacks are reported by whoever prepares the job (see `prepare_ycb`), not once per scene.
+    ycb = YcbLibrary(Path(job.ycb_root), report=False) if spec.object_set == "ycb" else None
     world = World()
     try:
         objects = build_scene(world, spec, rng, ycb)
@@ -80,3 +81,11 @@ def render_encoded(job: SceneJob) -> tuple[list[EncodedMessage], dict]:
     """Worker entry point: the scene's MCAP messages (images PNG-encoded here) and its record."""
     scene = render_scene(job)
     return encode_scene(scene), scene.record
+
+
+def prepare_ycb(root: Path) -> YcbLibrary:
+    """Build the render cache for every object under `root` once, reporting each fallback."""
+    library = YcbLibrary(root)
+    for name in library.names:
+        library.asset(name)
+    return library

@@ -17,7 +17,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-import pybullet
+from scenarios.bullet import pybullet
 
 from scenarios.ycb import cache_dir
 from shared.geometry import Pose

@@ -7,7 +7,7 @@ import pkgutil
 from dataclasses import dataclass
 
 import numpy as np
-import pybullet
+from scenarios.bullet import pybullet
 
 from scenarios.world import TABLE_ID, World
 from shared.errors import UserError

@@ -7,15 +7,18 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from scenarios import prisms
-from scenarios.world import SceneObject, World
-from scenarios.ycb import YcbLibrary
 from shared.errors import UserError
 from shared.geometry import Pose
 from shared.geometry.transforms import axis_angle_to_quat, random_quaternion
+
+if TYPE_CHECKING:  # the world module loads PyBullet; commands that only list scenarios need not
+    from scenarios.world import SceneObject, World
+    from scenarios.ycb import YcbLibrary
 
 MAX_OBJECTS = 5
 SIMPLE_GAP = 0.02  # minimum clearance between objects' footprint circles (m)

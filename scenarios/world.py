@@ -9,8 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-import pybullet
-from pybullet_utils.bullet_client import BulletClient
+from scenarios.bullet import connect, pybullet
 
 from scenarios.prisms import PrismSpec
 from scenarios.ycb import YcbLibrary
@@ -57,7 +56,7 @@ class World:
     workspace: Workspace = field(default_factory=Workspace)
 
     def __post_init__(self) -> None:
-        self.p = BulletClient(connection_mode=pybullet.DIRECT)
+        self.p = connect()
         self.objects: list[SceneObject] = []
         self.reset()
 

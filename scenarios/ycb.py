@@ -194,11 +194,12 @@ def render_asset(model: YcbModel, cache: Path | None = None) -> RenderAsset:
 
 
 class YcbLibrary:
-    """The YCB objects under one root; reports each object's fallbacks once."""
+    """The YCB objects under one root; reports each object's fallbacks once (when `report`)."""
 
-    def __init__(self, root: Path, cache: Path | None = None):
+    def __init__(self, root: Path, cache: Path | None = None, report: bool = True):
         self.root = Path(root)
         self.cache = cache
+        self.report = report
         self.names = sorted(p.parent.name for p in self.root.glob("Ycb*/model.urdf"))
         self._models: dict[str, YcbModel] = {}
         self._assets: dict[str, RenderAsset] = {}
@@ -214,8 +215,8 @@ class YcbLibrary:
     def asset(self, name: str) -> RenderAsset:
         if name not in self._assets:
             asset = render_asset(self.model(name), self.cache)
-            for reason in asset.fallbacks:
-                log.warning("YCB %s: %s", name, reason)
+            if self.report and asset.fallbacks:
+                log.warning("YCB %s: %s", name, "; ".join(asset.fallbacks))
             self._assets[name] = asset
         return self._assets[name]
 

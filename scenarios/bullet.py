@@ -1,0 +1,35 @@
+"""PyBullet, imported and connected without the C library's stray prints on stdout/stderr."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import sys
+
+
+@contextlib.contextmanager
+def quiet_fd(fd: int):
+    """Silence C-level writes to file descriptor `fd` (1 or 2) for the duration of the block."""
+    (sys.stdout if fd == 1 else sys.stderr).flush()
+    saved = os.dup(fd)
+    try:
+        with open(os.devnull, "wb") as null:
+            os.dup2(null.fileno(), fd)
+        yield
+    finally:
+        os.dup2(saved, fd)
+        os.close(saved)
+
+
+with quiet_fd(2):  # "pybullet build time: ..." on import
+    import pybullet
+from pybullet_utils.bullet_client import BulletClient  # noqa: E402
+
+
+def connect() -> BulletClient:
+    """A new headless PyBullet client (its own physics server in this process)."""
+    with quiet_fd(1):  # "argv[0]=" on every connect
+        return BulletClient(connection_mode=pybullet.DIRECT)
+
+
+__all__ = ["BulletClient", "connect", "pybullet", "quiet_fd"]

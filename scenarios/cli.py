@@ -1,0 +1,139 @@
+"""`scenarios`: render scenario datasets to MCAP, summarise them, fetch the YCB objects."""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import os
+import sys
+from pathlib import Path
+
+from tqdm import tqdm
+
+from scenarios.scenario import SCENARIOS, get_scenario
+from scenarios.ycb import default_ycb_root, resolve_ycb_root
+from shared.cli import ArgumentParser, positive_int, run_command
+from shared.dataset import DatasetReader, DatasetWriter
+from shared.errors import UserError
+from shared.presets import PRESETS, get_preset
+
+INFO_KEYS = ("scenario", "preset", "seed", "scenes", "views_per_scene", "width", "height", "demos", "objects")
+
+
+def build_parser() -> ArgumentParser:
+    parser = ArgumentParser(prog="scenarios", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=ArgumentParser)
+
+    r = sub.add_parser("render", help="render scenes of one scenario into an MCAP dataset",
+                       description="Render N scenes of a scenario (RGB, depth, object ids, cameras, grasp demonstrations) into one MCAP file.")
+    r.add_argument("--scenario", required=True, help=f"one of: {', '.join(SCENARIOS)}")
+    r.add_argument("--scenes", type=positive_int, help="number of scenes (default: the preset's training scenes)")
+    r.add_argument("--views", type=positive_int, help="random views per scene (default: the preset's)")
+    r.add_argument("--preset", default="tiny", help=f"one of: {', '.join(PRESETS)} (default: tiny)")
+    r.add_argument("--seed", type=int, default=0, help="dataset seed (default: 0)")
+    r.add_argument("--out", required=True, type=Path, help="output .mcap file")
+    r.add_argument("--workers", type=positive_int, default=1, help="parallel rendering processes (default: 1)")
+    r.add_argument("--test-views", action="store_true", help="render the 3 source + 6 target views of thesis table 3.2")
+    r.add_argument("--renderer", default="tiny", help="PyBullet renderer: tiny (CPU, default) or egl")
+    r.add_argument("--ycb-root", help="YCB object folder (default: $FEDGRASP_YCB_ROOT, else the per-user cache)")
+    r.add_argument("--no-demos", action="store_true", help="skip grasp demonstrations (e.g. NVS test sets)")
+
+    i = sub.add_parser("info", help="print a dataset's summary as JSON", description="Print a dataset's summary as JSON.")
+    i.add_argument("path", type=Path, help="dataset .mcap file")
+
+    f = sub.add_parser("fetch-ycb", help="download the YCB object set",
+                       description="Download and unpack the YCB objects for PyBullet (resumable, atomic).")
+    f.add_argument("--root", type=Path, default=None, help=f"install folder (default: {default_ycb_root()})")
+    f.add_argument("--url", default=None, help="archive URL (default: the pybullet-object-models repository)")
+    f.add_argument("--sha256", default=None, help="expected SHA-256 of the archive")
+    f.add_argument("--force", action="store_true", help="replace objects that are already installed")
+    return parser
+
+
+def _check_output(path: Path) -> None:
+    parent = path.parent if str(path.parent) else Path(".")
+    if path.is_dir():
+        raise UserError(f"--out {path} is a directory; give a file name such as {path / 'scenes.mcap'}")
+    if not parent.is_dir():
+        raise UserError(f"--out: folder {parent} does not exist")
+    if not os.access(parent, os.W_OK):
+        raise UserError(f"--out: folder {parent} is not writable")
+
+
+def cmd_render(args) -> int:
+    from scenarios.generate import SceneJob, prepare_ycb, render_encoded
+    from scenarios.rendering import RENDERERS
+
+    spec = get_scenario(args.scenario)
+    if args.renderer not in RENDERERS:
+        raise UserError(f"unknown renderer {args.renderer!r}; valid renderers: {', '.join(RENDERERS)}")
+    preset = get_preset(args.preset)
+    _check_output(args.out)
+    if args.test_views and args.views is not None:
+        raise UserError("--views and --test-views exclude each other (test views are the 9 views of table 3.2)")
+    ycb_root = None
+    if spec.object_set == "ycb":
+        ycb_root = resolve_ycb_root(args.ycb_root)
+        prepare_ycb(ycb_root)
+    views = 9 if args.test_views else (args.views or preset.render.views_per_scene)
+    scenes = args.scenes or preset.render.train_scenes
+    jobs = [SceneJob(spec.name, k, args.seed, views, preset.render.width, preset.render.height, args.test_views,
+                     args.renderer, str(ycb_root) if ycb_root else None, not args.no_demos) for k in range(scenes)]
+    info = {"scenario": spec.name, "preset": preset.name, "seed": args.seed, "views_per_scene": views,
+            "width": preset.render.width, "height": preset.render.height, "test_views": args.test_views,
+            "renderer": args.renderer, "demonstrations": not args.no_demos}
+    with DatasetWriter(args.out, info) as writer:
+        if args.workers > 1:
+            pool = multiprocessing.get_context("spawn").Pool(min(args.workers, scenes))
+            results = pool.imap(render_encoded, jobs)
+        else:
+            pool, results = None, map(render_encoded, jobs)
+        try:
+            for messages, record in tqdm(results, total=scenes, desc=f"render {spec.name}", unit="scene", disable=None):
+                writer.write(messages, record)
+        finally:
+            if pool is not None:
+                pool.terminate()
+    kept = f"{writer.demos}/{writer.objects} objects demonstrated" if not args.no_demos else "no demonstrations"
+    print(f"wrote {args.out}: {writer.scenes} scenes x {views} views, {kept}", file=sys.stderr)
+    return 0
+
+
+def dataset_summary(path: Path) -> dict:
+    reader = DatasetReader(path)
+    try:
+        info = reader.info
+        summary = {k: info.get(k) for k in INFO_KEYS}
+        summary["demo_kept_fraction"] = round(info["demos"] / info["objects"], 4) if info.get("objects") else None
+        summary.update({k: info[k] for k in ("test_views", "renderer", "schemas", "message_counts") if k in info})
+        return summary
+    finally:
+        reader.close()
+
+
+def cmd_info(args) -> int:
+    print(json.dumps(dataset_summary(args.path), indent=2))
+    return 0
+
+
+def cmd_fetch(args) -> int:
+    from scenarios.fetch import DEFAULT_YCB_URL, FetchError, fetch_ycb
+
+    root = (args.root or default_ycb_root()).expanduser()
+    try:
+        installed = fetch_ycb(root, args.url or DEFAULT_YCB_URL, sha256=args.sha256, force=args.force)
+    except FetchError as e:
+        raise UserError(str(e)) from None
+    total = len(list(root.glob("Ycb*/model.urdf")))
+    print(f"{root}: {len(installed)} objects installed, {total} present", file=sys.stderr)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    command = {"render": cmd_render, "info": cmd_info, "fetch-ycb": cmd_fetch}[args.command]
+    return run_command("scenarios", lambda: command(args))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
