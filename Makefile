@@ -23,7 +23,7 @@ demo: install
 	$(PY) -m scenarios.demo
 
 bench: install
-	$(PY) -m pytest -q -s tests/bench -p no:cacheprovider -o testpaths=tests/bench
+	$(PY) -m pytest -q -s tests/bench -o python_files='bench_*.py'
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import pkgutil
 import sys
 
 
@@ -26,10 +27,23 @@ with quiet_fd(2):  # "pybullet build time: ..." on import
 from pybullet_utils.bullet_client import BulletClient  # noqa: E402
 
 
-def connect() -> BulletClient:
-    """A new headless PyBullet client (its own physics server in this process)."""
-    with quiet_fd(1):  # "argv[0]=" on every connect
-        return BulletClient(connection_mode=pybullet.DIRECT)
+class EGLUnavailable(RuntimeError):
+    pass
 
 
-__all__ = ["BulletClient", "connect", "pybullet", "quiet_fd"]
+def connect(egl: bool = False) -> BulletClient:
+    """A new headless PyBullet client (its own physics server in this process).
+
+    With `egl`, the EGL renderer plugin is loaded at once: it only draws bodies created after it.
+    """
+    with quiet_fd(1):  # "argv[0]=" on every connect, and the plugin's GL banner
+        client = BulletClient(connection_mode=pybullet.DIRECT)
+        if egl:
+            loader = pkgutil.get_loader("eglRenderer")
+            if loader is None or client.loadPlugin(loader.get_filename(), "_eglRendererPlugin") < 0:
+                client.disconnect()
+                raise EGLUnavailable("the EGL renderer plugin does not load on this machine")
+    return client
+
+
+__all__ = ["BulletClient", "EGLUnavailable", "connect", "pybullet", "quiet_fd"]

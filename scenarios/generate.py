@@ -47,13 +47,13 @@ def render_scene(job: SceneJob) -> SceneData:
     rng = scene_rng(job.seed, job.scenario, job.index)
     # Fallbacks are reported by whoever prepares the job (see `prepare_ycb`), not once per scene.
     ycb = YcbLibrary(Path(job.ycb_root), report=False) if spec.object_set == "ycb" else None
-    world = World()
+    world = World(renderer=job.renderer)
     try:
         objects = build_scene(world, spec, rng, ycb)
         light = sample_light(rng)
         views = test_views() if job.test_views else random_views(rng, job.views)
         intrinsics = CameraIntrinsics.d415(job.width, job.height)
-        renderer = Renderer(world, job.renderer)
+        renderer = Renderer(world)
         scene_views = []
         for view in views:
             pose = view.pose()

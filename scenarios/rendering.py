@@ -2,22 +2,21 @@
 
 from __future__ import annotations
 
-import logging
-import pkgutil
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scenarios.bullet import pybullet
 
 from scenarios.world import TABLE_ID, World
-from shared.errors import UserError
 from shared.geometry import CameraIntrinsics, Pose
 from shared.geometry.camera import column_major, linearize_depth, opengl_view
 
-log = logging.getLogger(__name__)
-
 RENDER_NEAR, RENDER_FAR = 0.05, 3.0  # clip planes of the rasteriser (not the NeRF bounds)
 RENDERERS = ("tiny", "egl")
+# Where each rasteriser samples a pixel, relative to the OpenGL pixel centre the projection
+# assumes (measured against ray-plane intersections: tests/test_rendering.py). Rendering with the
+# principal point shifted by minus this offset makes the images match the intrinsics exactly.
+SAMPLE_OFFSET = {"tiny": (0.5, -0.5), "egl": (0.0, 0.0)}
 
 
 @dataclass(frozen=True)
@@ -40,26 +39,23 @@ def sample_light(rng: np.random.Generator) -> Light:
 
 
 class Renderer:
-    """Renders `world` with PyBullet's TinyRenderer (CPU, default) or the EGL plugin."""
+    """Renders `world` with the rasteriser it was created for (`World.renderer`)."""
 
-    def __init__(self, world: World, kind: str = "tiny"):
-        if kind not in RENDERERS:
-            raise UserError(f"unknown renderer {kind!r}; valid renderers: {', '.join(RENDERERS)}")
+    def __init__(self, world: World):
         self.world = world
-        self.kind = kind
-        if kind == "egl":
-            loader = pkgutil.get_loader("eglRenderer")
-            plugin = world.p.loadPlugin(loader.get_filename(), "_eglRendererPlugin") if loader else -1
-            if plugin < 0:
-                raise UserError("the EGL renderer plugin does not load on this machine; use --renderer tiny")
-        self._flag = pybullet.ER_BULLET_HARDWARE_OPENGL if kind == "egl" else pybullet.ER_TINY_RENDERER
+        self.kind = world.renderer
+        self._flag = pybullet.ER_BULLET_HARDWARE_OPENGL if self.kind == "egl" else pybullet.ER_TINY_RENDERER
+
+    def _render_intrinsics(self, intrinsics: CameraIntrinsics) -> CameraIntrinsics:
+        du, dv = SAMPLE_OFFSET[self.kind]
+        return replace(intrinsics, cx=intrinsics.cx - du, cy=intrinsics.cy - dv)
 
     def raw(self, intrinsics: CameraIntrinsics, world_from_camera: Pose, light: Light):
         """PyBullet's getCameraImage for this camera: (width, height, rgba, zbuffer, segmentation)."""
         return self.world.p.getCameraImage(
             intrinsics.width, intrinsics.height,
             viewMatrix=column_major(opengl_view(world_from_camera)),
-            projectionMatrix=column_major(intrinsics.opengl_projection(RENDER_NEAR, RENDER_FAR)),
+            projectionMatrix=column_major(self._render_intrinsics(intrinsics).opengl_projection(RENDER_NEAR, RENDER_FAR)),
             lightDirection=list(light.direction), lightAmbientCoeff=light.ambient,
             lightDiffuseCoeff=light.diffuse, lightSpecularCoeff=light.specular, shadow=1,
             renderer=self._flag,

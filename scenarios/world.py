@@ -9,10 +9,11 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scenarios.bullet import connect, pybullet
+from scenarios.bullet import EGLUnavailable, connect, pybullet, quiet_fd
 
 from scenarios.prisms import PrismSpec
 from scenarios.ycb import YcbLibrary
+from shared.errors import UserError
 from shared.geometry import Pose
 
 TIME_STEP = 1.0 / 240.0
@@ -54,9 +55,15 @@ class SceneObject:
 @dataclass
 class World:
     workspace: Workspace = field(default_factory=Workspace)
+    renderer: str = "tiny"  # "tiny" (CPU rasteriser) or "egl" (plugin, loaded before any body)
 
     def __post_init__(self) -> None:
-        self.p = connect()
+        if self.renderer not in ("tiny", "egl"):
+            raise UserError(f"unknown renderer {self.renderer!r}; valid renderers: tiny, egl")
+        try:
+            self.p = connect(egl=self.renderer == "egl")
+        except EGLUnavailable as e:
+            raise UserError(f"{e}; use --renderer tiny") from None
         self.objects: list[SceneObject] = []
         self.reset()
 
@@ -81,7 +88,8 @@ class World:
             self.p.stepSimulation()
 
     def close(self) -> None:
-        self.p.disconnect()
+        with quiet_fd(1):  # the EGL plugin says goodbye on stdout
+            self.p.disconnect()
 
     # --- objects -------------------------------------------------------------------------
     def add_prism(self, spec: PrismSpec, pose: Pose) -> SceneObject:

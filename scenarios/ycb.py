@@ -155,8 +155,9 @@ def _textured_mesh(src: Path, out: Path) -> None:
 
 def _fallback_rgb(name: str, texture: Path | None) -> tuple[float, float, float]:
     if texture is not None:  # a texture without a mesh to map it: use its mean colour
-        small = cv2.resize(cv2.imread(str(texture), cv2.IMREAD_COLOR), (64, 64), interpolation=cv2.INTER_AREA)
-        b, g, r = small.reshape(-1, 3).mean(0) / 255.0
+        small = cv2.resize(cv2.imread(str(texture), cv2.IMREAD_COLOR), (64, 64), interpolation=cv2.INTER_AREA).reshape(-1, 3)
+        lit = small[small.max(axis=1) > 40]  # texture atlases have black unused regions
+        b, g, r = (lit if len(lit) else small).mean(0) / 255.0
         return (float(r), float(g), float(b))
     if name in FALLBACK_RGB:
         return FALLBACK_RGB[name]

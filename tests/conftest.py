@@ -1,0 +1,41 @@
+"""Shared fixtures: the YCB test objects beside the checkout and small rendered datasets."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="session")
+def ycb_root() -> Path:
+    root = Path(os.environ.get("FEDGRASP_TEST_YCB_ROOT", REPO.parent / "shared" / "assets" / "ycb"))
+    if not any(root.glob("Ycb*/model.urdf")):
+        pytest.skip(f"YCB test objects not found at {root} (set FEDGRASP_TEST_YCB_ROOT)")
+    return root
+
+
+@pytest.fixture(scope="session", autouse=True)
+def isolated_cache(tmp_path_factory) -> Path:
+    """Keep the render cache (decimated meshes, gripper URDF) out of the user's home."""
+    cache = tmp_path_factory.mktemp("fedgrasp-cache")
+    os.environ["FEDGRASP_CACHE"] = str(cache)
+    return cache
+
+
+@pytest.fixture(scope="session")
+def datasets(tmp_path_factory, ycb_root) -> dict[str, Path]:
+    """One tiny dataset per scenario (4 scenes, 3 views), rendered with the real command."""
+    from scenarios.cli import main
+
+    out = tmp_path_factory.mktemp("datasets")
+    paths = {}
+    for scenario in ("prism-simple", "ycb-simple", "prism-clutter", "ycb-clutter"):
+        path = out / f"{scenario}.mcap"
+        assert main(["render", "--scenario", scenario, "--scenes", "4", "--views", "3", "--seed", "7",
+                     "--ycb-root", str(ycb_root), "--out", str(path)]) == 0
+        paths[scenario] = path
+    return paths
