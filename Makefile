@@ -4,6 +4,8 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 TORCH_VERSION := 2.13.0
+# Developer checkouts have the YCB test objects beside them; users fetch theirs (scenarios fetch-ycb).
+YCB_ROOT ?= $(firstword $(FEDGRASP_YCB_ROOT) $(wildcard ../shared/assets/ycb))
 
 .PHONY: install test demo bench clean
 
@@ -20,7 +22,7 @@ test: install
 	$(PY) -m pytest -q
 
 demo: install
-	$(PY) -m scenarios.demo
+	$(PY) -m scenarios.demo $(if $(YCB_ROOT),--ycb-root $(YCB_ROOT))
 
 bench: install
 	$(PY) -m pytest -q -s tests/bench -o python_files='bench_*.py'

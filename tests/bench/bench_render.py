@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import pkgutil
 import platform
 import subprocess
 import sys
@@ -35,7 +36,7 @@ from pathlib import Path
 
 import pytest
 
-from scenarios.bullet import pybullet
+from scenarios.bullet import BulletClient, pybullet
 from scenarios.cameras import random_views
 from scenarios.cli import dataset_summary
 from scenarios.generate import prepare_ycb, scene_rng
@@ -111,18 +112,20 @@ def report():
 def egl() -> tuple[bool, str]:
     """(loads, GL renderer or the reason it does not load)."""
     try:
-        with captured_output() as out:
-            world = World()
-            try:
-                Renderer(world, "egl")
-            finally:
-                world.close()
+        with captured_output():
+            World(renderer="egl").close()
     except UserError as e:
         return False, str(e)
     except Exception as e:  # noqa: BLE001 - any failure of the plugin means: not available here
         return False, f"{type(e).__name__}: {e}"
+    # Which GL implementation it got (World silences the plugin's banner, so ask the plugin directly).
+    loader = pkgutil.get_loader("eglRenderer")
+    with captured_output() as out:
+        client = BulletClient(connection_mode=pybullet.DIRECT)
+        client.loadPlugin(loader.get_filename(), "_eglRendererPlugin")
+        client.disconnect()
     lines = out["text"].splitlines()
-    gl = next((line.split("=", 1)[1] for line in lines if line.startswith("GL_RENDERER=")), "GL renderer not reported")
+    gl = next((line.split("=", 1)[1] for line in lines if line.startswith("GL_RENDERER=")), "not reported")
     return True, gl
 
 
@@ -179,7 +182,7 @@ def measure_per_image(kind: str, width: int, height: int, scenes: int, views: in
     with DatasetWriter(out, {"benchmark": "bench_render per image", "renderer": kind}) as writer:
         for k in range(scenes):
             rng = scene_rng(SEED, spec.name, k)
-            world = World()
+            world = World(renderer=kind)
             try:
                 t = time.perf_counter()
                 objects = build_scene(world, spec, rng, None)
@@ -187,7 +190,7 @@ def measure_per_image(kind: str, width: int, height: int, scenes: int, views: in
                 light = sample_light(rng)
                 poses = [v.pose() for v in random_views(rng, views)]
                 record = {"scenario": spec.name, "scene_index": k, "seed": SEED, "objects": objects, "renderer": kind}
-                renderer = Renderer(world, kind)
+                renderer = Renderer(world)
                 renderer.raw(intrinsics, poses[0], light)  # warm-up (EGL: creates the GL context and buffers)
                 runs: dict[str, list[float]] = {name: [] for name in ("bare", "render", "encode", "write", "ours", "ours_write")}
                 for rep in range(repeats):
@@ -327,12 +330,12 @@ def bare_same_scenes(cmd: Command, ycb_root: Path | None, repeats: int = 2) -> f
     total = 0.0
     for k in range(cmd.scenes):
         rng = scene_rng(SEED, spec.name, k)
-        world = World()
+        world = World(renderer=cmd.renderer)
         try:
             build_scene(world, spec, rng, library)
             light = sample_light(rng)
             poses = [v.pose() for v in random_views(rng, cmd.view_count)]
-            renderer = Renderer(world, cmd.renderer)
+            renderer = Renderer(world)
             renderer.raw(intrinsics, poses[0], light)  # warm-up, as in part 1
             best = float("inf")
             for _ in range(repeats):
