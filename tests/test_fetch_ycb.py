@@ -286,11 +286,12 @@ def test_existing_root_keeps_objects_unless_forced(server, out, tar_gz):
     assert sorted(os.listdir(out)) == ["ycb"]
 
 
-def test_root_not_writable(server, out, tar_gz):
-    if os.geteuid() == 0:
-        pytest.skip("permission checks do not apply to root")
+def test_root_not_writable(server, out, tar_gz, monkeypatch):
     server.files["/a.tgz"] = tar_gz
     out.chmod(0o500)
+    if os.geteuid() == 0:  # root may write anyway: let the permission check see what a user would
+        real_access = os.access
+        monkeypatch.setattr(os, "access", lambda p, mode: False if Path(p) == out else real_access(p, mode))
     try:
         with pytest.raises(FetchError) as err:
             fetch_ycb(out / "ycb", server.url("/a.tgz"), progress=False)
@@ -335,3 +336,15 @@ def test_install_failure_leaves_root_untouched_and_keeps_download(server, out, t
     assert fetch_ycb(root, server.url("/a.tgz"), progress=False) == ["YcbFoamBrick", "YcbStrawberry"]
     assert server.seen[-1] == ("/a.tgz", f"bytes={len(tar_gz)}-")  # nothing downloaded twice
     assert sorted(os.listdir(out)) == ["ycb"]
+
+
+def test_fetch_ycb_command(server, out, tar_gz, capsys):
+    from scenarios.cli import main
+
+    server.files["/a.tgz"] = tar_gz
+    assert main(["fetch-ycb", "--root", str(out / "ycb"), "--url", server.url("/a.tgz")]) == 0
+    assert sorted(p.name for p in (out / "ycb").iterdir()) == sorted(SUBSET)
+    assert "3 objects installed, 3 present" in capsys.readouterr().err
+    assert main(["fetch-ycb", "--root", str(out / "other"), "--url", server.url("/missing.tgz")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("scenarios: error:") and not (out / "other").exists()
