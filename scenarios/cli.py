@@ -31,6 +31,8 @@ def build_parser() -> ArgumentParser:
     r.add_argument("--views", type=positive_int, help="random views per scene (default: the preset's)")
     r.add_argument("--preset", default="tiny", help=f"one of: {', '.join(PRESETS)} (default: tiny)")
     r.add_argument("--seed", type=int, default=0, help="dataset seed (default: 0)")
+    r.add_argument("--first-scene", type=int, default=0, metavar="K",
+                   help="render scenes K..K+N-1, for shards of one large dataset (default: 0)")
     r.add_argument("--out", required=True, type=Path, help="output .mcap file")
     r.add_argument("--workers", type=positive_int, default=1, help="parallel rendering processes (default: 1)")
     r.add_argument("--test-views", action="store_true", help="render the 3 source + 6 target views of thesis table 3.2")
@@ -77,11 +79,14 @@ def cmd_render(args) -> int:
         prepare_ycb(ycb_root)
     views = 9 if args.test_views else (args.views or preset.render.views_per_scene)
     scenes = args.scenes or preset.render.train_scenes
-    jobs = [SceneJob(spec.name, k, args.seed, views, preset.render.width, preset.render.height, args.test_views,
-                     args.renderer, str(ycb_root) if ycb_root else None, not args.no_demos) for k in range(scenes)]
+    if args.first_scene < 0:
+        raise UserError(f"--first-scene must be 0 or more, got {args.first_scene}")
+    jobs = [SceneJob(spec.name, args.first_scene + k, args.seed, views, preset.render.width, preset.render.height,
+                     args.test_views, args.renderer, str(ycb_root) if ycb_root else None, not args.no_demos, position=k)
+            for k in range(scenes)]
     info = {"scenario": spec.name, "preset": preset.name, "seed": args.seed, "views_per_scene": views,
             "width": preset.render.width, "height": preset.render.height, "test_views": args.test_views,
-            "renderer": args.renderer, "demonstrations": not args.no_demos}
+            "renderer": args.renderer, "demonstrations": not args.no_demos, "first_scene": args.first_scene}
     with DatasetWriter(args.out, info) as writer:
         if args.workers > 1:
             pool = multiprocessing.get_context("spawn").Pool(min(args.workers, scenes))
@@ -105,7 +110,7 @@ def dataset_summary(path: Path) -> dict:
         info = reader.info
         summary = {k: info.get(k) for k in INFO_KEYS}
         summary["demo_kept_fraction"] = round(info["demos"] / info["objects"], 4) if info.get("objects") else None
-        summary.update({k: info[k] for k in ("test_views", "renderer", "schemas", "message_counts") if k in info})
+        summary.update({k: info[k] for k in ("first_scene", "test_views", "renderer", "schemas", "message_counts") if k in info})
         return summary
     finally:
         reader.close()

@@ -36,6 +36,7 @@ class SceneJob:
     renderer: str = "tiny"
     ycb_root: str | None = None
     demonstrations: bool = True
+    position: int = 0  # place of the scene in its file (index - first scene of the shard)
 
 
 def scene_rng(seed: int, scenario: str, index: int) -> np.random.Generator:
@@ -80,7 +81,7 @@ def render_scene(job: SceneJob) -> SceneData:
 def render_encoded(job: SceneJob) -> tuple[list[EncodedMessage], dict]:
     """Worker entry point: the scene's MCAP messages (images PNG-encoded here) and its record."""
     scene = render_scene(job)
-    return encode_scene(scene), scene.record
+    return encode_scene(scene, job.position), scene.record
 
 
 def prepare_ycb(root: Path) -> YcbLibrary:

@@ -176,3 +176,14 @@ def test_ycb_fallbacks_are_reported_once(ycb_root, caplog):
 
 def test_scenarios_are_the_four_of_the_thesis():
     assert list(SCENARIOS) == ["prism-simple", "ycb-simple", "prism-clutter", "ycb-clutter"]
+
+
+def test_shards_hold_the_same_scenes_as_one_file(tmp_path):
+    from scenarios.cli import main
+
+    base = ["render", "--scenario", "prism-simple", "--views", "1", "--seed", "4", "--no-demos"]
+    assert main(base + ["--scenes", "3", "--out", str(tmp_path / "all.mcap")]) == 0
+    assert main(base + ["--scenes", "2", "--first-scene", "1", "--out", str(tmp_path / "shard.mcap")]) == 0
+    whole, shard = scene_signature(tmp_path / "all.mcap"), scene_signature(tmp_path / "shard.mcap")
+    assert_same(whole[1:], shard)
+    assert [r["scene_index"] for r in DatasetReader(tmp_path / "shard.mcap").records()] == [1, 2]

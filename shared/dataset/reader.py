@@ -71,7 +71,8 @@ class DatasetReader:
             yield json.loads(msg.data)
 
     def scene(self, index: int, views: list[int] | None = None) -> SceneData:
-        """Scene `index` with all its views (or only `views`), cameras and demonstrations."""
+        """The file's scene number `index` (0-based) with all its views (or only `views`),
+        cameras and demonstrations. Its scenario-wide number is `record["scene_index"]`."""
         if not 0 <= index < len(self):
             raise IndexError(f"scene {index} out of range (dataset has {len(self)})")
         start = fmt.scene_start(index)

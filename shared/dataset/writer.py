@@ -34,11 +34,15 @@ class EncodedMessage:
     data: bytes
 
 
-def encode_scene(scene: SceneData) -> list[EncodedMessage]:
-    """Serialise one scene (PNG-encodes its images); cheap to send between processes."""
+def encode_scene(scene: SceneData, position: int | None = None) -> list[EncodedMessage]:
+    """Serialise one scene (PNG-encodes its images); cheap to send between processes.
+
+    `position` is the scene's place in the file (default: its index), which sets its log times;
+    a shard that starts at scene K stores scene K + i at position i.
+    """
     if len(scene.views) > fmt.MAX_VIEWS:
         raise ValueError(f"at most {fmt.MAX_VIEWS} views per scene")
-    i = scene.index
+    i = scene.index if position is None else position
     out = [EncodedMessage(fmt.TOPIC_SCENE, fmt.scene_start(i), json.dumps(scene.record, sort_keys=True).encode())]
     for v, view in enumerate(scene.views):
         t, frame = fmt.view_time(i, v), fmt.camera_frame(v)
