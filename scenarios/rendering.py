@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
+import cv2
 import numpy as np
 from scenarios.bullet import pybullet
 
@@ -64,12 +65,14 @@ class Renderer:
     def render(self, intrinsics: CameraIntrinsics, world_from_camera: Pose, light: Light):
         """RGB (H, W, 3) uint8, depth (H, W) float32 metres (0: no surface), ids (H, W) uint8."""
         w, h, rgba, zbuf, seg = self.raw(intrinsics, world_from_camera, light)
-        rgb = np.asarray(rgba, dtype=np.uint8).reshape(h, w, 4)[..., :3]
-        seg = np.asarray(seg, dtype=np.int64).reshape(h, w)
+        rgb = cv2.cvtColor(np.asarray(rgba, dtype=np.uint8).reshape(h, w, 4), cv2.COLOR_RGBA2RGB)
+        seg = np.asarray(seg, dtype=np.int32).reshape(h, w)
         depth = linearize_depth(np.asarray(zbuf, dtype=np.float32).reshape(h, w), RENDER_NEAR, RENDER_FAR)
         depth[seg < 0] = 0.0
-        lut = {self.world.table: TABLE_ID, **{o.body: o.index + 1 for o in self.world.objects}}
-        ids = np.zeros((h, w), dtype=np.uint8)
-        for body, value in lut.items():
-            ids[seg == body] = value
-        return np.ascontiguousarray(rgb), depth, ids
+        # body id -> pixel id (0 background, TABLE_ID table, k + 1 object k); seg -1 is background
+        lut = np.zeros(max([int(seg.max()), self.world.table, *(o.body for o in self.world.objects)]) + 2, dtype=np.uint8)
+        lut[self.world.table + 1] = TABLE_ID
+        for o in self.world.objects:
+            lut[o.body + 1] = o.index + 1
+        ids = lut[seg + 1]  # other bodies (the gripper) -> 0
+        return rgb, depth, ids

@@ -15,7 +15,9 @@ from google.protobuf.timestamp_pb2 import Timestamp
 from shared.dataset.format import DEPTH_SCALE, WORLD_FRAME
 from shared.geometry import CameraIntrinsics, Pose
 
-PNG_FAST = [cv2.IMWRITE_PNG_COMPRESSION, 1]
+# Fast lossless PNG: zlib level 1 and no per-row adaptive filtering (libpng's filter search is
+# most of the encoding time; rendered images barely grow without it, see tests/bench).
+PNG_FAST = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB]
 
 
 def timestamp(ns: int) -> Timestamp:
@@ -25,7 +27,7 @@ def timestamp(ns: int) -> Timestamp:
 def encode_png(image: np.ndarray) -> bytes:
     """Lossless PNG; RGB input (H, W, 3) or single channel uint8 / uint16."""
     if image.ndim == 3:
-        image = image[..., ::-1]  # OpenCV writes BGR
+        image = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)  # OpenCV writes BGR
     ok, buf = cv2.imencode(".png", np.ascontiguousarray(image), PNG_FAST)
     if not ok:
         raise ValueError("PNG encoding failed")
@@ -36,11 +38,11 @@ def decode_image(data: bytes, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray:
     image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flags)
     if image is None:
         raise ValueError("image data cannot be decoded")
-    return image[..., ::-1].copy() if image.ndim == 3 else image
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB) if image.ndim == 3 else image
 
 
 def depth_to_units(depth_m: np.ndarray) -> np.ndarray:
-    units = np.rint(np.asarray(depth_m, dtype=np.float64) / DEPTH_SCALE)
+    units = np.rint(np.asarray(depth_m, dtype=np.float32) * np.float32(1.0 / DEPTH_SCALE))
     return np.clip(units, 0, np.iinfo(np.uint16).max).astype(np.uint16)
 
 

@@ -65,7 +65,7 @@ def column_major(m: np.ndarray) -> list[float]:
 
 def linearize_depth(zbuffer: np.ndarray, near: float, far: float) -> np.ndarray:
     """Metric z-depth (m, along the optical axis) from an OpenGL depth buffer in [0, 1]."""
-    zbuffer = np.asarray(zbuffer, dtype=np.float64)
+    zbuffer = np.asarray(zbuffer, dtype=np.float64)  # float64: the buffer's precision matters near 1
     return (far * near / (far - (far - near) * zbuffer)).astype(np.float32)
 
 

@@ -97,7 +97,12 @@ def quiet_if(kind: str):
 @pytest.fixture(scope="module")
 def report():
     """Sections of the report, filled by the tests; printed and written when the module ends."""
-    sections: dict[str, list[str]] = {}
+    sections: dict[str, list[str]] = {"notes": [
+        "## Notes", "",
+        "- An image is one camera view (RGB + depth + ids from one getCameraImage call).",
+        "- Timings are wall clock on a shared machine: expect a few per cent of noise between runs.",
+        "- Per-image conversion = best `Renderer.render` - best bare call, so noise can make it slightly negative.",
+    ]}
     yield sections
     text = "\n".join(["# Rendering throughput (`tests/bench/bench_render.py`)", ""]
                      + [line for name in ("machine", "per_image", "command", "notes") for line in sections.get(name, [])])
@@ -377,9 +382,9 @@ def test_command_throughput(machine, egl, ycb, tmp_path):
         images = cmd.scenes * cmd.view_count
         width, height = cmd.size
         bare_ips, ips = images / bare_cache[key], images / wall
-        flags = (["--views 6"] if cmd.views else []) + ([] if cmd.demos else ["--no-demos"])
+        flags = [f"--preset {cmd.preset}"] + ([f"--views {cmd.views}"] if cmd.views else []) + ([] if cmd.demos else ["--no-demos"])
         rows.append(
-            f"| {cmd.scenario} --preset {cmd.preset} {' '.join(flags)} | {width}x{height} | {cmd.renderer} | "
+            f"| {cmd.scenario} {' '.join(flags)} | {width}x{height} | {cmd.renderer} | "
             f"{cmd.scenes} x {cmd.view_count} | {cmd.workers} | {'on' if cmd.demos else 'off'} | {wall:.2f} | "
             f"{cmd.scenes / wall:.2f} | {ips:.1f} | {bare_ips:.1f} | {ips / bare_ips:.2f} |"
         )
@@ -396,8 +401,4 @@ def test_command_throughput(machine, egl, ycb, tmp_path):
         *rows,
         *([f"| skipped: {s} | | | | | | | | | | |" for s in skipped]),
         "",
-    ]
-    report["notes"] = [
-        "An image is one camera view (RGB + depth + ids from one getCameraImage call).",
-        "Timings are wall clock on a shared machine: expect a few per cent of noise between runs.",
     ]
