@@ -6,9 +6,11 @@ their own sections here (NeRF, grasp, policy) next to the rendering one.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from shared.errors import UserError
+from shared.nerf.config import EncoderConfig, FieldConfig, NerfConfig, SamplingConfig, TrainConfig
+from shared.nerf.vit import ViTConfig
 
 
 @dataclass(frozen=True)
@@ -28,12 +30,38 @@ class RenderPreset:
 class Preset:
     name: str
     render: RenderPreset
+    nerf: NerfConfig = field(default_factory=NerfConfig)
+    nerf_train: TrainConfig = field(default_factory=TrainConfig)
 
+
+TINY_NERF = NerfConfig(
+    EncoderConfig(cnn_channels=16, vit=ViTConfig(image_size=32, patch_size=8, dim=48, depth=4, heads=3),
+                  vit_channels=(8, 8, 16, 16), feature_channels=32),
+    FieldConfig(width=32, position_frequencies=6, direction_frequencies=2),
+    SamplingConfig(coarse=16, fine=16),
+)
+SMALL_NERF = NerfConfig(
+    EncoderConfig(cnn_channels=32, vit=ViTConfig(image_size=64, patch_size=8, dim=96, depth=4, heads=3),
+                  vit_channels=(16, 32, 32, 64), feature_channels=64),
+    FieldConfig(width=64, position_frequencies=8, direction_frequencies=4),
+    SamplingConfig(coarse=32, fine=32),
+)
 
 PRESETS: dict[str, Preset] = {
-    "tiny": Preset("tiny", RenderPreset(width=80, height=60, views_per_scene=6, train_scenes=4, test_scenes=2)),
-    "small": Preset("small", RenderPreset(width=160, height=120, views_per_scene=20, train_scenes=64, test_scenes=8)),
-    "paper": Preset("paper", RenderPreset(width=640, height=480, views_per_scene=50, train_scenes=626, test_scenes=80)),
+    "tiny": Preset(
+        "tiny", RenderPreset(width=80, height=60, views_per_scene=6, train_scenes=4, test_scenes=2), TINY_NERF,
+        TrainConfig(batch_size=2, rays_per_sample=128, steps=200, lr_field=1e-3, lr_encoder=1e-4, log_every=10,
+                    checkpoint_every=100, workers=0),
+    ),
+    "small": Preset(
+        "small", RenderPreset(width=160, height=120, views_per_scene=20, train_scenes=64, test_scenes=8), SMALL_NERF,
+        TrainConfig(batch_size=4, rays_per_sample=256, steps=20_000, lr_field=5e-4, lr_encoder=5e-5, log_every=50,
+                    checkpoint_every=1000, workers=1),
+    ),
+    "paper": Preset(
+        "paper", RenderPreset(width=640, height=480, views_per_scene=50, train_scenes=626, test_scenes=80),
+        NerfConfig(), TrainConfig(),
+    ),
 }
 
 

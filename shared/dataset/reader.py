@@ -116,3 +116,17 @@ def _view(msgs: dict[str, Any]) -> CameraView:
         depth=codec.units_to_depth(codec.decode_image(msgs[fmt.TOPIC_DEPTH].data)),
         ids=codec.decode_image(msgs[fmt.TOPIC_IDS].data),
     )
+
+
+def fingerprint(path: str | Path) -> dict[str, Any]:
+    """A cheap content fingerprint of a dataset file: name, size and a hash of its head and tail."""
+    import hashlib
+
+    path = Path(path)
+    size = path.stat().st_size
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        h.update(f.read(1 << 20))
+        f.seek(max(0, size - (1 << 20)))
+        h.update(f.read(1 << 20))
+    return {"name": path.name, "size": size, "sha256_head_tail": h.hexdigest()[:16]}

@@ -1,0 +1,120 @@
+"""Novel-view synthesis evaluation on the fixed test views of thesis table 3.2.
+
+3-view models render each of the six target views from the three source views; 1-view
+models from the one source view closest in direction to the target.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from shared.dataset import DatasetReader, SceneData
+from shared.errors import UserError
+from shared.metrics import psnr, ssim
+from shared.nerf.data import view_tensors
+from shared.nerf.model import MVNeRF
+from shared.nerf.rays import pixel_grid, pixel_rays
+
+log = logging.getLogger(__name__)
+
+
+@torch.no_grad()
+def render_view(model: MVNeRF, sources, K: torch.Tensor, world_from_camera: torch.Tensor, height: int, width: int,
+                chunk: int = 4096) -> tuple[np.ndarray, np.ndarray]:
+    """Fine rendering of a full image: RGB (H, W, 3) in [0, 1] and depth (H, W) in metres."""
+    model.eval()
+    uv = pixel_grid(height, width, device=K.device)
+    rgb, depth = [], []
+    for start in range(0, len(uv), chunk):
+        o, d = pixel_rays(K[None], world_from_camera[None], uv[None, start:start + chunk])
+        out = model.render_rays(sources, o, d, perturb=False).fine
+        rgb.append(out.rgb[0])
+        depth.append(out.depth[0])
+    return (torch.cat(rgb).reshape(height, width, 3).clamp(0, 1).cpu().numpy(),
+            torch.cat(depth).reshape(height, width).cpu().numpy())
+
+
+def split_views(scene: SceneData) -> tuple[list[int], list[int]]:
+    labels = [v["label"] for v in scene.record["views"]]
+    sources = [i for i, label in enumerate(labels) if label == "source"]
+    targets = [i for i, label in enumerate(labels) if label == "target"]
+    if len(sources) != 3 or len(targets) != 6:
+        raise UserError("evaluation needs test-view datasets (scenarios render --test-views): 3 source and 6 target views")
+    return sources, targets
+
+
+def nearest_source(scene: SceneData, sources: list[int], target: int) -> int:
+    axis = lambda i: scene.views[i].world_from_camera.rotation[:, 2]  # noqa: E731
+    return max(sources, key=lambda s: float(axis(s) @ axis(target)))
+
+
+def side_by_side(render: np.ndarray, depth: np.ndarray, truth: np.ndarray, near: float, far: float) -> np.ndarray:
+    d = np.clip((depth - near) / (far - near), 0, 1)
+    depth_img = cv2.applyColorMap((255 * (1 - d)).astype(np.uint8), cv2.COLORMAP_VIRIDIS)[..., ::-1]
+    return np.concatenate([(render * 255).round().astype(np.uint8), depth_img, (truth * 255).round().astype(np.uint8)], 1)
+
+
+@dataclass
+class ImageScore:
+    scenario: str
+    scene: int
+    target: int
+    psnr: float
+    ssim: float
+    lpips: float | None
+
+
+def evaluate_dataset(model: MVNeRF, path: Path, views: int, device: torch.device, png_dir: Path | None,
+                     lpips_model=None) -> list[ImageScore]:
+    reader = DatasetReader(path)
+    if not reader.info.get("test_views"):
+        raise UserError(f"{path} was not rendered with --test-views; evaluation needs the table 3.2 views")
+    scores = []
+    s = model.cfg.sampling
+    for i in range(len(reader)):
+        scene = reader.scene(i)
+        sources, targets = split_views(scene)
+        tensors = {k: v.to(device) for k, v in view_tensors(scene.views).items()}
+        encoded = {}
+        for t in targets:
+            used = sources if views == 3 else [nearest_source(scene, sources, t)]
+            key = tuple(used)
+            if key not in encoded:
+                idx = torch.tensor(used, device=device)
+                encoded[key] = model.encode(tensors["images"][idx][None], tensors["K"][idx][None],
+                                            tensors["camera_from_world"][idx][None])
+            H, W = scene.views[t].rgb.shape[:2]
+            rgb, depth = render_view(model, encoded[key], tensors["K"][t], tensors["world_from_camera"][t], H, W)
+            truth = scene.views[t].rgb.astype(np.float64) / 255.0
+            lp = None
+            if lpips_model is not None:
+                with torch.no_grad():
+                    pair = [torch.from_numpy(x).permute(2, 0, 1)[None].float().to(device) for x in (rgb, truth)]
+                    lp = float(lpips_model(*pair)[0])
+            scores.append(ImageScore(scene.record["scenario"], i, t, psnr(rgb, truth), ssim(rgb.astype(np.float64), truth), lp))
+            if png_dir is not None:
+                png = side_by_side(rgb, depth, truth, s.near, s.far)
+                cv2.imwrite(str(png_dir / f"{scene.record['scenario']}-scene{i:03d}-view{t}.png"), png[..., ::-1])
+    reader.close()
+    return scores
+
+
+def summarise(scores: list[ImageScore], lpips_reason: str | None) -> dict:
+    """{"scenarios": {name: {psnr, ssim, lpips, images}}, "mean": {...}} (mean over scenarios)."""
+    per: dict[str, dict] = {}
+    for name in dict.fromkeys(sc.scenario for sc in scores):
+        group = [sc for sc in scores if sc.scenario == name]
+        per[name] = {"psnr": float(np.mean([g.psnr for g in group])), "ssim": float(np.mean([g.ssim for g in group])),
+                     "lpips": None if lpips_reason else float(np.mean([g.lpips for g in group])), "images": len(group)}
+    keys = ("psnr", "ssim", "lpips")
+    mean = {k: (None if per and per[next(iter(per))][k] is None else float(np.mean([v[k] for v in per.values()]))) for k in keys}
+    out = {"scenarios": per, "mean": mean}
+    if lpips_reason:
+        out["lpips_unavailable"] = lpips_reason
+    return out

@@ -1,0 +1,109 @@
+"""The conditioned field: per-view f1 on camera-frame queries, mean over views, f2, heads.
+
+For a query point x and direction d and each source view i, the point is moved into that
+camera's frame (x' = R_i x + t_i, d' = R_i d), projected into the image, and the feature grid
+and the image are sampled bilinearly there. f1 runs per view; its outputs are averaged over the
+views (so any number of views works and their order does not matter); f2 and the density and
+colour heads follow. The activations the grasp model reads are returned with every output.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from shared.nerf.config import FieldConfig
+from shared.nerf.encoding import encoded_size, positional_encoding
+
+
+@dataclass
+class SourceViews:
+    """What the field is conditioned on: V calibrated source views per batch element."""
+
+    features: torch.Tensor  # (B, V, C, h, w) pixel-aligned feature grid
+    images: torch.Tensor  # (B, V, 3, H, W) in [0, 1]
+    K: torch.Tensor  # (B, V, 3, 3) intrinsics of the images
+    camera_from_world: torch.Tensor  # (B, V, 4, 4)
+
+    @property
+    def num_views(self) -> int:
+        return self.images.shape[1]
+
+
+@dataclass
+class FieldActivations:
+    """Intermediate activations per query: the grasp model's embedding."""
+
+    f1_mean: torch.Tensor  # (B, N, width) view-mean of f1's output
+    f2: tuple[torch.Tensor, ...]  # each f2 block's output, (B, N, width)
+
+
+@dataclass
+class FieldOutput:
+    density: torch.Tensor  # (B, N) >= 0
+    rgb: torch.Tensor  # (B, N, 3) in [0, 1]
+    activations: FieldActivations
+
+
+class ResBlock(nn.Module):
+    def __init__(self, width: int):
+        super().__init__()
+        self.fc0, self.fc1 = nn.Linear(width, width), nn.Linear(width, width)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.fc1(F.relu(self.fc0(F.relu(x))))
+
+
+def sample_views(sources: SourceViews, points: torch.Tensor, dirs: torch.Tensor):
+    """Camera-frame points/directions (B, V, N, 3) and bilinear samples (B, V, N, C + 3) at their projections."""
+    R, t = sources.camera_from_world[:, :, None, :3, :3], sources.camera_from_world[:, :, None, :3, 3]
+    x = (R @ points[:, None, :, :, None]).squeeze(-1) + t
+    d = (R @ dirs[:, None, :, :, None]).squeeze(-1)
+    z = x[..., 2:3]
+    in_front = z > 1e-4
+    K = sources.K[:, :, None]
+    u = K[..., 0, 0, None] * x[..., :1] / z.clamp_min(1e-4) + K[..., 0, 2, None]
+    v = K[..., 1, 1, None] * x[..., 1:2] / z.clamp_min(1e-4) + K[..., 1, 2, None]
+    H, W = sources.images.shape[-2:]
+    grid = torch.cat([(u + 0.5) / W * 2 - 1, (v + 0.5) / H * 2 - 1], -1)  # align_corners=False convention
+    B, V = grid.shape[:2]
+    flat = grid.reshape(B * V, 1, -1, 2)
+    feats = F.grid_sample(sources.features.flatten(0, 1), flat, align_corners=False, padding_mode="border")
+    rgb = F.grid_sample(sources.images.flatten(0, 1), flat, align_corners=False, padding_mode="border")
+    sampled = torch.cat([feats, rgb], 1).reshape(B, V, -1, flat.shape[2]).transpose(2, 3)
+    return x, d, sampled * in_front
+
+
+class MultiViewField(nn.Module):
+    def __init__(self, cfg: FieldConfig, feature_channels: int):
+        super().__init__()
+        self.cfg = cfg
+        in_dim = encoded_size(3, cfg.position_frequencies) + encoded_size(3, cfg.direction_frequencies) + feature_channels + 3
+        self.input = nn.Linear(in_dim, cfg.width)
+        self.f1 = nn.ModuleList(ResBlock(cfg.width) for _ in range(cfg.f1_blocks))
+        self.f2 = nn.ModuleList(ResBlock(cfg.width) for _ in range(cfg.f2_blocks))
+        self.density_head = nn.Linear(cfg.width, 1)
+        self.colour_head = nn.Sequential(nn.Linear(cfg.width, cfg.width // 2), nn.ReLU(), nn.Linear(cfg.width // 2, 3))
+
+    def forward(self, points: torch.Tensor, dirs: torch.Tensor, sources: SourceViews) -> FieldOutput:
+        """points, dirs: (B, N, 3) in the world frame."""
+        x, d, sampled = sample_views(sources, points, dirs)
+        d = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-8)
+        h = self.input(torch.cat([positional_encoding(x, self.cfg.position_frequencies),
+                                  positional_encoding(d, self.cfg.direction_frequencies), sampled], -1))
+        for block in self.f1:
+            h = block(h)
+        h = h.mean(dim=1)  # over source views
+        f1_mean, f2_out = h, []
+        for block in self.f2:
+            h = block(h)
+            f2_out.append(h)
+        h = F.relu(h)
+        return FieldOutput(
+            density=F.softplus(self.density_head(h).squeeze(-1)),
+            rgb=torch.sigmoid(self.colour_head(h)),
+            activations=FieldActivations(f1_mean, tuple(f2_out)),
+        )
