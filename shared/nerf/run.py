@@ -38,8 +38,11 @@ def latest_checkpoint(run_dir: Path) -> Path | None:
     return sidecars[-1].with_suffix(".safetensors") if sidecars else None
 
 
-def build_model(preset: Preset, vit_weights: Path | None) -> tuple[MVNeRF, dict | None]:
-    model = MVNeRF(preset.nerf)
+def build_model(preset: Preset, vit_weights: Path | None, seed: int = 0) -> tuple[MVNeRF, dict | None]:
+    """A freshly initialised backbone (initialisation drawn from `seed`), with pretrained ViT weights if given."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        model = MVNeRF(preset.nerf)
     if vit_weights is None:
         log.warning("ViT: no pretrained weights given (--vit-weights); the ViT starts from random initialisation")
         return model, None
@@ -79,7 +82,7 @@ def train_run(data: list[Path], views: int, preset: Preset, run_dir: Path, *, st
         atomic_write_json(config_path, config)
     total = config["total_steps"]
 
-    model, vit_report = build_model(preset, Path(config["vit_weights"]) if config["vit_weights"] else None)
+    model, vit_report = build_model(preset, Path(config["vit_weights"]) if config["vit_weights"] else None, config["seed"])
     model.to(device)
     optimizer = make_optimizer(model, cfg)
     step = 0
