@@ -22,7 +22,7 @@ test: install
 	$(PY) -m pytest -q
 
 demo: install
-	$(PY) -m scenarios.demo $(if $(YCB_ROOT),--ycb-root $(YCB_ROOT))
+	$(VENV)/bin/fedgrasp demo $(if $(YCB_ROOT),--ycb-root $(YCB_ROOT))
 
 bench: install
 	$(PY) -m pytest -q -s tests/bench -o python_files='bench_*.py'

@@ -1,14 +1,14 @@
-"""`fedgrasp`: local (pool) NeRF training and novel-view evaluation (grasp training, evaluation,
-tuning and the backbone comparison join as they land)."""
+"""`fedgrasp`: local (pool) NeRF training, novel-view evaluation and the end-to-end demo
+(grasp training, evaluation, tuning and the backbone comparison join as they land)."""
 
 from __future__ import annotations
 
 import sys
 
 from shared.cli import ArgumentParser, run_command
-from shared.commands import eval_nerf, train_nerf
+from shared.commands import demo, eval_nerf, train_nerf
 
-COMMANDS = (train_nerf, eval_nerf)
+COMMANDS = (train_nerf, eval_nerf, demo)
 
 
 def build_parser() -> ArgumentParser:
