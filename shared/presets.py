@@ -55,8 +55,8 @@ PRESETS: dict[str, Preset] = {
     ),
     "small": Preset(
         "small", RenderPreset(width=160, height=120, views_per_scene=20, train_scenes=64, test_scenes=8), SMALL_NERF,
-        TrainConfig(batch_size=4, rays_per_sample=256, steps=20_000, lr_field=5e-4, lr_encoder=5e-5, log_every=50,
-                    checkpoint_every=1000, workers=1),
+        TrainConfig(batch_size=4, rays_per_sample=128, steps=8_000, lr_field=5e-4, lr_encoder=5e-5, log_every=50,
+                    checkpoint_every=500, workers=1),
     ),
     "paper": Preset(
         "paper", RenderPreset(width=640, height=480, views_per_scene=50, train_scenes=626, test_scenes=80),
