@@ -22,8 +22,6 @@ class RenderPreset:
     views_per_scene: int
     train_scenes: int  # per scenario
     test_scenes: int  # per scenario (NVS evaluation)
-    near: float = 0.3  # NeRF sampling bounds (thesis: 0.3 / 1.3 m)
-    far: float = 1.3
 
 
 @dataclass(frozen=True)

@@ -12,7 +12,7 @@ def add_parser(sub) -> None:
     p.add_argument("--checkpoint", required=True, type=Path, help="backbone checkpoint (.safetensors with its .json)")
     p.add_argument("--data", nargs="+", required=True, type=Path, metavar="TEST.mcap",
                    help="test datasets rendered with `scenarios render --test-views`")
-    p.add_argument("--views", type=int, choices=(1, 3), default=3, help="source views per rendering (default: 3)")
+    p.add_argument("--views", type=int, choices=(1, 3), help="source views per rendering (default: what the backbone was trained with)")
     p.add_argument("--out", required=True, type=Path, help="results JSON; PNGs go to <out stem>-renders/")
     p.add_argument("--lpips-weights", type=Path, help="AlexNet weights (torchvision format); default: the torch hub cache")
     p.add_argument("--no-png", action="store_true", help="skip the side-by-side PNGs")
@@ -36,6 +36,7 @@ def run(args) -> int:
             raise UserError(f"dataset not found: {path}")
     device = default_device()
     model, sidecar = load_backbone(args.checkpoint, device)
+    views = args.views or int(sidecar.get("views", 3))
     try:
         lpips_model, reason = load_lpips(args.lpips_weights, device=device), None
     except LpipsUnavailable as e:
@@ -47,9 +48,9 @@ def run(args) -> int:
     scores = []
     with torch.no_grad():
         for path in args.data:
-            scores += evaluate_dataset(model, path, args.views, device, png_dir, lpips_model)
+            scores += evaluate_dataset(model, path, views, device, png_dir, lpips_model)
     result = summarise(scores, reason)
-    result.update({"checkpoint": str(args.checkpoint), "views": args.views, "step": sidecar.get("step"),
+    result.update({"checkpoint": str(args.checkpoint), "views": views, "step": sidecar.get("step"),
                    "vit_pretrained": sidecar.get("vit_pretrained")})
     atomic_write_json(args.out, result)
     m = result["mean"]
