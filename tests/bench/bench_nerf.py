@@ -1,0 +1,616 @@
+"""Benchmark: mVNeRF training-step throughput, the field's achieved FLOP/s and the data-loading share.
+
+Run with `make bench` (pytest -s, so the tables are printed). It measures and reports; it asserts only
+that every measurement ran, never a timing threshold.
+
+Part 1 (training steps): for the `tiny` and `small` presets a prism-simple dataset (no demonstrations) is
+rendered at the preset's image size with the real `scenarios render` command, a freshly initialised
+`MVNeRF` is trained with `train_epoch` through the real DataLoader path (3 source views, the preset's
+batch size, rays per sample and `workers`), and the per-step `data_seconds` / `compute_seconds` that
+`train_epoch` hands to `on_step` are collected. The first steps are warm-up and not counted; the dataset
+holds enough scenes that all steps of a run fall in one epoch, so the DataLoader (and its worker
+processes) start once per run; that first wait is reported on its own. Each preset is run a second
+time with the other `workers` setting (0 <-> 1) for the data-share comparison. Goal of the issue:
+data waiting < 5% of a step.
+
+Part 2 (field FLOP/s): on the inputs of one training step (same batch, rays and sample counts: the coarse
+field on the coarse samples, the fine field on the union of coarse and fine samples) the two field
+calls are timed forward (autograd recording, as in training) and forward + backward (gradients reach the
+parameters and the feature grid, as in training). Their matmul FLOPs are counted analytically from the
+Linear layers (2 * rows * in * out; rows = B*V*R*S for the input layer and the f1 blocks, B*R*S after
+the mean over views; backward = 2x forward). A `torch.matmul` of shape (B*V*R*S, width) @ (width, width),
+repeated to the same FLOPs, is timed in the same run as the reference. Goal: field / matmul >= 0.6.
+The field is also timed in pieces: `sample_views` (projection + two grid_samples), the input encoding
+(direction normalisation, positional encodings, concatenation), the MLP stack (input layer, f1, mean,
+f2, heads) on a ready input and the Linear layers alone (bare F.linear calls of the same shapes). Three
+what-ifs, measured the same way and marked as such: the Linear layers without bias, the input layer split
+by input part (positional encodings / sampled features, same weights, no concatenation), and fields of
+twice the preset's width on the same inputs (how the ratio moves with width).
+
+Threads: torch gets `$FEDGRASP_BENCH_THREADS` threads if set, else one per usable core, unless a probe
+finds the cores busy with other processes (then OpenMP's fork/join waits for a descheduled thread on
+every parallel op, which costs milliseconds per op), in which case it falls back to 1 thread and says so.
+
+Output: stdout, and `$FEDGRASP_BENCH_OUT/nerf.md` (default: `bench-results/nerf.md` in the repo).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import math
+import os
+import platform
+import resource
+import statistics
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+import torch
+import torch.nn.functional as F
+from torch import nn
+from torch.utils.data import default_collate
+
+from scenarios.cli import main as scenarios_main
+from shared.nerf.data import ViewSampleDataset
+from shared.nerf.encoding import positional_encoding
+from shared.nerf.field import MultiViewField, SourceViews, sample_views
+from shared.nerf.model import MVNeRF
+from shared.nerf.sampler import stratified_samples
+from shared.nerf.train import make_optimizer, sample_target_rays, step_generator, train_epoch
+from shared.presets import get_preset
+
+REPO = Path(__file__).resolve().parents[2]
+SEED = 0
+SOURCE_VIEWS = 3
+VIEWS_PER_SCENE = 6
+FLOP_GOAL = 0.6
+DATA_GOAL = 0.05
+# Per preset: (warm-up steps, timed steps) of the run with the preset's workers, and of the comparison
+# run with the other workers setting.
+STEP_PLAN = {"tiny": ((3, 20), (2, 10)), "small": ((2, 8), (1, 5))}
+REPEATS = 3  # micro-timings (part 2): best of this many, after one warm-up run
+CONTENDED_FACTOR = 4.0  # probe: N-thread elementwise op this much slower than 1-thread -> cores are busy
+
+
+def log(message: str) -> None:
+    print(f"[bench_nerf] {message}", file=sys.stderr, flush=True)
+
+
+def best_of(run, repeats: int = REPEATS) -> float:
+    run()  # warm-up: allocations, oneDNN primitive creation
+    best = math.inf
+    for _ in range(repeats):
+        t = time.perf_counter()
+        run()
+        best = min(best, time.perf_counter() - t)
+    return best
+
+
+# --- fixtures -----------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def report():
+    """Sections of the report, filled by the tests; printed and written when the module ends."""
+    sections: dict[str, list[str]] = {}
+    yield sections
+    text = "\n".join(["# mVNeRF training throughput (`tests/bench/bench_nerf.py`)", ""]
+                     + [line for name in ("machine", "threads", "steps", "flops", "pieces", "notes") for line in sections.get(name, [])])
+    out_dir = Path(os.environ.get("FEDGRASP_BENCH_OUT") or REPO / "bench-results")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / "nerf.md"
+    path.write_text(text + "\n")
+    print("\n" + text + f"\n(written to {path})\n", flush=True)
+
+
+def elementwise_probe(threads: int, n: int = 1 << 16, repeats: int = 30) -> float:
+    """Best seconds of exp() over n floats with `threads` torch threads (parallel above 32k elements)."""
+    saved = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        x = torch.randn(n)
+        return best_of(lambda: torch.exp(x), repeats)
+    finally:
+        torch.set_num_threads(saved)
+
+
+@pytest.fixture(scope="module")
+def threads(report) -> int:
+    """Set torch's thread count for the module (restored afterwards) and describe the machine."""
+    saved = torch.get_num_threads()
+    usable = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    one, many = elementwise_probe(1), elementwise_probe(usable)
+    contended = usable > 1 and many > CONTENDED_FACTOR * one
+    forced = os.environ.get("FEDGRASP_BENCH_THREADS")
+    if forced:
+        chosen, why = int(forced), "set by $FEDGRASP_BENCH_THREADS"
+    elif contended:
+        chosen, why = 1, (f"fell back from {usable}: the probe found the cores busy with other processes "
+                          f"(exp over 64k floats {1e6 * many:.0f} us with {usable} threads vs {1e6 * one:.0f} us with 1)")
+    else:
+        chosen, why = usable, "one per usable core"
+    torch.set_num_threads(chosen)
+    cpu = "unknown CPU"
+    with contextlib.suppress(OSError):
+        cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                    if line.startswith("model name")), cpu)
+    load = ", ".join(f"{v:.2f}" for v in os.getloadavg()) if hasattr(os, "getloadavg") else "n/a"
+    report["machine"] = [
+        "## Machine", "",
+        f"- CPU: {cpu}; cores: {os.cpu_count()} ({usable} usable by this process); "
+        f"torch CPU capability: {torch.backends.cpu.get_cpu_capability()}",
+        f"- load average at start (1/5/15 min): {load}",
+        f"- Python {platform.python_version()}, torch {torch.__version__}",
+        f"- **torch threads: {chosen}** ({why}); interop threads {torch.get_num_interop_threads()}; "
+        "DataLoader workers run with 1 torch thread each",
+        "",
+    ]
+    report["threads_probe"] = [one, many, usable]
+    yield chosen
+    torch.set_num_threads(saved)
+
+
+def recheck_threads(report) -> None:
+    """Drop to 1 thread if the cores became busy since the choice (unless the thread count was forced)."""
+    current = torch.get_num_threads()
+    if current == 1 or os.environ.get("FEDGRASP_BENCH_THREADS"):
+        return
+    one, many = elementwise_probe(1), elementwise_probe(current)
+    if many > CONTENDED_FACTOR * one:
+        torch.set_num_threads(1)
+        report.setdefault("late_notes", []).append(
+            f"- The cores became busy during the run (exp over 64k floats {1e6 * many:.0f} us with {current} threads vs "
+            f"{1e6 * one:.0f} us with 1): the tables from there on use 1 thread.")
+
+
+@pytest.fixture(scope="module")
+def datasets(tmp_path_factory, threads) -> dict[str, Path]:
+    """Per preset, a prism-simple dataset at the preset's image size, big enough for one epoch per run."""
+    out = tmp_path_factory.mktemp("nerf-bench-data")
+    paths = {}
+    for name, plans in STEP_PLAN.items():
+        batch = get_preset(name).nerf_train.batch_size
+        scenes = batch * max(warm + timed for warm, timed in plans)
+        path = out / f"{name}.mcap"
+        t = time.perf_counter()
+        assert scenarios_main(["render", "--scenario", "prism-simple", "--scenes", str(scenes), "--views", str(VIEWS_PER_SCENE),
+                               "--preset", name, "--seed", str(SEED), "--no-demos", "--out", str(path)]) == 0
+        log(f"rendered {name}: {scenes} scenes x {VIEWS_PER_SCENE} views in {time.perf_counter() - t:.1f} s")
+        paths[name] = path
+    return paths
+
+
+def fresh_model(name: str) -> MVNeRF:
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(SEED)
+        return MVNeRF(get_preset(name).nerf)
+
+
+def samples_per_ray(name: str) -> tuple[int, int]:
+    """Field queries per ray: (coarse field, fine field); the fine field evaluates coarse + fine samples."""
+    s = get_preset(name).nerf.sampling
+    return s.coarse, s.coarse + s.fine if s.fine else s.coarse
+
+
+# --- part 1: training steps -----------------------------------------------------------------------
+@dataclass
+class StepRun:
+    workers: int
+    steps: int
+    data: list[float]  # seconds per timed step
+    compute: list[float]
+    first_wait: float  # data wait of the run's first step (loader + worker start-up, first batch)
+    sys_seconds: float  # kernel CPU time of this process over the timed steps (page faults, ...)
+    minor_faults: int  # over the timed steps
+
+    @property
+    def step_seconds(self) -> float:
+        return (sum(self.data) + sum(self.compute)) / self.steps
+
+    @property
+    def data_share(self) -> float:
+        return sum(self.data) / (sum(self.data) + sum(self.compute))
+
+
+def run_steps(model: MVNeRF, optimizer, dataset: ViewSampleDataset, name: str, workers: int, warm: int, timed: int,
+              epoch: int) -> StepRun:
+    cfg = dataclasses.replace(get_preset(name).nerf_train, workers=workers)
+    records: list[tuple[float, float, float, int]] = []
+
+    def on_step(_, stats):
+        usage = resource.getrusage(resource.RUSAGE_SELF)  # this process only (not DataLoader workers)
+        records.append((stats["data_seconds"], stats["compute_seconds"], usage.ru_stime, usage.ru_minflt))
+
+    result = train_epoch(model, optimizer, dataset, cfg, epoch=epoch, global_step=1000 * epoch, total_steps=10_000,
+                         seed=SEED, device=torch.device("cpu"), max_steps=warm + timed, on_step=on_step)
+    assert result.steps == warm + timed == len(records), "the run ended early (dataset too small for one epoch?)"
+    assert math.isfinite(result.loss)
+    kept = records[warm:]
+    return StepRun(workers, timed, [r[0] for r in kept], [r[1] for r in kept], records[0][0],
+                   kept[-1][2] - records[warm - 1][2], kept[-1][3] - records[warm - 1][3])
+
+
+def item_seconds(dataset: ViewSampleDataset, count: int = 8) -> float:
+    """Mean seconds of one `dataset[k]` in this process (MCAP read, PNG decode, tensors)."""
+    dataset[0]
+    t = time.perf_counter()
+    for k in range(count):
+        dataset[k % len(dataset)]
+    return (time.perf_counter() - t) / count
+
+
+def test_training_throughput(report, threads, datasets):
+    recheck_threads(report)
+    rows, step_times = [], {}
+    for name, ((warm, timed), (alt_warm, alt_timed)) in STEP_PLAN.items():
+        preset = get_preset(name)
+        cfg = preset.nerf_train
+        dataset = ViewSampleDataset([datasets[name]], num_sources=SOURCE_VIEWS, seed=SEED)
+        per_item = item_seconds(dataset)
+        model = fresh_model(name)
+        optimizer = make_optimizer(model, cfg)
+        other = 1 if cfg.workers == 0 else 0
+        runs = []
+        for epoch, (workers, w, n) in enumerate(((cfg.workers, warm, timed), (other, alt_warm, alt_timed))):
+            log(f"steps: {name}, workers={workers}, {w} warm-up + {n} timed")
+            runs.append(run_steps(model, optimizer, dataset, name, workers, w, n, epoch))
+        step_times[name] = statistics.mean(runs[0].compute)
+        rays = cfg.batch_size * cfg.rays_per_sample
+        coarse, fine = samples_per_ray(name)
+        for run in runs:
+            step = run.step_seconds
+            share = run.data_share
+            rows.append(
+                f"| {name} | {preset.render.width}x{preset.render.height} | {cfg.batch_size} x {cfg.rays_per_sample} | "
+                f"{coarse} + {fine} | {run.workers}{' (preset)' if run.workers == cfg.workers else ''} | {run.steps} | "
+                f"{step:.3f} | {1 / step:.2f} | {rays / step:,.0f} | {rays * (coarse + fine) / step:,.0f} | "
+                f"{statistics.mean(run.data) * 1e3:.1f} / {statistics.mean(run.compute) * 1e3:.0f} | "
+                f"**{100 * share:.1f}%** | {'yes' if share < DATA_GOAL else 'no'} | {run.first_wait:.2f} | "
+                f"{per_item * 1e3:.1f} ({cfg.batch_size * per_item * 1e3:.0f}) | "
+                f"{100 * run.sys_seconds / (step * run.steps):.0f}% / {run.minor_faults / run.steps:,.0f} |"
+            )
+            assert step > 0 and run.steps > 0
+    report["step_compute"] = step_times
+    report["steps"] = [
+        "## Training steps (`train_epoch`, real DataLoader path)", "",
+        f"prism-simple, {VIEWS_PER_SCENE} views per scene, {SOURCE_VIEWS} source views + 1 target per sample, fresh model "
+        "(random ViT), Adam. Steps after the warm-up, all in one epoch. *step s* = mean of data wait + compute per step;",
+        "rays/s = batch x rays per sample / step s; samples/s counts field queries per ray (coarse field + fine field, "
+        "the fine field evaluates the union of coarse and fine samples; f1 runs once more per source view on top).",
+        f"*data share* = data wait / (data wait + compute) over the timed steps (goal < {100 * DATA_GOAL:.0f}%). "
+        "*first wait* = the run's first batch (DataLoader and worker start, once per epoch; not in the share). "
+        "*item ms* = one `dataset[k]` in the main process (x batch in brackets). *sys / faults* = this process's kernel CPU",
+        "time as a share of the steps' wall time, and minor page faults per step (fresh memory the allocator maps and touches).", "",
+        "| preset | image | batch x rays | field queries/ray (coarse + fine field) | workers | timed steps | step s | steps/s | rays/s "
+        "| samples/s | ms/step data / compute | data share | meets goal | first wait s | item ms (x batch) | sys / faults per step |",
+        "|---|---|---|---|---|---:|---:|---:|---:|---:|---|---:|---|---:|---:|---:|",
+        *rows, "",
+    ]
+
+
+# --- part 2: the field's FLOP/s -------------------------------------------------------------------
+@dataclass
+class FieldCall:
+    label: str  # "coarse" / "fine"
+    field: MultiViewField
+    points: torch.Tensor  # (B, N, 3) world
+    dirs: torch.Tensor  # (B, N, 3)
+    sources: SourceViews  # features require grad, as in training
+    views: int
+
+    @property
+    def rows_per_view(self) -> int:  # B * V * N: the input layer and f1
+        return self.points.shape[0] * self.views * self.points.shape[1]
+
+    @property
+    def rows(self) -> int:  # B * N: f2 and the heads
+        return self.points.shape[0] * self.points.shape[1]
+
+
+def linear_shapes(call: FieldCall) -> list[tuple[int, nn.Linear]]:
+    """(rows, layer) for every Linear of the field in one forward pass."""
+    return [(call.rows_per_view if name.startswith(("input", "f1")) else call.rows, module)
+            for name, module in call.field.named_modules() if isinstance(module, nn.Linear)]
+
+
+def forward_flops(call: FieldCall) -> int:
+    return sum(2 * rows * layer.in_features * layer.out_features for rows, layer in linear_shapes(call))
+
+
+def step_calls(model: MVNeRF, name: str, batch: dict) -> list[FieldCall]:
+    """The two field calls of a training step on `batch`, with the step's ray and sample counts."""
+    preset = get_preset(name)
+    s = preset.nerf.sampling
+    generator = step_generator(SEED, 0, torch.device("cpu"))
+    model.train()
+    with torch.no_grad():
+        enc = model.encode(batch["src_images"], batch["src_K"], batch["src_camera_from_world"])
+    sources = SourceViews(enc.features.detach().requires_grad_(True), enc.images, enc.K, enc.camera_from_world)
+    origins, dirs, _ = sample_target_rays(batch, preset.nerf_train.rays_per_sample, generator)
+    B, R = origins.shape[:2]
+    calls = []
+    for label, field, count in zip(("coarse", "fine"), (model.coarse, model.fine), samples_per_ray(name)):
+        t = stratified_samples(s.near, s.far, count, (B, R), True, generator)
+        points = (origins[:, :, None] + t[..., None] * dirs[:, :, None]).reshape(B, R * count, 3)
+        calls.append(FieldCall(label, field, points, dirs[:, :, None].expand(B, R, count, 3).reshape(B, R * count, 3),
+                               sources, sources.num_views))
+    return calls
+
+
+def encode_inputs(field: MultiViewField, x, d, sampled):
+    """The field's input assembly (as in `MultiViewField.forward`): normalised directions, encodings, concat."""
+    d = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-8)
+    return torch.cat([positional_encoding(x, field.cfg.position_frequencies),
+                      positional_encoding(d, field.cfg.direction_frequencies), sampled], -1)
+
+
+def mlp_stack(field: MultiViewField, h):
+    """The field's layers after the input assembly (as in `MultiViewField.forward`)."""
+    h = field.input(h)
+    for block in field.f1:
+        h = block(h)
+    h = h.mean(dim=1)
+    for block in field.f2:
+        h = block(h)
+    h = F.relu(h)
+    return [F.softplus(field.density_head(h).squeeze(-1)), torch.sigmoid(field.colour_head(h))]
+
+
+class Piece:
+    """A function of fixed inputs, timed forward and forward + backward (upstream gradients of ones)."""
+
+    def __init__(self, fn, grad_inputs: list[torch.Tensor], params: list[nn.Parameter]):
+        self.fn, self.grad_inputs, self.params = fn, grad_inputs, params
+        self.ones = None
+
+    def _clear(self):
+        for t in [*self.grad_inputs, *self.params]:
+            t.grad = None
+
+    def forward(self):
+        self._clear()
+        return self.fn()
+
+    def forward_backward(self):
+        outs = self.forward()
+        if self.ones is None:
+            self.ones = [torch.ones_like(o) for o in outs]
+        torch.autograd.backward(outs, self.ones)
+
+    def times(self) -> tuple[float, float]:
+        return best_of(self.forward), best_of(self.forward_backward)
+
+
+# Pieces of one field call: the whole call, the three that make it up (PARTITION), and comparisons.
+PIECES = {
+    "field": "field (whole call)",
+    "sample": "sample_views (projection + 2 grid_sample)",
+    "encoding": "input encoding (dir norm, PE, concat)",
+    "mlp": "MLP stack (Linears + ReLU, residuals, mean, heads)",
+    "linear": "Linear layers alone (bare F.linear, same shapes)",
+    "linear_nobias": "what-if: Linear layers alone without bias",
+    "input": "encoding + input layer, as in the field",
+    "input_split": "what-if: encoding + input layer split by input part (no concat, no gradient for the PE columns)",
+}
+PARTITION = ("sample", "encoding", "mlp")
+
+
+def call_pieces(call: FieldCall) -> dict[str, Piece]:
+    field, params = call.field, list(call.field.parameters())
+    with torch.no_grad():
+        x, d, sampled = sample_views(call.sources, call.points, call.dirs)
+        h_in = encode_inputs(field, x, d, sampled)
+    sampled = sampled.requires_grad_(True)
+    h_in = h_in.requires_grad_(True)
+    features = call.sources.features
+    input_params = list(field.input.parameters())
+
+    def full():
+        out = field(call.points, call.dirs, call.sources)
+        return [out.density, out.rgb]
+
+    def input_split():
+        # The same weights, used in two parts: the positional encodings (which need no gradient) and the
+        # sampled features and colours (which do); nothing of the input's full width is materialised.
+        d_unit = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-8)
+        encoded = torch.cat([positional_encoding(x, field.cfg.position_frequencies),
+                             positional_encoding(d_unit, field.cfg.direction_frequencies)], -1)
+        k = encoded.shape[-1]
+        weight = field.input.weight
+        return [F.linear(encoded, weight[:, :k], field.input.bias) + F.linear(sampled, weight[:, k:])]
+
+    # Bare F.linear of every layer's shape; every input needs its gradient, as in the field (the input
+    # layer's reaches the feature grid, the others' are activations). One input per layer, so no
+    # gradient is accumulated across layers.
+    layers = [(torch.randn(rows, layer.in_features).requires_grad_(True), layer) for rows, layer in linear_shapes(call)]
+    layer_inputs = [inp for inp, _ in layers]
+
+    return {
+        "field": Piece(full, [features], params),
+        "sample": Piece(lambda: [sample_views(call.sources, call.points, call.dirs)[2]], [features], []),
+        "encoding": Piece(lambda: [encode_inputs(field, x, d, sampled)], [sampled], []),
+        "mlp": Piece(lambda: mlp_stack(field, h_in), [h_in], params),
+        "linear": Piece(lambda: [F.linear(inp, layer.weight, layer.bias) for inp, layer in layers], layer_inputs, params),
+        "linear_nobias": Piece(lambda: [F.linear(inp, layer.weight) for inp, layer in layers], layer_inputs,
+                               [layer.weight for _, layer in layers]),
+        "input": Piece(lambda: [field.input(encode_inputs(field, x, d, sampled))], [sampled], input_params),
+        "input_split": Piece(input_split, [sampled], input_params),
+    }
+
+
+def matmul_reference(call: FieldCall, flops: int) -> tuple[float, int]:
+    """Best seconds of (B*V*N, width) @ (width, width) repeated to `flops`, and the FLOPs it did."""
+    width = call.field.cfg.width
+    a, b = torch.randn(call.rows_per_view, width), torch.randn(width, width)
+    out = torch.empty(call.rows_per_view, width)
+    one = 2 * call.rows_per_view * width * width
+    repeats = max(1, round(flops / one))
+
+    def run():
+        for _ in range(repeats):
+            torch.matmul(a, b, out=out)
+
+    return best_of(run), repeats * one
+
+
+@dataclass
+class FlopTotals:
+    flops: int = 0  # forward, Linear layers
+    fwd: float = 0.0
+    fwdbwd: float = 0.0
+    ref: float = 0.0
+    ref_flops: int = 0
+
+    def add(self, flops: int, fwd: float, fwdbwd: float, ref: float, ref_flops: int) -> None:
+        self.flops += flops
+        self.fwd += fwd
+        self.fwdbwd += fwdbwd
+        self.ref += ref
+        self.ref_flops += ref_flops
+
+
+def flop_row(name: str, label: str, width: int | str, rows: str, t: FlopTotals) -> str:
+    ref_rate = t.ref_flops / t.ref
+    fwd_rate, fb_rate = t.flops / t.fwd, 3 * t.flops / t.fwdbwd
+    return (f"| {name} | {label} | {rows} | {width} | {t.flops / 1e9:.2f} | {1e3 * t.fwd:.0f} / {1e3 * t.fwdbwd:.0f} | "
+            f"{fwd_rate / 1e9:.1f} | {fb_rate / 1e9:.1f} | {ref_rate / 1e9:.1f} | {fwd_rate / ref_rate:.2f} | "
+            f"**{fb_rate / ref_rate:.2f}** | {'yes' if fb_rate / ref_rate >= FLOP_GOAL else 'no'} |")
+
+
+def time_call(call: FieldCall, pieces: tuple[str, ...]) -> tuple[dict[str, tuple[float, float]], float, int]:
+    """(forward, forward + backward) seconds per piece, and the reference matmul's seconds and FLOPs."""
+    built = call_pieces(call)
+    timed = {key: built[key].times() for key in pieces}
+    del built
+    ref_s, ref_flops = matmul_reference(call, forward_flops(call))
+    assert all(f > 0 and fb > 0 for f, fb in timed.values()) and ref_s > 0
+    return timed, ref_s, ref_flops
+
+
+def test_field_flops(report, threads, datasets):
+    recheck_threads(report)
+    flop_rows, piece_rows = [], []
+    for name in STEP_PLAN:
+        preset = get_preset(name)
+        dataset = ViewSampleDataset([datasets[name]], num_sources=SOURCE_VIEWS, seed=SEED)
+        batch = default_collate([dataset[k] for k in range(preset.nerf_train.batch_size)])
+        model = fresh_model(name)
+        calls = step_calls(model, name, batch)
+        total = FlopTotals()
+        piece_times = {key: [0.0, 0.0] for key in PIECES}
+        for call in calls:
+            log(f"field: {name} {call.label}, {call.rows_per_view:,} rows per view")
+            timed, ref_s, ref_flops = time_call(call, tuple(PIECES))
+            for key, (f, fb) in timed.items():
+                piece_times[key][0] += f
+                piece_times[key][1] += fb
+            one = FlopTotals()
+            one.add(forward_flops(call), *timed["field"], ref_s, ref_flops)
+            total.add(forward_flops(call), *timed["field"], ref_s, ref_flops)
+            flop_rows.append(flop_row(name, call.label, call.field.cfg.width, f"{call.rows_per_view:,} / {call.rows:,}", one))
+        step = report.get("step_compute", {}).get(name)
+        share = f" ({100 * total.fwdbwd / step:.0f}% of a step's compute)" if step else ""
+        flop_rows.append(flop_row(name, f"**both calls**{share}", preset.nerf.field.width, "", total))
+
+        # What-if: the same inputs through fields of twice the width (the whole field and the reference only).
+        wide_cfg = dataclasses.replace(preset.nerf.field, width=2 * preset.nerf.field.width)
+        wide = FlopTotals()
+        for call in calls:
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(SEED)
+                field = MultiViewField(wide_cfg, preset.nerf.encoder.feature_channels)
+            wide_call = dataclasses.replace(call, field=field)
+            log(f"field: {name} {call.label} at width {wide_cfg.width} (what-if)")
+            timed, ref_s, ref_flops = time_call(wide_call, ("field",))
+            wide.add(forward_flops(wide_call), *timed["field"], ref_s, ref_flops)
+        flop_rows.append(flop_row(name, "what-if: both calls, field width x2", wide_cfg.width, "", wide))
+
+        whole_f, whole_fb = piece_times["field"]
+        for key, (pf, pfb) in piece_times.items():
+            rate = ""
+            if key in ("mlp", "linear", "linear_nobias"):
+                rate = f"{total.flops / pf / 1e9:.1f} / {3 * total.flops / pfb / 1e9:.1f}"
+            piece_rows.append(f"| {name} | {PIECES[key]} | {1e3 * pf:.1f} | {1e3 * pfb:.1f} | {100 * pfb / whole_fb:.0f}% | {rate} |")
+        derived = {
+            "= MLP stack - Linear layers (ReLUs, residual adds, mean, heads' nonlinearities)":
+                [piece_times["mlp"][i] - piece_times["linear"][i] for i in (0, 1)],
+            "= field - (sample_views + encoding + MLP stack) (glue, allocation, noise)":
+                [piece_times["field"][i] - sum(piece_times[k][i] for k in PARTITION) for i in (0, 1)],
+        }
+        for label, (pf, pfb) in derived.items():
+            piece_rows.append(f"| {name} | {label} | {1e3 * pf:.1f} | {1e3 * pfb:.1f} | {100 * pfb / whole_fb:.0f}% | |")
+        piece_rows.append(f"| {name} | reference matmul at the field's FLOPs | {1e3 * total.ref:.1f} | {1e3 * 3 * total.ref:.1f} (x3) "
+                          f"| {100 * 3 * total.ref / whole_fb:.0f}% | {total.ref_flops / total.ref / 1e9:.1f} |")
+    report["flops"] = [
+        "## Field FLOP/s against `torch.matmul` (same run, same threads)", "",
+        "The two field calls of one training step (coarse: coarse samples; fine: coarse + fine samples), on a real",
+        "batch's sources and rays. FLOPs: the Linear layers' matmuls only, counted analytically "
+        "(2 * rows * in * out per layer; rows = B*V*R*S for the input layer and f1, B*R*S for f2 and the heads).",
+        "Forward is timed with autograd recording (as in training); forward + backward counts 3x the forward FLOPs.",
+        "Reference: `torch.matmul` of (B*V*R*S, width) @ (width, width) repeated to the same FLOPs. "
+        f"Best of {REPEATS} after a warm-up. Goal: field / matmul >= {FLOP_GOAL} (bold: forward + backward).",
+        "*What-if* rows: freshly initialised fields of twice the preset's width on the same inputs (not a preset).", "",
+        "| preset | call | rows per view / after mean | width | fwd GFLOP | ms fwd / fwd+bwd | field GFLOP/s fwd | field GFLOP/s fwd+bwd "
+        "| matmul GFLOP/s | ratio fwd | ratio fwd+bwd | meets goal |",
+        "|---|---|---|---:|---:|---|---:|---:|---:|---:|---:|---|",
+        *flop_rows, "",
+    ]
+    report["pieces"] = [
+        "## Where the field's time goes (both calls of a step summed)", "",
+        "Each piece is timed alone on the same inputs (inputs that need gradients in training get them here too).",
+        "sample_views + encoding + MLP stack make up the field; the other rows break the stack down or try an alternative.",
+        "*share* = piece's forward + backward over the whole field's forward + backward. GFLOP/s for the MLP stack and the",
+        "bare Linear layers use the field's Linear FLOPs (fwd / fwd+bwd = 3x).", "",
+        "| preset | piece | ms fwd | ms fwd+bwd | share | GFLOP/s fwd / fwd+bwd |",
+        "|---|---|---:|---:|---:|---|",
+        *piece_rows, "",
+    ]
+
+
+# --- threads --------------------------------------------------------------------------------------
+def test_thread_scaling(report, threads):
+    """The reference matmul (tiny and small f1 shapes) and the elementwise probe at 1 thread and at each core."""
+    one, many, usable = report["threads_probe"]
+    counts = sorted({1, usable, threads})
+    rows = [f"| exp over 64k floats (us) | " + " | ".join(
+        f"{1e6 * (one if n == 1 else many if n == usable else elementwise_probe(n)):.0f}" for n in counts) + " |"]
+    saved = torch.get_num_threads()
+    try:
+        for name in STEP_PLAN:
+            preset = get_preset(name)
+            cfg = preset.nerf_train
+            rows_v = cfg.batch_size * SOURCE_VIEWS * cfg.rays_per_sample * samples_per_ray(name)[1]
+            width = preset.nerf.field.width
+            a, b, out = torch.randn(rows_v, width), torch.randn(width, width), torch.empty(rows_v, width)
+            rates = []
+            for n in counts:
+                torch.set_num_threads(n)
+                rates.append(2 * rows_v * width * width / best_of(lambda: torch.matmul(a, b, out=out), 5) / 1e9)
+            rows.append(f"| matmul ({rows_v:,}, {width}) @ ({width}, {width}), {name} fine f1 (GFLOP/s) | "
+                        + " | ".join(f"{r:.1f}" for r in rates) + " |")
+            assert all(r > 0 for r in rates)
+    finally:
+        torch.set_num_threads(saved)
+    report["threads"] = [
+        "## Thread probe (before and after the choice above)", "",
+        "| measurement | " + " | ".join(f"{n} thread{'s' if n > 1 else ''}" for n in counts) + " |",
+        "|---|" + "---:|" * len(counts),
+        *rows,
+        "",
+        "An N-thread elementwise op far slower than the 1-thread one means another process holds a core: every parallel",
+        "region then waits for a descheduled OpenMP thread (about one scheduler slice).", "",
+    ]
+    load = ", ".join(f"{v:.2f}" for v in os.getloadavg()) if hasattr(os, "getloadavg") else "n/a"
+    report["notes"] = [
+        "## Notes", "",
+        *report.get("late_notes", []),
+        f"- All timings use {threads} torch thread(s) in this process; wall clock on a possibly shared machine "
+        f"(load average at the end: {load}).",
+        "- The ViT is randomly initialised (no weights are needed for timing); step cost does not depend on the weights.",
+        "- FLOP counts cover the Linear layers only; grid_sample, encodings and elementwise work are counted as zero, "
+        "so the field's achieved FLOP/s is what the Linear work gets per second of the whole field.",
+        "- Micro-timings are the best of their repeats, so they mostly miss the page faults of fresh allocations that the",
+        "  training steps pay (see *sys / faults*); the whole-field row and the sum of its pieces can differ by that.",
+    ]
