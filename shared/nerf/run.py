@@ -80,9 +80,10 @@ def train_run(data: list[Path], views: int, preset: Preset, run_dir: Path, *, st
                   "train": asdict(cfg), "nerf": preset.nerf.to_dict(), "vit_weights": str(vit_weights) if vit_weights else None}
         (run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
         atomic_write_json(config_path, config)
-    total = config["total_steps"]
+    total, seed = config["total_steps"], config["seed"]  # a resumed run keeps its own seed and length
+    dataset.seed = seed
 
-    model, vit_report = build_model(preset, Path(config["vit_weights"]) if config["vit_weights"] else None, config["seed"])
+    model, vit_report = build_model(preset, Path(config["vit_weights"]) if config["vit_weights"] else None, seed)
     model.to(device)
     optimizer = make_optimizer(model, cfg)
     step = 0
