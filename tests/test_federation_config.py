@@ -1,0 +1,66 @@
+"""Federation files and update validation / FedAvg (no Flower processes needed)."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from server.federation import FIELDS, load_federation
+from server.validation import update_problem, weighted_average
+from shared.errors import UserError
+
+FEDERATIONS = Path(__file__).resolve().parents[1] / "deploy" / "federations"
+
+
+def test_shipped_federations():
+    pool_fed = load_federation(FEDERATIONS / "pool-fed.toml")
+    assert (pool_fed.clients, pool_fed.sites) == (2, ("pooled", "pooled"))
+    fed = load_federation(FEDERATIONS / "fed.toml", rounds=5, preset="small")
+    assert fed.clients == 4 and fed.rounds == 5 and fed.preset == "small"
+    assert set(fed.sites) == {"prism-simple", "ycb-simple", "prism-clutter", "ycb-clutter"}
+
+
+@pytest.mark.parametrize("text, words", [
+    ('preset="tiny"\nrounds=2\nclients=2\nmin_clients=2\nround_timeout=10\neval_every=1\nround_timout=5\n', ["round_timout", *FIELDS]),
+    ('preset="tiny"\nrounds=2\nclients=2\nmin_clients=2\nround_timeout=10\n', ["eval_every"]),
+    ('preset="tiny"\nrounds="two"\nclients=2\nmin_clients=2\nround_timeout=10\neval_every=1\n', ["rounds"]),
+    ('preset="tiny"\nrounds=2\nclients=2\nmin_clients=3\nround_timeout=10\neval_every=1\n', ["min_clients"]),
+    ('preset="tiny"\nrounds=2\nclients=1\nmin_clients=1\nround_timeout=10\neval_every=1\nsites=["kitchen"]\n', ["kitchen"]),
+    ("rounds = [", ["TOML"]),
+])
+def test_bad_federation_files(tmp_path, text, words):
+    path = tmp_path / "f.toml"
+    path.write_text(text)
+    with pytest.raises(UserError) as err:
+        load_federation(path)
+    for w in words:
+        assert w in str(err.value)
+    with pytest.raises(UserError, match="not found"):
+        load_federation(tmp_path / "missing.toml")
+
+
+def model(seed):
+    rng = np.random.default_rng(seed)
+    return {"w": rng.normal(size=(3, 2)).astype(np.float32), "count": np.array(seed * 10, dtype=np.int64)}
+
+
+def test_weighted_average_is_the_example_weighted_mean():
+    a, b = model(1), model(2)
+    avg = weighted_average([(a, 1), (b, 3)])
+    assert np.allclose(avg["w"], 0.25 * a["w"] + 0.75 * b["w"], atol=1e-7) and avg["w"].dtype == np.float32
+    assert avg["count"] == 18 and avg["count"].dtype == np.int64
+    assert np.array_equal(weighted_average([(a, 5)])["w"], a["w"])
+    with pytest.raises(ValueError):
+        weighted_average([])
+
+
+def test_bad_updates_are_named():
+    ref = model(0)
+    assert update_problem(ref, model(1)) is None
+    nan = model(1)
+    nan["w"][0, 0] = np.nan
+    assert "not finite" in update_problem(ref, nan)
+    wrong = {**model(1), "w": np.zeros((2, 3), np.float32)}
+    assert "shape" in update_problem(ref, wrong)
+    assert "dtype" in update_problem(ref, {**model(1), "w": model(1)["w"].astype(np.float64)})
+    assert "keys" in update_problem(ref, {"w": model(1)["w"]})
