@@ -34,6 +34,6 @@ def weighted_average(updates: list[tuple[dict[str, np.ndarray], int]]) -> dict[s
         raise ValueError("updates carry no examples")
     out = {}
     for key, ref in updates[0][0].items():
-        acc = sum(arrays[key].astype(np.float64) * (n / total) for arrays, n in updates)
-        out[key] = np.rint(acc).astype(ref.dtype) if not np.issubdtype(ref.dtype, np.floating) else acc.astype(ref.dtype)
+        acc = np.asarray(sum(arrays[key].astype(np.float64) * (n / total) for arrays, n in updates))
+        out[key] = np.asarray(acc if np.issubdtype(ref.dtype, np.floating) else np.rint(acc), dtype=ref.dtype)
     return out

@@ -48,7 +48,7 @@ def test_weighted_average_is_the_example_weighted_mean():
     a, b = model(1), model(2)
     avg = weighted_average([(a, 1), (b, 3)])
     assert np.allclose(avg["w"], 0.25 * a["w"] + 0.75 * b["w"], atol=1e-7) and avg["w"].dtype == np.float32
-    assert avg["count"] == 18 and avg["count"].dtype == np.int64
+    assert avg["count"] == 18 and avg["count"].dtype == np.int64 and isinstance(avg["count"], np.ndarray)
     assert np.array_equal(weighted_average([(a, 5)])["w"], a["w"])
     with pytest.raises(ValueError):
         weighted_average([])

@@ -1,0 +1,50 @@
+"""The ClientApp: each round, load the global weights, train one local epoch, reply.
+
+Flower starts this in a fresh process per message, so the site's data lives on disk (see
+`site_data`). The reply holds only weights and metrics; images never leave the site.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from flwr.app import ArrayRecord, Context, Message, MetricRecord, RecordDict
+from flwr.clientapp import ClientApp
+
+app = ClientApp()
+
+
+@app.train()
+def train(msg: Message, context: Context) -> Message:
+    from client.site_data import site_datasets
+    from shared.nerf.data import ViewSampleDataset
+    from shared.nerf.model import MVNeRF
+    from shared.nerf.run import default_device
+    from shared.nerf.train import make_optimizer, steps_per_epoch, train_epoch
+    from shared.presets import get_preset
+
+    start = time.perf_counter()
+    node, config = context.node_config, msg.content["config"]
+    preset = get_preset(str(config["preset"]))
+    seed = int(node.get("seed", 0))
+    paths = site_datasets(str(node["scenario"]), preset, seed, Path(str(node["data-dir"])), str(node.get("ycb-root", "")) or None)
+    dataset = ViewSampleDataset(paths, num_sources=int(config["views"]), seed=seed)
+
+    device = default_device()
+    model = MVNeRF(preset.nerf)
+    model.load_state_dict(msg.content["arrays"].to_torch_state_dict())
+    model.to(device)
+    optimizer = make_optimizer(model, preset.nerf_train)
+    global_round = int(config["server-round"]) + int(config["round-offset"])  # 1-based
+    per_epoch = steps_per_epoch(dataset, preset.nerf_train.batch_size)
+    result = train_epoch(model, optimizer, dataset, preset.nerf_train, epoch=global_round - 1,
+                         global_step=(global_round - 1) * per_epoch, total_steps=int(config["rounds"]) * per_epoch,
+                         seed=seed, device=device)
+    state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
+    metrics = MetricRecord({
+        "num-examples": result.examples, "loss": result.loss, "steps": result.steps,
+        "train-seconds": result.data_seconds + result.compute_seconds, "client-seconds": time.perf_counter() - start,
+        "data-share": result.data_seconds / max(1e-9, result.data_seconds + result.compute_seconds),
+    })
+    return Message(content=RecordDict({"arrays": ArrayRecord(state), "metrics": metrics}), reply_to=msg)

@@ -1,0 +1,107 @@
+"""The ServerApp: FedAvg of the mVNeRF weights over the sites, a checkpoint after every round.
+
+Weights are initialised once here and broadcast. Every update is checked before it is averaged
+(same keys, shapes, dtypes, all finite); a bad one is logged with its node id and left out, and
+the round goes on if at least `min-clients` good ones remain. After each round: an atomic
+checkpoint (`rounds/round-NNNN`) and a `metrics.jsonl` line; novel-view evaluation every
+`eval-every` rounds when held-out data is configured.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import OrderedDict
+from pathlib import Path
+
+from flwr.app import Array, ArrayRecord, ConfigRecord, Context, MetricRecord
+from flwr.serverapp import Grid, ServerApp
+from flwr.serverapp.strategy import FedAvg
+
+from server.validation import update_problem, weighted_average
+
+log = logging.getLogger("fedgrasp.server")
+app = ServerApp()
+
+
+def record_bytes(record: ArrayRecord) -> int:
+    return sum(len(a.data) for a in record.values())
+
+
+class CheckedFedAvg(FedAvg):
+    """FedAvg that validates every update and remembers each round's per-client figures."""
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        self.global_arrays: ArrayRecord | None = None
+        self.rounds: dict[int, dict] = {}
+
+    def configure_train(self, server_round, arrays, config, grid):
+        self.global_arrays = arrays
+        messages = list(super().configure_train(server_round, arrays, config, grid))
+        self.rounds[server_round] = {"started": time.time(), "sent_bytes": record_bytes(arrays) * len(messages)}
+        return messages
+
+    def aggregate_train(self, server_round, replies):
+        reference = {k: v.numpy() for k, v in self.global_arrays.items()}
+        accepted, clients, received = [], [], 0
+        for msg in replies:
+            node = msg.metadata.src_node_id
+            if msg.has_error():
+                log.warning("round %d: node %s failed: %s", server_round, node, msg.error.reason)
+                clients.append({"node": node, "status": "failed"})
+                continue
+            arrays = msg.content["arrays"]
+            received += record_bytes(arrays)
+            update = {k: v.numpy() for k, v in arrays.items()}
+            problem = update_problem(reference, update)
+            metrics = dict(msg.content["metrics"])
+            if problem is None and int(metrics.get("num-examples", 0)) <= 0:
+                problem = "reports no training examples"
+            if problem is not None:
+                log.warning("round %d: rejected the update of node %s: %s", server_round, node, problem)
+                clients.append({"node": node, "status": "rejected", "reason": problem})
+                continue
+            accepted.append((update, int(metrics["num-examples"])))
+            clients.append({"node": node, "status": "accepted", **metrics})
+        info = self.rounds.setdefault(server_round, {"started": time.time(), "sent_bytes": 0})
+        info.update(clients=clients, received_bytes=received)
+        if len(accepted) < self.min_train_nodes:
+            log.warning("round %d: %d good updates, fewer than min-clients %d: weights unchanged",
+                        server_round, len(accepted), self.min_train_nodes)
+            return None, None
+        averaged = weighted_average(accepted)
+        total = sum(n for _, n in accepted)
+        loss = sum(c["loss"] * c["num-examples"] for c in clients if c["status"] == "accepted") / total
+        return (ArrayRecord(OrderedDict((k, Array(v)) for k, v in averaged.items())),
+                MetricRecord({"loss": loss, "num-examples": total}))
+
+
+@app.main()
+def main(grid: Grid, context: Context) -> None:
+    from server.round_log import RoundLog
+    from shared.checkpoint import atomic_write_json, load_checkpoint
+    from shared.nerf.run import build_model
+    from shared.presets import get_preset
+
+    cfg = context.run_config
+    run_dir = Path(str(cfg["run-dir"]))
+    preset = get_preset(str(cfg["preset"]))
+    offset = int(cfg["round-offset"])
+    rounds = int(cfg["rounds"])
+    resume_from = str(cfg["resume-from"])
+    if resume_from:
+        state, _ = load_checkpoint(Path(resume_from))
+    else:
+        model, _ = build_model(preset, None, int(cfg["seed"]))
+        state = model.state_dict()
+    initial = ArrayRecord(OrderedDict((k, v.detach().cpu()) for k, v in state.items()))
+    strategy = CheckedFedAvg(fraction_train=1.0, fraction_evaluate=0.0, min_train_nodes=int(cfg["min-clients"]),
+                             min_available_nodes=int(cfg["clients"]))
+    book = RoundLog(run_dir, preset, offset, strategy, eval_every=int(cfg["eval-every"]),
+                    eval_data=[Path(p) for p in str(cfg["eval-data"]).split(",") if p], views=int(cfg["views"]))
+    strategy.start(grid=grid, initial_arrays=initial, num_rounds=rounds - offset, timeout=float(cfg["round-timeout"]),
+                   train_config=ConfigRecord({"preset": preset.name, "rounds": rounds, "round-offset": offset,
+                                              "views": int(cfg["views"])}),
+                   evaluate_fn=book.after_round)
+    atomic_write_json(run_dir / "finished.json", {"rounds": rounds})

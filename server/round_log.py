@@ -1,0 +1,62 @@
+"""What the server keeps after every round: a checkpoint, a metrics line, evaluation results."""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from pathlib import Path
+
+from flwr.app import ArrayRecord, MetricRecord
+
+from shared.checkpoint import save_checkpoint
+from shared.presets import Preset
+
+log = logging.getLogger("fedgrasp.server")
+
+
+class RoundLog:
+    """`evaluate_fn` of the strategy: Flower calls it with the global weights at round 0 and after
+    every round (`server_round` counts from 1 in this run; `offset` rounds ran before a resume)."""
+
+    def __init__(self, run_dir: Path, preset: Preset, offset: int, strategy, eval_every: int,
+                 eval_data: list[Path], views: int):
+        self.run_dir, self.preset, self.offset, self.strategy = run_dir, preset, offset, strategy
+        self.eval_every, self.eval_data, self.views = eval_every, eval_data, views
+        (run_dir / "rounds").mkdir(parents=True, exist_ok=True)
+
+    def after_round(self, server_round: int, arrays: ArrayRecord) -> MetricRecord | None:
+        global_round = server_round + self.offset
+        if server_round == 0 and self.offset > 0:
+            return None  # the resumed-from checkpoint is already on disk
+        info = self.strategy.rounds.get(server_round, {})
+        clients = info.get("clients", [])
+        state = arrays.to_torch_state_dict()
+        sidecar = {"kind": "mvnerf", "nerf": self.preset.nerf.to_dict(), "preset": self.preset.name, "views": self.views,
+                   "round": global_round, "clients": [c["node"] for c in clients if c["status"] == "accepted"],
+                   "examples": sum(int(c.get("num-examples", 0)) for c in clients if c["status"] == "accepted"),
+                   "vit_pretrained": False}
+        save_checkpoint(self.run_dir / "rounds" / f"round-{global_round:04d}", state, sidecar)
+        line = {"round": global_round, "clients": clients,
+                "round_seconds": time.time() - info["started"] if "started" in info else 0.0,
+                "bytes_sent": info.get("sent_bytes", 0), "bytes_received": info.get("received_bytes", 0)}
+        if self.eval_data and self.eval_every and server_round > 0 and global_round % self.eval_every == 0:
+            line["nvs"] = self._evaluate(state)
+        with open(self.run_dir / "metrics.jsonl", "a") as f:
+            f.write(json.dumps(line) + "\n")
+        log.info("round %d: checkpoint and metrics written", global_round)
+        return MetricRecord({"round": global_round})
+
+    def _evaluate(self, state) -> dict:
+        import torch
+
+        from shared.nerf.evaluate import evaluate_dataset, summarise
+        from shared.nerf.model import MVNeRF
+
+        model = MVNeRF(self.preset.nerf)
+        model.load_state_dict(state)
+        scores = []
+        with torch.no_grad():
+            for path in self.eval_data:
+                scores += evaluate_dataset(model, path, self.views, torch.device("cpu"), None)
+        return summarise(scores, "not computed during federated training")
