@@ -42,6 +42,13 @@ def train(msg: Message, context: Context) -> Message:
                          global_step=(global_round - 1) * per_epoch, total_steps=int(config["rounds"]) * per_epoch,
                          seed=seed, device=device)
     state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
+    record_dir = str(node.get("record-updates", ""))
+    if record_dir:  # tests compare the server's average with what the sites sent
+        from shared.checkpoint import save_checkpoint
+
+        Path(record_dir).mkdir(parents=True, exist_ok=True)
+        save_checkpoint(Path(record_dir) / f"round-{global_round:04d}-{context.node_id}", state,
+                        {"round": global_round, "num-examples": result.examples})
     metrics = MetricRecord({
         "num-examples": result.examples, "loss": result.loss, "steps": result.steps,
         "train-seconds": result.data_seconds + result.compute_seconds, "client-seconds": time.perf_counter() - start,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import os
 import subprocess
 import sys
@@ -21,6 +22,7 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--preset", help="render the site's data for this preset now, before joining")
     p.add_argument("--port", type=positive_int, default=9094, help="local port of this SuperNode (default: 9094)")
     p.add_argument("--ycb-root", help="YCB objects (default: $FEDGRASP_YCB_ROOT, else the per-user cache)")
+    p.add_argument("--record-updates", type=Path, help=argparse.SUPPRESS)  # tests: keep a copy of every reply's weights
     return p
 
 
@@ -39,6 +41,8 @@ def serve(args) -> int:
     if ":" not in args.superlink:
         raise UserError(f"--superlink must be HOST:PORT, got {args.superlink!r}")
     node_config = f"scenario='{args.scenario}' data-dir='{data_dir}' seed={args.seed} ycb-root='{ycb_root}'"
+    if args.record_updates:
+        node_config += f" record-updates='{args.record_updates.resolve()}'"
     bindir = Path(sys.executable).parent
     env = {**os.environ, "PATH": f"{bindir}{os.pathsep}{os.environ.get('PATH', '')}"}
     proc = subprocess.Popen([str(bindir / "flower-supernode"), "--insecure", "--superlink", args.superlink,

@@ -2,7 +2,7 @@
 
 Weights are initialised once here and broadcast. Every update is checked before it is averaged
 (same keys, shapes, dtypes, all finite); a bad one is logged with its node id and left out, and
-the round goes on if at least `min-clients` good ones remain. After each round: an atomic
+the round goes on if at least `min-clients` good ones remain (otherwise the run fails). After each round: an atomic
 checkpoint (`rounds/round-NNNN`) and a `metrics.jsonl` line; novel-view evaluation every
 `eval-every` rounds when held-out data is configured.
 """
@@ -67,9 +67,8 @@ class CheckedFedAvg(FedAvg):
         info = self.rounds.setdefault(server_round, {"started": time.time(), "sent_bytes": 0})
         info.update(clients=clients, received_bytes=received)
         if len(accepted) < self.min_train_nodes:
-            log.warning("round %d: %d good updates, fewer than min-clients %d: weights unchanged",
-                        server_round, len(accepted), self.min_train_nodes)
-            return None, None
+            raise RuntimeError(f"round {server_round}: {len(accepted)} good updates, fewer than min-clients "
+                               f"{self.min_train_nodes}: {clients}")
         averaged = weighted_average(accepted)
         total = sum(n for _, n in accepted)
         loss = sum(c["loss"] * c["num-examples"] for c in clients if c["status"] == "accepted") / total

@@ -1,0 +1,69 @@
+"""The federation through Flower's real engine on 127.0.0.1: a server and two client processes."""
+
+import json
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from safetensors.numpy import load_file
+
+BIN = Path(sys.executable).parent
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_two_sites_two_rounds(tmp_path):
+    fed = tmp_path / "two.toml"
+    fed.write_text('preset = "tiny"\nrounds = 2\nclients = 2\nmin_clients = 2\nround_timeout = 600\neval_every = 0\n')
+    port = free_port()
+    run_dir, record = tmp_path / "run", tmp_path / "updates"
+    server = subprocess.Popen([str(BIN / "server"), "--federation", str(fed), "--run-dir", str(run_dir), "--port", str(port)],
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    clients = [
+        subprocess.Popen([str(BIN / "client"), "--scenario", "prism-simple", "--seed", str(k), "--superlink",
+                          f"127.0.0.1:{port}", "--data-dir", str(tmp_path / f"site{k}"), "--port", str(free_port()),
+                          "--record-updates", str(record)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        for k in range(2)
+    ]
+    try:
+        out, _ = server.communicate(timeout=840)
+    finally:
+        for c in clients:
+            c.terminate()
+        for c in clients:
+            try:
+                c.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                c.kill()
+    assert server.returncode == 0, out[-3000:]
+    assert sorted(p.name for p in (run_dir / "rounds").glob("*.safetensors")) == [
+        "round-0000.safetensors", "round-0001.safetensors", "round-0002.safetensors"]
+    lines = [json.loads(s) for s in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    assert [ln["round"] for ln in lines] == [0, 1, 2]
+    for ln in lines[1:]:
+        assert len(ln["clients"]) == 2 and all(c["status"] == "accepted" and c["num-examples"] > 0 for c in ln["clients"])
+        assert ln["bytes_received"] > 0 and ln["bytes_sent"] > 0
+    # the final weights are the example-weighted mean of what the two sites returned in round 2
+    sent = [(load_file(p), json.loads(p.with_suffix(".json").read_text())["num-examples"])
+            for p in sorted(record.glob("round-0002-*.safetensors"))]
+    assert len(sent) == 2
+    final = load_file(run_dir / "rounds" / "round-0002.safetensors")
+    total = sum(n for _, n in sent)
+    for key, value in final.items():
+        expected = sum(w[key].astype(np.float64) * n / total for w, n in sent)
+        if np.issubdtype(value.dtype, np.floating):
+            assert np.allclose(value, expected, atol=1e-6), key
+        else:
+            assert value == np.rint(expected), key
+    # a site's images never travel: the run directory holds weights, metrics and Flower's state only
+    assert not list(run_dir.rglob("*.mcap"))
