@@ -68,14 +68,15 @@ def flwr_env(run_dir: Path, host: str, port: int) -> dict[str, str]:
     return {**os.environ, "FLWR_HOME": str(home), "PATH": path}
 
 
-def run_status(env: dict[str, str]) -> str | None:
+def list_runs(env: dict[str, str]) -> dict[str, str]:
+    """Run id -> status of every run the SuperLink knows (its database outlives restarts)."""
     out = subprocess.run([str(Path(sys.executable).with_name("flwr")), "ls", "local", "--format", "json"],
                          capture_output=True, text=True, env=env)
     try:
         runs = json.loads(out.stdout).get("runs", [])
     except json.JSONDecodeError:
-        return None
-    return runs[-1].get("status") if runs else None
+        return {}
+    return {str(r.get("run-id", r.get("run_id"))): str(r.get("status")) for r in runs}
 
 
 def last_round(run_dir: Path) -> tuple[int, Path | None]:
@@ -123,13 +124,17 @@ def serve(args) -> int:
     try:
         wait_for_port(args.host, args.port, 60, superlink)
         overrides = " ".join(f"{k}={json.dumps(v)}" for k, v in run_config.items())
+        before = set(list_runs(env))
         submitted = subprocess.run([str(bindir / "flwr"), "run", str(APP_DIR), "local", "--stream", "--run-config", overrides],
                                    env=env)
-        status = run_status(env)
-        deadline = time.monotonic() + 60
-        while status is not None and not status.startswith("finished") and time.monotonic() < deadline:
+        ours = lambda: [st for rid, st in list_runs(env).items() if rid not in before]  # noqa: E731
+        status, deadline = None, time.monotonic() + 60
+        while time.monotonic() < deadline:
+            found = ours()
+            status = found[0] if found else None
+            if status is not None and status.startswith("finished"):
+                break
             time.sleep(1)
-            status = run_status(env)
         if status != "finished:completed":
             print(f"server: the run ended as {status!r} (flwr run exited {submitted.returncode})", file=sys.stderr)
             return 1

@@ -67,3 +67,49 @@ def test_two_sites_two_rounds(tmp_path):
             assert value == np.rint(expected), key
     # a site's images never travel: the run directory holds weights, metrics and Flower's state only
     assert not list(run_dir.rglob("*.mcap"))
+
+
+def start_clients(tmp_path, port, n=2):
+    return [subprocess.Popen([str(BIN / "client"), "--scenario", "prism-simple", "--seed", str(k), "--superlink",
+                              f"127.0.0.1:{port}", "--data-dir", str(tmp_path / f"site{k}"), "--port", str(free_port())],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for k in range(n)]
+
+
+def stop(procs):
+    for p in procs:
+        if p.poll() is None:
+            p.terminate()
+    for p in procs:
+        try:
+            p.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            p.kill()
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_server_killed_after_round_1_resumes_at_round_2(tmp_path):
+    fed = tmp_path / "two.toml"
+    fed.write_text('preset = "tiny"\nrounds = 2\nclients = 2\nmin_clients = 2\nround_timeout = 600\neval_every = 0\n')
+    port = free_port()
+    run_dir = tmp_path / "run"
+    clients = start_clients(tmp_path, port)
+    try:
+        server = subprocess.Popen([str(BIN / "server"), "--federation", str(fed), "--run-dir", str(run_dir), "--port", str(port)],
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        deadline = time.monotonic() + 600
+        while not (run_dir / "rounds" / "round-0001.json").exists() and time.monotonic() < deadline:
+            time.sleep(0.5)
+        assert (run_dir / "rounds" / "round-0001.json").exists()
+        server.send_signal(2)  # Ctrl-C: the server stops its SuperLink and exits
+        assert server.wait(timeout=60) != 0
+        assert not (run_dir / "rounds" / "round-0002.json").exists()
+        resumed = subprocess.run([str(BIN / "server"), "--resume", str(run_dir), "--port", str(port)],
+                                 capture_output=True, text=True, timeout=700)
+    finally:
+        stop(clients)
+    assert resumed.returncode == 0, resumed.stdout[-2000:] + resumed.stderr[-2000:]
+    rounds = [json.loads(s)["round"] for s in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    assert rounds[-1] == 2 and rounds.count(1) == 1 and 2 in rounds
+    assert json.loads((run_dir / "rounds" / "round-0002.json").read_text())["round"] == 2
+    assert not list(run_dir.rglob(".*.tmp"))  # no torn checkpoint left behind
