@@ -76,6 +76,16 @@ class CheckedFedAvg(FedAvg):
                 MetricRecord({"loss": loss, "num-examples": total}))
 
 
+def wait_for_sites(grid: Grid, expected: int, timeout: float) -> None:
+    """Block until `expected` SuperNodes are connected (the federation file's `clients`)."""
+    deadline = time.monotonic() + timeout
+    while len(list(grid.get_node_ids())) < expected:
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"only {len(list(grid.get_node_ids()))} of {expected} sites connected within {timeout:.0f} s")
+        time.sleep(1.0)
+    log.info("%d sites connected", expected)
+
+
 @app.main()
 def main(grid: Grid, context: Context) -> None:
     from server.round_log import RoundLog
@@ -95,8 +105,10 @@ def main(grid: Grid, context: Context) -> None:
         model, _ = build_model(preset, None, int(cfg["seed"]))
         state = model.state_dict()
     initial = ArrayRecord(OrderedDict((k, v.detach().cpu()) for k, v in state.items()))
+    wait_for_sites(grid, int(cfg["clients"]), float(cfg["round-timeout"]))
+    # after the start, a round needs only min-clients sites: a site that drops out does not stall the run
     strategy = CheckedFedAvg(fraction_train=1.0, fraction_evaluate=0.0, min_train_nodes=int(cfg["min-clients"]),
-                             min_available_nodes=int(cfg["clients"]))
+                             min_available_nodes=int(cfg["min-clients"]))
     book = RoundLog(run_dir, preset, offset, strategy, eval_every=int(cfg["eval-every"]),
                     eval_data=[Path(p) for p in str(cfg["eval-data"]).split(",") if p], views=int(cfg["views"]))
     strategy.start(grid=grid, initial_arrays=initial, num_rounds=rounds - offset, timeout=float(cfg["round-timeout"]),

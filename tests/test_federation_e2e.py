@@ -113,3 +113,34 @@ def test_server_killed_after_round_1_resumes_at_round_2(tmp_path):
     assert rounds[-1] == 2 and rounds.count(1) == 1 and 2 in rounds
     assert json.loads((run_dir / "rounds" / "round-0002.json").read_text())["round"] == 2
     assert not list(run_dir.rglob(".*.tmp"))  # no torn checkpoint left behind
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_site_killed_mid_round_the_run_completes_with_the_rest(tmp_path):
+    fed = tmp_path / "two.toml"  # policy: 2 sites expected, a round may aggregate 1
+    fed.write_text('preset = "tiny"\nrounds = 2\nclients = 2\nmin_clients = 1\nround_timeout = 300\neval_every = 0\n')
+    port = free_port()
+    run_dir = tmp_path / "run"
+    clients = start_clients(tmp_path, port)
+    try:
+        server = subprocess.Popen([str(BIN / "server"), "--federation", str(fed), "--run-dir", str(run_dir), "--port", str(port)],
+                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        deadline = time.monotonic() + 400
+        while not list((tmp_path / "site1").glob("*.mcap")) and time.monotonic() < deadline:
+            time.sleep(0.2)  # site 1 renders its data inside round 1's ClientApp: it is mid-round now
+        assert list((tmp_path / "site1").glob("*.mcap"))
+        victim = clients[1]
+        subprocess.run(["pkill", "-KILL", "-f", "--", str(tmp_path / "site1")])  # the client and its SuperNode
+        victim.wait(timeout=30)
+        out, _ = server.communicate(timeout=700)
+    finally:
+        stop(clients)
+    assert server.returncode == 0, out[-3000:]
+    lines = [json.loads(s) for s in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    assert [ln["round"] for ln in lines] == [0, 1, 2]
+    first = {c["status"] for c in lines[1]["clients"]}
+    assert "accepted" in first and len([c for c in lines[1]["clients"] if c["status"] == "accepted"]) == 1
+    assert len(lines[2]["clients"]) == 1
+    assert sorted(p.name for p in (run_dir / "rounds").glob("round-*.safetensors"))[-1] == "round-0002.safetensors"
+    assert not list(run_dir.rglob(".*.tmp"))
