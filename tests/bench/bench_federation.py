@@ -1,0 +1,71 @@
+"""Federation round overhead on loopback (`make bench`): how much of a round is not local training.
+
+overhead = (round wall time - slowest client's local training time) / round wall time, per
+round, at tiny and small, with two sites; bytes moved per round against 2 x model size x clients.
+The figures go to stdout and to bench-results/federation.md (or $FEDGRASP_BENCH_OUT).
+"""
+
+import json
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+BIN = Path(sys.executable).parent
+OUT = Path(os.environ.get("FEDGRASP_BENCH_OUT", Path(__file__).resolve().parents[2] / "bench-results"))
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def federate(tmp: Path, preset: str, rounds: int) -> list[dict]:
+    fed = tmp / f"{preset}.toml"
+    fed.write_text(f'preset = "{preset}"\nrounds = {rounds}\nclients = 2\nmin_clients = 2\nround_timeout = 3600\neval_every = 0\n')
+    port = free_port()
+    sites = [tmp / f"{preset}-site{k}" for k in range(2)]
+    for k, site in enumerate(sites):  # render the sites' data up front: rounds then time training, not rendering
+        subprocess.run([str(BIN / "python"), "-c", "import sys; from client.site_data import site_datasets; "
+                        "from shared.presets import get_preset; "
+                        f"site_datasets('prism-simple', get_preset('{preset}'), {k}, '{site}')"], check=True)
+    clients = [subprocess.Popen([str(BIN / "client"), "--scenario", "prism-simple", "--seed", str(k), "--superlink",
+                                 f"127.0.0.1:{port}", "--data-dir", str(site), "--port", str(free_port())],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for k, site in enumerate(sites)]
+    try:
+        r = subprocess.run([str(BIN / "server"), "--federation", str(fed), "--run-dir", str(tmp / f"{preset}-run"),
+                            "--port", str(port)], capture_output=True, text=True, timeout=3000)
+    finally:
+        for c in clients:
+            c.terminate()
+        for c in clients:
+            c.wait(timeout=60)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    return [json.loads(s) for s in (tmp / f"{preset}-run" / "metrics.jsonl").read_text().splitlines()][1:]
+
+
+@pytest.mark.parametrize("preset, rounds", [("tiny", 3), ("small", 2)])
+def test_round_overhead(tmp_path, preset, rounds):
+    lines = federate(tmp_path, preset, rounds)
+    rows = []
+    for ln in lines:
+        train = max(c["train-seconds"] for c in ln["clients"])
+        client = max(c["client-seconds"] for c in ln["clients"])
+        wall = ln["round_seconds"]
+        model_bytes = ln["bytes_received"] / len(ln["clients"])
+        ideal = 2 * model_bytes * len(ln["clients"])
+        moved = ln["bytes_sent"] + ln["bytes_received"]
+        rows.append(f"| {preset} | {ln['round']} | {wall:.1f} | {train:.1f} | {client:.1f} | {(wall - train) / wall:.0%} "
+                    f"| {(wall - client) / wall:.0%} | {moved / 1e6:.2f} | {ideal / 1e6:.2f} | {moved / ideal:.2f} |")
+    table = "\n".join([
+        f"\n## {preset}: 2 sites, {rounds} rounds, loopback, {os.cpu_count()} cores",
+        "| preset | round | round s | slowest local training s | slowest ClientApp s | overhead | overhead outside the ClientApp | MB moved | 2 x model x clients MB | ratio |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|", *rows])
+    print(table)
+    OUT.mkdir(parents=True, exist_ok=True)
+    with open(OUT / "federation.md", "a") as f:
+        f.write(table + "\n")
