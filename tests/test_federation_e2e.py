@@ -20,6 +20,25 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def start_clients(tmp_path, port, n=2, record=None):
+    """n prism-simple sites (seeds 0..n-1) as real `client` processes; `record` keeps copies of their replies."""
+    extra = ["--record-updates", str(record)] if record else []
+    return [subprocess.Popen([str(BIN / "client"), "--scenario", "prism-simple", "--seed", str(k), "--superlink",
+                              f"127.0.0.1:{port}", "--data-dir", str(tmp_path / f"site{k}"), "--port", str(free_port()),
+                              *extra], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for k in range(n)]
+
+
+def stop(procs):
+    for p in procs:
+        if p.poll() is None:
+            p.terminate()
+    for p in procs:
+        try:
+            p.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            p.kill()
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_two_sites_two_rounds(tmp_path):
@@ -29,22 +48,11 @@ def test_two_sites_two_rounds(tmp_path):
     run_dir, record = tmp_path / "run", tmp_path / "updates"
     server = subprocess.Popen([str(BIN / "server"), "--federation", str(fed), "--run-dir", str(run_dir), "--port", str(port)],
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    clients = [
-        subprocess.Popen([str(BIN / "client"), "--scenario", "prism-simple", "--seed", str(k), "--superlink",
-                          f"127.0.0.1:{port}", "--data-dir", str(tmp_path / f"site{k}"), "--port", str(free_port()),
-                          "--record-updates", str(record)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        for k in range(2)
-    ]
+    clients = start_clients(tmp_path, port, record=record)
     try:
         out, _ = server.communicate(timeout=840)
     finally:
-        for c in clients:
-            c.terminate()
-        for c in clients:
-            try:
-                c.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                c.kill()
+        stop(clients)
     assert server.returncode == 0, out[-3000:]
     assert sorted(p.name for p in (run_dir / "rounds").glob("*.safetensors")) == [
         "round-0000.safetensors", "round-0001.safetensors", "round-0002.safetensors"]
@@ -67,23 +75,6 @@ def test_two_sites_two_rounds(tmp_path):
             assert value == np.rint(expected), key
     # a site's images never travel: the run directory holds weights, metrics and Flower's state only
     assert not list(run_dir.rglob("*.mcap"))
-
-
-def start_clients(tmp_path, port, n=2):
-    return [subprocess.Popen([str(BIN / "client"), "--scenario", "prism-simple", "--seed", str(k), "--superlink",
-                              f"127.0.0.1:{port}", "--data-dir", str(tmp_path / f"site{k}"), "--port", str(free_port())],
-                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for k in range(n)]
-
-
-def stop(procs):
-    for p in procs:
-        if p.poll() is None:
-            p.terminate()
-    for p in procs:
-        try:
-            p.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            p.kill()
 
 
 @pytest.mark.slow
