@@ -32,8 +32,28 @@ def build_parser() -> ArgumentParser:
     return p
 
 
+def detached_helpers(pid: int) -> list[int]:
+    """Flower's helpers that a process started in their own sessions (`flower-superexec --parent-pid PID`)."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                argv = (entry / "cmdline").read_bytes().split(b"\0")
+            except OSError:
+                continue
+            if b"--parent-pid" in argv and argv[argv.index(b"--parent-pid") + 1:][:1] == [str(pid).encode()]:
+                found.append(int(entry.name))
+    return found
+
+
 def stop_group(proc: subprocess.Popen, grace: float = 20.0) -> None:
-    """Stop a process we started and everything it started (its own session)."""
+    """Stop a process we started, everything it started in its session, and its detached helpers."""
+    helpers = detached_helpers(proc.pid) if Path("/proc").is_dir() else []
+    for pid in helpers:
+        try:
+            os.kill(pid, signal.SIGTERM)
+        except ProcessLookupError:
+            pass
     if proc.poll() is None:
         try:
             os.killpg(proc.pid, signal.SIGTERM)
