@@ -28,7 +28,7 @@ from pybullet_utils.bullet_client import BulletClient  # noqa: E402
 
 
 class EGLUnavailable(RuntimeError):
-    pass
+    """The EGL renderer plugin does not load on this machine."""
 
 
 def connect(egl: bool = False) -> BulletClient:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -39,7 +40,7 @@ def detached_helpers(pid: int) -> list[int]:
         if entry.name.isdigit():
             try:
                 argv = (entry / "cmdline").read_bytes().split(b"\0")
-            except OSError:
+            except OSError:  # the process ended while we looked
                 continue
             if b"--parent-pid" in argv and argv[argv.index(b"--parent-pid") + 1:][:1] == [str(pid).encode()]:
                 found.append(int(entry.name))
@@ -50,10 +51,8 @@ def stop_group(proc: subprocess.Popen, grace: float = 20.0) -> None:
     """Stop a process we started, everything it started in its session, and its detached helpers."""
     helpers = detached_helpers(proc.pid) if Path("/proc").is_dir() else []
     for pid in helpers:
-        try:
+        with contextlib.suppress(ProcessLookupError):
             os.kill(pid, signal.SIGTERM)
-        except ProcessLookupError:
-            pass
     if proc.poll() is None:
         try:
             os.killpg(proc.pid, signal.SIGTERM)
@@ -61,8 +60,8 @@ def stop_group(proc: subprocess.Popen, grace: float = 20.0) -> None:
         except subprocess.TimeoutExpired:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
-        except ProcessLookupError:
-            pass
+        except ProcessLookupError:  # already gone
+            return
 
 
 def wait_for_port(host: str, port: int, timeout: float, proc: subprocess.Popen) -> None:

@@ -39,15 +39,21 @@ def stop(procs):
             p.kill()
 
 
+def start_server(tmp_path, port, min_clients=2, **popen):
+    """`server` on a 2-site, 2-round tiny federation with `min_clients`; run directory tmp_path/run."""
+    fed = tmp_path / "two.toml"
+    fed.write_text(f'preset = "tiny"\nrounds = 2\nclients = 2\nmin_clients = {min_clients}\n'
+                   'round_timeout = 600\neval_every = 0\n')
+    return subprocess.Popen([str(BIN / "server"), "--federation", str(fed), "--run-dir", str(tmp_path / "run"),
+                             "--port", str(port)], **popen)
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_two_sites_two_rounds(tmp_path):
-    fed = tmp_path / "two.toml"
-    fed.write_text('preset = "tiny"\nrounds = 2\nclients = 2\nmin_clients = 2\nround_timeout = 600\neval_every = 0\n')
     port = free_port()
     run_dir, record = tmp_path / "run", tmp_path / "updates"
-    server = subprocess.Popen([str(BIN / "server"), "--federation", str(fed), "--run-dir", str(run_dir), "--port", str(port)],
-                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    server = start_server(tmp_path, port, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     clients = start_clients(tmp_path, port, record=record)
     try:
         out, _ = server.communicate(timeout=840)
@@ -80,14 +86,11 @@ def test_two_sites_two_rounds(tmp_path):
 @pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_server_killed_after_round_1_resumes_at_round_2(tmp_path):
-    fed = tmp_path / "two.toml"
-    fed.write_text('preset = "tiny"\nrounds = 2\nclients = 2\nmin_clients = 2\nround_timeout = 600\neval_every = 0\n')
     port = free_port()
     run_dir = tmp_path / "run"
     clients = start_clients(tmp_path, port)
     try:
-        server = subprocess.Popen([str(BIN / "server"), "--federation", str(fed), "--run-dir", str(run_dir), "--port", str(port)],
-                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        server = start_server(tmp_path, port, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         deadline = time.monotonic() + 600
         while not (run_dir / "rounds" / "round-0001.json").exists() and time.monotonic() < deadline:
             time.sleep(0.5)
@@ -109,14 +112,11 @@ def test_server_killed_after_round_1_resumes_at_round_2(tmp_path):
 @pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_site_killed_mid_round_the_run_completes_with_the_rest(tmp_path):
-    fed = tmp_path / "two.toml"  # policy: 2 sites expected, a round may aggregate 1
-    fed.write_text('preset = "tiny"\nrounds = 2\nclients = 2\nmin_clients = 1\nround_timeout = 300\neval_every = 0\n')
     port = free_port()
     run_dir = tmp_path / "run"
     clients = start_clients(tmp_path, port)
-    try:
-        server = subprocess.Popen([str(BIN / "server"), "--federation", str(fed), "--run-dir", str(run_dir), "--port", str(port)],
-                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:  # policy: 2 sites expected, a round may aggregate 1
+        server = start_server(tmp_path, port, min_clients=1, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         deadline = time.monotonic() + 400
         while not list((tmp_path / "site1").glob("*.mcap")) and time.monotonic() < deadline:
             time.sleep(0.2)  # site 1 renders its data inside round 1's ClientApp: it is mid-round now
