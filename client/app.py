@@ -9,6 +9,8 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+from client.timing import process_started_at
+
 from flwr.app import ArrayRecord, Context, Message, MetricRecord, RecordDict
 from flwr.clientapp import ClientApp
 
@@ -24,7 +26,7 @@ def train(msg: Message, context: Context) -> Message:
     from shared.nerf.train import make_optimizer, steps_per_epoch, train_epoch
     from shared.presets import get_preset
 
-    start = time.perf_counter()
+    entered, start = time.time(), time.perf_counter()
     node, config = context.node_config, msg.content["config"]
     preset = get_preset(str(config["preset"]))
     seed = int(node.get("seed", 0))
@@ -41,6 +43,7 @@ def train(msg: Message, context: Context) -> Message:
     result = train_epoch(model, optimizer, dataset, preset.nerf_train, epoch=global_round - 1,
                          global_step=(global_round - 1) * per_epoch, total_steps=int(config["rounds"]) * per_epoch,
                          seed=seed, device=device)
+    trained = time.time()
     state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
     record_dir = str(node.get("record-updates", ""))
     if record_dir:  # tests compare the server's average with what the sites sent
@@ -53,5 +56,7 @@ def train(msg: Message, context: Context) -> Message:
         "num-examples": result.examples, "loss": result.loss, "steps": result.steps,
         "train-seconds": result.data_seconds + result.compute_seconds, "client-seconds": time.perf_counter() - start,
         "data-share": result.data_seconds / max(1e-9, result.data_seconds + result.compute_seconds),
+        # wall-clock stamps for the round-overhead breakdown (tests/bench/bench_federation.py)
+        "process-started-at": process_started_at(), "entered-at": entered, "trained-at": trained, "left-at": time.time(),
     })
     return Message(content=RecordDict({"arrays": ArrayRecord(state), "metrics": metrics}), reply_to=msg)

@@ -43,6 +43,7 @@ class CheckedFedAvg(FedAvg):
         return messages
 
     def aggregate_train(self, server_round, replies):
+        replies_at = time.time()  # every reply is in (or the round timed out)
         reference = {k: v.numpy() for k, v in self.global_arrays.items()}
         accepted, clients, received = [], [], 0
         for msg in replies:
@@ -65,7 +66,7 @@ class CheckedFedAvg(FedAvg):
             accepted.append((update, int(metrics["num-examples"])))
             clients.append({"node": node, "status": "accepted", **metrics})
         info = self.rounds.setdefault(server_round, {"started": time.time(), "sent_bytes": 0})
-        info.update(clients=clients, received_bytes=received)
+        info.update(clients=clients, received_bytes=received, replies_at=replies_at)
         if len(accepted) < self.min_train_nodes:
             raise RuntimeError(f"round {server_round}: {len(accepted)} good updates, fewer than min-clients "
                                f"{self.min_train_nodes}: {clients}")

@@ -39,7 +39,8 @@ class RoundLog:
         save_checkpoint(self.run_dir / "rounds" / f"round-{global_round:04d}", state, sidecar)
         line = {"round": global_round, "clients": clients,
                 "round_seconds": time.time() - info["started"] if "started" in info else 0.0,
-                "bytes_sent": info.get("sent_bytes", 0), "bytes_received": info.get("received_bytes", 0)}
+                "bytes_sent": info.get("sent_bytes", 0), "bytes_received": info.get("received_bytes", 0),
+                "started_at": info.get("started"), "replies_at": info.get("replies_at")}
         if self.eval_data and self.eval_every and server_round > 0 and global_round % self.eval_every == 0:
             line["nvs"] = self._evaluate(state)
         with open(self.run_dir / "metrics.jsonl", "a") as f:

@@ -2,6 +2,9 @@
 
 overhead = (round wall time - slowest client's local training time) / round wall time, per
 round, at tiny and small, with two sites; bytes moved per round against 2 x model size x clients.
+A second table splits each round along the last site to reply, from wall-clock stamps the server
+and the ClientApp record (one machine, one clock; the process start comes from /proc and is
+good to about a second).
 The figures go to stdout and to bench-results/federation.md (or $FEDGRASP_BENCH_OUT).
 """
 
@@ -65,7 +68,29 @@ def test_round_overhead(tmp_path, preset, rounds):
         f"\n## {preset}: 2 sites, {rounds} rounds, loopback, {os.cpu_count()} cores",
         "| preset | round | round s | slowest local training s | slowest ClientApp s | overhead | overhead outside the ClientApp | MB moved | 2 x model x clients MB | ratio |",
         "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|", *rows])
+    table += "\n" + breakdown(preset, lines)
     print(table)
     OUT.mkdir(parents=True, exist_ok=True)
     with open(OUT / "federation.md", "a") as f:
         f.write(table + "\n")
+
+
+def breakdown(preset: str, lines: list[dict]) -> str:
+    """Where a round's wall time goes, along the site whose reply came last."""
+    rows = []
+    for ln in lines:
+        c = max(ln["clients"], key=lambda c: c.get("left-at", 0.0))
+        t0, wall = ln["started_at"], ln["round_seconds"]
+        parts = [c["process-started-at"] - t0,  # SuperNode pull (idle poll every 3 s) + ClientApp process spawn
+                 c["entered-at"] - c["process-started-at"],  # interpreter, flwr, torch, app import
+                 c["client-seconds"] - c["train-seconds"] - (c["left-at"] - c["trained-at"]),  # data and model set-up
+                 c["train-seconds"],
+                 c["left-at"] - c["trained-at"],  # weights out of the model into the reply
+                 ln["replies_at"] - c["left-at"],  # reply pushed (SuperNode loop, up to 3 s) and pulled by the ServerApp
+                 t0 + wall - ln["replies_at"]]  # validation, FedAvg, checkpoint
+        rows.append(f"| {preset} | {ln['round']} | {wall:.1f} | " + " | ".join(f"{x:.1f}" for x in parts) + " |")
+    return "\n".join([
+        f"\n### {preset}: where a round goes (seconds, last site to reply)",
+        "| preset | round | round s | to ClientApp process | process start to app | set-up | training | reply built "
+        "| reply to server | aggregate + checkpoint |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|", *rows])
