@@ -7,24 +7,28 @@ Flower starts this in a fresh process per message, so the site's data lives on d
 from __future__ import annotations
 
 import time
+from collections import OrderedDict
 from pathlib import Path
 
-from client.timing import process_started_at
-
-from flwr.app import ArrayRecord, Context, Message, MetricRecord, RecordDict
+from flwr.app import Array, ArrayRecord, Context, Message, MetricRecord, RecordDict
 from flwr.clientapp import ClientApp
+
+from client.timing import process_started_at
 
 app = ClientApp()
 
 
 @app.train()
 def train(msg: Message, context: Context) -> Message:
+    import torch
+
     from client.site_data import site_datasets
     from shared.nerf.data import ViewSampleDataset
     from shared.nerf.model import MVNeRF
     from shared.nerf.run import default_device
     from shared.nerf.train import make_optimizer, steps_per_epoch, train_epoch
     from shared.presets import get_preset
+    from shared.weights import Layout
 
     entered, start = time.time(), time.perf_counter()
     node, config = context.node_config, msg.content["config"]
@@ -35,7 +39,12 @@ def train(msg: Message, context: Context) -> Message:
 
     device = default_device()
     model = MVNeRF(preset.nerf)
-    model.load_state_dict(msg.content["arrays"].to_torch_state_dict())
+    layout = Layout.of(model.state_dict())  # the model travels packed (shared.weights)
+    flat = {k: v.numpy() for k, v in msg.content["arrays"].items()}
+    problem = layout.problem(flat)
+    if problem is not None:
+        raise ValueError(f"the global model does not match this site's preset {preset.name}: {problem}")
+    model.load_state_dict({k: torch.from_numpy(v.copy()) for k, v in layout.unpack(flat).items()})
     model.to(device)
     optimizer = make_optimizer(model, preset.nerf_train)
     global_round = int(config["server-round"]) + int(config["round-offset"])  # 1-based
@@ -59,4 +68,5 @@ def train(msg: Message, context: Context) -> Message:
         # wall-clock stamps for the round-overhead breakdown (tests/bench/bench_federation.py)
         "process-started-at": process_started_at(), "entered-at": entered, "trained-at": trained, "left-at": time.time(),
     })
-    return Message(content=RecordDict({"arrays": ArrayRecord(state), "metrics": metrics}), reply_to=msg)
+    packed = ArrayRecord(OrderedDict((k, Array(v)) for k, v in layout.pack(state).items()))
+    return Message(content=RecordDict({"arrays": packed, "metrics": metrics}), reply_to=msg)

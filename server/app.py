@@ -19,6 +19,7 @@ from flwr.serverapp import Grid, ServerApp
 from flwr.serverapp.strategy import FedAvg
 
 from server.validation import update_problem, weighted_average
+from shared.weights import Layout
 
 log = logging.getLogger("fedgrasp.server")
 app = ServerApp()
@@ -31,8 +32,9 @@ def record_bytes(record: ArrayRecord) -> int:
 class CheckedFedAvg(FedAvg):
     """FedAvg that validates every update and remembers each round's per-client figures."""
 
-    def __init__(self, **kwargs):
+    def __init__(self, layout: Layout, **kwargs):
         super().__init__(**kwargs)
+        self.layout = layout  # the model travels packed (shared.weights)
         self.global_arrays: ArrayRecord | None = None
         self.rounds: dict[int, dict] = {}
 
@@ -44,7 +46,7 @@ class CheckedFedAvg(FedAvg):
 
     def aggregate_train(self, server_round, replies):
         replies_at = time.time()  # every reply is in (or the round timed out)
-        reference = {k: v.numpy() for k, v in self.global_arrays.items()}
+        reference = self.layout.unpack({k: v.numpy() for k, v in self.global_arrays.items()})
         accepted, clients, received = [], [], 0
         for msg in replies:
             node = msg.metadata.src_node_id
@@ -54,8 +56,10 @@ class CheckedFedAvg(FedAvg):
                 continue
             arrays = msg.content["arrays"]
             received += record_bytes(arrays)
-            update = {k: v.numpy() for k, v in arrays.items()}
-            problem = update_problem(reference, update)
+            packed = {k: v.numpy() for k, v in arrays.items()}
+            problem = self.layout.problem(packed)
+            update = self.layout.unpack(packed) if problem is None else {}
+            problem = problem or update_problem(reference, update)
             metrics = dict(msg.content["metrics"])
             if problem is None and int(metrics.get("num-examples", 0)) <= 0:
                 problem = "reports no training examples"
@@ -73,8 +77,12 @@ class CheckedFedAvg(FedAvg):
         averaged = weighted_average(accepted)
         total = sum(n for _, n in accepted)
         loss = sum(c["loss"] * c["num-examples"] for c in clients if c["status"] == "accepted") / total
-        return (ArrayRecord(OrderedDict((k, Array(v)) for k, v in averaged.items())),
+        return (packed_record(self.layout, averaged),
                 MetricRecord({"loss": loss, "num-examples": total}))
+
+
+def packed_record(layout: Layout, state) -> ArrayRecord:
+    return ArrayRecord(OrderedDict((k, Array(v)) for k, v in layout.pack(state).items()))
 
 
 def wait_for_sites(grid: Grid, expected: int, timeout: float) -> None:
@@ -105,10 +113,11 @@ def main(grid: Grid, context: Context) -> None:
     else:
         model, _ = build_model(preset, None, int(cfg["seed"]))
         state = model.state_dict()
-    initial = ArrayRecord(OrderedDict((k, v.detach().cpu()) for k, v in state.items()))
+    layout = Layout.of(state)
+    initial = packed_record(layout, state)
     wait_for_sites(grid, int(cfg["clients"]), float(cfg["round-timeout"]))
     # after the start, a round needs only min-clients sites: a site that drops out does not stall the run
-    strategy = CheckedFedAvg(fraction_train=1.0, fraction_evaluate=0.0, min_train_nodes=int(cfg["min-clients"]),
+    strategy = CheckedFedAvg(layout, fraction_train=1.0, fraction_evaluate=0.0, min_train_nodes=int(cfg["min-clients"]),
                              min_available_nodes=int(cfg["min-clients"]))
     book = RoundLog(run_dir, preset, offset, strategy, eval_every=int(cfg["eval-every"]),
                     eval_data=[Path(p) for p in str(cfg["eval-data"]).split(",") if p], views=int(cfg["views"]))

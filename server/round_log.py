@@ -31,7 +31,10 @@ class RoundLog:
             return None  # the resumed-from checkpoint is already on disk
         info = self.strategy.rounds.get(server_round, {})
         clients = info.get("clients", [])
-        state = arrays.to_torch_state_dict()
+        import torch
+
+        flat = {k: v.numpy() for k, v in arrays.items()}
+        state = {k: torch.from_numpy(v.copy()) for k, v in self.strategy.layout.unpack(flat).items()}
         sidecar = {"kind": "mvnerf", "nerf": self.preset.nerf.to_dict(), "preset": self.preset.name, "views": self.views,
                    "round": global_round, "clients": [c["node"] for c in clients if c["status"] == "accepted"],
                    "examples": sum(int(c.get("num-examples", 0)) for c in clients if c["status"] == "accepted"),
