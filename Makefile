@@ -21,8 +21,9 @@ $(STAMP): pyproject.toml
 test: install
 	$(PY) -m pytest -q
 
+# The tiny pool / pool-fed / fed comparison into runs/demo (resumes an interrupted one); prints the report's tables.
 demo: install
-	$(VENV)/bin/fedgrasp demo $(if $(YCB_ROOT),--ycb-root $(YCB_ROOT))
+	$(VENV)/bin/fedgrasp demo --run-dir runs/demo $(if $(YCB_ROOT),--ycb-root $(YCB_ROOT))
 
 bench: install
 	$(PY) -m pytest -q -s tests/bench -o python_files='bench_*.py'

@@ -1,14 +1,15 @@
-"""`fedgrasp`: local (pool) NeRF training, novel-view evaluation and the end-to-end demo
-(grasp training, evaluation, tuning and the backbone comparison join as they land)."""
+"""`fedgrasp`: local (pool) NeRF training, novel-view evaluation, grasp-value training and
+landscapes, simulated grasp evaluation, policy tuning, planning from your own images, and the
+end-to-end demo."""
 
 from __future__ import annotations
 
 import sys
 
 from shared.cli import ArgumentParser, run_command
-from shared.commands import demo, eval_nerf, train_nerf
+from shared.commands import compare, demo, eval_grasp, eval_nerf, landscape, plan, train_grasp, train_nerf, tune
 
-COMMANDS = (train_nerf, eval_nerf, demo)
+COMMANDS = (train_nerf, eval_nerf, train_grasp, landscape, eval_grasp, tune, plan, compare, demo)
 
 
 def build_parser() -> ArgumentParser:

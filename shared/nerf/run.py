@@ -49,7 +49,7 @@ def build_model(preset: Preset, vit_weights: Path | None, seed: int = 0) -> tupl
     return model, load_timm_weights(model.encoder.vit, vit_weights)
 
 
-def _truncate_metrics(path: Path, step: int) -> None:
+def truncate_metrics(path: Path, step: int) -> None:
     if path.exists():
         keep = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln)["step"] <= step]
         atomic_write_bytes(path, ("\n".join(keep) + "\n").encode() if keep else b"")
@@ -89,13 +89,13 @@ def train_run(data: list[Path], views: int, preset: Preset, run_dir: Path, *, st
     step = 0
     latest = latest_checkpoint(run_dir) if resume else None
     if resume and latest is None:
-        _truncate_metrics(run_dir / "metrics.jsonl", 0)
+        truncate_metrics(run_dir / "metrics.jsonl", 0)
     if latest is not None:
         loaded, sidecar = load_backbone(latest, device)
         model.load_state_dict(loaded.state_dict())
         restore_optimizer(optimizer, _load_optimizer(latest))
         step = sidecar["step"]
-        _truncate_metrics(run_dir / "metrics.jsonl", step)
+        truncate_metrics(run_dir / "metrics.jsonl", step)
         log.info("resuming %s at step %d of %d", run_dir, step, total)
 
     sidecar_base = {"preset": preset.name, "views": views, "total_steps": total, "data_fingerprints": fingerprints,

@@ -1,0 +1,69 @@
+"""`fedgrasp eval-grasp`: grasp in simulation with the implicit policy on a grasp model (thesis 3.3.3)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from shared.cli import positive_int
+
+SCENARIO_NAMES = ("prism-simple", "ycb-simple", "prism-clutter", "ycb-clutter")
+
+
+def scenario_list(text: str) -> list[str]:
+    import argparse
+
+    names = list(SCENARIO_NAMES) if text == "all" else [s.strip() for s in text.split(",") if s.strip()]
+    bad = [s for s in names if s not in SCENARIO_NAMES]
+    if bad or not names:
+        raise argparse.ArgumentTypeError(f"unknown scenario {', '.join(bad) or repr(text)}; valid: all or "
+                                         f"a comma-separated list of {', '.join(SCENARIO_NAMES)}")
+    return names
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("eval-grasp", help="simulated grasping: strict success, lifted with recovery, percent cleared",
+                       description="Per scenario, N test scenes (never used for training) seen from the three fixed "
+                                   "source views, re-rendered after every attempt; the policy's best pose is executed "
+                                   "and a lifted object removed.")
+    p.add_argument("--grasp-model", required=True, type=Path, help="grasp model (.safetensors from train-grasp)")
+    p.add_argument("--scenarios", default="all", type=scenario_list, help="all, or e.g. prism-simple,ycb-clutter")
+    p.add_argument("--scenes", type=positive_int, default=20, help="test scenes per scenario (default: 20)")
+    p.add_argument("--repeats", type=positive_int, default=1, help="policy repeats with seeds K, K+1, ... (default: 1)")
+    p.add_argument("--policy-config", type=Path, help="policy TOML (from `fedgrasp tune`); default: the preset's")
+    p.add_argument("--preset", help="image size and default policy (default: the grasp model's preset)")
+    p.add_argument("--renderer", choices=("tiny", "egl"), default="tiny", help="PyBullet renderer (default: tiny)")
+    p.add_argument("--ycb-root", help="YCB objects (default: $FEDGRASP_YCB_ROOT, else the per-user cache)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the test scenes and the policy (default: 0)")
+    p.add_argument("--record", type=Path, metavar="DIR", help="write one MCAP per episode (observations, candidates, outcomes)")
+    p.add_argument("--out", required=True, type=Path, help="results JSON")
+    p.set_defaults(run=run)
+
+
+def run(args) -> int:
+    from shared.checkpoint import atomic_write_json
+    from shared.errors import UserError
+    from shared.grasp.episode import evaluate_scenarios
+    from shared.grasp.model import load_grasp_model
+    from shared.grasp.planning import model_planner_factory
+    from shared.grasp.policy import load_policy_config
+    from shared.nerf.run import default_device
+    from shared.presets import get_preset
+
+    if not args.out.parent.is_dir():
+        raise UserError(f"--out: folder {args.out.parent} does not exist")
+    model, sidecar = load_grasp_model(args.grasp_model, default_device())
+    preset = get_preset(args.preset or sidecar.get("preset", "tiny"))
+    cfg = load_policy_config(args.policy_config) if args.policy_config else preset.policy
+    result = evaluate_scenarios(args.scenarios, args.scenes, args.repeats, model_planner_factory(model, cfg), args.seed,
+                                width=preset.render.width, height=preset.render.height, renderer=args.renderer,
+                                ycb_root=args.ycb_root, record_dir=args.record)
+    result["settings"] = {"grasp_model": str(args.grasp_model), "variant": sidecar.get("variant"), "views": model.views,
+                          "preset": preset.name, "policy": cfg.to_dict(), "scenes": args.scenes,
+                          "repeats": args.repeats, "seed": args.seed, "renderer": args.renderer}
+    atomic_write_json(args.out, result)
+    m = result["mean"]
+    print(f"eval-grasp: strict success {m['strict_success']['mean']:.2f}, lifted with recovery "
+          f"{m['lifted_with_recovery']['mean']:.2f}, percent cleared {m['percent_cleared']['mean']:.2f} -> {args.out}",
+          file=sys.stderr)
+    return 0

@@ -1,0 +1,1 @@
+"""The pool / pool-fed / fed comparison (thesis 5.1.2): data, backbones, evaluations, report."""

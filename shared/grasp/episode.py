@@ -1,0 +1,355 @@
+"""One simulated grasping episode (thesis 3.3.3): plan on the three source views, grasp, repeat.
+
+An episode is one test scene of a scenario with n objects. Each attempt renders the three fixed
+source views of thesis table 3.2 (`test_views()[:3]`), asks the planner for a TCP pose, executes
+it with `execute_grasp`, removes a lifted object, and lets the remaining objects settle. It ends
+after 2n attempts or once the scene is empty; `shared.grasp.scoring` turns the attempts into the
+strict success rate, the object-lifted rate with recovery and VGN's percent cleared.
+
+Seeds: the test scene of (seed, scenario, index) is drawn from
+`scene_rng(seed, f"{scenario}/grasp-eval", index)`. The rendered datasets (training and NVS
+test scenes) draw from `scene_rng(seed, scenario, index)`; a different spawn key gives a
+statistically independent stream for any seed, so evaluation scenes are never training scenes.
+The light is drawn from the same stream right after the scene and kept for the whole episode.
+
+The planner is any callable `planner(views) -> PlannedGrasp`: the caller plugs in the policy and
+model (and its randomness); this module knows nothing about them.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from scenarios.cameras import ViewSpec, test_views
+from scenarios.generate import scene_rng
+from scenarios.grasping import execute_grasp
+from scenarios.rendering import Light, Renderer, sample_light
+from scenarios.scenario import build_scene, get_scenario
+from scenarios.world import World
+from scenarios.ycb import YcbLibrary, resolve_ycb_root
+from shared.dataset.scene import CameraView
+from shared.geometry import CameraIntrinsics, Pose
+from shared.grasp.scoring import METRICS, Attempt, EpisodeScore, aggregate, mean_over_scenarios, score_episode
+
+if TYPE_CHECKING:
+    from shared.grasp.recording import EpisodeRecorder
+
+SOURCE_VIEWS = 3  # the first three of test_views(): thesis table 3.2's fixed source views
+EVAL_STREAM = "grasp-eval"
+
+
+def eval_stream(scenario: str) -> str:
+    """The seed-stream name of a scenario's grasp-evaluation scenes (disjoint from its datasets')."""
+    return f"{scenario}/{EVAL_STREAM}"
+
+
+@dataclass(frozen=True)
+class EpisodeConfig:
+    scenario: str
+    scene_index: int
+    seed: int  # scene seed: the same (seed, scenario, index) always gives the same scene
+    width: int = 80
+    height: int = 60
+    renderer: str = "tiny"  # "tiny" or "egl"
+    ycb_root: str | None = None  # for ycb-* scenarios; None: $FEDGRASP_YCB_ROOT or the user cache
+
+    def __post_init__(self) -> None:
+        get_scenario(self.scenario)  # a UserError naming the valid scenarios
+        if self.scene_index < 0:
+            raise ValueError(f"scene index must be >= 0, got {self.scene_index}")
+        if self.width < 1 or self.height < 1:
+            raise ValueError(f"image size must be positive, got {self.width}x{self.height}")
+
+
+@dataclass(frozen=True)
+class PlannedGrasp:
+    """A planner's answer: the TCP pose to execute and, optionally, its ranked candidates.
+
+    `candidates` (K, 7) as x, y, z, qx, qy, qz, qw, best first, and their `values` (K,) are only
+    recorded (`--record`); the pose executed is `pose`."""
+
+    pose: Pose
+    candidates: np.ndarray | None = None
+    values: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.pose, Pose):
+            raise TypeError(f"PlannedGrasp.pose must be a Pose, got {type(self.pose).__name__}")
+        if not (np.all(np.isfinite(self.pose.position)) and np.all(np.isfinite(self.pose.quaternion))):
+            raise ValueError("the planned grasp pose is not finite")
+        if self.candidates is not None:
+            c = np.asarray(self.candidates, dtype=np.float64).reshape(-1, 7)
+            object.__setattr__(self, "candidates", c)
+            if self.values is not None:
+                v = np.asarray(self.values, dtype=np.float64).reshape(-1)
+                if v.shape[0] != c.shape[0]:
+                    raise ValueError(f"{c.shape[0]} candidates but {v.shape[0]} values")
+                object.__setattr__(self, "values", v)
+        elif self.values is not None:
+            raise ValueError("values given without candidates")
+
+
+def planned_from_ranked(ranked: Any, keep: int = 32) -> PlannedGrasp:
+    """A `PlannedGrasp` from the policy's `RankedGrasps`: execute the best, keep the top `keep`."""
+    if len(ranked) == 0:
+        raise ValueError("the policy returned no candidates")
+    positions = ranked.positions[:keep].detach().cpu().double().numpy()
+    quaternions = ranked.quaternions[:keep].detach().cpu().double().numpy()
+    values = ranked.values[:keep].detach().cpu().double().numpy()
+    candidates = np.concatenate([positions, quaternions], axis=1)
+    return PlannedGrasp(Pose.from_array(candidates[0]), candidates, values)
+
+
+Planner = Callable[[list[CameraView]], PlannedGrasp]
+
+
+@dataclass
+class EpisodeScene:
+    """The live state of an episode: the world, its objects' records and how it is observed.
+
+    `objects` maps a scene-record index to its record (kind, name, prism parts, ...); lifted
+    objects leave both `objects` and the world. A planner that needs ground truth (a scripted
+    test planner) can read `world` and `objects`."""
+
+    world: World
+    scenario: str
+    scene_index: int
+    seed: int
+    objects: dict[int, dict[str, Any]]
+    light: Light
+    intrinsics: CameraIntrinsics
+    views: list[ViewSpec] = field(default_factory=lambda: test_views()[:SOURCE_VIEWS])
+    renderer_kind: str = "tiny"
+
+    def __post_init__(self) -> None:
+        self.initial_objects = len(self.objects)
+        self._renderer = Renderer(self.world)
+
+    def observe(self) -> list[CameraView]:
+        """The current scene from the source views (RGB, depth, ids)."""
+        out = []
+        for spec in self.views:
+            pose = spec.pose()
+            rgb, depth, ids = self._renderer.render(self.intrinsics, pose, self.light)
+            out.append(CameraView(self.intrinsics, pose, rgb, depth, ids))
+        return out
+
+    def record(self, attempt: int) -> dict[str, Any]:
+        """The scene record now (objects at their current poses), in the dataset's record layout."""
+        objects = [{**self.objects[o.index], "pose": self.world.pose(o.body).as_array().tolist()}
+                   for o in self.world.objects]
+        return {"scenario": self.scenario, "scene_index": self.scene_index, "seed": self.seed,
+                "objects": objects, "light": self.light.to_record(), "views": [v.to_record() for v in self.views],
+                "demos": [], "renderer": self.renderer_kind, "attempt": attempt}
+
+    def close(self) -> None:
+        self.world.close()
+
+
+def open_scene(cfg: EpisodeConfig, ycb: YcbLibrary | None = None) -> EpisodeScene:
+    """Build the evaluation scene of `cfg` in a fresh world (the caller closes it)."""
+    spec = get_scenario(cfg.scenario)
+    if spec.object_set == "ycb" and ycb is None:
+        ycb = YcbLibrary(resolve_ycb_root(cfg.ycb_root), report=False)
+    rng = scene_rng(cfg.seed, eval_stream(cfg.scenario), cfg.scene_index)
+    world = World(renderer=cfg.renderer)
+    try:
+        records = build_scene(world, spec, rng, ycb)
+        light = sample_light(rng)
+    except BaseException:
+        world.close()
+        raise
+    return EpisodeScene(world, cfg.scenario, cfg.scene_index, cfg.seed, {r["index"]: r for r in records}, light,
+                        CameraIntrinsics.d415(cfg.width, cfg.height), renderer_kind=cfg.renderer)
+
+
+@dataclass(frozen=True)
+class AttemptRecord:
+    attempt: Attempt
+    stage: str  # GraspOutcome.stage: "lifted", "pregrasp-collision", "approach-contact", ...
+    pose: Pose  # the TCP pose executed
+    planner_seconds: float
+    simulation_seconds: float  # execute_grasp, removal and settling
+
+
+@dataclass(frozen=True)
+class EpisodeTimings:
+    build_seconds: float  # scene construction (0 when the caller built it)
+    render_seconds: float
+    planner_seconds: float
+    simulation_seconds: float
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    scenario: str
+    scene_index: int
+    objects: int  # n at the start
+    attempts: tuple[AttemptRecord, ...]
+    score: EpisodeScore
+    timings: EpisodeTimings
+
+    @property
+    def outcomes(self) -> list[Attempt]:
+        return [a.attempt for a in self.attempts]
+
+    @property
+    def stages(self) -> list[str]:
+        return [a.stage for a in self.attempts]
+
+    def summary(self) -> dict[str, Any]:
+        """A JSON-ready summary (recorded in the episode's MCAP metadata)."""
+        s = self.score
+        return {"scenario": self.scenario, "scene_index": self.scene_index, "objects": self.objects,
+                "attempts": s.attempts, "lifted_strict": s.lifted_strict,
+                "lifted_with_recovery": s.lifted_with_recovery, "cleared_vgn": s.cleared_vgn,
+                "attempts_vgn": s.attempts_vgn, "stages": self.stages,
+                "timings": {"build_seconds": self.timings.build_seconds, "render_seconds": self.timings.render_seconds,
+                            "planner_seconds": self.timings.planner_seconds,
+                            "simulation_seconds": self.timings.simulation_seconds}}
+
+
+def play_episode(scene: EpisodeScene, planner: Planner, recorder: EpisodeRecorder | None = None,
+                 build_seconds: float = 0.0) -> EpisodeResult:
+    """Run the attempts of an episode on an already built scene (up to 2n, or until empty)."""
+    n = scene.initial_objects
+    if n < 1:
+        raise ValueError("an episode needs a scene with at least one object")
+    world = scene.world
+    records: list[AttemptRecord] = []
+    render_s = 0.0
+    while len(records) < 2 * n and world.objects:
+        k = len(records)
+        t0 = time.perf_counter()
+        views = scene.observe()
+        render_s += time.perf_counter() - t0
+        if recorder is not None:
+            recorder.observation(k, scene.record(k), views)
+        t1 = time.perf_counter()
+        planned = planner(views)
+        if not isinstance(planned, PlannedGrasp):
+            raise TypeError(f"the planner must return a PlannedGrasp, got {type(planned).__name__}")
+        t2 = time.perf_counter()
+        outcome = execute_grasp(world, planned.pose)
+        if outcome.success and outcome.object_index is not None:
+            world.remove_object(outcome.object_index)
+            scene.objects.pop(outcome.object_index, None)
+        world.settle()
+        t3 = time.perf_counter()
+        record = AttemptRecord(Attempt(outcome.success, outcome.object_index), outcome.stage, planned.pose,
+                               t2 - t1, t3 - t2)
+        records.append(record)
+        if recorder is not None:
+            recorder.attempt(k, planned, record)
+    if recorder is not None:  # the final state, so the last attempt's effect can be seen
+        t0 = time.perf_counter()
+        views = scene.observe()
+        render_s += time.perf_counter() - t0
+        recorder.observation(len(records), scene.record(len(records)), views)
+    score = score_episode([r.attempt for r in records], n)
+    timings = EpisodeTimings(build_seconds, render_s, sum(r.planner_seconds for r in records),
+                             sum(r.simulation_seconds for r in records))
+    result = EpisodeResult(scene.scenario, scene.scene_index, n, tuple(records), score, timings)
+    if recorder is not None:
+        recorder.summary(result.summary())
+    return result
+
+
+def run_episode(cfg: EpisodeConfig, planner: Planner, recorder: EpisodeRecorder | None = None,
+                ycb: YcbLibrary | None = None) -> EpisodeResult:
+    """Build the evaluation scene of `cfg` and play one episode on it with `planner`."""
+    t0 = time.perf_counter()
+    scene = open_scene(cfg, ycb)
+    try:
+        if recorder is not None:
+            recorder.start({"scenario": cfg.scenario, "scene_index": cfg.scene_index, "seed": cfg.seed,
+                            "width": cfg.width, "height": cfg.height, "renderer": cfg.renderer,
+                            "objects": scene.initial_objects, "seed_stream": eval_stream(cfg.scenario)})
+        return play_episode(scene, planner, recorder, build_seconds=time.perf_counter() - t0)
+    finally:
+        scene.close()
+
+
+# --- evaluation over scenarios and repeats ------------------------------------------------------
+
+PlannerFactory = Callable[[int], Planner]
+"""planner_factory(seed) -> a planner whose randomness is seeded by `seed` (one per episode)."""
+
+
+def _public(stats: dict[str, Any]) -> dict[str, Any]:
+    """The issue's JSON shape: each metric's mean and std, and the object and attempt counts."""
+    out: dict[str, Any] = {m: {"mean": float(stats[m]["mean"]), "std": float(stats[m]["std"])} for m in METRICS}
+    out["objects"] = int(stats["objects"])
+    out["attempts"] = int(stats["attempts"])
+    return out
+
+
+def recording_path(record_dir: Path, scenario: str, scene_index: int, repeat: int) -> Path:
+    return Path(record_dir) / f"{scenario}-scene{scene_index:04d}-repeat{repeat:02d}.mcap"
+
+
+def evaluate_scenarios(scenarios: Sequence[str], scenes: int, repeats: int, planner_factory: PlannerFactory,
+                       seed: int, *, width: int = 80, height: int = 60, renderer: str = "tiny",
+                       ycb_root: str | None = None, scene_seed: int | None = None, record_dir: Path | None = None,
+                       record_top: int = 32, progress: bool = True,
+                       on_episode: Callable[[int, EpisodeResult], None] | None = None) -> dict[str, Any]:
+    """Evaluate a planner on `scenes` test scenes per scenario, `repeats` times.
+
+    Repeat r plans with `planner_factory(seed + r)` (a fresh planner per episode); the scenes are
+    the same in every repeat (scene seed `scene_seed`, default `seed`). Returns
+    `{"scenarios": {S: {"strict_success": {"mean", "std"}, "lifted_with_recovery": {...},
+    "percent_cleared": {...}, "objects": n, "attempts": n}}, "mean": {...}}`: rates pooled over a
+    repeat's scenes, mean and population std over repeats (`scoring.aggregate`); "objects" and
+    "attempts" are totals over all scenes and repeats; "mean" combines the scenarios with
+    `scoring.mean_over_scenarios`. `on_episode(repeat, result)` sees every episode."""
+    from tqdm import tqdm
+
+    names = list(dict.fromkeys(scenarios))
+    if not names:
+        raise ValueError("no scenarios to evaluate")
+    if scenes < 1 or repeats < 1:
+        raise ValueError(f"scenes and repeats must be >= 1, got {scenes} and {repeats}")
+    configs = {s: [EpisodeConfig(s, i, seed if scene_seed is None else scene_seed, width, height, renderer, ycb_root)
+                   for i in range(scenes)] for s in names}
+    ycb = None
+    if any(get_scenario(s).object_set == "ycb" for s in names):
+        from scenarios.generate import prepare_ycb
+
+        ycb = prepare_ycb(resolve_ycb_root(ycb_root))  # reports each object's fallbacks once
+    if record_dir is not None:
+        Path(record_dir).mkdir(parents=True, exist_ok=True)
+    per_scenario: dict[str, Any] = {}
+    bar = tqdm(total=len(names) * scenes * repeats, desc="grasp episodes", unit="episode",
+               disable=None if progress else True)
+    try:
+        for s in names:
+            scores: list[list[EpisodeScore]] = [[] for _ in range(repeats)]
+            for cfg in configs[s]:
+                for r in range(repeats):
+                    result = _one_episode(cfg, planner_factory(seed + r), ycb, record_dir, r, seed + r, record_top)
+                    scores[r].append(result.score)
+                    if on_episode is not None:
+                        on_episode(r, result)
+                    bar.update(1)
+            per_scenario[s] = aggregate(scores)
+    finally:
+        bar.close()
+    return {"scenarios": {s: _public(v) for s, v in per_scenario.items()},
+            "mean": _public(mean_over_scenarios(list(per_scenario.values())))}
+
+
+def _one_episode(cfg: EpisodeConfig, planner: Planner, ycb: YcbLibrary | None, record_dir: Path | None,
+                 repeat: int, planner_seed: int, record_top: int) -> EpisodeResult:
+    if record_dir is None:
+        return run_episode(cfg, planner, None, ycb)
+    from shared.grasp.recording import EpisodeRecorder
+
+    with EpisodeRecorder(recording_path(record_dir, cfg.scenario, cfg.scene_index, repeat), top=record_top,
+                         info={"repeat": repeat, "planner_seed": planner_seed}) as recorder:
+        return run_episode(cfg, planner, recorder, ycb)

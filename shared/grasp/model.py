@@ -1,0 +1,118 @@
+"""The grasp value model Q(o, a) (thesis eq. 3.19): SPD -> backbone embeddings -> readout.
+
+A grasp model file is self-contained: one safetensors file with the backbone's weights under
+`backbone.` and the readout's under `readout.`, and a JSON sidecar with both configurations,
+the support-pose geometry, the variant and the number of source views.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from shared.checkpoint import load_checkpoint, save_checkpoint
+from shared.errors import UserError
+from shared.grasp.embedding import support_embeddings
+from shared.grasp.readout import GraspValueReadout, ReadoutConfig
+from shared.grasp.spd import SupportPoseGeometry
+from shared.nerf.config import NerfConfig
+from shared.nerf.field import SourceViews
+from shared.nerf.model import MVNeRF
+
+KIND = "grasp-value-model"
+
+
+class GraspValueModel(nn.Module):
+    def __init__(self, backbone: MVNeRF, readout: GraspValueReadout, geometry: SupportPoseGeometry, views: int,
+                 variant: str):
+        super().__init__()
+        self.backbone, self.readout, self.geometry = backbone, readout, geometry
+        self.views, self.variant = views, variant
+
+    @staticmethod
+    def create(backbone: MVNeRF, views: int, variant: str, geometry: SupportPoseGeometry | None = None,
+               readout_cfg: ReadoutConfig | None = None) -> GraspValueModel:
+        from scenarios.gripper import GripperConfig
+
+        geometry = geometry or SupportPoseGeometry.for_gripper(GripperConfig())
+        readout = GraspValueReadout(readout_cfg or ReadoutConfig(), backbone.cfg.field.width)
+        return GraspValueModel(backbone, readout, geometry, views, variant)
+
+    @property
+    def frozen_backbone(self) -> bool:
+        return self.variant != "base"
+
+    def freeze_backbone(self) -> None:
+        """Frozen variants: no gradients into the backbone, and normalisation uses its stored statistics."""
+        self.backbone.eval()
+        for p in self.backbone.parameters():
+            p.requires_grad_(False)
+
+    def encode(self, images: torch.Tensor, K: torch.Tensor, camera_from_world: torch.Tensor) -> SourceViews:
+        """Image features of (B, V) calibrated views: computed once, reused for every candidate."""
+        return self.backbone.encode(images, K, camera_from_world)
+
+    def embeddings(self, sources: SourceViews, position: torch.Tensor, quaternion: torch.Tensor,
+                   chunk: int | None = None) -> torch.Tensor:
+        return support_embeddings(self.backbone, sources, position, quaternion, self.geometry, chunk=chunk)
+
+    def values(self, sources: SourceViews, position: torch.Tensor, quaternion: torch.Tensor,
+               chunk: int | None = None) -> torch.Tensor:
+        """Q for (B, N) candidate poses -> (B, N)."""
+        return self.readout(self.embeddings(sources, position, quaternion, chunk))
+
+    def sidecar(self) -> dict[str, Any]:
+        return {"kind": KIND, "variant": self.variant, "views": self.views, "nerf": self.backbone.cfg.to_dict(),
+                "readout": asdict(self.readout.cfg), "geometry": asdict(self.geometry)}
+
+
+def save_grasp_model(stem: Path, model: GraspValueModel, extra: dict[str, Any]) -> Path:
+    tensors = {**{f"backbone.{k}": v for k, v in model.backbone.state_dict().items()},
+               **{f"readout.{k}": v for k, v in model.readout.state_dict().items()}}
+    return save_checkpoint(stem, tensors, {**extra, **model.sidecar()})
+
+
+def load_grasp_model(path: Path, device: torch.device | str = "cpu") -> tuple[GraspValueModel, dict[str, Any]]:
+    """The grasp model a file describes, weights loaded exactly; UserError if it is not one."""
+    tensors, sidecar = load_checkpoint(path)
+    if sidecar.get("kind") != KIND:
+        raise UserError(f"{path} is not a grasp model (kind {sidecar.get('kind')!r}); train one with `fedgrasp train-grasp`")
+    try:
+        backbone = MVNeRF(NerfConfig.from_dict(sidecar["nerf"]))
+        backbone.load_state_dict({k[9:]: v for k, v in tensors.items() if k.startswith("backbone.")}, strict=True)
+        geometry = SupportPoseGeometry(**sidecar["geometry"])
+        readout = GraspValueReadout(ReadoutConfig(**sidecar["readout"]), backbone.cfg.field.width)
+        readout.load_state_dict({k[8:]: v for k, v in tensors.items() if k.startswith("readout.")}, strict=True)
+    except (KeyError, TypeError, RuntimeError, ValueError) as e:
+        raise UserError(f"{path}: weights do not match the configuration in its sidecar ({str(e).splitlines()[0]})") from None
+    model = GraspValueModel(backbone, readout, geometry, int(sidecar["views"]), str(sidecar["variant"]))
+    model.freeze_backbone()
+    model.readout.eval()
+    return model.to(device), sidecar
+
+
+def observation_value_fn(model: GraspValueModel, images: torch.Tensor, K: torch.Tensor, camera_from_world: torch.Tensor,
+                         chunk: int | None = None):
+    """Q(o, ·) for one observation of V calibrated views (V, 3, H, W): value_fn(pos (n,3), quat (n,4)) -> (n,).
+
+    The image features are computed here, once. A 1-view model given several views sums its
+    per-view values (thesis eq. 3.28); a 3-view model needs exactly three views.
+    """
+    V = images.shape[0]
+    if model.views == 1:
+        sources = model.encode(images[:, None], K[:, None], camera_from_world[:, None])  # batch of V one-view observations
+    elif V == model.views:
+        sources = model.encode(images[None], K[None], camera_from_world[None])
+    else:
+        raise UserError(f"this {model.views}-view grasp model needs {model.views} views, got {V}")
+    batch = sources.images.shape[0]
+
+    def value_fn(position: torch.Tensor, quaternion: torch.Tensor) -> torch.Tensor:
+        values = model.values(sources, position[None].expand(batch, -1, -1), quaternion[None].expand(batch, -1, -1), chunk)
+        return values.sum(0)
+
+    return value_fn

@@ -1,0 +1,45 @@
+"""Planning grasps from calibrated images: the policy on a grasp model's value (thesis 3.2.4).
+
+`plan_grasps` is what `fedgrasp plan`, the simulated evaluator and the tuner call: the image
+features are computed once, then the implicit policy ascends the value from uniform candidates.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from shared.grasp.model import GraspValueModel, observation_value_fn
+from shared.grasp.policy import PolicyConfig, RankedGrasps, optimise
+from shared.grasp.poses import WorkspaceBox
+
+
+def plan_grasps(model: GraspValueModel, images: torch.Tensor, K: torch.Tensor, camera_from_world: torch.Tensor,
+                cfg: PolicyConfig, seed: int, box: WorkspaceBox = WorkspaceBox(), chunk: int | None = None) -> RankedGrasps:
+    """All candidates ranked by value, best first, for V views (V, 3, H, W) with K (V, 3, 3) and
+    camera_from_world (V, 4, 4). Deterministic for a given seed."""
+    device = next(model.parameters()).device
+    with torch.no_grad():
+        value_fn = observation_value_fn(model, images.to(device), K.to(device), camera_from_world.to(device), chunk)
+    generator = torch.Generator().manual_seed(seed)
+    return optimise(value_fn, box, cfg, generator=generator, device=device)
+
+
+def grasps_json(ranked: RankedGrasps) -> list[dict]:
+    """Ranked TCP poses in the world frame: position (m), quaternion (x, y, z, w), value."""
+    return [{"rank": i + 1, "position": [float(x) for x in p], "quaternion_xyzw": [float(x) for x in q], "value": float(v)}
+            for i, (p, q, v) in enumerate(zip(ranked.positions.cpu(), ranked.quaternions.cpu(), ranked.values.cpu()))]
+
+
+def model_planner_factory(model: GraspValueModel, cfg: PolicyConfig, keep: int = 32):
+    """factory(seed) -> planner(views) for `shared.grasp.episode`: the policy on this model's value."""
+    from shared.grasp.episode import planned_from_ranked
+    from shared.nerf.data import view_tensors
+
+    def factory(seed: int):
+        def planner(views):
+            t = view_tensors(views)
+            return planned_from_ranked(plan_grasps(model, t["images"], t["K"], t["camera_from_world"], cfg, seed), keep)
+
+        return planner
+
+    return factory

@@ -1,0 +1,96 @@
+"""Grasp-value training end to end at tiny scale: data, the frozen backbone, losses, resume, landscapes."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from safetensors.numpy import load_file
+
+from shared.commands import main as fedgrasp
+from shared.grasp.data import GraspSampleDataset, trajectory_window
+from shared.grasp.model import load_grasp_model
+from shared.nerf.checkpoints import save_backbone
+from shared.nerf.model import MVNeRF
+from shared.presets import get_preset
+
+
+@pytest.fixture(scope="module")
+def backbone(tmp_path_factory):
+    torch.manual_seed(0)
+    path = save_backbone(tmp_path_factory.mktemp("backbone") / "model", MVNeRF(get_preset("tiny").nerf), {"step": 0, "views": 1})
+    return path
+
+
+def metrics(run_dir):
+    return [json.loads(s) for s in (run_dir / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_trajectory_window_holds_the_final_pose():
+    traj = np.arange(8 * 7, dtype=float).reshape(8, 7)
+    cur, nxt = trajectory_window(traj, 5)
+    assert np.array_equal(cur[:3], traj[5:8]) and np.array_equal(cur[3:], np.repeat(traj[7:], 3, 0))
+    assert np.array_equal(nxt[:2], traj[6:8]) and np.array_equal(nxt[2:], np.repeat(traj[7:], 4, 0))
+
+
+def test_samples_pair_views_and_a_demonstration_of_one_scene(datasets):
+    ds = GraspSampleDataset([datasets["prism-simple"]], num_views=1, seed=3)
+    a, b = ds[0], ds[0]
+    assert all(torch.equal(a[k], b[k]) for k in a)  # deterministic per (seed, epoch, item)
+    assert a["images"].shape[0] == 1 and a["window"].shape == (6, 7) and a["grasp"].shape == (7,)
+    ds.epoch = 1
+    assert any(not torch.equal(a[k], ds[0][k]) for k in a)
+
+
+@pytest.mark.slow
+def test_dgrasp_training_lowers_both_losses_and_keeps_the_backbone_bit_identical(datasets, backbone, tmp_path):
+    before = load_file(backbone)
+    run = tmp_path / "dgrasp"
+    assert fedgrasp(["train-grasp", "--data", str(datasets["prism-simple"]), "--variant", "dgrasp", "--views", "1",
+                     "--backbone", str(backbone), "--preset", "tiny", "--steps", "30", "--run-dir", str(run)]) == 0
+    lines = metrics(run)
+    first, last = lines[:2], lines[-2:]
+    for key in ("pose_loss", "trajectory_loss"):
+        assert np.mean([ln[key] for ln in last]) < np.mean([ln[key] for ln in first]) - 0.02, key
+    model, sidecar = load_grasp_model(run / "model.safetensors")
+    assert sidecar["variant"] == "dgrasp" and sidecar["step"] == 30
+    for key, value in model.backbone.state_dict().items():
+        assert np.array_equal(value.numpy(), before[key]), key  # the frozen backbone did not move, bit for bit
+    # a landscape around a demonstrated grasp, from the trained model
+    out = tmp_path / "landscape"
+    assert fedgrasp(["landscape", "--grasp-model", str(run / "model.safetensors"), "--data", str(datasets["prism-simple"]),
+                     "--scene", "0", "--resolution", "5", "--out", str(out)]) == 0
+    assert len(list(out.glob("landscape-*.png"))) == 15 and (out / "landscapes.png").stat().st_size > 0
+    data = json.loads((out / "landscape.json").read_text())
+    assert len(data["pairs"]) == 15 and all(len(p["values"]) == 5 for p in data["pairs"].values())
+    centre = {p["centre"] for p in data["pairs"].values()}
+    assert max(centre) - min(centre) < 1e-4  # every patch is centred on the same grasp
+
+
+def test_resume_continues_exactly(datasets, backbone, tmp_path):
+    args = ["train-grasp", "--data", str(datasets["prism-simple"]), "--variant", "grasp", "--backbone", str(backbone),
+            "--preset", "tiny"]
+    whole, part = tmp_path / "whole", tmp_path / "part"
+    assert fedgrasp([*args, "--steps", "25", "--run-dir", str(whole)]) == 0
+    assert fedgrasp([*args, "--steps", "25", "--run-dir", str(part)]) == 0
+    # drop everything after the step-20 checkpoint, then resume
+    for p in (part / "checkpoints").glob("step-0000025*"):
+        p.unlink()
+    (part / "model.safetensors").unlink()
+    assert fedgrasp([*args, "--steps", "25", "--run-dir", str(part), "--resume"]) == 0
+    a, b = load_file(whole / "model.safetensors"), load_file(part / "model.safetensors")
+    assert all(np.array_equal(a[k], b[k]) for k in a)
+    assert [ln["loss"] for ln in metrics(whole)] == [ln["loss"] for ln in metrics(part)]
+
+
+def test_bad_inputs(datasets, backbone, tmp_path, capsys):
+    data = str(datasets["prism-simple"])
+    assert fedgrasp(["train-grasp", "--data", data, "--variant", "dgrasp", "--run-dir", str(tmp_path / "a")]) == 2
+    assert "--backbone" in capsys.readouterr().err
+    assert fedgrasp(["train-grasp", "--data", str(tmp_path / "none.mcap"), "--variant", "grasp", "--backbone",
+                     str(backbone), "--run-dir", str(tmp_path / "b")]) == 2
+    assert "not found" in capsys.readouterr().err
+    assert fedgrasp(["train-grasp", "--data", data, "--variant", "grasp", "--backbone", data,
+                     "--run-dir", str(tmp_path / "c")]) == 2
+    with pytest.raises(SystemExit):
+        fedgrasp(["train-grasp", "--data", data, "--variant", "nope", "--run-dir", str(tmp_path / "d")])
