@@ -5,13 +5,12 @@ from __future__ import annotations
 import argparse
 import os
 import signal
-import subprocess
 import sys
 from pathlib import Path
 
-from server.cli import stop_group
+from client.supernode import join
+from server.transport import ClientTLS, require_secure, split_host_port
 from shared.cli import ArgumentParser, positive_int, run_command
-from shared.errors import UserError
 
 
 def build_parser() -> ArgumentParser:
@@ -22,6 +21,12 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of the site's scenes (default: 0)")
     p.add_argument("--preset", help="render the site's data for this preset now, before joining")
     p.add_argument("--port", type=positive_int, default=9094, help="local port of this SuperNode (default: 9094)")
+    p.add_argument("--tls-ca", type=Path, metavar="CA.crt", help="the federation's CA certificate: the server is checked against it")
+    p.add_argument("--site-key", type=Path, metavar="NAME.key", help="this site's private key (its .pub is registered with the server)")
+    p.add_argument("--insecure", action="store_true", help="no TLS even to a non-loopback server (warns; trusted networks only)")
+    p.add_argument("--rejoin-wait", type=float, default=90.0, metavar="SECONDS",
+                   help="after the server first refuses to activate this site, keep trying this long (default: 90; a site "
+                        "restarted after a crash counts as online for up to two 30 s heartbeats)")
     p.add_argument("--ycb-root", help="YCB objects (default: $FEDGRASP_YCB_ROOT, else the per-user cache)")
     p.add_argument("--record-updates", type=Path, help=argparse.SUPPRESS)  # tests: keep a copy of every reply's weights
     return p
@@ -32,6 +37,9 @@ def serve(args) -> int:
     from scenarios.scenario import get_scenario
     from scenarios.ycb import resolve_ycb_root
 
+    host, _ = split_host_port(args.superlink)
+    tls = ClientTLS.from_args(args.tls_ca, args.site_key)
+    require_secure("client", host, tls, args.insecure, f"the SuperLink at {args.superlink}")
     names = site_scenarios(args.scenario) if args.scenario == "pooled" else (get_scenario(args.scenario).name,)
     ycb_root = str(resolve_ycb_root(args.ycb_root)) if any(n.startswith("ycb") for n in names) else ""
     data_dir = args.data_dir.resolve()
@@ -39,19 +47,15 @@ def serve(args) -> int:
         from shared.presets import get_preset
 
         site_datasets(args.scenario, get_preset(args.preset), args.seed, data_dir, ycb_root or None)
-    if ":" not in args.superlink:
-        raise UserError(f"--superlink must be HOST:PORT, got {args.superlink!r}")
     node_config = f"scenario='{args.scenario}' data-dir='{data_dir}' seed={args.seed} ycb-root='{ycb_root}'"
     if args.record_updates:
         node_config += f" record-updates='{args.record_updates.resolve()}'"
     bindir = Path(sys.executable).parent
     env = {**os.environ, "PATH": f"{bindir}{os.pathsep}{os.environ.get('PATH', '')}"}
-    proc = subprocess.Popen([str(bindir / "flower-supernode"), "--insecure", "--superlink", args.superlink,
-                             "--node-config", node_config, "--port", str(args.port)], start_new_session=True, env=env)
-    try:
-        return proc.wait()
-    finally:
-        stop_group(proc)
+    security = tls.supernode_args() if tls else ["--insecure"]
+    argv = [str(bindir / "flower-supernode"), *security, "--superlink", args.superlink,
+            "--node-config", node_config, "--port", str(args.port)]
+    return join(argv, env, args.superlink, args.rejoin_wait)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -11,9 +11,14 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
+from server.transport import ServerTLS, dial_host, load_certificate, names_host, require_secure
 from shared.cli import ArgumentParser, positive_int, run_command
 from shared.errors import UserError
+
+if TYPE_CHECKING:
+    from server.site_keys import SiteKey
 
 APP_DIR = Path(__file__).resolve().parents[1]  # the repository: pyproject.toml names the apps
 
@@ -24,8 +29,15 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--preset", help="override the file's preset (tiny, small, paper)")
     p.add_argument("--rounds", type=positive_int, help="override the file's number of rounds")
     p.add_argument("--run-dir", type=Path, default=Path("runs/federation"), help="checkpoints, metrics, SuperLink state")
-    p.add_argument("--host", default="127.0.0.1", help="address the SuperLink listens on (default: 127.0.0.1)")
+    p.add_argument("--host", default="127.0.0.1",
+                   help="address the SuperLink listens on (default: 127.0.0.1); anything else needs TLS or --insecure")
     p.add_argument("--port", type=positive_int, default=9092, help="SuperLink port for sites and control (default: 9092)")
+    p.add_argument("--tls-ca", type=Path, metavar="CA.crt", help="the federation's CA certificate (python -m deploy.certs)")
+    p.add_argument("--tls-cert", type=Path, metavar="SERVER.pem", help="the server certificate; its SAN names what sites dial")
+    p.add_argument("--tls-key", type=Path, metavar="SERVER.key", help="the server certificate's private key")
+    p.add_argument("--site-key", type=Path, action="append", default=[], metavar="NAME.pub",
+                   help="a site's public key to register (repeat; TLS turns SuperNode authentication on)")
+    p.add_argument("--insecure", action="store_true", help="no TLS even off loopback (warns; trusted networks only)")
     p.add_argument("--eval-data", nargs="*", type=Path, default=[], help="held-out --test-views datasets for NVS every eval_every rounds")
     p.add_argument("--views", type=int, choices=(1, 3), default=3, help="source views of the backbone (default: 3)")
     p.add_argument("--seed", type=int, default=0, help="seed of the initial weights (default: 0)")
@@ -69,19 +81,19 @@ def wait_for_port(host: str, port: int, timeout: float, proc: subprocess.Popen) 
     while time.monotonic() < deadline:
         if proc.poll() is not None:
             raise UserError(f"flower-superlink exited with code {proc.returncode} (see its log in the run directory)")
-        with socket.socket() as s:
-            s.settimeout(0.5)
-            if s.connect_ex((host if host != "0.0.0.0" else "127.0.0.1", port)) == 0:
-                return
+        with contextlib.suppress(OSError), socket.create_connection((dial_host(host), port), timeout=0.5):
+            return
         time.sleep(0.3)
     raise UserError(f"flower-superlink did not listen on {host}:{port} within {timeout:.0f} s")
 
 
-def flwr_env(run_dir: Path, host: str, port: int) -> dict[str, str]:
+def flwr_env(run_dir: Path, dial: str, port: int, tls: ServerTLS | None) -> dict[str, str]:
+    """Environment for Flower's tools, with a `local` connection to the SuperLink at dial:port."""
     home = run_dir / "flwr-home"
     home.mkdir(parents=True, exist_ok=True)
-    dial = "127.0.0.1" if host in ("0.0.0.0", "::") else host
-    (home / "config.toml").write_text(f'[superlink]\ndefault = "local"\n\n[superlink.local]\naddress = "{dial}:{port}"\ninsecure = true\n')
+    address = f"[{dial}]:{port}" if ":" in dial else f"{dial}:{port}"
+    security = f'root-certificates = "{tls.ca}"\n' if tls else "insecure = true\n"
+    (home / "config.toml").write_text(f'[superlink]\ndefault = "local"\n\n[superlink.local]\naddress = "{address}"\n{security}')
     # Flower's processes start helpers (flower-superexec) by name: put this environment's scripts first
     path = f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}"
     return {**os.environ, "FLWR_HOME": str(home), "PATH": path}
@@ -105,6 +117,65 @@ def last_round(run_dir: Path) -> tuple[int, Path | None]:
     return int(json.loads(sidecars[-1].read_text())["round"]), sidecars[-1].with_suffix(".safetensors")
 
 
+def start_superlink(run_dir: Path, host: str, port: int, tls: ServerTLS | None, env: dict[str, str]) -> subprocess.Popen:
+    """flower-superlink with its state in RUN_DIR/superlink.db, listening (checked) on host:port."""
+    security = tls.superlink_args() if tls else ["--insecure"]
+    proc = subprocess.Popen(
+        [str(Path(sys.executable).with_name("flower-superlink")), *security, "--database", str(run_dir / "superlink.db"),
+         "--disable-runtime-dependency-installation", "--host", host, "--port", str(port)],
+        stdout=open(run_dir / "superlink.log", "ab"), stderr=subprocess.STDOUT, env=env, start_new_session=True)
+    try:
+        wait_for_port(host, port, 60, proc)
+    except BaseException:
+        stop_group(proc)
+        raise
+    return proc
+
+
+def spare_loopback_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def register_sites(run_dir: Path, tls: ServerTLS, keys: list[SiteKey]) -> None:
+    """Register the sites' keys before any site can reach the SuperLink: on a first SuperLink that only
+    listens on a spare loopback port; the database keeps them for the real start."""
+    from server.site_keys import missing, register
+
+    todo = missing(run_dir, keys)
+    if not todo:
+        return
+    if not names_host(load_certificate(tls.cert, "--tls-cert"), "127.0.0.1"):
+        raise UserError(f"--tls-cert {tls.cert} must also name 127.0.0.1 to register site keys (python -m deploy.certs adds it)")
+    port = spare_loopback_port()
+    env = flwr_env(run_dir, "127.0.0.1", port, tls)
+    link = start_superlink(run_dir, "127.0.0.1", port, tls, env)
+    try:
+        register(todo, env, run_dir)
+    finally:
+        stop_group(link)
+    print(f"server: registered site keys: {', '.join(k.name for k in todo)}", file=sys.stderr)
+
+
+def transport(args, run_dir: Path, clients: int) -> tuple[ServerTLS | None, list[SiteKey]]:
+    """Check the TLS and key options before anything is written: (TLS files, site keys)."""
+    from server.site_keys import load_site_keys, registered
+
+    tls = ServerTLS.from_args(args.tls_ca, args.tls_cert, args.tls_key, dial_host(args.host))
+    require_secure("server", args.host, tls, args.insecure, f"the SuperLink on {args.host}:{args.port}")
+    if tls is None:
+        if args.site_key:
+            raise UserError("--site-key needs TLS (--tls-ca, --tls-cert, --tls-key): site keys are checked only over TLS")
+        return None, []
+    keys = load_site_keys(args.site_key)
+    known = set(registered(run_dir)) | {k.fingerprint for k in keys}
+    if len(known) < clients:
+        raise UserError(f"TLS turns SuperNode authentication on and the federation expects {clients} sites, but "
+                        f"only {len(known)} have a registered key: give --site-key NAME.pub for every site")
+    return tls, keys
+
+
 def serve(args) -> int:
     from server.federation import load_federation
 
@@ -114,6 +185,7 @@ def serve(args) -> int:
         if not saved.is_file():
             raise UserError(f"--resume: {run_dir} holds no federated run (no federation.json)")
         settings = json.loads(saved.read_text())
+        tls, keys = transport(args, run_dir, int(settings["clients"]))
         offset, checkpoint = last_round(run_dir)
     else:
         if args.federation is None:
@@ -122,6 +194,7 @@ def serve(args) -> int:
         run_dir = args.run_dir
         if (run_dir / "federation.json").exists():
             raise UserError(f"{run_dir} already holds a federated run; use --resume {run_dir} or a new --run-dir")
+        tls, keys = transport(args, run_dir, fed.clients)
         run_dir.mkdir(parents=True, exist_ok=True)
         settings = {"name": fed.name, "preset": fed.preset, "rounds": fed.rounds, "clients": fed.clients,
                     "min-clients": fed.min_clients, "round-timeout": float(fed.round_timeout), "eval-every": fed.eval_every,
@@ -134,14 +207,12 @@ def serve(args) -> int:
     run_config = {k: v for k, v in settings.items() if k != "name"}
     run_config.update({"run-dir": str(run_dir.resolve()), "round-offset": offset,
                        "resume-from": str(checkpoint.resolve()) if checkpoint else ""})
-    env = flwr_env(run_dir, args.host, args.port)
+    if tls is not None:
+        register_sites(run_dir, tls, keys)
+    env = flwr_env(run_dir, dial_host(args.host), args.port, tls)
     bindir = Path(sys.executable).parent
-    superlink = subprocess.Popen(
-        [str(bindir / "flower-superlink"), "--insecure", "--database", str(run_dir / "superlink.db"),
-         "--disable-runtime-dependency-installation", "--host", args.host, "--port", str(args.port)],
-        stdout=open(run_dir / "superlink.log", "ab"), stderr=subprocess.STDOUT, env=env, start_new_session=True)
+    superlink = start_superlink(run_dir, args.host, args.port, tls, env)
     try:
-        wait_for_port(args.host, args.port, 60, superlink)
         overrides = " ".join(f"{k}={json.dumps(v)}" for k, v in run_config.items())
         before = set(list_runs(env))
         submitted = subprocess.run([str(bindir / "flwr"), "run", str(APP_DIR), "local", "--stream", "--run-config", overrides],

@@ -1,0 +1,75 @@
+"""Running Flower's SuperNode for a site: relay its output, tell why it gave up, retry a refused activation."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import threading
+import time
+from typing import IO
+
+from server.cli import stop_group
+from shared.errors import UserError
+
+REJOIN_PAUSE = 5.0  # seconds between tries while the server refuses to activate this site
+NOT_ACTIVATED = ("the server refused this site: its key is not registered (`server --site-key NAME.pub`), or the server "
+                 "still counts this site as online from before a crash")
+# What flower-supernode prints when it gives up at the start, and what that means for the user (first match wins)
+REFUSALS = (
+    ("Failed to activate SuperNode", NOT_ACTIVATED),
+    ("mismatch, certificate is not valid", "the server's certificate does not name the address in --superlink "
+                                           "(re-issue it with python -m deploy.certs --san ADDRESS)"),
+    ("CERTIFICATE_VERIFY_FAILED", "the server's certificate is not signed by --tls-ca: use the federation's ca.crt"),
+    ("WRONG_VERSION_NUMBER", "the server does not speak TLS here: it runs --insecure (or this is not its port)"),
+)
+
+
+def refusal(line: str) -> str | None:
+    return next((meaning for marker, meaning in REFUSALS if marker in line), None)
+
+
+def relay(stream: IO[bytes], sink: IO[str], seen: list[str]) -> None:
+    """Copy the SuperNode's output to `sink`, keeping the first refusal it reports."""
+    for raw in stream:
+        line = raw.decode(errors="replace")
+        sink.write(line)
+        sink.flush()
+        meaning = refusal(line)
+        if meaning and not seen:
+            seen.append(meaning)
+
+
+def run_supernode(argv: list[str], env: dict[str, str]) -> tuple[int, str | None]:
+    """Run flower-supernode until it exits (stopping what it started): (exit code, the refusal it reported)."""
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True, env=env)
+    refused: list[str] = []
+    reader = threading.Thread(target=relay, args=(proc.stdout, sys.stderr, refused), daemon=True)
+    reader.start()
+    try:
+        code = proc.wait()
+        reader.join(timeout=5)
+    finally:
+        stop_group(proc)
+    return code, (refused[0] if refused else None)
+
+
+def join(argv: list[str], env: dict[str, str], superlink: str, rejoin_wait: float) -> int:
+    """Run the SuperNode; once the server refuses to activate it, try again for up to `rejoin_wait` s
+    (a site restarted after a crash counts as online until two 30 s heartbeats are missed)."""
+    deadline: float | None = None
+    while True:
+        code, refused = run_supernode(argv, env)
+        if refused != NOT_ACTIVATED:
+            break
+        if deadline is None:
+            deadline = time.monotonic() + max(0.0, rejoin_wait)
+        if time.monotonic() + REJOIN_PAUSE >= deadline:
+            break
+        print(f"client: the server refused to activate this site; trying again in {REJOIN_PAUSE:.0f} s "
+              f"(for up to {rejoin_wait:.0f} s)", file=sys.stderr)
+        time.sleep(REJOIN_PAUSE)
+    if refused:
+        raise UserError(f"could not join {superlink}: {refused}")
+    if code != 0:
+        print(f"client: flower-supernode exited with code {code} (see its lines above)", file=sys.stderr)
+    return code

@@ -1,0 +1,88 @@
+# fedgrasp on one Docker host: one server and four sites (the `fed` federation, one scenario each),
+# TLS and SuperNode authentication on. From the repository root:
+#
+#   python -m deploy.certs --out deploy/tls --san server --site prism-simple --site ycb-simple --site prism-clutter --site ycb-clutter
+#   docker compose -f deploy/compose.yaml -p fedgrasp up --build
+#
+# The YCB sites need the YCB objects in the `ycb` volume first (deploy/README.md). The containers run
+# as uid 1000: the files in deploy/tls must be readable by it. The sites reach the server as `server`
+# on the internal network `federation`; nothing is published on the host (see deploy/README.md before
+# publishing port 9092: it carries Flower's Control API too).
+
+x-site: &site
+  build: {context: .., dockerfile: deploy/Dockerfile, target: client}
+  image: fedgrasp-client
+  depends_on: [server]
+  networks: [federation]
+  restart: "no"
+
+services:
+  server:
+    build: {context: .., dockerfile: deploy/Dockerfile, target: server}
+    image: fedgrasp-server
+    command: [server, --federation, deploy/federations/fed.toml, --run-dir, /runs/fed,
+              --host, 0.0.0.0, --port, "9092",
+              --tls-ca, /tls/ca.crt, --tls-cert, /tls/server.pem, --tls-key, /tls/server.key,
+              --site-key, /tls/sites/prism-simple.pub, --site-key, /tls/sites/ycb-simple.pub,
+              --site-key, /tls/sites/prism-clutter.pub, --site-key, /tls/sites/ycb-clutter.pub]
+    volumes:
+      - ./tls/ca.crt:/tls/ca.crt:ro
+      - ./tls/server.pem:/tls/server.pem:ro
+      - ./tls/server.key:/tls/server.key:ro
+      - ./tls/sites/prism-simple.pub:/tls/sites/prism-simple.pub:ro
+      - ./tls/sites/ycb-simple.pub:/tls/sites/ycb-simple.pub:ro
+      - ./tls/sites/prism-clutter.pub:/tls/sites/prism-clutter.pub:ro
+      - ./tls/sites/ycb-clutter.pub:/tls/sites/ycb-clutter.pub:ro
+      - runs:/runs
+    networks: [federation]
+    restart: "no"
+
+  prism-simple:
+    <<: *site
+    command: [client, --scenario, prism-simple, --superlink, "server:9092", --data-dir, /data,
+              --tls-ca, /tls/ca.crt, --site-key, /tls/sites/prism-simple.key]
+    volumes:
+      - ./tls/ca.crt:/tls/ca.crt:ro
+      - ./tls/sites/prism-simple.key:/tls/sites/prism-simple.key:ro
+      - data-prism-simple:/data
+
+  ycb-simple:
+    <<: *site
+    command: [client, --scenario, ycb-simple, --superlink, "server:9092", --data-dir, /data, --ycb-root, /ycb,
+              --tls-ca, /tls/ca.crt, --site-key, /tls/sites/ycb-simple.key]
+    volumes:
+      - ./tls/ca.crt:/tls/ca.crt:ro
+      - ./tls/sites/ycb-simple.key:/tls/sites/ycb-simple.key:ro
+      - data-ycb-simple:/data
+      - ycb:/ycb:ro
+
+  prism-clutter:
+    <<: *site
+    command: [client, --scenario, prism-clutter, --superlink, "server:9092", --data-dir, /data,
+              --tls-ca, /tls/ca.crt, --site-key, /tls/sites/prism-clutter.key]
+    volumes:
+      - ./tls/ca.crt:/tls/ca.crt:ro
+      - ./tls/sites/prism-clutter.key:/tls/sites/prism-clutter.key:ro
+      - data-prism-clutter:/data
+
+  ycb-clutter:
+    <<: *site
+    command: [client, --scenario, ycb-clutter, --superlink, "server:9092", --data-dir, /data, --ycb-root, /ycb,
+              --tls-ca, /tls/ca.crt, --site-key, /tls/sites/ycb-clutter.key]
+    volumes:
+      - ./tls/ca.crt:/tls/ca.crt:ro
+      - ./tls/sites/ycb-clutter.key:/tls/sites/ycb-clutter.key:ro
+      - data-ycb-clutter:/data
+      - ycb:/ycb:ro
+
+networks:
+  federation:
+    internal: true  # no route out: the sites need none once their data and the YCB objects are in place
+
+volumes:
+  runs: {}
+  data-prism-simple: {}
+  data-ycb-simple: {}
+  data-prism-clutter: {}
+  data-ycb-clutter: {}
+  ycb: {}
