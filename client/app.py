@@ -32,6 +32,9 @@ def train(msg: Message, context: Context) -> Message:
 
     entered, start = time.time(), time.perf_counter()
     node, config = context.node_config, msg.content["config"]
+    fault = str(node.get("fault", ""))  # test-only: "hang" never answers, "nan" sends non-finite weights
+    if fault == "hang":
+        time.sleep(10**6)
     preset = get_preset(str(config["preset"]))
     seed = int(node.get("seed", 0))
     paths = site_datasets(str(node["scenario"]), preset, seed, Path(str(node["data-dir"])), str(node.get("ycb-root", "")) or None)
@@ -54,6 +57,8 @@ def train(msg: Message, context: Context) -> Message:
                          seed=seed, device=device)
     trained = time.time()
     state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
+    if fault == "nan":
+        state = {k: v.clone().fill_(float("nan")) if v.is_floating_point() else v for k, v in state.items()}
     record_dir = str(node.get("record-updates", ""))
     if record_dir:  # tests compare the server's average with what the sites sent
         from shared.checkpoint import save_checkpoint

@@ -29,6 +29,7 @@ def build_parser() -> ArgumentParser:
                         "restarted after a crash counts as online for up to two 30 s heartbeats)")
     p.add_argument("--ycb-root", help="YCB objects (default: $FEDGRASP_YCB_ROOT, else the per-user cache)")
     p.add_argument("--record-updates", type=Path, help=argparse.SUPPRESS)  # tests: keep a copy of every reply's weights
+    p.add_argument("--fault", choices=("nan", "hang"), help=argparse.SUPPRESS)  # tests: a site that misbehaves
     return p
 
 
@@ -50,6 +51,8 @@ def serve(args) -> int:
     node_config = f"scenario='{args.scenario}' data-dir='{data_dir}' seed={args.seed} ycb-root='{ycb_root}'"
     if args.record_updates:
         node_config += f" record-updates='{args.record_updates.resolve()}'"
+    if args.fault:
+        node_config += f" fault='{args.fault}'"
     bindir = Path(sys.executable).parent
     env = {**os.environ, "PATH": f"{bindir}{os.pathsep}{os.environ.get('PATH', '')}"}
     security = tls.supernode_args() if tls else ["--insecure"]

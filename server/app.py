@@ -41,7 +41,8 @@ class CheckedFedAvg(FedAvg):
     def configure_train(self, server_round, arrays, config, grid):
         self.global_arrays = arrays
         messages = list(super().configure_train(server_round, arrays, config, grid))
-        self.rounds[server_round] = {"started": time.time(), "sent_bytes": record_bytes(arrays) * len(messages)}
+        self.rounds[server_round] = {"started": time.time(), "sent_bytes": record_bytes(arrays) * len(messages),
+                                     "sent_to": [m.metadata.dst_node_id for m in messages]}
         return messages
 
     def aggregate_train(self, server_round, replies):
@@ -70,6 +71,10 @@ class CheckedFedAvg(FedAvg):
             accepted.append((update, int(metrics["num-examples"])))
             clients.append({"node": node, "status": "accepted", **metrics})
         info = self.rounds.setdefault(server_round, {"started": time.time(), "sent_bytes": 0})
+        answered = {c["node"] for c in clients}
+        # a site that never answered within the round timeout (an error reply may carry another node id,
+        # so its site can show up here as well as under "failed")
+        clients += [{"node": n, "status": "no reply"} for n in info.get("sent_to", []) if n not in answered]
         info.update(clients=clients, received_bytes=received, replies_at=replies_at)
         if len(accepted) < self.min_train_nodes:
             raise RuntimeError(f"round {server_round}: {len(accepted)} good updates, fewer than min-clients "

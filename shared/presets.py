@@ -53,7 +53,7 @@ SMALL_NERF = NerfConfig(
 
 PRESETS: dict[str, Preset] = {
     "tiny": Preset(
-        "tiny", RenderPreset(width=80, height=60, views_per_scene=6, train_scenes=4, test_scenes=2), TINY_NERF,
+        "tiny", RenderPreset(width=80, height=60, views_per_scene=6, train_scenes=4, test_scenes=1), TINY_NERF,
         TrainConfig(batch_size=2, rays_per_sample=128, steps=200, lr_field=1e-3, lr_encoder=1e-4, log_every=10,
                     checkpoint_every=100, workers=0),
         GraspTrainConfig(batch_size=2, steps=40, lr_readout=1e-3, lr_field=1e-3, lr_encoder=1e-4, negatives=63, near_negatives=8, perturbations=8, log_every=5,

@@ -135,3 +135,31 @@ def test_site_killed_mid_round_the_run_completes_with_the_rest(tmp_path):
     assert len(lines[2]["clients"]) == 1
     assert sorted(p.name for p in (run_dir / "rounds").glob("round-*.safetensors"))[-1] == "round-0002.safetensors"
     assert not list(run_dir.rglob(".*.tmp"))
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_nan_update_rejected_and_silent_site_dropped_at_the_round_timeout(tmp_path):
+    port = free_port()
+    fed = tmp_path / "three.toml"
+    fed.write_text('preset = "tiny"\nrounds = 1\nclients = 3\nmin_clients = 1\nround_timeout = 45\neval_every = 0\n')
+    faults = ([], ["--fault", "nan"], ["--fault", "hang"])
+    clients = [subprocess.Popen([str(BIN / "client"), "--scenario", "prism-simple", "--seed", "0", "--superlink",
+                                 f"127.0.0.1:{port}", "--data-dir", str(tmp_path / f"site{k}"), "--port", str(free_port()),
+                                 *extra], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+               for k, extra in enumerate(faults)]
+    try:
+        start = time.monotonic()
+        server = subprocess.run([str(BIN / "server"), "--federation", str(fed), "--run-dir", str(tmp_path / "run"),
+                                 "--port", str(port)], capture_output=True, text=True, timeout=700)
+        took = time.monotonic() - start
+    finally:
+        stop(clients)
+    assert server.returncode == 0, server.stdout[-2000:] + server.stderr[-2000:]
+    line = [json.loads(s) for s in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()][-1]
+    status = sorted(c["status"] for c in line["clients"])
+    assert status == ["accepted", "no reply", "rejected"], line["clients"]
+    assert "not finite" in next(c["reason"] for c in line["clients"] if c["status"] == "rejected")
+    assert line["round_seconds"] >= 45 and took < 400  # the round waited for its timeout, then went on
+    weights = load_file(tmp_path / "run" / "rounds" / "round-0001.safetensors")
+    assert all(np.all(np.isfinite(v)) for v in weights.values() if np.issubdtype(v.dtype, np.floating))
