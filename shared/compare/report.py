@@ -56,13 +56,13 @@ def scale(preset: Preset) -> list[str]:
     r, c, g = preset.render, preset.compare, preset.grasp
     return [f"- preset `{preset.name}`: {r.width}x{r.height} images, {r.views_per_scene} views per training scene, "
             f"{r.train_scenes} training scenes per scenario (the thesis: 640x480, 50 views, 626), "
-            f"{r.test_scenes} test scenes per scenario (thesis: 80)",
+            f"{r.test_scenes} test scene(s) per scenario (thesis: 80)",
             f"- backbones: {c.rounds} rounds = {c.rounds} local epochs (thesis: 1600); field width {preset.nerf.field.width}, "
             f"ViT {preset.nerf.encoder.vit.depth} blocks of width {preset.nerf.encoder.vit.dim} (thesis: ViT-B), "
             "ViT from random initialisation unless pretrained weights were given",
             f"- grasp readout: dGrasp 1v, {g.steps} steps of batch {g.batch_size}, {g.negatives} negatives "
             f"(thesis: 3200 epochs of 512 scenes, batch 16, 191 negatives)",
-            f"- simulated grasping: {c.grasp_scenes} scenes per scenario x {c.grasp_repeats} policy seeds, "
+            f"- simulated grasping: {c.grasp_scenes} scene(s) per scenario x {c.grasp_repeats} policy seed(s), "
             f"{preset.policy.candidates} candidates x {preset.policy.steps} steps (thesis: 20 scenes, 8000 x 32)"]
 
 
