@@ -94,3 +94,17 @@ def test_bad_inputs(datasets, backbone, tmp_path, capsys):
                      "--run-dir", str(tmp_path / "c")]) == 2
     with pytest.raises(SystemExit):
         fedgrasp(["train-grasp", "--data", data, "--variant", "nope", "--run-dir", str(tmp_path / "d")])
+
+
+def test_base_variant_trains_backbone_and_readout_jointly_with_three_views(datasets, tmp_path):
+    run = tmp_path / "base"
+    assert fedgrasp(["train-grasp", "--data", str(datasets["prism-simple"]), "--variant", "base", "--views", "3",
+                     "--preset", "tiny", "--steps", "3", "--run-dir", str(run)]) == 0
+    model, sidecar = load_grasp_model(run / "model.safetensors")
+    assert sidecar["variant"] == "base" and model.views == 3 and sidecar["backbone"] is None
+    from shared.nerf.run import build_model
+
+    init, _ = build_model(get_preset("tiny"), None, 0)
+    moved = [k for k, v in model.backbone.state_dict().items()
+             if v.is_floating_point() and not torch.equal(v, init.state_dict()[k])]
+    assert moved  # the backbone trained too
