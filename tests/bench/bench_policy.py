@@ -1,0 +1,436 @@
+"""Benchmark: the implicit grasp policy's throughput and FLOP/s, its encoder / value-step split, and
+simulated grasp attempts per second.
+
+Run with `make bench` (pytest -s, so the tables are printed). It measures and reports; it asserts only
+that every measurement ran and gave finite numbers, never a timing threshold.
+
+Part 1 (policy): the planning path of `shared.grasp.planning.plan_grasps`, in its two pieces:
+`observation_value_fn` (the image features of the observation, computed once: the *encoder*) and
+`shared.grasp.policy.optimise` (gradient ascent of the candidates, then one ranking pass: the *value
+steps*). Inputs: one evaluation scene (prism-clutter, scene 0) observed from the three fixed source views at
+the preset's image size (`open_scene(...).observe()` and `view_tensors`), a freshly initialised
+`MVNeRF(preset.nerf)` (random weights: timing does not depend on them), and both grasp-model kinds the
+evaluation uses on three views: a 1-view model (per-view values summed, thesis eq. 3.28) and a 3-view model.
+tiny runs its preset policy as configured; small and paper run one batch of the preset's batch size for a
+few steps (the table says how many of the preset's candidates and steps), because candidate-steps cost the
+same whichever batch or step they belong to; the whole preset plan is then extrapolated from the measured
+pieces (and marked so). Before the timed run one step's work (values + `torch.autograd.grad` to the
+poses on one batch) and one ranking pass are counted with `FlopCounterMode`, which also warms up.
+
+FLOP/s: FLOPs counted by `torch.utils.flop_counter.FlopCounterMode` (matmuls, convolutions and attention
+only; elementwise work, grid_sample and gathers count zero) over the mean step time. Reference: a
+`torch.matmul` of (M, W) @ (W, W), M = batch x 42 support poses x 3 views, W the field width, forward +
+backward to the left operand (the frozen backbone's activations get gradients, its weights do not), counted
+the same way, repeated to a bounded number of FLOPs, best of its repeats, in the same run.
+
+Part 2 (simulated attempts): `shared.grasp.episode.run_episode` on the same test scenes at the tiny image
+size (80x60, tiny renderer), with a trivial planner that always returns one fixed top-down pose and with
+the real policy (`model_planner_factory`, tiny preset policy) on tiny 1-view and 3-view models. One
+warm-up episode per planner on another scene is not counted.
+
+Threads: torch gets `$FEDGRASP_BENCH_THREADS` threads if set, else one per usable core, unless a probe
+finds the cores busy with other processes (then it falls back to 1 thread and says so), as in bench_nerf;
+the probe is repeated before every group of rows, and each row says how many threads it ran with.
+
+Output: stdout, and `$FEDGRASP_BENCH_OUT/policy.md` (default: `bench-results/policy.md` in the repo).
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import dataclasses
+import math
+import os
+import platform
+import resource
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from shared.geometry import Pose
+from shared.grasp.episode import EpisodeConfig, PlannedGrasp, open_scene, run_episode
+from shared.grasp.model import GraspValueModel, observation_value_fn
+from shared.grasp.planning import model_planner_factory
+from shared.grasp.policy import optimise
+from shared.grasp.poses import WorkspaceBox, uniform_poses
+from shared.nerf.data import view_tensors
+from shared.nerf.model import MVNeRF
+from shared.presets import get_preset
+
+REPO = Path(__file__).resolve().parents[2]
+SEED = 0
+SUPPORT_POSES = 42
+SOURCE_VIEWS = 3
+SCENE = ("prism-clutter", 0)
+# Part 1 per preset: (model view counts, candidates or None = the preset's, steps or None = the preset's,
+# timed runs (best kept), encoder repeats). Every run is one batch of at most the preset's batch size.
+POLICY_PLAN = {
+    "tiny": ((1, 3), None, None, 3, 3),
+    "small": ((1, 3), 1000, 2, 1, 2),
+    "paper": ((3, 1), 2048, 2, 1, 1),
+}
+# Part 2: the counted episodes (scenario, scene index), and the warm-up episode's.
+EPISODES = (("prism-simple", 0), ("prism-simple", 1), ("prism-clutter", 0), ("prism-clutter", 1))
+WARM_EPISODE = ("prism-simple", 2)
+FIXED_POSE = Pose(np.array([0.0, 0.0, 0.03]), np.array([1.0, 0.0, 0.0, 0.0]))  # top-down (+z down) at the centre
+REF_FLOPS = 2e9  # the reference matmul is repeated to about this many FLOPs per timing (at least once)
+REF_REPEATS = 7  # best of this many timings of the reference (each ~10-50 ms), after one warm-up
+CONTENDED_FACTOR = 4.0  # probe: N-thread elementwise op this much slower than 1-thread -> cores are busy
+
+
+def log(message: str) -> None:
+    print(f"[bench_policy] {message}", file=sys.stderr, flush=True)
+
+
+def best_of(run: Callable[[], object], repeats: int = 3, warm: bool = True) -> float:
+    if warm:
+        run()
+    best = math.inf
+    for _ in range(repeats):
+        t = time.perf_counter()
+        run()
+        best = min(best, time.perf_counter() - t)
+    return best
+
+
+# --- FLOP counting --------------------------------------------------------------------------------
+class _GlobalScope:
+    """Stands in for FlopCounterMode's per-module tracker: everything is counted under "Global" only
+    (its module hooks break `torch.autograd.grad` on graphs whose leaves are inputs; only the total is needed)."""
+
+    parents = frozenset({"Global"})
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+
+def counted(run: Callable[[], object]) -> tuple[object, int]:
+    """(result, FLOPs) of one call of `run` (matmuls, convolutions, attention; forward and backward)."""
+    counter = FlopCounterMode(display=False)
+    counter.mod_tracker = _GlobalScope()
+    with counter:
+        out = run()
+    return out, counter.get_total_flops()
+
+
+_REFERENCE: dict[tuple[int, int, int], float] = {}
+
+
+def matmul_rate(rows: int, width: int) -> float:
+    """FLOP/s of (rows, width) @ (width, width), forward + backward to the left operand."""
+    key = (rows, width, torch.get_num_threads())
+    if key not in _REFERENCE:
+        g = torch.Generator().manual_seed(SEED)
+        a = torch.randn(rows, width, generator=g).requires_grad_(True)
+        b = torch.randn(width, width, generator=g)
+        ones = torch.ones(rows, width)
+        once = lambda: torch.autograd.grad(a @ b, a, ones)  # noqa: E731
+        _, flops = counted(once)
+        repeats = max(1, round(REF_FLOPS / flops))
+
+        def run():
+            for _ in range(repeats):
+                once()
+
+        _REFERENCE[key] = repeats * flops / best_of(run, REF_REPEATS)
+    return _REFERENCE[key]
+
+
+# --- fixtures -----------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def report():
+    """Sections of the report, filled by the tests; printed and written when the module ends."""
+    sections: dict[str, list[str]] = {}
+    yield sections
+    text = "\n".join(["# Implicit grasp policy and simulated attempts (`tests/bench/bench_policy.py`)", ""]
+                     + [line for name in ("machine", "policy", "split", "episodes", "notes")
+                        for line in sections.get(name, [])])
+    out_dir = Path(os.environ.get("FEDGRASP_BENCH_OUT") or REPO / "bench-results")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / "policy.md"
+    path.write_text(text + "\n")
+    print("\n" + text + f"\n(written to {path})\n", flush=True)
+
+
+def elementwise_probe(threads: int, n: int = 1 << 16, repeats: int = 30) -> float:
+    """Best seconds of exp() over n floats with `threads` torch threads (parallel above 32k elements)."""
+    saved = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        x = torch.randn(n)
+        return best_of(lambda: torch.exp(x), repeats)
+    finally:
+        torch.set_num_threads(saved)
+
+
+@pytest.fixture(scope="module")
+def threads(report) -> int:
+    """Set torch's thread count for the module (restored afterwards) and describe the machine."""
+    saved = torch.get_num_threads()
+    usable = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    one, many = elementwise_probe(1), elementwise_probe(usable)
+    forced = os.environ.get("FEDGRASP_BENCH_THREADS")
+    if forced:
+        chosen, why = int(forced), "set by $FEDGRASP_BENCH_THREADS"
+    elif usable > 1 and many > CONTENDED_FACTOR * one:
+        chosen, why = 1, (f"fell back from {usable}: the probe found the cores busy with other processes "
+                          f"(exp over 64k floats {1e6 * many:.0f} us with {usable} threads vs {1e6 * one:.0f} us with 1)")
+    else:
+        chosen, why = usable, (f"one per usable core (probe: exp over 64k floats {1e6 * many:.0f} us with {usable} "
+                               f"threads vs {1e6 * one:.0f} us with 1)")
+    torch.set_num_threads(chosen)
+    cpu = "unknown CPU"
+    with contextlib.suppress(OSError):
+        cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                    if line.startswith("model name")), cpu)
+    load = ", ".join(f"{v:.2f}" for v in os.getloadavg()) if hasattr(os, "getloadavg") else "n/a"
+    report["machine"] = [
+        "## Machine", "",
+        f"- CPU: {cpu}; cores: {os.cpu_count()} ({usable} usable by this process); "
+        f"torch CPU capability: {torch.backends.cpu.get_cpu_capability()}",
+        f"- load average at start (1/5/15 min): {load}",
+        f"- Python {platform.python_version()}, torch {torch.__version__}",
+        f"- **torch threads: {chosen}** ({why})",
+        "",
+    ]
+    yield chosen
+    torch.set_num_threads(saved)
+
+
+def recheck_threads(report) -> None:
+    """Drop to 1 thread if the cores became busy since the choice (unless the thread count was forced)."""
+    current = torch.get_num_threads()
+    if current == 1 or os.environ.get("FEDGRASP_BENCH_THREADS"):
+        return
+    one, many = elementwise_probe(1), elementwise_probe(current)
+    if many > CONTENDED_FACTOR * one:
+        torch.set_num_threads(1)
+        report.setdefault("late_notes", []).append(
+            f"- The cores became busy during the run (exp over 64k floats {1e6 * many:.0f} us with {current} threads vs "
+            f"{1e6 * one:.0f} us with 1): the rows from there on use 1 thread (*threads* column).")
+
+
+def observe(name: str, scene: tuple[str, int] = SCENE) -> dict[str, torch.Tensor]:
+    """The three source views of one evaluation scene at the preset's image size, as tensors."""
+    r = get_preset(name).render
+    episode_scene = open_scene(EpisodeConfig(scene[0], scene[1], seed=SEED, width=r.width, height=r.height))
+    try:
+        return view_tensors(episode_scene.observe())
+    finally:
+        episode_scene.close()
+
+
+def fresh_backbone(name: str) -> MVNeRF:
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(SEED)
+        return MVNeRF(get_preset(name).nerf)
+
+
+def grasp_model(backbone: MVNeRF, views: int) -> GraspValueModel:
+    """A grasp model on a frozen backbone, as `load_grasp_model` leaves it (backbone frozen, readout in eval)."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(SEED + 1)
+        model = GraspValueModel.create(backbone, views, "dgrasp")
+    model.freeze_backbone()
+    model.readout.eval()
+    return model
+
+
+def model_label(views: int) -> str:
+    return "1-view model, 3 views summed" if views == 1 else f"{views}-view model"
+
+
+# --- part 1: the policy -----------------------------------------------------------------------------
+@dataclasses.dataclass
+class PolicyRun:
+    ascent: float  # seconds from the start of `optimise` to its last step's end
+    total: float  # the whole `optimise` call (ascent + ranking pass + sort)
+    step_times: list[float]
+
+
+def timed_optimise(value_fn, box: WorkspaceBox, cfg) -> PolicyRun:
+    stamps: list[float] = []
+    t0 = time.perf_counter()
+    ranked = optimise(value_fn, box, cfg, generator=torch.Generator().manual_seed(SEED),
+                      on_step=lambda _: stamps.append(time.perf_counter()))
+    total = time.perf_counter() - t0
+    assert len(ranked) == cfg.candidates and torch.isfinite(ranked.values).all()
+    assert len(stamps) == cfg.steps
+    edges = [t0, *stamps]
+    return PolicyRun(stamps[-1] - t0 if stamps else 0.0, total, [b - a for a, b in zip(edges, edges[1:])])
+
+
+def test_policy_throughput(report, threads):
+    box = WorkspaceBox()
+    rows, split_rows = [], []
+    for name, (view_counts, candidates, steps, runs, encoder_repeats) in POLICY_PLAN.items():
+        preset = get_preset(name)
+        full, width = preset.policy, preset.nerf.field.width
+        cfg = dataclasses.replace(full, candidates=candidates or full.candidates, steps=steps or full.steps)
+        cfg = dataclasses.replace(cfg, batch=min(full.batch, cfg.candidates))
+        assert cfg.candidates <= cfg.batch, "the plan measures one batch"
+        obs = observe(name)
+        images, K, cfw = obs["images"], obs["K"], obs["camera_from_world"]
+        backbone = fresh_backbone(name)
+        encoder_s = encoder_flops = None
+        for views in view_counts:
+            recheck_threads(report)
+            model = grasp_model(backbone, views)
+
+            def encode():
+                with torch.no_grad():
+                    return observation_value_fn(model, images, K, cfw)
+
+            if encoder_s is None:  # the same images through the same encoder for both model kinds
+                log(f"policy: {name}, encoder on {SOURCE_VIEWS} views of {images.shape[-1]}x{images.shape[-2]}")
+                _, encoder_flops = counted(encode)
+                encoder_s = best_of(encode, encoder_repeats, warm=False)
+            value_fn = encode()
+
+            pos0, quat0 = uniform_poses(cfg.batch, box, torch.Generator().manual_seed(SEED + 2))
+
+            def step_work():
+                p, q = pos0.clone().requires_grad_(True), quat0.clone().requires_grad_(True)
+                return torch.autograd.grad(value_fn(p, q).sum(), (p, q))
+
+            def ranking_work():
+                with torch.no_grad():
+                    return value_fn(pos0, quat0)
+
+            log(f"policy: {name}, {model_label(views)}: counting one step and one ranking pass on {cfg.batch} candidates")
+            _, step_flops = counted(step_work)
+            _, rank_flops = counted(ranking_work)
+            log(f"policy: {name}, {model_label(views)}: {runs} timed run(s) of {cfg.candidates} candidates x {cfg.steps} steps")
+            run = min((timed_optimise(value_fn, box, cfg) for _ in range(runs)), key=lambda r: r.ascent)
+            step_s = run.ascent / cfg.steps
+            ranking_s = run.total - run.ascent
+            throughput = cfg.candidates * cfg.steps / run.ascent
+            rate = step_flops / step_s
+            ref = matmul_rate(cfg.batch * SUPPORT_POSES * SOURCE_VIEWS, width)
+            reduced = cfg.candidates != full.candidates or cfg.steps != full.steps
+            run_label = (f"{cfg.candidates} x {cfg.steps} (preset {full.candidates} x {full.steps}, batch {full.batch})"
+                         if reduced else f"{cfg.candidates} x {cfg.steps} (the preset's)")
+            rows.append(
+                f"| {name} | {model_label(views)} | {run_label} | {cfg.batch} | {1e3 * step_s:,.0f} "
+                f"({1e3 * min(run.step_times):,.0f}) | **{throughput:,.0f}** | {step_flops / cfg.batch / 1e6:.0f} | "
+                f"{rate / 1e9:.1f} | {ref / 1e9:.1f} | **{rate / ref:.2f}** | "
+                f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20:.1f} | {torch.get_num_threads()} |")
+            # The whole preset plan: the encoder once, every candidate-step at the measured rate, the ranking
+            # pass of every candidate at the measured rate (identical to the measurement when not reduced).
+            full_steps_s = full.candidates * full.steps / throughput
+            full_rank_s = full.candidates * ranking_s / cfg.candidates
+            plan_s = encoder_s + full_steps_s + full_rank_s
+            run_plan_s = encoder_s + run.total
+            split_rows.append(
+                f"| {name} | {model_label(views)} | {1e3 * encoder_s:,.0f} ({encoder_flops / 1e9:.1f} GFLOP) | "
+                f"{cfg.candidates} x {cfg.steps}: {run.ascent:.2f} | {ranking_s:.2f} ({rank_flops / cfg.batch / 1e6:.0f} "
+                f"MFLOP/cand.) | {100 * encoder_s / run_plan_s:.1f}% | {full.candidates} x {full.steps} | "
+                f"{plan_s:,.1f} | **{100 * encoder_s / plan_s:.2f}%** | {'extrapolated' if reduced else 'measured'} | "
+                f"{torch.get_num_threads()} |")
+            assert run.ascent > 0 and step_flops > 0 and math.isfinite(throughput)
+    report["policy"] = [
+        "## Policy throughput and FLOP/s", "",
+        "`optimise` on the value function of one observation (three source views of prism-clutter scene 0 at the preset's",
+        "image size), the preset's policy settings (two Adams with decays, quaternion renormalised, position clamped).",
+        "*candidates x steps*: what ran (a reduced run is one batch of the preset's batch size for a few steps).",
+        "*ms/step*: mean over the run's steps (best step in brackets), each step = values + gradients to the poses of the",
+        "whole batch, then the two Adam steps. *candidate-steps/s* = candidates x steps / ascent time (ranking pass",
+        "excluded). MFLOP per candidate-step counted with FlopCounterMode on one step's work; GFLOP/s over the mean step.",
+        "Reference: (M, W) @ (W, W) forward + backward to the left operand, M = batch x 42 x 3 views. *peak RSS*: this",
+        "process's peak resident memory so far (all rows before included).", "",
+        "| preset | model | candidates x steps | batch | ms/step (best) | candidate-steps/s | MFLOP per candidate-step "
+        "| GFLOP/s | matmul GFLOP/s | ratio | peak RSS GiB | threads |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        *rows, "",
+    ]
+    report["split"] = [
+        "## Time split: encoder (once per observation) and value steps", "",
+        "*encoder*: `observation_value_fn` (the backbone's image features of the three views; best of its repeats after a",
+        "counted warm-up). *value steps*: the ascent of the run above; *ranking*: `optimise`'s final no-grad pass over the",
+        "candidates and the sort. *encoder share (run)* = encoder / (encoder + the whole `optimise` call). *full preset plan*:",
+        "encoder + preset candidates x steps at the measured candidate-steps/s + the ranking pass of every candidate at the",
+        "measured rate: *extrapolated* where the run was reduced, the measured run itself otherwise.", "",
+        "| preset | model | encoder ms | value steps s | ranking s | encoder share (run) | full preset plan | plan s "
+        "| encoder share (plan) | plan s is | threads |",
+        "|---|---|---:|---|---|---:|---|---:|---:|---|---:|",
+        *split_rows, "",
+    ]
+
+
+# --- part 2: simulated attempts ----------------------------------------------------------------------
+def fixed_planner(views) -> PlannedGrasp:
+    assert len(views) == SOURCE_VIEWS
+    return PlannedGrasp(FIXED_POSE)
+
+
+def test_simulated_attempts(report, threads):
+    tiny = get_preset("tiny")
+    width, height = tiny.render.width, tiny.render.height
+    backbone = fresh_backbone("tiny")
+    planners = {"fixed top-down pose (no model)": lambda seed: fixed_planner}
+    for views in (1, 3):
+        planners[f"policy, tiny {model_label(views)}"] = model_planner_factory(grasp_model(backbone, views), tiny.policy)
+    rows, base = [], None
+    for label, factory in planners.items():
+        recheck_threads(report)
+        log(f"episodes: {label}: 1 warm-up episode + {len(EPISODES)} counted")
+        run_episode(EpisodeConfig(*WARM_EPISODE, seed=SEED, width=width, height=height), factory(SEED))
+        attempts, wall = 0, 0.0
+        parts = dict(build=0.0, render=0.0, planner=0.0, simulation=0.0)
+        stages: collections.Counter[str] = collections.Counter()
+        lifted = 0
+        for k, (scenario, index) in enumerate(EPISODES):
+            t = time.perf_counter()
+            result = run_episode(EpisodeConfig(scenario, index, seed=SEED, width=width, height=height), factory(SEED + k))
+            wall += time.perf_counter() - t
+            attempts += len(result.attempts)
+            lifted += sum(a.attempt.lifted for a in result.attempts)
+            stages.update(result.stages)
+            tm = result.timings
+            for key, value in (("build", tm.build_seconds), ("render", tm.render_seconds),
+                               ("planner", tm.planner_seconds), ("simulation", tm.simulation_seconds)):
+                parts[key] += value
+        assert attempts > 0 and wall > 0
+        rate = attempts / wall
+        base = base or rate
+        ms = " / ".join(f"{1e3 * parts[k] / attempts:.1f}" for k in ("build", "render", "planner", "simulation"))
+        outcome = ", ".join(f"{s} {n}" for s, n in stages.most_common())
+        rows.append(f"| {label} | {len(EPISODES)} | {attempts} | {lifted} | {wall:.2f} | **{rate:.2f}** | "
+                    f"{rate / base:.3f} | {ms} | {outcome} | {torch.get_num_threads()} |")
+    scenes = ", ".join(f"{s} {i}" for s, i in EPISODES)
+    report["episodes"] = [
+        "## Simulated grasp attempts per second (`run_episode`)", "",
+        f"Test scenes {scenes} (grasp-evaluation seed stream, seed {SEED}) at {width}x{height}, tiny renderer; each",
+        "episode renders the three source views before every attempt, plans, executes with `execute_grasp`, removes a",
+        "lifted object and lets the rest settle, for up to 2n attempts. The policy planners run the tiny preset policy",
+        f"({tiny.policy.candidates} candidates x {tiny.policy.steps} steps, encoder included) on randomly initialised tiny "
+        "models, so their grasps are arbitrary; the fixed planner's pose is top-down at the workspace centre, 3 cm up.",
+        "*attempts/s* = attempts / wall time of the episodes (scene build included); *x fixed* = over the fixed planner's.", "",
+        "| planner | episodes | attempts | lifted | wall s | attempts/s | x fixed | ms per attempt: build / render / "
+        "planner / simulation | outcome stages | threads |",
+        "|---|---:|---:|---:|---:|---:|---:|---|---|---:|",
+        *rows, "",
+    ]
+    load = ", ".join(f"{v:.2f}" for v in os.getloadavg()) if hasattr(os, "getloadavg") else "n/a"
+    report["notes"] = [
+        "## Notes", "",
+        *report.get("late_notes", []),
+        f"- *threads*: the torch threads a row ran with (in this process); wall clock on a possibly shared "
+        f"machine (load average at the end: {load}).",
+        "- Backbones and readouts are randomly initialised: the cost does not depend on the weights.",
+        "- FlopCounterMode counts matmuls, convolutions and attention (forward and backward); grid_sample, the "
+        "encodings, gathers, Adam and elementwise work count zero, so the achieved FLOP/s is what the matmul work",
+        "  gets per second of the whole step.",
+        "- Reduced runs (small, paper) keep one batch at the preset's batch size, so the per-candidate-step cost is",
+        "  the preset's; the preset's later steps cost the same as its first (same shapes), so the full plan scales linearly.",
+    ]
