@@ -219,7 +219,7 @@ def test_tls_federation_across_hosts_completes_without_the_silent_site(federatio
     assert f.cut_at, "site c never started round 1"
     # round 1: a and b are averaged; c was sent the round but never answered (a failed reply, or none at all)
     assert sorted(c["status"] for c in first["clients"] if c["status"] == "accepted") == ["accepted", "accepted"]
-    assert all(c["status"] == "failed" for c in first["clients"] if c["status"] != "accepted")
+    assert all(c["status"] in ("failed", "no reply") for c in first["clients"] if c["status"] != "accepted")
     assert [c["status"] for c in second["clients"]] == ["accepted", "accepted"]
     assert (run / "rounds" / "round-0002.safetensors").is_file() and not list(run.rglob(".*.tmp"))
     print(f"\nnetns federation: {finished - f.started:.0f} s in all; round 1 {first['round_seconds']:.0f} s "
