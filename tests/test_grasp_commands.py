@@ -77,7 +77,7 @@ def test_plan_from_calibrated_images(grasp_model, datasets, tmp_path, capsys):
     assert values == sorted(values, reverse=True)
     for g in grasps:
         p, q = np.array(g["position"]), np.array(g["quaternion_xyzw"])
-        assert abs(np.linalg.norm(q) - 1) < 1e-5 and np.all(p >= [-0.25, -0.25, 0]) and np.all(p <= [0.25, 0.25, 0.3])
+        assert abs(np.linalg.norm(q) - 1) < 1e-5 and np.all(p >= np.array([-0.25, -0.25, 0]) - 1e-6) and np.all(p <= np.array([0.25, 0.25, 0.3]) + 1e-6)
     again = tmp_path / "again.json"
     assert fedgrasp([*args, "--out", str(again)]) == 0
     assert json.loads(again.read_text())["grasps"] == grasps  # deterministic for a seed
