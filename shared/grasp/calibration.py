@@ -27,8 +27,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,6 +36,7 @@ import cv2
 import numpy as np
 import torch
 
+from shared.checkpoint import atomic_write_bytes
 from shared.errors import UserError
 from shared.geometry.camera import CameraIntrinsics
 from shared.geometry.transforms import Pose
@@ -166,15 +165,7 @@ def save_calibration(path: Path, cameras: Sequence[CameraCalibration]) -> None:
     path = Path(path)
     text = json.dumps({"cameras": [c.to_json() for c in cameras]}, indent=2) + "\n"
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "w", encoding="utf-8") as f:
-                f.write(text)
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        atomic_write_bytes(path, text.encode())
     except OSError as e:
         raise UserError(f"cannot write calibration file {path}: {e}".splitlines()[0]) from None
 

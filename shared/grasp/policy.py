@@ -19,8 +19,6 @@ schedule act element-wise, so the batch size does not change the result.
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 import tomllib
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, fields
@@ -29,6 +27,7 @@ from typing import Any
 
 import torch
 
+from shared.checkpoint import atomic_write_bytes
 from shared.errors import UserError
 from shared.grasp.poses import WorkspaceBox, clamp_to_box, uniform_poses
 
@@ -107,17 +106,7 @@ def save_policy_config(cfg: PolicyConfig, path: Path) -> None:
     for name, value in cfg.to_dict().items():
         lines.append(f"{name} = {value!r}")  # int and finite-float reprs are valid TOML
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "w", encoding="utf-8") as f:
-                f.write("\n".join(lines) + "\n")
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        atomic_write_bytes(path, ("\n".join(lines) + "\n").encode())
     except OSError as e:
         raise UserError(f"cannot write policy config {path}: {e}".splitlines()[0]) from None
 
