@@ -30,39 +30,31 @@ loss's candidates, batch x (1 + negatives)) and W the field width, counted the s
 forward + backward to the left operand (the frozen backbone's weights get no gradient, its activations
 do), repeated to a bounded number of FLOPs, best of its repeats, in the same run.
 
-Threads: torch gets `$FEDGRASP_BENCH_THREADS` threads if set, else one per usable core, unless a probe
-finds the cores busy with other processes (then it falls back to 1 thread and says so), as in bench_nerf;
-the probe is repeated before every group of rows, and each row says how many threads it ran with.
+Threads: chosen as in every bench (`benchkit.threads_fixture`: `$FEDGRASP_BENCH_THREADS`, else one per usable
+core, 1 if the probe finds the cores busy); the probe is repeated before every group of rows, and each row
+says how many threads it ran with.
 
 Output: stdout, and `$FEDGRASP_BENCH_OUT/grasp.md` (default: `bench-results/grasp.md` in the repo).
 """
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import math
-import os
-import platform
 import statistics
-import sys
 import time
-from collections.abc import Callable
-from pathlib import Path
 
 import pytest
 import torch
-from torch.utils.flop_counter import FlopCounterMode
 
-from shared.grasp.episode import EpisodeConfig, open_scene
 from shared.grasp.model import GraspValueModel
 from shared.grasp.poses import WorkspaceBox, axis_angle_to_quat, quat_multiply, uniform_poses
 from shared.grasp.train import make_optimizer, training_step
-from shared.nerf.data import view_tensors
-from shared.nerf.model import MVNeRF
 from shared.presets import get_preset
 
-REPO = Path(__file__).resolve().parents[2]
+import benchkit
+from benchkit import best_of, counted, fresh_backbone, grasp_model, observe, recheck_threads, threads_row_note
+
 SEED = 0
 SUPPORT_POSES = 42
 SCENE = ("prism-clutter", 0)
@@ -75,183 +67,22 @@ EVAL_CANDIDATES = 1024
 EVAL_VIEWS = (1, 3)
 WHAT_IF_CHUNK = 64
 REPEATS = 3  # best of this many after one warm-up
-REF_FLOPS = 2e9  # the reference matmul is repeated to about this many FLOPs per timing (at least once)
-REF_REPEATS = 7  # best of this many timings of the reference (each ~10-50 ms), after one warm-up
-CONTENDED_FACTOR = 4.0  # probe: N-thread elementwise op this much slower than 1-thread -> cores are busy
 
 
-def log(message: str) -> None:
-    print(f"[bench_grasp] {message}", file=sys.stderr, flush=True)
-
-
-def best_of(run: Callable[[], object], repeats: int = REPEATS, warm: bool = True) -> float:
-    if warm:
-        run()
-    best = math.inf
-    for _ in range(repeats):
-        t = time.perf_counter()
-        run()
-        best = min(best, time.perf_counter() - t)
-    return best
-
-
-# --- FLOP counting --------------------------------------------------------------------------------
-class _GlobalScope:
-    """Stands in for FlopCounterMode's per-module tracker: everything is counted under "Global" only.
-
-    The tracker's module hooks break `torch.autograd.grad` calls on graphs whose leaves are inputs
-    ("A leaf node was passed to _will_engine_execute_node ..."), which the jacobian path makes; only
-    the total is needed here."""
-
-    parents = frozenset({"Global"})
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return False
-
-
-def counted(run: Callable[[], object]) -> tuple[object, int]:
-    """(result, FLOPs) of one call of `run` (matmuls, convolutions, attention; forward and backward)."""
-    counter = FlopCounterMode(display=False)
-    counter.mod_tracker = _GlobalScope()
-    with counter:
-        out = run()
-    return out, counter.get_total_flops()
-
-
-_REFERENCE: dict[tuple[int, int, bool, int], float] = {}
-
-
-def matmul_rate(rows: int, width: int, backward: bool) -> float:
-    """FLOP/s of (rows, width) @ (width, width), forward (no grad) or forward + backward to the left operand."""
-    key = (rows, width, backward, torch.get_num_threads())
-    if key not in _REFERENCE:
-        g = torch.Generator().manual_seed(SEED)
-        a = torch.randn(rows, width, generator=g).requires_grad_(backward)
-        b = torch.randn(width, width, generator=g)
-        out = torch.empty(rows, width)
-        ones = torch.ones(rows, width)
-
-        def once():
-            if backward:
-                torch.autograd.grad(a @ b, a, ones)
-            else:
-                with torch.no_grad():
-                    torch.matmul(a, b, out=out)
-
-        _, flops = counted(once)
-        repeats = max(1, round(REF_FLOPS / flops))
-
-        def run():
-            for _ in range(repeats):
-                once()
-
-        _REFERENCE[key] = repeats * flops / best_of(run, REF_REPEATS)
-    return _REFERENCE[key]
+log = benchkit.logger("bench_grasp")
+matmul_rate = benchkit.MatmulReference(SEED).rate
 
 
 # --- fixtures -----------------------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def report():
-    """Sections of the report, filled by the tests; printed and written when the module ends."""
-    sections: dict[str, list[str]] = {}
-    yield sections
-    text = "\n".join(["# Grasp value model: training step and evaluations (`tests/bench/bench_grasp.py`)", ""]
-                     + [line for name in ("machine", "train", "eval", "notes") for line in sections.get(name, [])])
-    out_dir = Path(os.environ.get("FEDGRASP_BENCH_OUT") or REPO / "bench-results")
-    out_dir.mkdir(parents=True, exist_ok=True)
-    path = out_dir / "grasp.md"
-    path.write_text(text + "\n")
-    print("\n" + text + f"\n(written to {path})\n", flush=True)
-
-
-def elementwise_probe(threads: int, n: int = 1 << 16, repeats: int = 30) -> float:
-    """Best seconds of exp() over n floats with `threads` torch threads (parallel above 32k elements)."""
-    saved = torch.get_num_threads()
-    torch.set_num_threads(threads)
-    try:
-        x = torch.randn(n)
-        return best_of(lambda: torch.exp(x), repeats)
-    finally:
-        torch.set_num_threads(saved)
-
-
-@pytest.fixture(scope="module")
-def threads(report) -> int:
-    """Set torch's thread count for the module (restored afterwards) and describe the machine."""
-    saved = torch.get_num_threads()
-    usable = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    one, many = elementwise_probe(1), elementwise_probe(usable)
-    forced = os.environ.get("FEDGRASP_BENCH_THREADS")
-    if forced:
-        chosen, why = int(forced), "set by $FEDGRASP_BENCH_THREADS"
-    elif usable > 1 and many > CONTENDED_FACTOR * one:
-        chosen, why = 1, (f"fell back from {usable}: the probe found the cores busy with other processes "
-                          f"(exp over 64k floats {1e6 * many:.0f} us with {usable} threads vs {1e6 * one:.0f} us with 1)")
-    else:
-        chosen, why = usable, (f"one per usable core (probe: exp over 64k floats {1e6 * many:.0f} us with {usable} "
-                               f"threads vs {1e6 * one:.0f} us with 1)")
-    torch.set_num_threads(chosen)
-    cpu = "unknown CPU"
-    with contextlib.suppress(OSError):
-        cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                    if line.startswith("model name")), cpu)
-    load = ", ".join(f"{v:.2f}" for v in os.getloadavg()) if hasattr(os, "getloadavg") else "n/a"
-    report["machine"] = [
-        "## Machine", "",
-        f"- CPU: {cpu}; cores: {os.cpu_count()} ({usable} usable by this process); "
-        f"torch CPU capability: {torch.backends.cpu.get_cpu_capability()}",
-        f"- load average at start (1/5/15 min): {load}",
-        f"- Python {platform.python_version()}, torch {torch.__version__}",
-        f"- **torch threads: {chosen}** ({why})",
-        "",
-    ]
-    yield chosen
-    torch.set_num_threads(saved)
-
-
-def recheck_threads(report) -> None:
-    """Drop to 1 thread if the cores became busy since the choice (unless the thread count was forced)."""
-    current = torch.get_num_threads()
-    if current == 1 or os.environ.get("FEDGRASP_BENCH_THREADS"):
-        return
-    one, many = elementwise_probe(1), elementwise_probe(current)
-    if many > CONTENDED_FACTOR * one:
-        torch.set_num_threads(1)
-        report.setdefault("late_notes", []).append(
-            f"- The cores became busy during the run (exp over 64k floats {1e6 * many:.0f} us with {current} threads vs "
-            f"{1e6 * one:.0f} us with 1): the rows from there on use 1 thread (*threads* column).")
+report = benchkit.report_fixture("grasp.md", "# Grasp value model: training step and evaluations (`tests/bench/bench_grasp.py`)",
+                                 ("machine", "train", "eval", "notes"))
+threads = benchkit.threads_fixture()
 
 
 @pytest.fixture(scope="module")
 def observations(threads) -> dict[str, dict[str, torch.Tensor]]:
     """Per preset: the three source views of one evaluation scene at the preset's image size."""
-    out = {}
-    for name in sorted(set(TRAIN_PLAN) | set(EVAL_PRESETS)):
-        r = get_preset(name).render
-        scene = open_scene(EpisodeConfig(SCENE[0], SCENE[1], seed=SEED, width=r.width, height=r.height))
-        try:
-            out[name] = view_tensors(scene.observe())
-        finally:
-            scene.close()
-    return out
-
-
-def fresh_backbone(name: str) -> MVNeRF:
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(SEED)
-        return MVNeRF(get_preset(name).nerf)
-
-
-def grasp_model(backbone: MVNeRF, views: int, variant: str) -> GraspValueModel:
-    """A grasp model on the shared frozen backbone; the readout starts from the same weights every time."""
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(SEED + 1)
-        model = GraspValueModel.create(backbone, views, variant)
-    model.freeze_backbone()
-    return model
+    return {name: observe(name, SCENE, SEED) for name in sorted(set(TRAIN_PLAN) | set(EVAL_PRESETS))}
 
 
 # --- part 1: training steps -----------------------------------------------------------------------
@@ -300,14 +131,14 @@ def test_training_step(report, threads, observations):
     for name, (view_counts, warm, rounds) in TRAIN_PLAN.items():
         preset = get_preset(name)
         gcfg, width = preset.grasp, preset.nerf.field.width
-        backbone = fresh_backbone(name)
+        backbone = fresh_backbone(name, SEED)
         for views in view_counts:
             recheck_threads(report)
             batch = demonstration_batch(observations[name], views, gcfg.batch_size)
             runs = []
             for variant, gradient in VARIANTS:
                 cfg = gcfg if gradient == "-" else dataclasses.replace(gcfg, pose_gradient=gradient)
-                model = grasp_model(backbone, views, variant)
+                model = grasp_model(backbone, views, variant, SEED + 1)
                 runs.append(StepVariant((variant, gradient), model, make_optimizer(model, cfg), cfg,
                                         torch.Generator().manual_seed(SEED)))
             for run in runs:  # warm-up, counted
@@ -322,7 +153,7 @@ def test_training_step(report, threads, observations):
                     run.step(batch)
                     run.times.append(time.perf_counter() - t)
             with torch.no_grad():
-                encode_s = best_of(lambda: backbone.encode(batch["images"], batch["K"], batch["camera_from_world"]))
+                encode_s = best_of(lambda: backbone.encode(batch["images"], batch["K"], batch["camera_from_world"]), REPEATS)
             pose_rows = gcfg.batch_size * (1 + gcfg.negatives) * SUPPORT_POSES * views
             ref = matmul_rate(pose_rows, width, backward=True)
             base = min(runs[0].times)
@@ -359,11 +190,11 @@ def test_value_evaluations(report, threads, observations):
     box = WorkspaceBox()
     for name in EVAL_PRESETS:
         width = get_preset(name).nerf.field.width
-        backbone = fresh_backbone(name)
+        backbone = fresh_backbone(name, SEED)
         obs = observations[name]
         for views in EVAL_VIEWS:
             recheck_threads(report)
-            model = grasp_model(backbone, views, "dgrasp")
+            model = grasp_model(backbone, views, "dgrasp", SEED + 1)
             model.readout.eval()
             with torch.no_grad():
                 sources = model.encode(obs["images"][None, :views], obs["K"][None, :views],
@@ -392,7 +223,7 @@ def test_value_evaluations(report, threads, observations):
             for mode, chunk, run, backward in cases:
                 log(f"evaluations: {name}, {views} view(s), {EVAL_CANDIDATES} candidates, {mode}, chunk {chunk}")
                 _, flops = counted(run)  # doubles as the warm-up
-                seconds = best_of(run, warm=False)
+                seconds = best_of(run, REPEATS, warm=False)
                 rate, ref = flops / seconds, matmul_rate(rows_m, width, backward)
                 rows.append(f"| {name} | {views} | {EVAL_CANDIDATES} | {mode} | {chunk} | {1e3 * seconds:.0f} | "
                             f"**{EVAL_CANDIDATES / seconds:,.0f}** | {flops / 1e9 / EVAL_CANDIDATES * 1e3:.1f} | "
@@ -411,12 +242,10 @@ def test_value_evaluations(report, threads, observations):
         "|---|---:|---:|---|---|---:|---:|---:|---:|---:|---:|---:|",
         *rows, "",
     ]
-    load = ", ".join(f"{v:.2f}" for v in os.getloadavg()) if hasattr(os, "getloadavg") else "n/a"
     report["notes"] = [
         "## Notes", "",
         *report.get("late_notes", []),
-        f"- *threads*: the torch threads a row ran with (in this process); wall clock on a possibly shared "
-        f"machine (load average at the end: {load}).",
+        threads_row_note(),
         "- Backbone and readout are randomly initialised: the cost does not depend on the weights.",
         "- FlopCounterMode counts matmuls, convolutions and attention (forward, backward, forward-mode tangents); "
         "grid_sample, the encodings, gathers and elementwise work count zero, so the achieved FLOP/s is what the",

@@ -27,23 +27,19 @@ what-ifs, measured the same way and marked as such: the Linear layers without bi
 by input part (positional encodings / sampled features, same weights, no concatenation), and fields of
 twice the preset's width on the same inputs (how the ratio moves with width).
 
-Threads: torch gets `$FEDGRASP_BENCH_THREADS` threads if set, else one per usable core, unless a probe
-finds the cores busy with other processes (then OpenMP's fork/join waits for a descheduled thread on
-every parallel op, which costs milliseconds per op), in which case it falls back to 1 thread and says so.
+Threads (`benchkit.threads_fixture`): torch gets `$FEDGRASP_BENCH_THREADS` threads if set, else one per usable
+core, unless a probe finds the cores busy with other processes (then OpenMP's fork/join waits for a descheduled
+thread on every parallel op, which costs milliseconds per op), in which case it falls back to 1 thread and says so.
 
 Output: stdout, and `$FEDGRASP_BENCH_OUT/nerf.md` (default: `bench-results/nerf.md` in the repo).
 """
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import math
-import os
-import platform
 import resource
 import statistics
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -63,7 +59,9 @@ from shared.nerf.sampler import stratified_samples
 from shared.nerf.train import make_optimizer, sample_target_rays, step_generator, train_epoch
 from shared.presets import get_preset
 
-REPO = Path(__file__).resolve().parents[2]
+import benchkit
+from benchkit import best_of, elementwise_probe, fresh_backbone, load_average, recheck_threads
+
 SEED = 0
 SOURCE_VIEWS = 3
 VIEWS_PER_SCENE = 6
@@ -73,96 +71,18 @@ DATA_GOAL = 0.05
 # run with the other workers setting.
 STEP_PLAN = {"tiny": ((3, 20), (2, 10)), "small": ((2, 8), (1, 5))}
 REPEATS = 3  # micro-timings (part 2): best of this many, after one warm-up run
-CONTENDED_FACTOR = 4.0  # probe: N-thread elementwise op this much slower than 1-thread -> cores are busy
+LATE_NOTE = "the tables from there on use 1 thread"  # what a late drop to 1 thread applies to
 
 
-def log(message: str) -> None:
-    print(f"[bench_nerf] {message}", file=sys.stderr, flush=True)
-
-
-def best_of(run, repeats: int = REPEATS) -> float:
-    run()  # warm-up: allocations, oneDNN primitive creation
-    best = math.inf
-    for _ in range(repeats):
-        t = time.perf_counter()
-        run()
-        best = min(best, time.perf_counter() - t)
-    return best
+log = benchkit.logger("bench_nerf")
 
 
 # --- fixtures -----------------------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def report():
-    """Sections of the report, filled by the tests; printed and written when the module ends."""
-    sections: dict[str, list[str]] = {}
-    yield sections
-    text = "\n".join(["# mVNeRF training throughput (`tests/bench/bench_nerf.py`)", ""]
-                     + [line for name in ("machine", "threads", "steps", "flops", "pieces", "notes") for line in sections.get(name, [])])
-    out_dir = Path(os.environ.get("FEDGRASP_BENCH_OUT") or REPO / "bench-results")
-    out_dir.mkdir(parents=True, exist_ok=True)
-    path = out_dir / "nerf.md"
-    path.write_text(text + "\n")
-    print("\n" + text + f"\n(written to {path})\n", flush=True)
-
-
-def elementwise_probe(threads: int, n: int = 1 << 16, repeats: int = 30) -> float:
-    """Best seconds of exp() over n floats with `threads` torch threads (parallel above 32k elements)."""
-    saved = torch.get_num_threads()
-    torch.set_num_threads(threads)
-    try:
-        x = torch.randn(n)
-        return best_of(lambda: torch.exp(x), repeats)
-    finally:
-        torch.set_num_threads(saved)
-
-
-@pytest.fixture(scope="module")
-def threads(report) -> int:
-    """Set torch's thread count for the module (restored afterwards) and describe the machine."""
-    saved = torch.get_num_threads()
-    usable = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    one, many = elementwise_probe(1), elementwise_probe(usable)
-    contended = usable > 1 and many > CONTENDED_FACTOR * one
-    forced = os.environ.get("FEDGRASP_BENCH_THREADS")
-    if forced:
-        chosen, why = int(forced), "set by $FEDGRASP_BENCH_THREADS"
-    elif contended:
-        chosen, why = 1, (f"fell back from {usable}: the probe found the cores busy with other processes "
-                          f"(exp over 64k floats {1e6 * many:.0f} us with {usable} threads vs {1e6 * one:.0f} us with 1)")
-    else:
-        chosen, why = usable, "one per usable core"
-    torch.set_num_threads(chosen)
-    cpu = "unknown CPU"
-    with contextlib.suppress(OSError):
-        cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                    if line.startswith("model name")), cpu)
-    load = ", ".join(f"{v:.2f}" for v in os.getloadavg()) if hasattr(os, "getloadavg") else "n/a"
-    report["machine"] = [
-        "## Machine", "",
-        f"- CPU: {cpu}; cores: {os.cpu_count()} ({usable} usable by this process); "
-        f"torch CPU capability: {torch.backends.cpu.get_cpu_capability()}",
-        f"- load average at start (1/5/15 min): {load}",
-        f"- Python {platform.python_version()}, torch {torch.__version__}",
-        f"- **torch threads: {chosen}** ({why}); interop threads {torch.get_num_interop_threads()}; "
-        "DataLoader workers run with 1 torch thread each",
-        "",
-    ]
-    report["threads_probe"] = [one, many, usable]
-    yield chosen
-    torch.set_num_threads(saved)
-
-
-def recheck_threads(report) -> None:
-    """Drop to 1 thread if the cores became busy since the choice (unless the thread count was forced)."""
-    current = torch.get_num_threads()
-    if current == 1 or os.environ.get("FEDGRASP_BENCH_THREADS"):
-        return
-    one, many = elementwise_probe(1), elementwise_probe(current)
-    if many > CONTENDED_FACTOR * one:
-        torch.set_num_threads(1)
-        report.setdefault("late_notes", []).append(
-            f"- The cores became busy during the run (exp over 64k floats {1e6 * many:.0f} us with {current} threads vs "
-            f"{1e6 * one:.0f} us with 1): the tables from there on use 1 thread.")
+report = benchkit.report_fixture("nerf.md", "# mVNeRF training throughput (`tests/bench/bench_nerf.py`)",
+                                 ("machine", "threads", "steps", "flops", "pieces", "notes"))
+threads = benchkit.threads_fixture(
+    probe_in_reason=False,
+    details=lambda: f"; interop threads {torch.get_num_interop_threads()}; DataLoader workers run with 1 torch thread each")
 
 
 @pytest.fixture(scope="module")
@@ -180,12 +100,6 @@ def datasets(tmp_path_factory, threads) -> dict[str, Path]:
         log(f"rendered {name}: {scenes} scenes x {VIEWS_PER_SCENE} views in {time.perf_counter() - t:.1f} s")
         paths[name] = path
     return paths
-
-
-def fresh_model(name: str) -> MVNeRF:
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(SEED)
-        return MVNeRF(get_preset(name).nerf)
 
 
 def samples_per_ray(name: str) -> tuple[int, int]:
@@ -242,14 +156,14 @@ def item_seconds(dataset: ViewSampleDataset, count: int = 8) -> float:
 
 
 def test_training_throughput(report, threads, datasets):
-    recheck_threads(report)
+    recheck_threads(report, LATE_NOTE)
     rows, step_times = [], {}
     for name, ((warm, timed), (alt_warm, alt_timed)) in STEP_PLAN.items():
         preset = get_preset(name)
         cfg = preset.nerf_train
         dataset = ViewSampleDataset([datasets[name]], num_sources=SOURCE_VIEWS, seed=SEED)
         per_item = item_seconds(dataset)
-        model = fresh_model(name)
+        model = fresh_backbone(name, SEED)
         optimizer = make_optimizer(model, cfg)
         other = 1 if cfg.workers == 0 else 0
         runs = []
@@ -380,7 +294,7 @@ class Piece:
         torch.autograd.backward(outs, self.ones)
 
     def times(self) -> tuple[float, float]:
-        return best_of(self.forward), best_of(self.forward_backward)
+        return best_of(self.forward, REPEATS), best_of(self.forward_backward, REPEATS)
 
 
 # Pieces of one field call: the whole call, the three that make it up (PARTITION), and comparisons.
@@ -452,7 +366,7 @@ def matmul_reference(call: FieldCall, flops: int) -> tuple[float, int]:
         for _ in range(repeats):
             torch.matmul(a, b, out=out)
 
-    return best_of(run), repeats * one
+    return best_of(run, REPEATS), repeats * one
 
 
 @dataclass
@@ -490,13 +404,13 @@ def time_call(call: FieldCall, pieces: tuple[str, ...]) -> tuple[dict[str, tuple
 
 
 def test_field_flops(report, threads, datasets):
-    recheck_threads(report)
+    recheck_threads(report, LATE_NOTE)
     flop_rows, piece_rows = [], []
     for name in STEP_PLAN:
         preset = get_preset(name)
         dataset = ViewSampleDataset([datasets[name]], num_sources=SOURCE_VIEWS, seed=SEED)
         batch = default_collate([dataset[k] for k in range(preset.nerf_train.batch_size)])
-        model = fresh_model(name)
+        model = fresh_backbone(name, SEED)
         calls = step_calls(model, name, batch)
         total = FlopTotals()
         piece_times = {key: [0.0, 0.0] for key in PIECES}
@@ -602,7 +516,7 @@ def test_thread_scaling(report, threads):
         "An N-thread elementwise op far slower than the 1-thread one means another process holds a core: every parallel",
         "region then waits for a descheduled OpenMP thread (about one scheduler slice).", "",
     ]
-    load = ", ".join(f"{v:.2f}" for v in os.getloadavg()) if hasattr(os, "getloadavg") else "n/a"
+    load = load_average()
     report["notes"] = [
         "## Notes", "",
         *report.get("late_notes", []),

@@ -28,9 +28,9 @@ size (80x60, tiny renderer), with a trivial planner that always returns one fixe
 the real policy (`model_planner_factory`, tiny preset policy) on tiny 1-view and 3-view models. One
 warm-up episode per planner on another scene is not counted.
 
-Threads: torch gets `$FEDGRASP_BENCH_THREADS` threads if set, else one per usable core, unless a probe
-finds the cores busy with other processes (then it falls back to 1 thread and says so), as in bench_nerf;
-the probe is repeated before every group of rows, and each row says how many threads it ran with.
+Threads: chosen as in every bench (`benchkit.threads_fixture`: `$FEDGRASP_BENCH_THREADS`, else one per usable
+core, 1 if the probe finds the cores busy); the probe is repeated before every group of rows, and each row
+says how many threads it ran with.
 
 Output: stdout, and `$FEDGRASP_BENCH_OUT/policy.md` (default: `bench-results/policy.md` in the repo).
 """
@@ -38,33 +38,26 @@ Output: stdout, and `$FEDGRASP_BENCH_OUT/policy.md` (default: `bench-results/pol
 from __future__ import annotations
 
 import collections
-import contextlib
 import dataclasses
 import math
-import os
-import platform
 import resource
-import sys
 import time
-from collections.abc import Callable
-from pathlib import Path
 
 import numpy as np
-import pytest
 import torch
-from torch.utils.flop_counter import FlopCounterMode
 
 from shared.geometry import Pose
-from shared.grasp.episode import EpisodeConfig, PlannedGrasp, open_scene, run_episode
+from shared.grasp.episode import EpisodeConfig, PlannedGrasp, run_episode
 from shared.grasp.model import GraspValueModel, observation_value_fn
 from shared.grasp.planning import model_planner_factory
 from shared.grasp.policy import optimise
 from shared.grasp.poses import WorkspaceBox, uniform_poses
-from shared.nerf.data import view_tensors
 from shared.nerf.model import MVNeRF
 from shared.presets import get_preset
 
-REPO = Path(__file__).resolve().parents[2]
+import benchkit
+from benchkit import best_of, counted, fresh_backbone, observe, recheck_threads, threads_row_note
+
 SEED = 0
 SUPPORT_POSES = 42
 SOURCE_VIEWS = 3
@@ -80,170 +73,21 @@ POLICY_PLAN = {
 EPISODES = (("prism-simple", 0), ("prism-simple", 1), ("prism-clutter", 0), ("prism-clutter", 1))
 WARM_EPISODE = ("prism-simple", 2)
 FIXED_POSE = Pose(np.array([0.0, 0.0, 0.03]), np.array([1.0, 0.0, 0.0, 0.0]))  # top-down (+z down) at the centre
-REF_FLOPS = 2e9  # the reference matmul is repeated to about this many FLOPs per timing (at least once)
-REF_REPEATS = 7  # best of this many timings of the reference (each ~10-50 ms), after one warm-up
-CONTENDED_FACTOR = 4.0  # probe: N-thread elementwise op this much slower than 1-thread -> cores are busy
 
 
-def log(message: str) -> None:
-    print(f"[bench_policy] {message}", file=sys.stderr, flush=True)
-
-
-def best_of(run: Callable[[], object], repeats: int = 3, warm: bool = True) -> float:
-    if warm:
-        run()
-    best = math.inf
-    for _ in range(repeats):
-        t = time.perf_counter()
-        run()
-        best = min(best, time.perf_counter() - t)
-    return best
-
-
-# --- FLOP counting --------------------------------------------------------------------------------
-class _GlobalScope:
-    """Stands in for FlopCounterMode's per-module tracker: everything is counted under "Global" only
-    (its module hooks break `torch.autograd.grad` on graphs whose leaves are inputs; only the total is needed)."""
-
-    parents = frozenset({"Global"})
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return False
-
-
-def counted(run: Callable[[], object]) -> tuple[object, int]:
-    """(result, FLOPs) of one call of `run` (matmuls, convolutions, attention; forward and backward)."""
-    counter = FlopCounterMode(display=False)
-    counter.mod_tracker = _GlobalScope()
-    with counter:
-        out = run()
-    return out, counter.get_total_flops()
-
-
-_REFERENCE: dict[tuple[int, int, int], float] = {}
-
-
-def matmul_rate(rows: int, width: int) -> float:
-    """FLOP/s of (rows, width) @ (width, width), forward + backward to the left operand."""
-    key = (rows, width, torch.get_num_threads())
-    if key not in _REFERENCE:
-        g = torch.Generator().manual_seed(SEED)
-        a = torch.randn(rows, width, generator=g).requires_grad_(True)
-        b = torch.randn(width, width, generator=g)
-        ones = torch.ones(rows, width)
-        once = lambda: torch.autograd.grad(a @ b, a, ones)  # noqa: E731
-        _, flops = counted(once)
-        repeats = max(1, round(REF_FLOPS / flops))
-
-        def run():
-            for _ in range(repeats):
-                once()
-
-        _REFERENCE[key] = repeats * flops / best_of(run, REF_REPEATS)
-    return _REFERENCE[key]
+log = benchkit.logger("bench_policy")
+matmul_rate = benchkit.MatmulReference(SEED).rate
 
 
 # --- fixtures -----------------------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def report():
-    """Sections of the report, filled by the tests; printed and written when the module ends."""
-    sections: dict[str, list[str]] = {}
-    yield sections
-    text = "\n".join(["# Implicit grasp policy and simulated attempts (`tests/bench/bench_policy.py`)", ""]
-                     + [line for name in ("machine", "policy", "split", "episodes", "notes")
-                        for line in sections.get(name, [])])
-    out_dir = Path(os.environ.get("FEDGRASP_BENCH_OUT") or REPO / "bench-results")
-    out_dir.mkdir(parents=True, exist_ok=True)
-    path = out_dir / "policy.md"
-    path.write_text(text + "\n")
-    print("\n" + text + f"\n(written to {path})\n", flush=True)
-
-
-def elementwise_probe(threads: int, n: int = 1 << 16, repeats: int = 30) -> float:
-    """Best seconds of exp() over n floats with `threads` torch threads (parallel above 32k elements)."""
-    saved = torch.get_num_threads()
-    torch.set_num_threads(threads)
-    try:
-        x = torch.randn(n)
-        return best_of(lambda: torch.exp(x), repeats)
-    finally:
-        torch.set_num_threads(saved)
-
-
-@pytest.fixture(scope="module")
-def threads(report) -> int:
-    """Set torch's thread count for the module (restored afterwards) and describe the machine."""
-    saved = torch.get_num_threads()
-    usable = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    one, many = elementwise_probe(1), elementwise_probe(usable)
-    forced = os.environ.get("FEDGRASP_BENCH_THREADS")
-    if forced:
-        chosen, why = int(forced), "set by $FEDGRASP_BENCH_THREADS"
-    elif usable > 1 and many > CONTENDED_FACTOR * one:
-        chosen, why = 1, (f"fell back from {usable}: the probe found the cores busy with other processes "
-                          f"(exp over 64k floats {1e6 * many:.0f} us with {usable} threads vs {1e6 * one:.0f} us with 1)")
-    else:
-        chosen, why = usable, (f"one per usable core (probe: exp over 64k floats {1e6 * many:.0f} us with {usable} "
-                               f"threads vs {1e6 * one:.0f} us with 1)")
-    torch.set_num_threads(chosen)
-    cpu = "unknown CPU"
-    with contextlib.suppress(OSError):
-        cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                    if line.startswith("model name")), cpu)
-    load = ", ".join(f"{v:.2f}" for v in os.getloadavg()) if hasattr(os, "getloadavg") else "n/a"
-    report["machine"] = [
-        "## Machine", "",
-        f"- CPU: {cpu}; cores: {os.cpu_count()} ({usable} usable by this process); "
-        f"torch CPU capability: {torch.backends.cpu.get_cpu_capability()}",
-        f"- load average at start (1/5/15 min): {load}",
-        f"- Python {platform.python_version()}, torch {torch.__version__}",
-        f"- **torch threads: {chosen}** ({why})",
-        "",
-    ]
-    yield chosen
-    torch.set_num_threads(saved)
-
-
-def recheck_threads(report) -> None:
-    """Drop to 1 thread if the cores became busy since the choice (unless the thread count was forced)."""
-    current = torch.get_num_threads()
-    if current == 1 or os.environ.get("FEDGRASP_BENCH_THREADS"):
-        return
-    one, many = elementwise_probe(1), elementwise_probe(current)
-    if many > CONTENDED_FACTOR * one:
-        torch.set_num_threads(1)
-        report.setdefault("late_notes", []).append(
-            f"- The cores became busy during the run (exp over 64k floats {1e6 * many:.0f} us with {current} threads vs "
-            f"{1e6 * one:.0f} us with 1): the rows from there on use 1 thread (*threads* column).")
-
-
-def observe(name: str, scene: tuple[str, int] = SCENE) -> dict[str, torch.Tensor]:
-    """The three source views of one evaluation scene at the preset's image size, as tensors."""
-    r = get_preset(name).render
-    episode_scene = open_scene(EpisodeConfig(scene[0], scene[1], seed=SEED, width=r.width, height=r.height))
-    try:
-        return view_tensors(episode_scene.observe())
-    finally:
-        episode_scene.close()
-
-
-def fresh_backbone(name: str) -> MVNeRF:
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(SEED)
-        return MVNeRF(get_preset(name).nerf)
+report = benchkit.report_fixture("policy.md", "# Implicit grasp policy and simulated attempts (`tests/bench/bench_policy.py`)",
+                                 ("machine", "policy", "split", "episodes", "notes"))
+threads = benchkit.threads_fixture()
 
 
 def grasp_model(backbone: MVNeRF, views: int) -> GraspValueModel:
     """A grasp model on a frozen backbone, as `load_grasp_model` leaves it (backbone frozen, readout in eval)."""
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(SEED + 1)
-        model = GraspValueModel.create(backbone, views, "dgrasp")
-    model.freeze_backbone()
-    model.readout.eval()
-    return model
+    return benchkit.grasp_model(backbone, views, "dgrasp", SEED + 1, readout_eval=True)
 
 
 def model_label(views: int) -> str:
@@ -279,9 +123,9 @@ def test_policy_throughput(report, threads):
         cfg = dataclasses.replace(full, candidates=candidates or full.candidates, steps=steps or full.steps)
         cfg = dataclasses.replace(cfg, batch=min(full.batch, cfg.candidates))
         assert cfg.candidates <= cfg.batch, "the plan measures one batch"
-        obs = observe(name)
+        obs = observe(name, SCENE, SEED)
         images, K, cfw = obs["images"], obs["K"], obs["camera_from_world"]
-        backbone = fresh_backbone(name)
+        backbone = fresh_backbone(name, SEED)
         encoder_s = encoder_flops = None
         for views in view_counts:
             recheck_threads(report)
@@ -376,7 +220,7 @@ def fixed_planner(views) -> PlannedGrasp:
 def test_simulated_attempts(report, threads):
     tiny = get_preset("tiny")
     width, height = tiny.render.width, tiny.render.height
-    backbone = fresh_backbone("tiny")
+    backbone = fresh_backbone("tiny", SEED)
     planners = {"fixed top-down pose (no model)": lambda seed: fixed_planner}
     for views in (1, 3):
         planners[f"policy, tiny {model_label(views)}"] = model_planner_factory(grasp_model(backbone, views), tiny.policy)
@@ -421,12 +265,10 @@ def test_simulated_attempts(report, threads):
         "|---|---:|---:|---:|---:|---:|---:|---|---|---:|",
         *rows, "",
     ]
-    load = ", ".join(f"{v:.2f}" for v in os.getloadavg()) if hasattr(os, "getloadavg") else "n/a"
     report["notes"] = [
         "## Notes", "",
         *report.get("late_notes", []),
-        f"- *threads*: the torch threads a row ran with (in this process); wall clock on a possibly shared "
-        f"machine (load average at the end: {load}).",
+        threads_row_note(),
         "- Backbones and readouts are randomly initialised: the cost does not depend on the weights.",
         "- FlopCounterMode counts matmuls, convolutions and attention (forward and backward); grid_sample, the "
         "encodings, gathers, Adam and elementwise work count zero, so the achieved FLOP/s is what the matmul work",

@@ -51,7 +51,9 @@ from shared.errors import UserError
 from shared.geometry.camera import CameraIntrinsics
 from shared.presets import get_preset
 
-REPO = Path(__file__).resolve().parents[2]
+import benchkit
+from benchkit import REPO
+
 YCB_ROOT = Path(os.environ.get("FEDGRASP_TEST_YCB_ROOT") or Path(__file__).resolve().parents[3] / "shared" / "assets" / "ycb")
 SEED = 0
 GOAL = 0.9
@@ -62,8 +64,7 @@ PER_IMAGE_PLAN = {(80, 60): (6, 12, 5), (640, 480): (3, 6, 3)}
 COMMAND_REPEATS = 2
 
 
-def log(message: str) -> None:
-    print(f"[bench_render] {message}", file=sys.stderr, flush=True)
+log = benchkit.logger("bench_render")
 
 
 @contextlib.contextmanager
@@ -94,23 +95,14 @@ def quiet_if(kind: str):
 
 
 # --- fixtures -----------------------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def report():
-    """Sections of the report, filled by the tests; printed and written when the module ends."""
-    sections: dict[str, list[str]] = {"notes": [
-        "## Notes", "",
-        "- An image is one camera view (RGB + depth + ids from one getCameraImage call).",
-        "- Timings are wall clock on a shared machine: expect a few per cent of noise between runs.",
-        "- Per-image conversion = best `Renderer.render` - best bare call, so noise can make it slightly negative.",
-    ]}
-    yield sections
-    text = "\n".join(["# Rendering throughput (`tests/bench/bench_render.py`)", ""]
-                     + [line for name in ("machine", "per_image", "command", "notes") for line in sections.get(name, [])])
-    out_dir = Path(os.environ.get("FEDGRASP_BENCH_OUT") or REPO / "bench-results")
-    out_dir.mkdir(parents=True, exist_ok=True)
-    path = out_dir / "render.md"
-    path.write_text(text + "\n")
-    print("\n" + text + f"\n(written to {path})\n", flush=True)
+NOTES = [
+    "## Notes", "",
+    "- An image is one camera view (RGB + depth + ids from one getCameraImage call).",
+    "- Timings are wall clock on a shared machine: expect a few per cent of noise between runs.",
+    "- Per-image conversion = best `Renderer.render` - best bare call, so noise can make it slightly negative.",
+]
+report = benchkit.report_fixture("render.md", "# Rendering throughput (`tests/bench/bench_render.py`)",
+                                 ("machine", "per_image", "command", "notes"), initial={"notes": NOTES})
 
 
 @pytest.fixture(scope="module")
@@ -136,12 +128,7 @@ def egl() -> tuple[bool, str]:
 
 @pytest.fixture(scope="module")
 def machine(report, egl):
-    cpu = "unknown CPU"
-    with contextlib.suppress(OSError):
-        cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                    if line.startswith("model name")), cpu)
-    usable = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    load = ", ".join(f"{v:.2f}" for v in os.getloadavg()) if hasattr(os, "getloadavg") else "n/a"
+    cpu, usable, load = benchkit.cpu_model(), benchkit.usable_cores(), benchkit.load_average()
     import cv2
     import numpy as np
 
