@@ -206,7 +206,7 @@ def test_config_missing_file(tmp_path):
         load_policy_config(tmp_path / "nope.toml")
 
 
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="CPU/CUDA agreement of the policy can only be checked where a CUDA device exists")
 def test_cuda_matches_cpu_for_the_same_seed():
     cfg = PolicyConfig(candidates=200, steps=8)
     cpu = optimise(peak, BOX, cfg, gen(11))

@@ -5,6 +5,7 @@ import math
 import pytest
 import torch
 
+from scenarios.gripper import GripperConfig
 from shared.grasp.poses import axis_angle_to_quat, quat_multiply, quat_to_matrix, random_quaternions
 from shared.grasp.spd import SupportPoseGeometry, decompose
 
@@ -84,12 +85,11 @@ def test_decompose_passes_gradcheck():
 
 
 def test_geometry_follows_the_gripper():
-    gripper = pytest.importorskip("scenarios.gripper")
-    default = SupportPoseGeometry.for_gripper(gripper.GripperConfig())
+    default = SupportPoseGeometry.for_gripper(GripperConfig())
     thesis = SupportPoseGeometry()
     for name in ("palm_y", "finger_x", "finger_y", "finger_z", "spacing"):
         assert getattr(default, name) == pytest.approx(getattr(thesis, name))
-    wide = SupportPoseGeometry.for_gripper(gripper.GripperConfig(tip_offset=0.03, pad_width=0.041))
+    wide = SupportPoseGeometry.for_gripper(GripperConfig(tip_offset=0.03, pad_width=0.041))
     assert wide.finger_z == pytest.approx(0.0225)
     assert wide.palm_y == pytest.approx(0.02) and wide.finger_y == pytest.approx(0.02)
     points, _ = decompose(torch.zeros(3, dtype=DT), torch.tensor([0, 0, 0, 1.0], dtype=DT), wide)
