@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -92,13 +93,7 @@ class DatasetWriter:
             fmt.SCENE_SCHEMA_NAME, "jsonschema", json.dumps(fmt.SCENE_JSON_SCHEMA).encode()
         )
         self._channels[fmt.TOPIC_SCENE] = writer.register_channel(fmt.TOPIC_SCENE, "json", scene_schema)
-        schema_ids: dict[str, int] = {}
-        for topic, cls in PROTO_TOPICS.items():
-            name = cls.DESCRIPTOR.full_name
-            if name not in schema_ids:
-                data = build_file_descriptor_set(cls).SerializeToString()
-                schema_ids[name] = writer.register_schema(name, "protobuf", data)
-            self._channels[topic] = writer.register_channel(topic, "protobuf", schema_ids[name])
+        self._channels.update(register_protobuf_channels(writer, PROTO_TOPICS))
         return writer
 
     def write(self, messages: list[EncodedMessage], record: dict[str, Any]) -> None:
@@ -111,20 +106,41 @@ class DatasetWriter:
         self.objects += len(record.get("objects", []))
 
     def __exit__(self, exc_type, exc, tb) -> None:
-        try:
-            if exc_type is None:
-                if self._writer is None:
-                    raise ValueError("a dataset needs at least one scene")
-                summary = {**self.info, "scenes": self.scenes, "demos": self.demos, "objects": self.objects,
-                           "format_version": fmt.FORMAT_VERSION, "depth_scale": fmt.DEPTH_SCALE}
-                self._writer.add_metadata(fmt.METADATA_NAME, {k: json.dumps(v) for k, v in summary.items()})
-                self._writer.finish()
-                self._file.flush()
-                os.fsync(self._file.fileno())
-                self._file.close()
-                os.replace(self._tmp, self.path)
-        finally:
-            if self._file is not None and not self._file.closed:
-                self._file.close()
-            if self._tmp is not None and self._tmp.exists():
-                self._tmp.unlink()
+        close_atomically(self._file, self._tmp, self.path, self._finish if exc_type is None else None)
+
+    def _finish(self) -> None:
+        if self._writer is None:
+            raise ValueError("a dataset needs at least one scene")
+        summary = {**self.info, "scenes": self.scenes, "demos": self.demos, "objects": self.objects,
+                   "format_version": fmt.FORMAT_VERSION, "depth_scale": fmt.DEPTH_SCALE}
+        self._writer.add_metadata(fmt.METADATA_NAME, {k: json.dumps(v) for k, v in summary.items()})
+        self._writer.finish()
+
+
+def register_protobuf_channels(writer: Writer, topics: dict[str, type]) -> dict[str, int]:
+    """A protobuf channel per topic (one schema per message type); topic -> channel id."""
+    schema_ids: dict[str, int] = {}
+    channels = {}
+    for topic, cls in topics.items():
+        name = cls.DESCRIPTOR.full_name
+        if name not in schema_ids:
+            schema_ids[name] = writer.register_schema(name, "protobuf", build_file_descriptor_set(cls).SerializeToString())
+        channels[topic] = writer.register_channel(topic, "protobuf", schema_ids[name])
+    return channels
+
+
+def close_atomically(file, tmp: Path | None, path: Path, finish: Callable[[], None] | None) -> None:
+    """End a file written under the temporary name `tmp`: with `finish` (which completes its
+    content), sync it and rename it to `path`; without (or if anything fails), remove it."""
+    try:
+        if finish is not None:
+            finish()
+            file.flush()
+            os.fsync(file.fileno())
+            file.close()
+            os.replace(tmp, path)
+    finally:
+        if file is not None and not file.closed:
+            file.close()
+        if tmp is not None and tmp.exists():
+            tmp.unlink()

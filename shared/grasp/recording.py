@@ -26,12 +26,11 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from mcap.writer import CompressionType, Writer
-from mcap_protobuf.schema import build_file_descriptor_set
 
 from shared.dataset import codec
 from shared.dataset import format as fmt
 from shared.dataset.scene import CameraView, SceneData
-from shared.dataset.writer import PROTO_TOPICS, encode_scene
+from shared.dataset.writer import PROTO_TOPICS, close_atomically, encode_scene, register_protobuf_channels
 
 if TYPE_CHECKING:
     from shared.grasp.episode import AttemptRecord, PlannedGrasp
@@ -104,28 +103,15 @@ class EpisodeRecorder:
         proto = {t: PROTO_TOPICS[t] for t in OBSERVATION_TOPICS[1:]}
         proto[TOPIC_CANDIDATES] = codec.PosesInFrame
         proto[TOPIC_GRASP] = codec.PoseInFrame
-        schema_ids: dict[str, int] = {}
-        for topic, cls in proto.items():
-            name = cls.DESCRIPTOR.full_name
-            if name not in schema_ids:
-                schema_ids[name] = w.register_schema(name, "protobuf", build_file_descriptor_set(cls).SerializeToString())
-            self._channels[topic] = w.register_channel(topic, "protobuf", schema_ids[name])
+        self._channels.update(register_protobuf_channels(w, proto))
 
     def __exit__(self, exc_type, exc, tb) -> None:
-        try:
-            if exc_type is None:
-                meta = {**self.info, **self.result, "observations": self.observations, "attempts_recorded": self.attempts}
-                self._writer.add_metadata(METADATA_NAME, {k: json.dumps(v) for k, v in meta.items()})
-                self._writer.finish()
-                self._file.flush()
-                os.fsync(self._file.fileno())
-                self._file.close()
-                os.replace(self._tmp, self.path)
-        finally:
-            if self._file is not None and not self._file.closed:
-                self._file.close()
-            if self._tmp is not None and self._tmp.exists():
-                self._tmp.unlink()
+        close_atomically(self._file, self._tmp, self.path, self._finish if exc_type is None else None)
+
+    def _finish(self) -> None:
+        meta = {**self.info, **self.result, "observations": self.observations, "attempts_recorded": self.attempts}
+        self._writer.add_metadata(METADATA_NAME, {k: json.dumps(v) for k, v in meta.items()})
+        self._writer.finish()
 
     def _add(self, topic: str, ns: int, data: bytes) -> None:
         if self._writer is None:
