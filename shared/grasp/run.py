@@ -16,16 +16,16 @@ import torch
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
-from shared.checkpoint import atomic_write_json, load_checkpoint, save_checkpoint
 from shared.dataset.reader import fingerprint
 from shared.errors import UserError
 from shared.grasp.config import VARIANTS
 from shared.grasp.data import GraspSampleDataset
 from shared.grasp.model import GraspValueModel, load_grasp_model, save_grasp_model
 from shared.grasp.train import make_optimizer, training_step
-from shared.nerf.checkpoints import load_backbone, optimizer_tensors, restore_optimizer
-from shared.nerf.run import build_model, default_device, latest_checkpoint, truncate_metrics
+from shared.nerf.checkpoints import load_backbone
+from shared.nerf.run import build_model, default_device
 from shared.presets import Preset
+from shared.rundir import latest_checkpoint, restore_optimizer_of, save_optimizer, start_or_resume, truncate_metrics
 
 log = logging.getLogger(__name__)
 
@@ -60,23 +60,12 @@ def train_grasp_run(data: list[Path], variant: str, views: int, preset: Preset, 
     device = device or default_device()
     cfg = preset.grasp
     dataset = GraspSampleDataset(data, views, seed)
-    config_path = run_dir / "config.json"
     fingerprints = [fingerprint(p) for p in data]
-    if resume:
-        if not config_path.is_file():
-            raise UserError(f"--resume: {run_dir} holds no run (no config.json)")
-        config = json.loads(config_path.read_text())
-        if (config["data_fingerprints"], config["views"], config["preset"], config["variant"]) != (
-                fingerprints, views, preset.name, variant):
-            raise UserError(f"--resume: data, --views, --preset or --variant differ from the run in {run_dir}")
-    else:
-        if config_path.exists():
-            raise UserError(f"{run_dir} already holds a run; pass --resume to continue it or choose a new --run-dir")
-        config = {"preset": preset.name, "variant": variant, "views": views, "seed": seed, "data": [str(p) for p in data],
-                  "data_fingerprints": fingerprints, "total_steps": steps or cfg.steps, "train": asdict(cfg),
-                  "backbone": str(backbone) if backbone else None, "vit_weights": str(vit_weights) if vit_weights else None}
-        (run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
-        atomic_write_json(config_path, config)
+    fresh = {"preset": preset.name, "variant": variant, "views": views, "seed": seed, "data": [str(p) for p in data],
+             "data_fingerprints": fingerprints, "total_steps": steps or cfg.steps, "train": asdict(cfg),
+             "backbone": str(backbone) if backbone else None, "vit_weights": str(vit_weights) if vit_weights else None}
+    config = start_or_resume(run_dir, resume, fresh, ("data_fingerprints", "views", "preset", "variant"),
+                             "data, --views, --preset or --variant")
     total, seed = config["total_steps"], config["seed"]
     dataset.seed = seed
     model, info = _initial_model(variant, views, preset, Path(config["backbone"]) if config["backbone"] else None,
@@ -91,8 +80,7 @@ def train_grasp_run(data: list[Path], variant: str, views: int, preset: Preset, 
         loaded, sidecar = load_grasp_model(latest, device)
         model.readout.load_state_dict(loaded.readout.state_dict())
         model.backbone.load_state_dict(loaded.backbone.state_dict())
-        tensors, _ = load_checkpoint(Path(f"{latest.with_suffix('')}.optimizer.safetensors"))
-        restore_optimizer(optimizer, tensors)
+        restore_optimizer_of(latest, optimizer)
         step = int(sidecar["step"])
         truncate_metrics(run_dir / "metrics.jsonl", step)
         log.info("resuming %s at step %d of %d", run_dir, step, total)
@@ -105,7 +93,7 @@ def train_grasp_run(data: list[Path], variant: str, views: int, preset: Preset, 
 
     def checkpoint(at: int) -> Path:
         stem = run_dir / "checkpoints" / f"step-{at:07d}"
-        save_checkpoint(Path(f"{stem}.optimizer"), optimizer_tensors(optimizer), {"kind": "adam-state", "step": at})
+        save_optimizer(stem, optimizer, at)
         return save_grasp_model(stem, model, {**extra, "step": at})
 
     try:

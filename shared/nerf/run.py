@@ -15,27 +15,20 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from shared.checkpoint import atomic_write_bytes, atomic_write_json, load_checkpoint, save_checkpoint
 from shared.dataset.reader import fingerprint
-from shared.errors import UserError
-from shared.nerf.checkpoints import load_backbone, optimizer_tensors, restore_optimizer, save_backbone
+from shared.nerf.checkpoints import load_backbone, save_backbone
 from shared.nerf.data import ViewSampleDataset
 from shared.nerf.model import MVNeRF
 from shared.nerf.train import make_optimizer, steps_per_epoch, train_epoch
 from shared.nerf.vit import load_timm_weights
 from shared.presets import Preset
+from shared.rundir import latest_checkpoint, restore_optimizer_of, save_optimizer, start_or_resume, truncate_metrics
 
 log = logging.getLogger(__name__)
 
 
 def default_device() -> torch.device:
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-
-
-def latest_checkpoint(run_dir: Path) -> Path | None:
-    """The newest checkpoint whose sidecar exists (the sidecar is written last)."""
-    sidecars = sorted((run_dir / "checkpoints").glob("step-*[0-9].json"))
-    return sidecars[-1].with_suffix(".safetensors") if sidecars else None
 
 
 def build_model(preset: Preset, vit_weights: Path | None, seed: int = 0) -> tuple[MVNeRF, dict | None]:
@@ -49,12 +42,6 @@ def build_model(preset: Preset, vit_weights: Path | None, seed: int = 0) -> tupl
     return model, load_timm_weights(model.encoder.vit, vit_weights)
 
 
-def truncate_metrics(path: Path, step: int) -> None:
-    if path.exists():
-        keep = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln)["step"] <= step]
-        atomic_write_bytes(path, ("\n".join(keep) + "\n").encode() if keep else b"")
-
-
 def train_run(data: list[Path], views: int, preset: Preset, run_dir: Path, *, steps: int | None = None,
               epochs: int | None = None, resume: bool = False, seed: int = 0, vit_weights: Path | None = None,
               device: torch.device | None = None) -> Path:
@@ -63,23 +50,12 @@ def train_run(data: list[Path], views: int, preset: Preset, run_dir: Path, *, st
     cfg = preset.nerf_train
     dataset = ViewSampleDataset(data, num_sources=views, seed=seed)
     per_epoch = steps_per_epoch(dataset, cfg.batch_size)
-    config_path = run_dir / "config.json"
     fingerprints = [fingerprint(p) for p in data]
-    if resume:
-        if not config_path.is_file():
-            raise UserError(f"--resume: {run_dir} holds no run (no config.json)")
-        config = json.loads(config_path.read_text())
-        if config["data_fingerprints"] != fingerprints or config["views"] != views or config["preset"] != preset.name:
-            raise UserError(f"--resume: data, --views or --preset differ from the run in {run_dir}")
-    else:
-        if config_path.exists():
-            raise UserError(f"{run_dir} already holds a run; pass --resume to continue it or choose a new --run-dir")
-        total = steps if steps is not None else (epochs * per_epoch if epochs is not None else cfg.steps)
-        config = {"preset": preset.name, "views": views, "seed": seed, "data": [str(p) for p in data],
-                  "data_fingerprints": fingerprints, "total_steps": total, "steps_per_epoch": per_epoch,
-                  "train": asdict(cfg), "nerf": preset.nerf.to_dict(), "vit_weights": str(vit_weights) if vit_weights else None}
-        (run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
-        atomic_write_json(config_path, config)
+    total = steps if steps is not None else (epochs * per_epoch if epochs is not None else cfg.steps)
+    fresh = {"preset": preset.name, "views": views, "seed": seed, "data": [str(p) for p in data],
+             "data_fingerprints": fingerprints, "total_steps": total, "steps_per_epoch": per_epoch,
+             "train": asdict(cfg), "nerf": preset.nerf.to_dict(), "vit_weights": str(vit_weights) if vit_weights else None}
+    config = start_or_resume(run_dir, resume, fresh, ("data_fingerprints", "views", "preset"), "data, --views or --preset")
     total, seed = config["total_steps"], config["seed"]  # a resumed run keeps its own seed and length
     dataset.seed = seed
 
@@ -93,7 +69,7 @@ def train_run(data: list[Path], views: int, preset: Preset, run_dir: Path, *, st
     if latest is not None:
         loaded, sidecar = load_backbone(latest, device)
         model.load_state_dict(loaded.state_dict())
-        restore_optimizer(optimizer, _load_optimizer(latest))
+        restore_optimizer_of(latest, optimizer)
         step = sidecar["step"]
         truncate_metrics(run_dir / "metrics.jsonl", step)
         log.info("resuming %s at step %d of %d", run_dir, step, total)
@@ -106,7 +82,7 @@ def train_run(data: list[Path], views: int, preset: Preset, run_dir: Path, *, st
 
     def checkpoint(at: int, epoch: int) -> None:
         stem = run_dir / "checkpoints" / f"step-{at:07d}"
-        _save_optimizer(stem, optimizer, at)
+        save_optimizer(stem, optimizer, at)
         save_backbone(stem, model, {**sidecar_base, "step": at, "epoch": epoch})
 
     def on_step(at: int, stats: dict) -> None:
@@ -135,13 +111,3 @@ def train_run(data: list[Path], views: int, preset: Preset, run_dir: Path, *, st
         bar.close()
         metrics.close()
     return final
-
-
-def _save_optimizer(stem: Path, optimizer: torch.optim.Optimizer, step: int) -> None:
-    save_checkpoint(Path(f"{stem}.optimizer"), optimizer_tensors(optimizer), {"kind": "adam-state", "step": step})
-
-
-def _load_optimizer(model_checkpoint: Path) -> dict[str, torch.Tensor]:
-    stem = model_checkpoint.with_suffix("")
-    tensors, _ = load_checkpoint(Path(f"{stem}.optimizer.safetensors"))
-    return tensors
