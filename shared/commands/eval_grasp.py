@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from shared.cli import positive_int
+from shared.cli import output_file, positive_int
 
 SCENARIO_NAMES = ("prism-simple", "ycb-simple", "prism-clutter", "ycb-clutter")
 
@@ -36,13 +36,12 @@ def add_parser(sub) -> None:
     p.add_argument("--ycb-root", help="YCB objects (default: $FEDGRASP_YCB_ROOT, else the per-user cache)")
     p.add_argument("--seed", type=int, default=0, help="seed of the test scenes and the policy (default: 0)")
     p.add_argument("--record", type=Path, metavar="DIR", help="write one MCAP per episode (observations, candidates, outcomes)")
-    p.add_argument("--out", required=True, type=Path, help="results JSON")
+    p.add_argument("--out", required=True, type=output_file, help="results JSON")
     p.set_defaults(run=run)
 
 
 def run(args) -> int:
     from shared.checkpoint import atomic_write_json
-    from shared.errors import UserError
     from shared.grasp.episode import evaluate_scenarios
     from shared.grasp.model import load_grasp_model
     from shared.grasp.planning import model_planner_factory
@@ -50,8 +49,6 @@ def run(args) -> int:
     from shared.nerf.run import default_device
     from shared.presets import get_preset
 
-    if not args.out.parent.is_dir():
-        raise UserError(f"--out: folder {args.out.parent} does not exist")
     model, sidecar = load_grasp_model(args.grasp_model, default_device())
     preset = get_preset(args.preset or sidecar.get("preset", "tiny"))
     cfg = load_policy_config(args.policy_config) if args.policy_config else preset.policy

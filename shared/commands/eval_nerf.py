@@ -5,6 +5,8 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from shared.cli import output_file
+
 
 def add_parser(sub) -> None:
     p = sub.add_parser("eval-nerf", help="PSNR / SSIM / LPIPS of a backbone on the table 3.2 test views",
@@ -13,7 +15,7 @@ def add_parser(sub) -> None:
     p.add_argument("--data", nargs="+", required=True, type=Path, metavar="TEST.mcap",
                    help="test datasets rendered with `scenarios render --test-views`")
     p.add_argument("--views", type=int, choices=(1, 3), help="source views per rendering (default: what the backbone was trained with)")
-    p.add_argument("--out", required=True, type=Path, help="results JSON; PNGs go to <out stem>-renders/")
+    p.add_argument("--out", required=True, type=output_file, help="results JSON; PNGs go to <out stem>-renders/")
     p.add_argument("--lpips-weights", type=Path, help="AlexNet weights (torchvision format); default: the torch hub cache")
     p.add_argument("--no-png", action="store_true", help="skip the side-by-side PNGs")
     p.set_defaults(run=run)
@@ -29,8 +31,6 @@ def run(args) -> int:
     from shared.nerf.evaluate import evaluate_dataset, summarise
     from shared.nerf.run import default_device
 
-    if not args.out.parent.is_dir():
-        raise UserError(f"--out: folder {args.out.parent} does not exist")
     for path in args.data:
         if not path.is_file():
             raise UserError(f"dataset not found: {path}")

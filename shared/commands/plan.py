@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from shared.cli import positive_int
+from shared.cli import output_file, positive_int
 
 
 def add_parser(sub) -> None:
@@ -21,13 +21,12 @@ def add_parser(sub) -> None:
     p.add_argument("--policy-config", type=Path, help="policy TOML (from `fedgrasp tune`; default: the preset's)")
     p.add_argument("--preset", default="paper", help="preset whose policy settings to use without --policy-config (default: paper)")
     p.add_argument("--seed", type=int, default=0, help="seed of the initial candidates (default: 0)")
-    p.add_argument("--out", required=True, type=Path, help="poses JSON")
+    p.add_argument("--out", required=True, type=output_file, help="poses JSON")
     p.set_defaults(run=run)
 
 
 def run(args) -> int:
     from shared.checkpoint import atomic_write_json
-    from shared.errors import UserError
     from shared.grasp.calibration import load_observation
     from shared.grasp.model import load_grasp_model
     from shared.grasp.planning import grasps_json, plan_grasps
@@ -35,8 +34,6 @@ def run(args) -> int:
     from shared.nerf.run import default_device
     from shared.presets import get_preset
 
-    if not args.out.parent.is_dir():
-        raise UserError(f"--out: folder {args.out.parent} does not exist")
     cfg = load_policy_config(args.policy_config) if args.policy_config else get_preset(args.preset).policy
     observation = load_observation(args.image, args.calibration)
     model, sidecar = load_grasp_model(args.grasp_model, default_device())

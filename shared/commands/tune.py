@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from shared.cli import positive_int
+from shared.cli import output_file, positive_int
 
 
 def add_parser(sub) -> None:
@@ -21,7 +21,7 @@ def add_parser(sub) -> None:
     p.add_argument("--preset", help="image size and candidate count (default: the grasp model's preset)")
     p.add_argument("--ycb-root", help="YCB objects for YCB scenes")
     p.add_argument("--seed", type=int, default=0, help="seed of the sampler and the policy (default: 0)")
-    p.add_argument("--out", required=True, type=Path, help="best policy TOML; the history goes beside it")
+    p.add_argument("--out", required=True, type=output_file, help="best policy TOML; the history goes beside it")
     p.set_defaults(run=run)
 
 
@@ -37,8 +37,6 @@ def run(args) -> int:
     from shared.nerf.run import default_device
     from shared.presets import get_preset
 
-    if not args.out.parent.is_dir():
-        raise UserError(f"--out: folder {args.out.parent} does not exist")
     model, sidecar = load_grasp_model(args.grasp_model, default_device())
     preset = get_preset(args.preset or sidecar.get("preset", "tiny"))
     records = held_out_records(args.data)[: args.scenes]
