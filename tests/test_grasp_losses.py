@@ -6,6 +6,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from synthetic import tiny_scene
+
 from shared.grasp.embedding import support_embeddings
 from shared.grasp.gradients import (bilinear_grid_sample, embedding_jacobian, naive_value_and_pose_gradient,
                                     value_and_pose_gradient)
@@ -134,14 +136,7 @@ def test_trajectory_loss_is_minimal_and_flat_when_aligned():
 def tiny_model_embed_fn(B=1, V=2, H=24, W=32, seed=0):
     torch.manual_seed(seed)
     model = MVNeRF(get_preset("tiny").nerf).to(DT).eval().requires_grad_(False)
-    gen = torch.Generator().manual_seed(seed)
-    images = torch.rand(B, V, 3, H, W, generator=gen, dtype=DT)
-    K = torch.tensor([[30.0, 0, W / 2 - 0.5], [0, 30.0, H / 2 - 0.5], [0, 0, 1]], dtype=DT).expand(B, V, 3, 3)
-    cfw = torch.eye(4, dtype=DT).repeat(B, V, 1, 1)
-    cfw[..., :3, :3] = torch.diag(torch.tensor([1.0, -1.0, -1.0], dtype=DT))
-    cfw[..., 0, 3] = torch.linspace(-0.1, 0.1, V, dtype=DT)
-    cfw[..., 2, 3] = 0.8
-    sources = model.encode(images, K, cfw)
+    sources = model.encode(*tiny_scene(B, V, H, W, seed))
     return model.cfg.field.width, lambda p, q: support_embeddings(model, sources, p, q)
 
 
