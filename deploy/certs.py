@@ -15,10 +15,8 @@ from __future__ import annotations
 
 import datetime as dt
 import ipaddress
-import os
 import re
 import sys
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,6 +28,7 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from shared.cli import ArgumentParser, run_command
 from shared.errors import UserError
+from shared.files import atomic_write_bytes
 
 SITE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,62}$")
 LOOPBACK_NAMES = ("localhost", "127.0.0.1")
@@ -65,19 +64,8 @@ class Layout:
 
 
 def write_atomic(path: Path, data: bytes, private: bool) -> None:
-    """Write `data` to `path` in one step (a temporary file renamed over it); 0600 when `private`."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o600 if private else 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    """Write `data` to `path` in one step (shared.files); 0600 when `private`, else 0644."""
+    atomic_write_bytes(path, data, mode=0o600 if private else 0o644)
 
 
 def pem_private(key: ec.EllipticCurvePrivateKey) -> bytes:

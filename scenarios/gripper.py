@@ -12,7 +12,6 @@ fingertips, between the pads.
 from __future__ import annotations
 
 import hashlib
-import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -20,6 +19,7 @@ import numpy as np
 from scenarios.bullet import pybullet
 
 from scenarios.ycb import cache_dir
+from shared.files import atomic_write_text
 from shared.geometry import Pose
 
 
@@ -82,10 +82,7 @@ def urdf_path(cfg: GripperConfig) -> Path:
     key = hashlib.sha1(repr(sorted(asdict(cfg).items())).encode()).hexdigest()[:12]
     path = cache_dir() / "gripper" / f"2f140-{key}.urdf"
     if not path.exists():
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        tmp.write_text(text)
-        os.replace(tmp, path)
+        atomic_write_text(path, text)
     return path
 
 

@@ -20,6 +20,7 @@ import numpy as np
 
 from scenarios.prisms import PALETTE
 from shared.errors import UserError
+from shared.files import atomic_write_bytes
 
 log = logging.getLogger(__name__)
 
@@ -131,12 +132,6 @@ def _read_obj(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(verts, dtype=np.float64), np.asarray(faces, dtype=np.int64)
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
-
-
 def _decimated_mesh(src: Path, out: Path) -> None:
     import fast_simplification
 
@@ -144,13 +139,13 @@ def _decimated_mesh(src: Path, out: Path) -> None:
     if len(faces) > VISUAL_FACES:
         verts, faces = fast_simplification.simplify(verts, faces, target_reduction=1.0 - VISUAL_FACES / len(faces))
     lines = [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in verts] + [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in faces]
-    _atomic_write(out, ("\n".join(lines) + "\n").encode())
+    atomic_write_bytes(out, ("\n".join(lines) + "\n").encode())
 
 
 def _textured_mesh(src: Path, out: Path) -> None:
     """Copy an OBJ keeping its UVs but not its material, so the full-size texture is never loaded."""
     keep = [ln for ln in src.read_text(errors="replace").splitlines() if not ln.startswith(("mtllib", "usemtl"))]
-    _atomic_write(out, ("\n".join(keep) + "\n").encode())
+    atomic_write_bytes(out, ("\n".join(keep) + "\n").encode())
 
 
 def _fallback_rgb(name: str, texture: Path | None) -> tuple[float, float, float]:
@@ -186,7 +181,7 @@ def render_asset(model: YcbModel, cache: Path | None = None) -> RenderAsset:
         if not texture.exists():
             img = cv2.imread(str(model.texture), cv2.IMREAD_COLOR)
             ok, buf = cv2.imencode(".png", cv2.resize(img, (TEXTURE_SIZE, TEXTURE_SIZE), interpolation=cv2.INTER_AREA))
-            _atomic_write(texture, buf.tobytes())
+            atomic_write_bytes(texture, buf.tobytes())
         rgba = (1.0, 1.0, 1.0, 1.0)
     else:
         fallbacks.append("texture missing or unusable: plain colour")

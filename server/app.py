@@ -103,7 +103,8 @@ def wait_for_sites(grid: Grid, expected: int, timeout: float) -> None:
 @app.main()
 def main(grid: Grid, context: Context) -> None:
     from server.round_log import RoundLog
-    from shared.checkpoint import atomic_write_json, load_checkpoint
+    from shared.checkpoint import load_checkpoint
+    from shared.files import atomic_write_json
     from shared.nerf.run import build_model
     from shared.presets import get_preset
 

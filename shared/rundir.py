@@ -9,7 +9,8 @@ from typing import Any
 
 import torch
 
-from shared.checkpoint import atomic_write_bytes, atomic_write_json, load_checkpoint, save_checkpoint
+from shared.checkpoint import load_checkpoint, save_checkpoint
+from shared.files import atomic_write_bytes, atomic_write_json
 from shared.errors import UserError
 from shared.nerf.checkpoints import optimizer_tensors, restore_optimizer
 

@@ -49,7 +49,7 @@ def run(args) -> int:
         if json.loads(marker.read_text())["preset"] != preset.name:
             raise UserError(f"--resume: {run_dir} was run with another preset")
     run_dir.mkdir(parents=True, exist_ok=True)
-    from shared.checkpoint import atomic_write_json
+    from shared.files import atomic_write_json
 
     atomic_write_json(marker, {"preset": preset.name})
     ycb_root = str(resolve_ycb_root(args.ycb_root))

@@ -41,7 +41,7 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    from shared.checkpoint import atomic_write_json
+    from shared.files import atomic_write_json
     from shared.grasp.episode import evaluate_scenarios
     from shared.grasp.model import load_grasp_model
     from shared.grasp.planning import model_planner_factory

@@ -24,7 +24,7 @@ def add_parser(sub) -> None:
 def run(args) -> int:
     import torch
 
-    from shared.checkpoint import atomic_write_json
+    from shared.files import atomic_write_json
     from shared.dataset import DatasetReader
     from shared.errors import UserError
     from shared.grasp.landscape import landscapes, save_landscapes

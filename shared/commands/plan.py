@@ -26,7 +26,7 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    from shared.checkpoint import atomic_write_json
+    from shared.files import atomic_write_json
     from shared.grasp.calibration import load_observation
     from shared.grasp.model import load_grasp_model
     from shared.grasp.planning import grasps_json, plan_grasps

@@ -28,7 +28,7 @@ def add_parser(sub) -> None:
 def run(args) -> int:
     from tqdm import tqdm
 
-    from shared.checkpoint import atomic_write_json
+    from shared.files import atomic_write_json
     from shared.errors import UserError
     from shared.grasp.model import load_grasp_model
     from shared.grasp.planning import model_planner_factory

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from shared.checkpoint import atomic_write_json
+from shared.files import atomic_write_json
 from shared.compare.reference import BACKBONES, SCENARIOS
 from shared.errors import UserError
 from shared.presets import Preset

@@ -106,7 +106,7 @@ def curves(run_dir: Path, backbones: tuple[str, ...]) -> Path | None:
 
 
 def write_report(run_dir: Path, preset: Preset, backbones: tuple[str, ...]) -> Path:
-    from shared.checkpoint import atomic_write_bytes
+    from shared.files import atomic_write_bytes
 
     timings = _load(run_dir / "timings.json") or {}
     lines = ["# pool / pool-fed / fed comparison", "",

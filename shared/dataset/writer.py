@@ -3,9 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
-import tempfile
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -16,6 +13,7 @@ from mcap_protobuf.schema import build_file_descriptor_set
 from shared.dataset import codec
 from shared.dataset import format as fmt
 from shared.dataset.scene import SceneData
+from shared.files import close_atomically, open_atomically
 
 PROTO_TOPICS = {
     fmt.TOPIC_TF: codec.FrameTransform,
@@ -80,9 +78,7 @@ class DatasetWriter:
         self.objects = 0
 
     def __enter__(self) -> DatasetWriter:
-        fd, name = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=self.path.parent)
-        self._tmp = Path(name)
-        self._file = os.fdopen(fd, "wb")
+        self._file, self._tmp = open_atomically(self.path)
         return self
 
     def _start(self, first_scene_bytes: int) -> Writer:
@@ -127,20 +123,3 @@ def register_protobuf_channels(writer: Writer, topics: dict[str, type]) -> dict[
             schema_ids[name] = writer.register_schema(name, "protobuf", build_file_descriptor_set(cls).SerializeToString())
         channels[topic] = writer.register_channel(topic, "protobuf", schema_ids[name])
     return channels
-
-
-def close_atomically(file, tmp: Path | None, path: Path, finish: Callable[[], None] | None) -> None:
-    """End a file written under the temporary name `tmp`: with `finish` (which completes its
-    content), sync it and rename it to `path`; without (or if anything fails), remove it."""
-    try:
-        if finish is not None:
-            finish()
-            file.flush()
-            os.fsync(file.fileno())
-            file.close()
-            os.replace(tmp, path)
-    finally:
-        if file is not None and not file.closed:
-            file.close()
-        if tmp is not None and tmp.exists():
-            tmp.unlink()

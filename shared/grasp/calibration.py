@@ -36,7 +36,7 @@ import cv2
 import numpy as np
 import torch
 
-from shared.checkpoint import atomic_write_bytes
+from shared.files import atomic_write_bytes
 from shared.errors import UserError
 from shared.geometry.camera import CameraIntrinsics
 from shared.geometry.transforms import Pose

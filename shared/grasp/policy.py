@@ -27,7 +27,7 @@ from typing import Any
 
 import torch
 
-from shared.checkpoint import atomic_write_bytes
+from shared.files import atomic_write_bytes
 from shared.errors import UserError
 from shared.grasp.poses import WorkspaceBox, clamp_to_box, uniform_poses
 

@@ -20,8 +20,6 @@ nothing behind.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -30,7 +28,8 @@ from mcap.writer import CompressionType, Writer
 from shared.dataset import codec
 from shared.dataset import format as fmt
 from shared.dataset.scene import CameraView, SceneData
-from shared.dataset.writer import PROTO_TOPICS, close_atomically, encode_scene, register_protobuf_channels
+from shared.dataset.writer import PROTO_TOPICS, encode_scene, register_protobuf_channels
+from shared.files import close_atomically, open_atomically
 
 if TYPE_CHECKING:
     from shared.grasp.episode import AttemptRecord, PlannedGrasp
@@ -85,10 +84,7 @@ class EpisodeRecorder:
 
     # --- file lifecycle ---------------------------------------------------------------------
     def __enter__(self) -> EpisodeRecorder:
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd, name = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=self.path.parent)
-        self._tmp = Path(name)
-        self._file = os.fdopen(fd, "wb")
+        self._file, self._tmp = open_atomically(self.path)
         self._writer = Writer(self._file, chunk_size=1 << 20, compression=CompressionType.ZSTD)
         self._writer.start(profile="", library="fedgrasp")
         self._register()
