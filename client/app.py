@@ -22,7 +22,7 @@ app = ClientApp()
 def train(msg: Message, context: Context) -> Message:
     import torch
 
-    from client.site_data import site_datasets
+    from scenarios.site_data import site_datasets
     from shared.nerf.data import ViewSampleDataset
     from shared.nerf.model import MVNeRF
     from shared.nerf.run import default_device

@@ -11,11 +11,12 @@ from pathlib import Path
 from client.supernode import join
 from server.transport import ClientTLS, require_secure, split_host_port
 from shared.cli import ArgumentParser, positive_int, run_command
+from shared.scenario_names import SITE_SCENARIOS
 
 
 def build_parser() -> ArgumentParser:
     p = ArgumentParser(prog="client", description="Run one fedgrasp site: its data stays here, only weights travel.")
-    p.add_argument("--scenario", required=True, help="prism-simple, ycb-simple, prism-clutter, ycb-clutter or pooled")
+    p.add_argument("--scenario", required=True, help=f"one of: {', '.join(SITE_SCENARIOS)}")
     p.add_argument("--superlink", default="127.0.0.1:9092", help="HOST:PORT of the server's SuperLink")
     p.add_argument("--data-dir", type=Path, default=Path("site-data"), help="where the site's rendered data is cached")
     p.add_argument("--seed", type=int, default=0, help="seed of the site's scenes (default: 0)")
@@ -34,14 +35,14 @@ def build_parser() -> ArgumentParser:
 
 
 def serve(args) -> int:
-    from client.site_data import site_datasets, site_scenarios
-    from scenarios.scenario import get_scenario
+    from scenarios.site_data import site_datasets
+    from shared.scenario_names import site_scenarios
     from scenarios.ycb import resolve_ycb_root
 
     host, _ = split_host_port(args.superlink)
     tls = ClientTLS.from_args(args.tls_ca, args.site_key)
     require_secure("client", host, tls, args.insecure, f"the SuperLink at {args.superlink}")
-    names = site_scenarios(args.scenario) if args.scenario == "pooled" else (get_scenario(args.scenario).name,)
+    names = site_scenarios(args.scenario)
     ycb_root = str(resolve_ycb_root(args.ycb_root)) if any(n.startswith("ycb") for n in names) else ""
     data_dir = args.data_dir.resolve()
     if args.preset:

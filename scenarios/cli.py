@@ -3,19 +3,16 @@
 from __future__ import annotations
 
 import json
-import multiprocessing
-import os
 import sys
 from pathlib import Path
 
-from tqdm import tqdm
-
-from scenarios.scenario import SCENARIOS, get_scenario
-from scenarios.ycb import default_ycb_root, resolve_ycb_root
+from scenarios.render import RenderJob, render_dataset
+from scenarios.ycb import default_ycb_root
 from shared.cli import ArgumentParser, positive_int, run_command
-from shared.dataset import DatasetReader, DatasetWriter
+from shared.dataset import DatasetReader
 from shared.errors import UserError
 from shared.presets import PRESETS, get_preset
+from shared.scenario_names import SCENARIOS
 
 INFO_KEYS = ("scenario", "preset", "seed", "scenes", "views_per_scene", "width", "height", "demos", "objects")
 
@@ -52,55 +49,14 @@ def build_parser() -> ArgumentParser:
     return parser
 
 
-def _check_output(path: Path) -> None:
-    parent = path.parent if str(path.parent) else Path(".")
-    if path.is_dir():
-        raise UserError(f"--out {path} is a directory; give a file name such as {path / 'scenes.mcap'}")
-    if not parent.is_dir():
-        raise UserError(f"--out: folder {parent} does not exist")
-    if not os.access(parent, os.W_OK):
-        raise UserError(f"--out: folder {parent} is not writable")
-
-
 def cmd_render(args) -> int:
-    from scenarios.generate import SceneJob, prepare_ycb, render_encoded
-    from scenarios.rendering import RENDERERS
-
-    spec = get_scenario(args.scenario)
-    if args.renderer not in RENDERERS:
-        raise UserError(f"unknown renderer {args.renderer!r}; valid renderers: {', '.join(RENDERERS)}")
     preset = get_preset(args.preset)
-    _check_output(args.out)
-    if args.test_views and args.views is not None:
-        raise UserError("--views and --test-views exclude each other (test views are the 9 views of table 3.2)")
-    ycb_root = None
-    if spec.object_set == "ycb":
-        ycb_root = resolve_ycb_root(args.ycb_root)
-        prepare_ycb(ycb_root)
-    views = 9 if args.test_views else (args.views or preset.render.views_per_scene)
-    scenes = args.scenes or preset.render.train_scenes
-    if args.first_scene < 0:
-        raise UserError(f"--first-scene must be 0 or more, got {args.first_scene}")
-    jobs = [SceneJob(spec.name, args.first_scene + k, args.seed, views, preset.render.width, preset.render.height,
-                     args.test_views, args.renderer, str(ycb_root) if ycb_root else None, not args.no_demos, position=k)
-            for k in range(scenes)]
-    info = {"scenario": spec.name, "preset": preset.name, "seed": args.seed, "views_per_scene": views,
-            "width": preset.render.width, "height": preset.render.height, "test_views": args.test_views,
-            "renderer": args.renderer, "demonstrations": not args.no_demos, "first_scene": args.first_scene}
-    with DatasetWriter(args.out, info) as writer:
-        if args.workers > 1:
-            pool = multiprocessing.get_context("spawn").Pool(min(args.workers, scenes))
-            results = pool.imap(render_encoded, jobs)
-        else:
-            pool, results = None, map(render_encoded, jobs)
-        try:
-            for messages, record in tqdm(results, total=scenes, desc=f"render {spec.name}", unit="scene", disable=None):
-                writer.write(messages, record)
-        finally:
-            if pool is not None:
-                pool.terminate()
-    kept = f"{writer.demos}/{writer.objects} objects demonstrated" if not args.no_demos else "no demonstrations"
-    print(f"wrote {args.out}: {writer.scenes} scenes x {views} views, {kept}", file=sys.stderr)
+    job = RenderJob(args.scenario, args.out, preset.name, preset.render, seed=args.seed, scenes=args.scenes,
+                    views=args.views, first_scene=args.first_scene, test_views=args.test_views,
+                    demos=not args.no_demos, renderer=args.renderer, workers=args.workers, ycb_root=args.ycb_root)
+    done = render_dataset(job)
+    kept = f"{done.demos}/{done.objects} objects demonstrated" if job.demos else "no demonstrations"
+    print(f"wrote {done.path}: {done.scenes} scenes x {done.views} views, {kept}", file=sys.stderr)
     return 0
 
 

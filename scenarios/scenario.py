@@ -13,6 +13,8 @@ import numpy as np
 
 from scenarios import prisms
 from shared.errors import UserError
+from shared.scenario_names import SCENARIOS as SCENARIO_NAMES
+from shared.scenario_names import check_scenario
 from shared.geometry import Pose
 from shared.geometry.transforms import axis_angle_to_quat, random_quaternion
 
@@ -33,22 +35,11 @@ class ScenarioSpec:
     max_objects: int = MAX_OBJECTS
 
 
-SCENARIOS: dict[str, ScenarioSpec] = {
-    s.name: s
-    for s in (
-        ScenarioSpec("prism-simple", "prism", "simple"),
-        ScenarioSpec("ycb-simple", "ycb", "simple"),
-        ScenarioSpec("prism-clutter", "prism", "clutter"),
-        ScenarioSpec("ycb-clutter", "ycb", "clutter"),
-    )
-}
+SCENARIOS: dict[str, ScenarioSpec] = {name: ScenarioSpec(name, *name.split("-")) for name in SCENARIO_NAMES}
 
 
 def get_scenario(name: str) -> ScenarioSpec:
-    try:
-        return SCENARIOS[name]
-    except KeyError:
-        raise UserError(f"unknown scenario {name!r}; valid scenarios: {', '.join(SCENARIOS)}") from None
+    return SCENARIOS[check_scenario(name)]
 
 
 def _add(world: World, item: dict, pose: Pose, ycb: YcbLibrary | None) -> SceneObject:

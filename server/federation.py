@@ -8,8 +8,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from shared.errors import UserError
+from shared.scenario_names import SITE_SCENARIOS
 
-SITE_SCENARIOS = ("prism-simple", "ycb-simple", "prism-clutter", "ycb-clutter", "pooled")
 
 
 @dataclass(frozen=True)

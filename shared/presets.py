@@ -8,23 +8,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from shared.compare.config import CompareConfig
+from shared.config.compare import CompareConfig
+from shared.config.grasp import GraspTrainConfig
+from shared.config.nerf import EncoderConfig, FieldConfig, NerfConfig, SamplingConfig, TrainConfig, ViTConfig
+from shared.config.policy import PolicyConfig
+from shared.config.render import RenderPreset
 from shared.errors import UserError
-from shared.grasp.config import GraspTrainConfig
-from shared.grasp.policy import PolicyConfig
-from shared.nerf.config import EncoderConfig, FieldConfig, NerfConfig, SamplingConfig, TrainConfig
-from shared.nerf.vit import ViTConfig
-
-
-@dataclass(frozen=True)
-class RenderPreset:
-    """Dataset rendering: image size, views per scene and scene counts per scenario."""
-
-    width: int
-    height: int
-    views_per_scene: int
-    train_scenes: int  # per scenario
-    test_scenes: int  # per scenario (NVS evaluation)
 
 
 @dataclass(frozen=True)

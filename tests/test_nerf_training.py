@@ -13,7 +13,7 @@ from scenarios.cli import main as scenarios
 from shared.errors import UserError
 from shared.metrics import psnr
 from shared.nerf.checkpoints import load_backbone, save_backbone
-from shared.nerf.config import TrainConfig
+from shared.config.nerf import TrainConfig
 from shared.nerf.data import ViewSampleDataset, view_tensors
 from shared.nerf.evaluate import render_view
 from shared.nerf.model import MVNeRF

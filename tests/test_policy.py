@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from shared.errors import UserError
-from shared.grasp.policy import (PolicyConfig, PolicyStep, RankedGrasps, fuse_views, load_policy_config, optimise,
-                                 save_policy_config)
+from shared.config.policy import PolicyConfig, load_policy_config, save_policy_config
+from shared.grasp.policy import PolicyStep, RankedGrasps, fuse_views, optimise
 from shared.grasp.poses import WorkspaceBox, axis_angle_to_quat, uniform_poses
 
 P_STAR = torch.tensor([0.05, -0.03, 0.12])

@@ -1,6 +1,6 @@
 """A site's data: rendered once, cached by scenario, preset, seed and counts, reused after restarts."""
 
-from client.site_data import site_datasets
+from scenarios.site_data import site_datasets
 from shared.dataset import DatasetReader
 from shared.presets import get_preset
 

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from shared.cli import output_file, positive_int
 
-SCENARIO_NAMES = ("prism-simple", "ycb-simple", "prism-clutter", "ycb-clutter")
+from shared.scenario_names import SCENARIOS as SCENARIO_NAMES
 
 
 def scenario_list(text: str) -> list[str]:
@@ -45,7 +45,7 @@ def run(args) -> int:
     from shared.grasp.episode import evaluate_scenarios
     from shared.grasp.model import load_grasp_model
     from shared.grasp.planning import model_planner_factory
-    from shared.grasp.policy import load_policy_config
+    from shared.config.policy import load_policy_config
     from shared.nerf.run import default_device
     from shared.presets import get_preset
 

@@ -30,7 +30,7 @@ def run(args) -> int:
     from shared.grasp.calibration import load_observation
     from shared.grasp.model import load_grasp_model
     from shared.grasp.planning import grasps_json, plan_grasps
-    from shared.grasp.policy import load_policy_config
+    from shared.config.policy import load_policy_config
     from shared.nerf.run import default_device
     from shared.presets import get_preset
 

@@ -32,7 +32,7 @@ def run(args) -> int:
     from shared.errors import UserError
     from shared.grasp.model import load_grasp_model
     from shared.grasp.planning import model_planner_factory
-    from shared.grasp.policy import save_policy_config
+    from shared.config.policy import save_policy_config
     from shared.grasp.tuning import held_out_records, history, plot_history, suggest, tune
     from shared.nerf.run import default_device
     from shared.presets import get_preset

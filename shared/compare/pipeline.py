@@ -66,30 +66,24 @@ class Comparison:
 
 def render_data(c: Comparison) -> dict:
     """The sites' training data (seed 0; `pooled` = the four files), test sets and the grasp set."""
-    from client.site_data import site_datasets
-    from scenarios.cli import main as scenarios
+    from scenarios.render import RenderJob, render_dataset
+    from scenarios.site_data import site_datasets
 
-    data = c.path("data")
-    sites = {s: str(site_datasets(s, c.preset, 0, data / "sites", c.ycb_root)[0]) for s in SCENARIOS}
+    data, p = c.path("data"), c.preset
+    sites = {s: str(site_datasets(s, p, 0, data / "sites", c.ycb_root)[0]) for s in SCENARIOS}
     tests = {}
     for s in SCENARIOS:
         path = data / f"test-{s}.mcap"
         if not path.exists():
-            _render(scenarios, ["--scenario", s, "--preset", c.preset.name, "--seed", str(TEST_SEED), "--test-views",
-                                "--scenes", str(c.preset.render.test_scenes), "--no-demos", "--out", str(path)], c.ycb_root)
+            render_dataset(RenderJob(s, path, p.name, p.render, seed=TEST_SEED, scenes=p.render.test_scenes,
+                                     test_views=True, demos=False, ycb_root=c.ycb_root))
         tests[s] = str(path)
     grasp = data / "grasp-prism-simple.mcap"
     if not grasp.exists():
-        _render(scenarios, ["--scenario", "prism-simple", "--preset", c.preset.name, "--seed", str(GRASP_SEED),
-                            "--out", str(grasp)], c.ycb_root)
+        render_dataset(RenderJob("prism-simple", grasp, p.name, p.render, seed=GRASP_SEED, ycb_root=c.ycb_root))
     manifest = {"sites": sites, "test": tests, "grasp": str(grasp)}
     atomic_write_json(c.path("data", "manifest.json"), manifest)
     return manifest
-
-
-def _render(main, args: list[str], ycb_root: str | None) -> None:
-    if main(["render", *args, *(["--ycb-root", ycb_root] if ycb_root else [])]) != 0:
-        raise UserError(f"scenarios render {' '.join(args)} failed")
 
 
 def train_pool(c: Comparison, manifest: dict) -> dict:

@@ -19,7 +19,7 @@ from shared.errors import UserError
 from shared.grasp.embedding import support_embeddings
 from shared.grasp.readout import GraspValueReadout, ReadoutConfig
 from shared.grasp.spd import SupportPoseGeometry
-from shared.nerf.config import NerfConfig
+from shared.config.nerf import NerfConfig
 from shared.nerf.field import SourceViews
 from shared.nerf.model import MVNeRF
 

@@ -9,7 +9,8 @@ from __future__ import annotations
 import torch
 
 from shared.grasp.model import GraspValueModel, observation_value_fn
-from shared.grasp.policy import PolicyConfig, RankedGrasps, optimise
+from shared.config.policy import PolicyConfig
+from shared.grasp.policy import RankedGrasps, optimise
 from shared.grasp.poses import WorkspaceBox
 
 

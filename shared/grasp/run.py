@@ -18,7 +18,7 @@ from tqdm import tqdm
 
 from shared.dataset.reader import fingerprint
 from shared.errors import UserError
-from shared.grasp.config import VARIANTS
+from shared.config.grasp import VARIANTS
 from shared.grasp.data import GraspSampleDataset
 from shared.grasp.model import GraspValueModel, load_grasp_model, save_grasp_model
 from shared.grasp.train import make_optimizer, training_step

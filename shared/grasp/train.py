@@ -13,7 +13,7 @@ import time
 
 import torch
 
-from shared.grasp.config import GraspTrainConfig
+from shared.config.grasp import GraspTrainConfig
 from shared.grasp.gradients import embedding_jacobian, naive_value_and_pose_gradient, value_and_pose_gradient
 from shared.grasp.losses import pose_loss, pose_negatives, trajectory_loss, trajectory_samples
 from shared.grasp.model import GraspValueModel

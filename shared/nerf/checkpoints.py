@@ -9,7 +9,7 @@ import torch
 
 from shared.checkpoint import load_checkpoint, save_checkpoint
 from shared.errors import UserError
-from shared.nerf.config import NerfConfig
+from shared.config.nerf import NerfConfig
 from shared.nerf.model import MVNeRF
 
 KIND = "mvnerf"

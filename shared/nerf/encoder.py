@@ -10,7 +10,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from shared.nerf.config import EncoderConfig
+from shared.config.nerf import EncoderConfig
 from shared.nerf.vit import VisionTransformer
 
 VIT_SCALES = (4, 8, 16, 32)  # the taps become maps at 1/4, 1/8, 1/16, 1/32 of the ViT input

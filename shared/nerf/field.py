@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from shared.nerf.config import FieldConfig
+from shared.config.nerf import FieldConfig
 from shared.nerf.encoding import encoded_size, positional_encoding
 
 

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from shared.nerf.config import NerfConfig
+from shared.config.nerf import NerfConfig
 from shared.nerf.encoder import VisualEmbedding
 from shared.nerf.field import FieldOutput, MultiViewField, SourceViews
 from shared.nerf.renderer import RenderResult, volume_render

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from shared.nerf.config import TrainConfig
+from shared.config.nerf import TrainConfig
 
 
 def lr_factor(step: int, total_steps: int, cfg: TrainConfig) -> float:

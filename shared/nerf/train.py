@@ -12,7 +12,7 @@ import torch
 import torch.nn.functional as F
 from torch.utils.data import DataLoader
 
-from shared.nerf.config import TrainConfig
+from shared.config.nerf import TrainConfig
 from shared.nerf.data import ViewSampleDataset
 from shared.nerf.model import MVNeRF
 from shared.nerf.rays import pixel_rays

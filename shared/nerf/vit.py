@@ -9,13 +9,13 @@ blocks, the last one after the final ``norm``, each reshaped to a ``(B, D, grid,
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from shared.config.nerf import ViTConfig
 from shared.errors import UserError
 
 IGNORED_PREFIXES = ("head.", "fc_norm.")  # classifier parts of a timm checkpoint the taps never use
@@ -23,21 +23,6 @@ IGNORED_PREFIXES = ("head.", "fc_norm.")  # classifier parts of a timm checkpoin
 
 class ViTWeightsError(UserError):
     """A ViT checkpoint that cannot be read or does not fit the model; the message is one line."""
-
-
-@dataclass(frozen=True)
-class ViTConfig:
-    image_size: int = 224      # square input side (images are resized to this by the caller)
-    patch_size: int = 16
-    dim: int = 768
-    depth: int = 12
-    heads: int = 12
-    mlp_ratio: float = 4.0
-    # paper: ViT-B/16 at 224 (the defaults); tiny/small presets use e.g. image_size=64, patch 8/16, dim 96-192, depth 4, heads 3
-
-    @property
-    def grid(self) -> int:
-        return self.image_size // self.patch_size
 
 
 class PatchEmbed(nn.Module):

@@ -33,7 +33,7 @@ def federate(tmp: Path, preset: str, rounds: int) -> list[dict]:
     port = free_port()
     sites = [tmp / f"{preset}-site{k}" for k in range(2)]
     for k, site in enumerate(sites):  # render the sites' data up front: rounds then time training, not rendering
-        subprocess.run([str(BIN / "python"), "-c", "import sys; from client.site_data import site_datasets; "
+        subprocess.run([str(BIN / "python"), "-c", "import sys; from scenarios.site_data import site_datasets; "
                         "from shared.presets import get_preset; "
                         f"site_datasets('prism-simple', get_preset('{preset}'), {k}, '{site}')"], check=True)
     clients = [subprocess.Popen([str(BIN / "client"), "--scenario", "prism-simple", "--seed", str(k), "--superlink",

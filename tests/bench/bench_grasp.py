@@ -234,7 +234,7 @@ def test_value_evaluations(report, threads, observations):
         f"Q(o, a) of {EVAL_CANDIDATES} candidates uniform in the workspace (one (1, N) call of `GraspValueModel.values`), "
         "1-view model on one view, 3-view model on three; the image features are encoded beforehand (not timed).",
         "*forward + backward to the poses* = the values and `torch.autograd.grad` w.r.t. position and quaternion (a policy",
-        f"step's work without Adam). *chunk* = candidates per field call (`-`: all at once, as the planning path calls it).",
+        "step's work without Adam). *chunk* = candidates per field call (`-`: all at once, as the planning path calls it).",
         f"Best of {REPEATS} after a counted warm-up. MFLOP per candidate counted with FlopCounterMode; the reference is "
         "(M, W) @ (W, W) with M = candidates x 42 x views, forward only or forward + backward to the left operand.", "",
         "| preset | views | candidates | mode | chunk | ms per batch | evaluations/s | MFLOP per candidate | GFLOP/s "

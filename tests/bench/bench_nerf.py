@@ -488,7 +488,7 @@ def test_thread_scaling(report, threads):
     """The reference matmul (tiny and small f1 shapes) and the elementwise probe at 1 thread and at each core."""
     one, many, usable = report["threads_probe"]
     counts = sorted({1, usable, threads})
-    rows = [f"| exp over 64k floats (us) | " + " | ".join(
+    rows = ["| exp over 64k floats (us) | " + " | ".join(
         f"{1e6 * (one if n == 1 else many if n == usable else elementwise_probe(n)):.0f}" for n in counts) + " |"]
     saved = torch.get_num_threads()
     try:

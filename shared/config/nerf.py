@@ -1,11 +1,25 @@
-"""Typed configuration of the mVNeRF backbone and its training (values per preset: shared.presets)."""
+"""Typed configuration of the mVNeRF backbone (its ViT, encoder, field, sampling) and its training
+(values per preset: shared.presets)."""
 
 from __future__ import annotations
 
 import dataclasses
 from dataclasses import asdict, dataclass
 
-from shared.nerf.vit import ViTConfig
+
+@dataclass(frozen=True)
+class ViTConfig:
+    image_size: int = 224      # square input side (images are resized to this by the caller)
+    patch_size: int = 16
+    dim: int = 768
+    depth: int = 12
+    heads: int = 12
+    mlp_ratio: float = 4.0
+    # paper: ViT-B/16 at 224 (the defaults); tiny/small presets use e.g. image_size=64, patch 8/16, dim 96-192, depth 4, heads 3
+
+    @property
+    def grid(self) -> int:
+        return self.image_size // self.patch_size
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,90 @@
+"""The implicit policy's settings (thesis 3.2.4, table 4.2) and their TOML file
+(`eval-grasp --policy`, `tune`'s output): top-level `key = value` lines, one per field."""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any
+
+from shared.errors import UserError
+from shared.files import atomic_write_bytes
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    candidates: int = 8000  # L, initial candidates uniform in the workspace
+    steps: int = 32  # gradient-ascent steps
+    lr_t: float = 0.01  # initial learning rate of the translation optimiser
+    decay_t: float = 0.93  # its per-step exponential decay
+    lr_r: float = 0.98  # initial learning rate of the rotation (quaternion) optimiser
+    decay_r: float = 0.95  # its per-step exponential decay
+    batch: int = 2048  # candidates optimised together (memory bound only; no effect on results)
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.type == "int":
+                if isinstance(value, bool) or not isinstance(value, int):
+                    raise UserError(f"policy config: {f.name} must be an integer, got {value!r}")
+            elif isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise UserError(f"policy config: {f.name} must be a finite number, got {value!r}")
+            elif isinstance(value, int):
+                object.__setattr__(self, f.name, float(value))
+        limits = {"candidates": (1, None), "steps": (0, None), "batch": (1, None), "lr_t": (0.0, None),
+                  "lr_r": (0.0, None), "decay_t": (0.0, 1.0), "decay_r": (0.0, 1.0)}
+        for name, (lo, hi) in limits.items():
+            value = getattr(self, name)
+            if value < lo or (hi is not None and value > hi):
+                bound = f">= {lo}" if hi is None else f"in [{lo}, {hi}]"
+                raise UserError(f"policy config: {name} must be {bound}, got {value!r}")
+
+    @staticmethod
+    def field_names() -> tuple[str, ...]:
+        return tuple(f.name for f in fields(PolicyConfig))
+
+    @staticmethod
+    def from_dict(data: Mapping[str, Any]) -> PolicyConfig:
+        """A config from a flat mapping of field names; absent fields keep their defaults."""
+        valid = PolicyConfig.field_names()
+        unknown = sorted(str(k) for k in data if k not in valid)
+        if unknown:
+            raise UserError(f"policy config: unknown key(s) {', '.join(unknown)}; valid keys: {', '.join(valid)}")
+        return PolicyConfig(**dict(data))
+
+    def to_dict(self) -> dict[str, int | float]:
+        return asdict(self)
+
+
+def load_policy_config(path: Path) -> PolicyConfig:
+    """Read a TOML file of top-level `key = value` lines (keys: the PolicyConfig fields)."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise UserError(f"policy config not found: {path}") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise UserError(f"cannot read policy config {path}: {e}".splitlines()[0]) from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise UserError(f"policy config {path} is not valid TOML ({e})".splitlines()[0]) from None
+    try:
+        return PolicyConfig.from_dict(data)
+    except UserError as e:
+        raise UserError(f"{path}: {e}") from None
+
+
+def save_policy_config(cfg: PolicyConfig, path: Path) -> None:
+    """Write `cfg` as TOML atomically (a temporary file in the same folder, then os.replace)."""
+    path = Path(path)
+    lines = ["# fedgrasp implicit-policy configuration (thesis 3.2.4)"]
+    for name, value in cfg.to_dict().items():
+        lines.append(f"{name} = {value!r}")  # int and finite-float reprs are valid TOML
+    try:
+        atomic_write_bytes(path, ("\n".join(lines) + "\n").encode())
+    except OSError as e:
+        raise UserError(f"cannot write policy config {path}: {e}".splitlines()[0]) from None
