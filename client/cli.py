@@ -36,8 +36,8 @@ def build_parser() -> ArgumentParser:
 
 def serve(args) -> int:
     from scenarios.site_data import site_datasets
-    from shared.scenario_names import site_scenarios
     from scenarios.ycb import resolve_ycb_root
+    from shared.scenario_names import site_scenarios
 
     host, _ = split_host_port(args.superlink)
     tls = ClientTLS.from_args(args.tls_ca, args.site_key)

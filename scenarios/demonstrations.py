@@ -18,7 +18,13 @@ from scenarios.world import SceneObject, World
 from scenarios.ycb import YcbLibrary
 from shared.dataset.scene import Demonstration
 from shared.geometry import Pose
-from shared.geometry.transforms import axis_angle_to_quat, matrix_to_quat, quat_angle, quat_multiply, quat_slerp
+from shared.geometry.transforms import (
+    axis_angle_to_quat,
+    matrix_to_quat,
+    quat_angle,
+    quat_multiply,
+    quat_slerp,
+)
 
 FINGER_CLEARANCE = 0.006  # fingertips stay this far above the table (m)
 MAX_GRASP_DEPTH = 0.04  # fingertips go at most this far below the object's top

@@ -6,9 +6,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from scenarios.gripper import Gripper, GripperConfig
+from scenarios.gripper import Gripper
 from scenarios.world import World
 from shared.geometry import Pose
+from shared.geometry.gripper import GripperConfig
 
 
 @dataclass(frozen=True)

@@ -6,8 +6,8 @@ from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
-from scenarios.bullet import pybullet
 
+from scenarios.bullet import pybullet
 from scenarios.world import TABLE_ID, World
 from shared.geometry import CameraIntrinsics, Pose
 from shared.geometry.camera import column_major, linearize_depth, opengl_view

@@ -13,10 +13,10 @@ import numpy as np
 
 from scenarios import prisms
 from shared.errors import UserError
-from shared.scenario_names import SCENARIOS as SCENARIO_NAMES
-from shared.scenario_names import check_scenario
 from shared.geometry import Pose
 from shared.geometry.transforms import axis_angle_to_quat, random_quaternion
+from shared.scenario_names import SCENARIOS as SCENARIO_NAMES
+from shared.scenario_names import check_scenario
 
 if TYPE_CHECKING:  # the world module loads PyBullet; commands that only list scenarios need not
     from scenarios.world import SceneObject, World

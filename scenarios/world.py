@@ -1,7 +1,7 @@
 """The simulated workspace: one PyBullet client, a table, and the scene's objects.
 
-World frame: origin at the centre of the table top, z up. The workspace is the box
-[-0.25, 0.25] x [-0.25, 0.25] x [0, 0.3] m above it.
+World frame: origin at the centre of the table top, z up; the workspace is
+`shared.geometry.workspace.Workspace`.
 """
 
 from __future__ import annotations
@@ -9,37 +9,19 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scenarios.bullet import EGLUnavailable, connect, pybullet, quiet_fd
 
+from scenarios.bullet import EGLUnavailable, connect, pybullet, quiet_fd
 from scenarios.prisms import PrismSpec
 from scenarios.ycb import YcbLibrary
 from shared.errors import UserError
 from shared.geometry import Pose
+from shared.geometry.workspace import Workspace
 
 TIME_STEP = 1.0 / 240.0
 TABLE_HALF_EXTENTS = (0.75, 0.75, 0.025)
 TABLE_RGBA = (0.36, 0.34, 0.32, 1.0)
 PRISM_DENSITY = 400.0  # kg / m^3 (wood-like)
 TABLE_ID = 255  # per-pixel id of the table in rendered id images
-
-
-@dataclass(frozen=True)
-class Workspace:
-    half_x: float = 0.25
-    half_y: float = 0.25
-    height: float = 0.3
-
-    @property
-    def lower(self) -> np.ndarray:
-        return np.array([-self.half_x, -self.half_y, 0.0])
-
-    @property
-    def upper(self) -> np.ndarray:
-        return np.array([self.half_x, self.half_y, self.height])
-
-    def contains(self, point: np.ndarray, margin: float = 0.0) -> bool:
-        p = np.asarray(point)
-        return bool(np.all(p >= self.lower - margin) and np.all(p <= self.upper + margin))
 
 
 @dataclass

@@ -13,7 +13,13 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from server.transport import ServerTLS, dial_host, load_certificate, names_host, require_secure
+from server.transport import (
+    ServerTLS,
+    dial_host,
+    load_certificate,
+    names_host,
+    require_secure,
+)
 from shared.cli import ArgumentParser, positive_int, run_command
 from shared.errors import UserError
 

@@ -11,7 +11,6 @@ from shared.errors import UserError
 from shared.scenario_names import SITE_SCENARIOS
 
 
-
 @dataclass(frozen=True)
 class Federation:
     name: str

@@ -10,7 +10,14 @@ from dataclasses import dataclass, field
 
 from shared.config.compare import CompareConfig
 from shared.config.grasp import GraspTrainConfig
-from shared.config.nerf import EncoderConfig, FieldConfig, NerfConfig, SamplingConfig, TrainConfig, ViTConfig
+from shared.config.nerf import (
+    EncoderConfig,
+    FieldConfig,
+    NerfConfig,
+    SamplingConfig,
+    TrainConfig,
+    ViTConfig,
+)
 from shared.config.policy import PolicyConfig
 from shared.config.render import RenderPreset
 from shared.errors import UserError

@@ -10,8 +10,8 @@ from typing import Any
 import torch
 
 from shared.checkpoint import load_checkpoint, save_checkpoint
-from shared.files import atomic_write_bytes, atomic_write_json
 from shared.errors import UserError
+from shared.files import atomic_write_bytes, atomic_write_json
 from shared.nerf.checkpoints import optimizer_tensors, restore_optimizer
 
 

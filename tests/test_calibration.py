@@ -11,7 +11,12 @@ import torch
 
 from shared.errors import UserError
 from shared.geometry.camera import CameraIntrinsics, look_at
-from shared.grasp.calibration import CameraCalibration, load_calibration, load_observation, save_calibration
+from shared.grasp.calibration import (
+    CameraCalibration,
+    load_calibration,
+    load_observation,
+    save_calibration,
+)
 
 W, H = 40, 30
 TARGET = np.array([0.02, -0.01, 0.05])

@@ -7,7 +7,13 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from shared.dataset import CameraView, DatasetReader, DatasetWriter, Demonstration, SceneData
+from shared.dataset import (
+    CameraView,
+    DatasetReader,
+    DatasetWriter,
+    Demonstration,
+    SceneData,
+)
 from shared.dataset import format as fmt
 from shared.dataset.writer import encode_scene
 from shared.errors import UserError

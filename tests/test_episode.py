@@ -9,17 +9,25 @@ from mcap.reader import make_reader
 
 from scenarios.demonstrations import prism_candidates
 from scenarios.generate import scene_rng
-from scenarios.gripper import GripperConfig
 from scenarios.grasping import GraspSettings
 from scenarios.prisms import PrismSpec, centred, shape_parts
 from scenarios.rendering import Light
 from scenarios.scenario import SCENARIOS, build_scene, get_scenario
 from scenarios.world import World
 from shared.geometry import CameraIntrinsics, Pose
+from shared.geometry.gripper import GripperConfig
 from shared.geometry.transforms import matrix_to_quat
 from shared.grasp import recording
-from shared.grasp.episode import (EpisodeConfig, EpisodeScene, PlannedGrasp, eval_stream, evaluate_scenarios,
-                                  open_scene, play_episode, run_episode)
+from shared.grasp.episode import (
+    EpisodeConfig,
+    EpisodeScene,
+    PlannedGrasp,
+    eval_stream,
+    evaluate_scenarios,
+    open_scene,
+    play_episode,
+    run_episode,
+)
 from shared.grasp.recording import EpisodeRecorder
 
 TOP_DOWN = matrix_to_quat(np.array([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]]))  # approach -z

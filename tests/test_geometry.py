@@ -1,10 +1,23 @@
 import numpy as np
 import pytest
 
-from shared.geometry import CameraIntrinsics, Pose, look_at, project_points, spherical_camera_pose
+from shared.geometry import (
+    CameraIntrinsics,
+    Pose,
+    look_at,
+    project_points,
+    spherical_camera_pose,
+)
 from shared.geometry.camera import linearize_depth, opengl_view
-from shared.geometry.transforms import (axis_angle_to_quat, matrix_to_quat, quat_angle, quat_multiply, quat_slerp,
-                                        quat_to_matrix, random_quaternion)
+from shared.geometry.transforms import (
+    axis_angle_to_quat,
+    matrix_to_quat,
+    quat_angle,
+    quat_multiply,
+    quat_slerp,
+    quat_to_matrix,
+    random_quaternion,
+)
 
 
 def test_quaternion_matrix_round_trip():

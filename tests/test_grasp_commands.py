@@ -8,9 +8,9 @@ import pytest
 import torch
 
 from shared.commands import main as fedgrasp
+from shared.config.policy import load_policy_config
 from shared.dataset import DatasetReader
 from shared.grasp.calibration import CameraCalibration, save_calibration
-from shared.config.policy import load_policy_config
 from shared.nerf.checkpoints import save_backbone
 from shared.nerf.model import MVNeRF
 from shared.presets import get_preset

@@ -5,21 +5,35 @@ import math
 import pytest
 import torch
 import torch.nn.functional as F
-
 from synthetic import tiny_scene
 
+from shared.geometry.workspace import Workspace
 from shared.grasp.embedding import support_embeddings
-from shared.grasp.gradients import (bilinear_grid_sample, embedding_jacobian, naive_value_and_pose_gradient,
-                                    value_and_pose_gradient)
-from shared.grasp.losses import pose_loss, pose_negatives, trajectory_loss, trajectory_samples
-from shared.grasp.poses import WorkspaceBox, perturbed_poses, quat_multiply, random_quaternions, uniform_poses
+from shared.grasp.gradients import (
+    bilinear_grid_sample,
+    embedding_jacobian,
+    naive_value_and_pose_gradient,
+    value_and_pose_gradient,
+)
+from shared.grasp.losses import (
+    pose_loss,
+    pose_negatives,
+    trajectory_loss,
+    trajectory_samples,
+)
+from shared.grasp.poses import (
+    perturbed_poses,
+    quat_multiply,
+    random_quaternions,
+    uniform_poses,
+)
 from shared.grasp.readout import GraspValueReadout, ReadoutConfig
 from shared.grasp.spd import decompose
 from shared.nerf.model import MVNeRF
 from shared.presets import get_preset
 
 DT = torch.float64
-BOX = WorkspaceBox()
+BOX = Workspace()
 
 
 def quat_angle(a, b):

@@ -2,13 +2,13 @@
 
 import pytest
 import torch
+from synthetic import tiny_scene
 from torch import nn
 from torch.overrides import TorchFunctionMode
 
-from synthetic import tiny_scene
-
+from shared.geometry.workspace import Workspace
 from shared.grasp.embedding import support_embeddings
-from shared.grasp.poses import WorkspaceBox, uniform_poses
+from shared.grasp.poses import uniform_poses
 from shared.grasp.readout import GraspValueReadout, ReadoutConfig
 from shared.grasp.spd import decompose
 from shared.nerf.model import MVNeRF
@@ -24,7 +24,7 @@ def model():
 
 
 def poses(B, N, seed=1):
-    p, q = uniform_poses(B * N, WorkspaceBox(), torch.Generator().manual_seed(seed), dtype=DT)
+    p, q = uniform_poses(B * N, Workspace(), torch.Generator().manual_seed(seed), dtype=DT)
     return p.reshape(B, N, 3), q.reshape(B, N, 4)
 
 

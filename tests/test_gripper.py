@@ -5,11 +5,12 @@ import xml.etree.ElementTree as ET
 import numpy as np
 import pytest
 
-from scenarios.gripper import GripperConfig, urdf_text
 from scenarios.grasping import execute_grasp, gripper_of
+from scenarios.gripper import urdf_text
 from scenarios.prisms import PrismSpec, centred, shape_parts
 from scenarios.world import World
 from shared.geometry import Pose
+from shared.geometry.gripper import GripperConfig
 from shared.geometry.transforms import matrix_to_quat
 
 TOP_DOWN_X = matrix_to_quat(np.array([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]]))  # approach -z, close along x

@@ -12,7 +12,13 @@ import pytest
 import torch
 from torch.nn import functional as F
 
-from shared.metrics.lpips import LPIPS, LpipsUnavailable, default_alexnet_path, linear_weights_path, load_lpips
+from shared.metrics.lpips import (
+    LPIPS,
+    LpipsUnavailable,
+    default_alexnet_path,
+    linear_weights_path,
+    load_lpips,
+)
 
 # torchvision alexnet().features: (key index, weight shape, stride, padding)
 CONVS = [

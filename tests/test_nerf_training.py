@@ -10,10 +10,10 @@ import torch
 
 import shared.nerf.run as run_module
 from scenarios.cli import main as scenarios
+from shared.config.nerf import TrainConfig
 from shared.errors import UserError
 from shared.metrics import psnr
 from shared.nerf.checkpoints import load_backbone, save_backbone
-from shared.config.nerf import TrainConfig
 from shared.nerf.data import ViewSampleDataset, view_tensors
 from shared.nerf.evaluate import render_view
 from shared.nerf.model import MVNeRF

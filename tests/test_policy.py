@@ -8,14 +8,15 @@ import os
 import pytest
 import torch
 
-from shared.errors import UserError
 from shared.config.policy import PolicyConfig, load_policy_config, save_policy_config
+from shared.errors import UserError
+from shared.geometry.workspace import Workspace
 from shared.grasp.policy import PolicyStep, RankedGrasps, fuse_views, optimise
-from shared.grasp.poses import WorkspaceBox, axis_angle_to_quat, uniform_poses
+from shared.grasp.poses import axis_angle_to_quat, uniform_poses
 
 P_STAR = torch.tensor([0.05, -0.03, 0.12])
 Q_STAR = axis_angle_to_quat(torch.tensor([0.3, -0.8, 0.5]))
-BOX = WorkspaceBox()
+BOX = Workspace()
 
 
 def peak(p: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
@@ -83,7 +84,7 @@ def test_step_sizes_follow_the_schedule_under_a_constant_gradient():
     c_t = torch.tensor([1.0, -2.0, 0.5])
     c_r = torch.tensor([0.3, -1.0, 2.0, -0.7])
     cfg = PolicyConfig(candidates=6, steps=5, lr_t=0.01, decay_t=0.7, lr_r=0.05, decay_r=0.6)
-    box = WorkspaceBox((-10.0, -10.0, -10.0), (10.0, 10.0, 10.0))  # never reached: no clamping
+    box = Workspace((-10.0, -10.0, -10.0), (10.0, 10.0, 10.0))  # never reached: no clamping
     pos, quat = uniform_poses(6, box, gen(4))
     states = [(pos, quat)]
     optimise(lambda p, q: p @ c_t + q @ c_r, box, cfg, gen(4),

@@ -4,7 +4,14 @@ import numpy as np
 import pytest
 
 from scenarios import cameras
-from scenarios.cameras import SPHERE_RADIUS, TEST_SOURCE_VIEWS, TEST_TARGET_VIEWS, ViewSpec, random_views, real_robot_views
+from scenarios.cameras import (
+    SPHERE_RADIUS,
+    TEST_SOURCE_VIEWS,
+    TEST_TARGET_VIEWS,
+    ViewSpec,
+    random_views,
+    real_robot_views,
+)
 from scenarios.prisms import PrismSpec, centred, shape_parts
 from scenarios.rendering import Light, Renderer
 from scenarios.world import TABLE_ID, World

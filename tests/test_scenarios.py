@@ -9,9 +9,10 @@ import pytest
 
 from scenarios.grasping import execute_grasp
 from scenarios.scenario import SCENARIOS, rebuild_scene
-from scenarios.world import World, Workspace
+from scenarios.world import World
 from scenarios.ycb import YcbLibrary
 from shared.dataset import DatasetReader
+from shared.geometry.workspace import Workspace
 
 
 def scene_signature(path):

@@ -6,7 +6,13 @@ import math
 
 import pytest
 
-from shared.grasp.scoring import Attempt, EpisodeScore, aggregate, mean_over_scenarios, score_episode
+from shared.grasp.scoring import (
+    Attempt,
+    EpisodeScore,
+    aggregate,
+    mean_over_scenarios,
+    score_episode,
+)
 
 F = Attempt(False)
 

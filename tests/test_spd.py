@@ -5,8 +5,13 @@ import math
 import pytest
 import torch
 
-from scenarios.gripper import GripperConfig
-from shared.grasp.poses import axis_angle_to_quat, quat_multiply, quat_to_matrix, random_quaternions
+from shared.geometry.gripper import GripperConfig
+from shared.grasp.poses import (
+    axis_angle_to_quat,
+    quat_multiply,
+    quat_to_matrix,
+    random_quaternions,
+)
 from shared.grasp.spd import SupportPoseGeometry, decompose
 
 DT = torch.float64

@@ -11,7 +11,7 @@ import torch.nn.functional as F
 from safetensors.torch import save_file
 
 from shared.config.nerf import ViTConfig
-from shared.nerf.vit import ViTWeightsError, VisionTransformer, load_timm_weights
+from shared.nerf.vit import VisionTransformer, ViTWeightsError, load_timm_weights
 
 TINY = ViTConfig(image_size=32, patch_size=8, dim=48, depth=4, heads=3)
 

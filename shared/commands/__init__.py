@@ -7,7 +7,17 @@ from __future__ import annotations
 import sys
 
 from shared.cli import ArgumentParser, run_command
-from shared.commands import compare, demo, eval_grasp, eval_nerf, landscape, plan, train_grasp, train_nerf, tune
+from shared.commands import (
+    compare,
+    demo,
+    eval_grasp,
+    eval_nerf,
+    landscape,
+    plan,
+    train_grasp,
+    train_nerf,
+    tune,
+)
 
 COMMANDS = (train_nerf, eval_nerf, train_grasp, landscape, eval_grasp, tune, plan, compare, demo)
 

@@ -6,7 +6,6 @@ import sys
 from pathlib import Path
 
 from shared.cli import output_file, positive_int
-
 from shared.scenario_names import SCENARIOS as SCENARIO_NAMES
 
 
@@ -41,11 +40,11 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
+    from shared.config.policy import load_policy_config
     from shared.files import atomic_write_json
     from shared.grasp.episode import evaluate_scenarios
     from shared.grasp.model import load_grasp_model
     from shared.grasp.planning import model_planner_factory
-    from shared.config.policy import load_policy_config
     from shared.nerf.run import default_device
     from shared.presets import get_preset
 

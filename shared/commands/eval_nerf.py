@@ -24,8 +24,8 @@ def add_parser(sub) -> None:
 def run(args) -> int:
     import torch
 
-    from shared.files import atomic_write_json
     from shared.errors import UserError
+    from shared.files import atomic_write_json
     from shared.metrics.lpips import LpipsUnavailable, load_lpips
     from shared.nerf.checkpoints import load_backbone
     from shared.nerf.evaluate import evaluate_dataset, summarise

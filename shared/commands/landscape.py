@@ -24,9 +24,9 @@ def add_parser(sub) -> None:
 def run(args) -> int:
     import torch
 
-    from shared.files import atomic_write_json
     from shared.dataset import DatasetReader
     from shared.errors import UserError
+    from shared.files import atomic_write_json
     from shared.grasp.landscape import landscapes, save_landscapes
     from shared.grasp.model import load_grasp_model, observation_value_fn
     from shared.nerf.data import view_tensors

@@ -26,11 +26,11 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
+    from shared.config.policy import load_policy_config
     from shared.files import atomic_write_json
     from shared.grasp.calibration import load_observation
     from shared.grasp.model import load_grasp_model
     from shared.grasp.planning import grasps_json, plan_grasps
-    from shared.config.policy import load_policy_config
     from shared.nerf.run import default_device
     from shared.presets import get_preset
 

@@ -22,9 +22,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from shared.files import atomic_write_json
 from shared.compare.reference import BACKBONES, SCENARIOS
 from shared.errors import UserError
+from shared.files import atomic_write_json
 from shared.presets import Preset
 
 log = logging.getLogger(__name__)

@@ -1,7 +1,17 @@
 """Rigid transforms and the pinhole camera model (numpy)."""
 
-from shared.geometry.camera import CameraIntrinsics, look_at, project_points, spherical_camera_pose
-from shared.geometry.transforms import Pose, quat_multiply, quat_to_matrix, matrix_to_quat
+from shared.geometry.camera import (
+    CameraIntrinsics,
+    look_at,
+    project_points,
+    spherical_camera_pose,
+)
+from shared.geometry.transforms import (
+    Pose,
+    matrix_to_quat,
+    quat_multiply,
+    quat_to_matrix,
+)
 
 __all__ = [
     "CameraIntrinsics",

@@ -36,8 +36,8 @@ import cv2
 import numpy as np
 import torch
 
-from shared.files import atomic_write_bytes
 from shared.errors import UserError
+from shared.files import atomic_write_bytes
 from shared.geometry.camera import CameraIntrinsics
 from shared.geometry.transforms import Pose
 

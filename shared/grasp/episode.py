@@ -35,7 +35,14 @@ from scenarios.world import World
 from scenarios.ycb import YcbLibrary, resolve_ycb_root
 from shared.dataset.scene import CameraView
 from shared.geometry import CameraIntrinsics, Pose
-from shared.grasp.scoring import METRICS, Attempt, EpisodeScore, aggregate, mean_over_scenarios, score_episode
+from shared.grasp.scoring import (
+    METRICS,
+    Attempt,
+    EpisodeScore,
+    aggregate,
+    mean_over_scenarios,
+    score_episode,
+)
 
 if TYPE_CHECKING:
     from shared.grasp.recording import EpisodeRecorder

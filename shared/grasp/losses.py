@@ -30,13 +30,14 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from shared.grasp.poses import WorkspaceBox, clamp_to_box, perturbed_poses, uniform_poses
+from shared.geometry.workspace import Workspace
+from shared.grasp.poses import clamp_to_box, perturbed_poses, uniform_poses
 
 NEAR_TRANSLATION = 0.02  # m, std per axis
 NEAR_ROTATION = math.radians(15.0)  # rad, std per rotation-vector axis
 
 
-def pose_negatives(position: torch.Tensor, quaternion: torch.Tensor, box: WorkspaceBox = WorkspaceBox(),
+def pose_negatives(position: torch.Tensor, quaternion: torch.Tensor, box: Workspace = Workspace(),
                    total: int = 191, near: int = 24, near_translation: float = NEAR_TRANSLATION,
                    near_rotation: float = NEAR_ROTATION,
                    generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:

@@ -15,11 +15,11 @@ import torch
 from torch import nn
 
 from shared.checkpoint import load_checkpoint, save_checkpoint
+from shared.config.nerf import NerfConfig
 from shared.errors import UserError
 from shared.grasp.embedding import support_embeddings
 from shared.grasp.readout import GraspValueReadout, ReadoutConfig
 from shared.grasp.spd import SupportPoseGeometry
-from shared.config.nerf import NerfConfig
 from shared.nerf.field import SourceViews
 from shared.nerf.model import MVNeRF
 
@@ -36,7 +36,7 @@ class GraspValueModel(nn.Module):
     @staticmethod
     def create(backbone: MVNeRF, views: int, variant: str, geometry: SupportPoseGeometry | None = None,
                readout_cfg: ReadoutConfig | None = None) -> GraspValueModel:
-        from scenarios.gripper import GripperConfig
+        from shared.geometry.gripper import GripperConfig
 
         geometry = geometry or SupportPoseGeometry.for_gripper(GripperConfig())
         readout = GraspValueReadout(readout_cfg or ReadoutConfig(), backbone.cfg.field.width)

@@ -8,14 +8,14 @@ from __future__ import annotations
 
 import torch
 
-from shared.grasp.model import GraspValueModel, observation_value_fn
 from shared.config.policy import PolicyConfig
+from shared.geometry.workspace import Workspace
+from shared.grasp.model import GraspValueModel, observation_value_fn
 from shared.grasp.policy import RankedGrasps, optimise
-from shared.grasp.poses import WorkspaceBox
 
 
 def plan_grasps(model: GraspValueModel, images: torch.Tensor, K: torch.Tensor, camera_from_world: torch.Tensor,
-                cfg: PolicyConfig, seed: int, box: WorkspaceBox = WorkspaceBox(), chunk: int | None = None) -> RankedGrasps:
+                cfg: PolicyConfig, seed: int, box: Workspace = Workspace(), chunk: int | None = None) -> RankedGrasps:
     """All candidates ranked by value, best first, for V views (V, 3, H, W) with K (V, 3, 3) and
     camera_from_world (V, 4, 4). Deterministic for a given seed."""
     device = next(model.parameters()).device

@@ -24,7 +24,8 @@ from dataclasses import dataclass
 import torch
 
 from shared.config.policy import PolicyConfig
-from shared.grasp.poses import WorkspaceBox, clamp_to_box, uniform_poses
+from shared.geometry.workspace import Workspace
+from shared.grasp.poses import clamp_to_box, uniform_poses
 
 ValueFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 """value_fn(positions (n, 3), quaternions (n, 4)) -> values (n,), differentiable in both."""
@@ -74,7 +75,7 @@ def _pose_gradients(value_fn: ValueFn, pos: torch.Tensor, quat: torch.Tensor) ->
     return (torch.zeros_like(pos) if g_pos is None else g_pos), (torch.zeros_like(quat) if g_quat is None else g_quat)
 
 
-def _ascend(value_fn: ValueFn, pos0: torch.Tensor, quat0: torch.Tensor, box: WorkspaceBox, cfg: PolicyConfig,
+def _ascend(value_fn: ValueFn, pos0: torch.Tensor, quat0: torch.Tensor, box: Workspace, cfg: PolicyConfig,
             batch: int, on_step: Callable[[PolicyStep], None] | None) -> tuple[torch.Tensor, torch.Tensor]:
     pos = pos0.clone().requires_grad_(True)
     quat = quat0.clone().requires_grad_(True)
@@ -97,7 +98,7 @@ def _ascend(value_fn: ValueFn, pos0: torch.Tensor, quat0: torch.Tensor, box: Wor
     return pos.detach(), quat.detach()
 
 
-def optimise(value_fn: ValueFn, box: WorkspaceBox, cfg: PolicyConfig = PolicyConfig(),
+def optimise(value_fn: ValueFn, box: Workspace, cfg: PolicyConfig = PolicyConfig(),
              generator: torch.Generator | None = None, device: torch.device | str | None = None,
              on_step: Callable[[PolicyStep], None] | None = None) -> RankedGrasps:
     """Run the implicit policy on `value_fn` and return all candidates ranked by final value.

@@ -2,23 +2,14 @@
 
 The same conventions as `shared.geometry.transforms` (numpy), in torch so that gradients flow
 to the pose. A pose maps gripper-frame points into the world frame; the workspace is the box
-of `scenarios.world.Workspace` (lower and upper corners).
+`shared.geometry.workspace.Workspace`.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 
-
-@dataclass(frozen=True)
-class WorkspaceBox:
-    lower: tuple[float, float, float] = (-0.25, -0.25, 0.0)
-    upper: tuple[float, float, float] = (0.25, 0.25, 0.3)
-
-    def tensors(self, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return like.new_tensor(self.lower), like.new_tensor(self.upper)
+from shared.geometry.workspace import Workspace
 
 
 def quat_to_matrix(q: torch.Tensor) -> torch.Tensor:
@@ -55,7 +46,7 @@ def random_quaternions(n: int, generator: torch.Generator | None = None, dtype=t
     return torch.where(q[:, 3:] < 0, -q, q)
 
 
-def uniform_poses(n: int, box: WorkspaceBox, generator: torch.Generator | None = None, dtype=torch.float32,
+def uniform_poses(n: int, box: Workspace, generator: torch.Generator | None = None, dtype=torch.float32,
                   device="cpu") -> tuple[torch.Tensor, torch.Tensor]:
     """n poses with positions uniform in the workspace box and uniformly random rotations."""
     lo, hi = torch.tensor(box.lower, dtype=dtype, device=device), torch.tensor(box.upper, dtype=dtype, device=device)
@@ -75,6 +66,6 @@ def perturbed_poses(position: torch.Tensor, quaternion: torch.Tensor, n: int, tr
     return position.unsqueeze(-2) + dp, q / q.norm(dim=-1, keepdim=True)
 
 
-def clamp_to_box(position: torch.Tensor, box: WorkspaceBox) -> torch.Tensor:
+def clamp_to_box(position: torch.Tensor, box: Workspace) -> torch.Tensor:
     lo, hi = box.tensors(position)
     return torch.maximum(torch.minimum(position, hi), lo)

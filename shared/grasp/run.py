@@ -16,16 +16,22 @@ import torch
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
+from shared.config.grasp import VARIANTS
 from shared.dataset.reader import fingerprint
 from shared.errors import UserError
-from shared.config.grasp import VARIANTS
 from shared.grasp.data import GraspSampleDataset
 from shared.grasp.model import GraspValueModel, load_grasp_model, save_grasp_model
 from shared.grasp.train import make_optimizer, training_step
 from shared.nerf.checkpoints import load_backbone
 from shared.nerf.run import build_model, default_device
 from shared.presets import Preset
-from shared.rundir import latest_checkpoint, restore_optimizer_of, save_optimizer, start_or_resume, truncate_metrics
+from shared.rundir import (
+    latest_checkpoint,
+    restore_optimizer_of,
+    save_optimizer,
+    start_or_resume,
+    truncate_metrics,
+)
 
 log = logging.getLogger(__name__)
 

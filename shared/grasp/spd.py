@@ -2,7 +2,7 @@
 
 Conventions
 -----------
-- Gripper frame = TCP frame of `scenarios.gripper.GripperConfig`: origin at the TCP, +z the
+- Gripper frame = TCP frame of `shared.geometry.gripper.GripperConfig`: origin at the TCP, +z the
   approach direction (palm -> fingertips), +x the closing axis, +y along the finger width.
 - A pose is a position (..., 3) and a quaternion (..., 4) in (x, y, z, w) order that map
   gripper-frame points into the world frame (as in `shared.grasp.poses`). The quaternion need not
@@ -33,7 +33,7 @@ import torch
 from shared.grasp.poses import quat_to_matrix
 
 if TYPE_CHECKING:  # the gripper module imports pybullet; the SPD only needs two of its numbers
-    from scenarios.gripper import GripperConfig
+    from shared.geometry.gripper import GripperConfig
 
 NUM_BASE_FRAMES = 6
 FINGER_AXIS_BEHIND_TIPS = 0.0075  # the finger axes lie this far behind the fingertips (m)

@@ -14,10 +14,19 @@ import time
 import torch
 
 from shared.config.grasp import GraspTrainConfig
-from shared.grasp.gradients import embedding_jacobian, naive_value_and_pose_gradient, value_and_pose_gradient
-from shared.grasp.losses import pose_loss, pose_negatives, trajectory_loss, trajectory_samples
+from shared.geometry.workspace import Workspace
+from shared.grasp.gradients import (
+    embedding_jacobian,
+    naive_value_and_pose_gradient,
+    value_and_pose_gradient,
+)
+from shared.grasp.losses import (
+    pose_loss,
+    pose_negatives,
+    trajectory_loss,
+    trajectory_samples,
+)
 from shared.grasp.model import GraspValueModel
-from shared.grasp.poses import WorkspaceBox
 
 
 def make_optimizer(model: GraspValueModel, cfg: GraspTrainConfig) -> torch.optim.Adam:
@@ -31,7 +40,7 @@ def make_optimizer(model: GraspValueModel, cfg: GraspTrainConfig) -> torch.optim
 
 
 def grasp_losses(model: GraspValueModel, batch: dict[str, torch.Tensor], cfg: GraspTrainConfig,
-                 generator: torch.Generator, box: WorkspaceBox = WorkspaceBox()) -> dict[str, torch.Tensor]:
+                 generator: torch.Generator, box: Workspace = Workspace()) -> dict[str, torch.Tensor]:
     """The losses of one batch (tensors on the model's device); `loss` is what to minimise."""
     with torch.set_grad_enabled(torch.is_grad_enabled() and not model.frozen_backbone):
         sources = model.encode(batch["images"], batch["K"], batch["camera_from_world"])

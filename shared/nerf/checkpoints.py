@@ -8,8 +8,8 @@ from typing import Any
 import torch
 
 from shared.checkpoint import load_checkpoint, save_checkpoint
-from shared.errors import UserError
 from shared.config.nerf import NerfConfig
+from shared.errors import UserError
 from shared.nerf.model import MVNeRF
 
 KIND = "mvnerf"

@@ -22,7 +22,13 @@ from shared.nerf.model import MVNeRF
 from shared.nerf.train import make_optimizer, steps_per_epoch, train_epoch
 from shared.nerf.vit import load_timm_weights
 from shared.presets import Preset
-from shared.rundir import latest_checkpoint, restore_optimizer_of, save_optimizer, start_or_resume, truncate_metrics
+from shared.rundir import (
+    latest_checkpoint,
+    restore_optimizer_of,
+    save_optimizer,
+    start_or_resume,
+    truncate_metrics,
+)
 
 log = logging.getLogger(__name__)
 

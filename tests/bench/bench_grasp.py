@@ -44,16 +44,24 @@ import math
 import statistics
 import time
 
+import benchkit
 import pytest
 import torch
+from benchkit import (
+    best_of,
+    counted,
+    fresh_backbone,
+    grasp_model,
+    observe,
+    recheck_threads,
+    threads_row_note,
+)
 
+from shared.geometry.workspace import Workspace
 from shared.grasp.model import GraspValueModel
-from shared.grasp.poses import WorkspaceBox, axis_angle_to_quat, quat_multiply, uniform_poses
+from shared.grasp.poses import axis_angle_to_quat, quat_multiply, uniform_poses
 from shared.grasp.train import make_optimizer, training_step
 from shared.presets import get_preset
-
-import benchkit
-from benchkit import best_of, counted, fresh_backbone, grasp_model, observe, recheck_threads, threads_row_note
 
 SEED = 0
 SUPPORT_POSES = 42
@@ -187,7 +195,7 @@ def test_training_step(report, threads, observations):
 # --- part 2: grasp-value evaluations ----------------------------------------------------------------
 def test_value_evaluations(report, threads, observations):
     rows = []
-    box = WorkspaceBox()
+    box = Workspace()
     for name in EVAL_PRESETS:
         width = get_preset(name).nerf.field.width
         backbone = fresh_backbone(name, SEED)

@@ -44,9 +44,17 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import benchkit
 import pytest
 import torch
 import torch.nn.functional as F
+from benchkit import (
+    best_of,
+    elementwise_probe,
+    fresh_backbone,
+    load_average,
+    recheck_threads,
+)
 from torch import nn
 from torch.utils.data import default_collate
 
@@ -56,11 +64,13 @@ from shared.nerf.encoding import positional_encoding
 from shared.nerf.field import MultiViewField, SourceViews, sample_views
 from shared.nerf.model import MVNeRF
 from shared.nerf.sampler import stratified_samples
-from shared.nerf.train import make_optimizer, sample_target_rays, step_generator, train_epoch
+from shared.nerf.train import (
+    make_optimizer,
+    sample_target_rays,
+    step_generator,
+    train_epoch,
+)
 from shared.presets import get_preset
-
-import benchkit
-from benchkit import best_of, elementwise_probe, fresh_backbone, load_average, recheck_threads
 
 SEED = 0
 SOURCE_VIEWS = 3

@@ -43,20 +43,27 @@ import math
 import resource
 import time
 
+import benchkit
 import numpy as np
 import torch
+from benchkit import (
+    best_of,
+    counted,
+    fresh_backbone,
+    observe,
+    recheck_threads,
+    threads_row_note,
+)
 
 from shared.geometry import Pose
+from shared.geometry.workspace import Workspace
 from shared.grasp.episode import EpisodeConfig, PlannedGrasp, run_episode
 from shared.grasp.model import GraspValueModel, observation_value_fn
 from shared.grasp.planning import model_planner_factory
 from shared.grasp.policy import optimise
-from shared.grasp.poses import WorkspaceBox, uniform_poses
+from shared.grasp.poses import uniform_poses
 from shared.nerf.model import MVNeRF
 from shared.presets import get_preset
-
-import benchkit
-from benchkit import best_of, counted, fresh_backbone, observe, recheck_threads, threads_row_note
 
 SEED = 0
 SUPPORT_POSES = 42
@@ -102,7 +109,7 @@ class PolicyRun:
     step_times: list[float]
 
 
-def timed_optimise(value_fn, box: WorkspaceBox, cfg) -> PolicyRun:
+def timed_optimise(value_fn, box: Workspace, cfg) -> PolicyRun:
     stamps: list[float] = []
     t0 = time.perf_counter()
     ranked = optimise(value_fn, box, cfg, generator=torch.Generator().manual_seed(SEED),
@@ -115,7 +122,7 @@ def timed_optimise(value_fn, box: WorkspaceBox, cfg) -> PolicyRun:
 
 
 def test_policy_throughput(report, threads):
-    box = WorkspaceBox()
+    box = Workspace()
     rows, split_rows = [], []
     for name, (view_counts, candidates, steps, runs, encoder_repeats) in POLICY_PLAN.items():
         preset = get_preset(name)

@@ -34,7 +34,9 @@ from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
 
+import benchkit
 import pytest
+from benchkit import REPO
 
 from scenarios.bullet import BulletClient, pybullet
 from scenarios.cameras import random_views
@@ -50,9 +52,6 @@ from shared.dataset.writer import DatasetWriter, encode_scene
 from shared.errors import UserError
 from shared.geometry.camera import CameraIntrinsics
 from shared.presets import get_preset
-
-import benchkit
-from benchkit import REPO
 
 YCB_ROOT = Path(os.environ.get("FEDGRASP_TEST_YCB_ROOT") or Path(__file__).resolve().parents[3] / "shared" / "assets" / "ycb")
 SEED = 0
