@@ -9,9 +9,9 @@ import sys
 from pathlib import Path
 
 from client.supernode import join
-from server.transport import ClientTLS, require_secure, split_host_port
 from shared.cli import ArgumentParser, positive_int, run_command
 from shared.scenario_names import SITE_SCENARIOS
+from shared.transport import ClientTLS, require_secure, split_host_port
 
 
 def build_parser() -> ArgumentParser:

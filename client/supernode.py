@@ -8,8 +8,8 @@ import threading
 import time
 from typing import IO
 
-from server.cli import stop_group
 from shared.errors import UserError
+from shared.processes import stop_group
 
 REJOIN_PAUSE = 5.0  # seconds between tries while the server refuses to activate this site
 NOT_ACTIVATED = ("the server refused this site: its key is not registered (`server --site-key NAME.pub`), or the server "

@@ -13,15 +13,17 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from server.transport import (
+from shared.cli import ArgumentParser, positive_int, run_command
+from shared.errors import UserError
+from shared.processes import stop_group
+from shared.transport import (
     ServerTLS,
     dial_host,
     load_certificate,
     names_host,
     require_secure,
+    spare_loopback_port,
 )
-from shared.cli import ArgumentParser, positive_int, run_command
-from shared.errors import UserError
 
 if TYPE_CHECKING:
     from server.site_keys import SiteKey
@@ -49,37 +51,6 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of the initial weights (default: 0)")
     p.add_argument("--resume", type=Path, metavar="DIR", help="continue the run in DIR from its last complete round")
     return p
-
-
-def detached_helpers(pid: int) -> list[int]:
-    """Flower's helpers that a process started in their own sessions (`flower-superexec --parent-pid PID`)."""
-    found = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                argv = (entry / "cmdline").read_bytes().split(b"\0")
-            except OSError:  # the process ended while we looked
-                continue
-            if b"--parent-pid" in argv and argv[argv.index(b"--parent-pid") + 1:][:1] == [str(pid).encode()]:
-                found.append(int(entry.name))
-    return found
-
-
-def stop_group(proc: subprocess.Popen, grace: float = 20.0) -> None:
-    """Stop a process we started, everything it started in its session, and its detached helpers."""
-    helpers = detached_helpers(proc.pid) if Path("/proc").is_dir() else []
-    for pid in helpers:
-        with contextlib.suppress(ProcessLookupError):
-            os.kill(pid, signal.SIGTERM)
-    if proc.poll() is None:
-        try:
-            os.killpg(proc.pid, signal.SIGTERM)
-            proc.wait(timeout=grace)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
-        except ProcessLookupError:  # already gone
-            return
 
 
 def wait_for_port(host: str, port: int, timeout: float, proc: subprocess.Popen) -> None:
@@ -138,12 +109,6 @@ def start_superlink(run_dir: Path, host: str, port: int, tls: ServerTLS | None, 
     return proc
 
 
-def spare_loopback_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def register_sites(run_dir: Path, tls: ServerTLS, keys: list[SiteKey]) -> None:
     """Register the sites' keys before any site can reach the SuperLink: on a first SuperLink that only
     listens on a spare loopback port; the database keeps them for the real start."""
@@ -183,7 +148,7 @@ def transport(args, run_dir: Path, clients: int) -> tuple[ServerTLS | None, list
 
 
 def serve(args) -> int:
-    from server.federation import load_federation
+    from shared.federation import load_federation
 
     if args.resume is not None:
         run_dir = args.resume

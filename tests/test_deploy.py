@@ -15,14 +15,14 @@ from cryptography.hazmat.primitives.asymmetric import ec
 
 from client.supernode import NOT_ACTIVATED, refusal
 from server.site_keys import load_site_keys
-from server.transport import (
+from shared.errors import UserError
+from shared.transport import (
     ClientTLS,
     ServerTLS,
     is_loopback,
     require_secure,
     split_host_port,
 )
-from shared.errors import UserError
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -5,9 +5,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from server.federation import FIELDS, load_federation
 from server.validation import update_problem, weighted_average
 from shared.errors import UserError
+from shared.federation import FIELDS, Federation, load_federation, save_federation
 
 FEDERATIONS = Path(__file__).resolve().parents[1] / "deploy" / "federations"
 
@@ -64,3 +64,10 @@ def test_bad_updates_are_named():
     assert "shape" in update_problem(ref, wrong)
     assert "dtype" in update_problem(ref, {**model(1), "w": model(1)["w"].astype(np.float64)})
     assert "keys" in update_problem(ref, {"w": model(1)["w"]})
+
+
+def test_a_saved_federation_reads_back_equal(tmp_path):
+    fed = Federation("fed", "tiny", 3, 4, 3, 900.0, 1, ("prism-simple", "ycb-simple", "prism-clutter", "ycb-clutter"))
+    path = save_federation(fed, tmp_path / "fed.toml")
+    assert load_federation(path) == fed
+    assert not list(tmp_path.glob(".*.tmp"))  # written under a temporary name, then renamed

@@ -1,7 +1,6 @@
 """The federation through Flower's real engine on 127.0.0.1: a server and two client processes."""
 
 import json
-import socket
 import subprocess
 import sys
 import time
@@ -11,20 +10,16 @@ import numpy as np
 import pytest
 from safetensors.numpy import load_file
 
+from shared.transport import spare_loopback_port
+
 BIN = Path(sys.executable).parent
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def start_clients(tmp_path, port, n=2, record=None):
     """n prism-simple sites (seeds 0..n-1) as real `client` processes; `record` keeps copies of their replies."""
     extra = ["--record-updates", str(record)] if record else []
     return [subprocess.Popen([str(BIN / "client"), "--scenario", "prism-simple", "--seed", str(k), "--superlink",
-                              f"127.0.0.1:{port}", "--data-dir", str(tmp_path / f"site{k}"), "--port", str(free_port()),
+                              f"127.0.0.1:{port}", "--data-dir", str(tmp_path / f"site{k}"), "--port", str(spare_loopback_port()),
                               *extra], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for k in range(n)]
 
 
@@ -51,7 +46,7 @@ def start_server(tmp_path, port, min_clients=2, **popen):
 @pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_two_sites_two_rounds(tmp_path):
-    port = free_port()
+    port = spare_loopback_port()
     run_dir, record = tmp_path / "run", tmp_path / "updates"
     server = start_server(tmp_path, port, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     clients = start_clients(tmp_path, port, record=record)
@@ -86,7 +81,7 @@ def test_two_sites_two_rounds(tmp_path):
 @pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_server_killed_after_round_1_resumes_at_round_2(tmp_path):
-    port = free_port()
+    port = spare_loopback_port()
     run_dir = tmp_path / "run"
     clients = start_clients(tmp_path, port)
     try:
@@ -112,7 +107,7 @@ def test_server_killed_after_round_1_resumes_at_round_2(tmp_path):
 @pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_site_killed_mid_round_the_run_completes_with_the_rest(tmp_path):
-    port = free_port()
+    port = spare_loopback_port()
     run_dir = tmp_path / "run"
     clients = start_clients(tmp_path, port)
     try:  # policy: 2 sites expected, a round may aggregate 1
@@ -140,12 +135,12 @@ def test_site_killed_mid_round_the_run_completes_with_the_rest(tmp_path):
 @pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_nan_update_rejected_and_silent_site_dropped_at_the_round_timeout(tmp_path):
-    port = free_port()
+    port = spare_loopback_port()
     fed = tmp_path / "three.toml"
     fed.write_text('preset = "tiny"\nrounds = 1\nclients = 3\nmin_clients = 1\nround_timeout = 45\neval_every = 0\n')
     faults = ([], ["--fault", "nan"], ["--fault", "hang"])
     clients = [subprocess.Popen([str(BIN / "client"), "--scenario", "prism-simple", "--seed", "0", "--superlink",
-                                 f"127.0.0.1:{port}", "--data-dir", str(tmp_path / f"site{k}"), "--port", str(free_port()),
+                                 f"127.0.0.1:{port}", "--data-dir", str(tmp_path / f"site{k}"), "--port", str(spare_loopback_port()),
                                  *extra], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
                for k, extra in enumerate(faults)]
     try:

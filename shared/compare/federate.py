@@ -6,27 +6,13 @@ site, each its own OS process talking through Flower's SuperLink and SuperNodes.
 
 from __future__ import annotations
 
-import socket
 import subprocess
 import sys
 from pathlib import Path
 
 from shared.errors import UserError
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def write_federation(path: Path, preset: str, rounds: int, sites: list[str], round_timeout: float) -> Path:
-    text = (f'preset = "{preset}"\nrounds = {rounds}\nclients = {len(sites)}\nmin_clients = {len(sites)}\n'
-            f'round_timeout = {round_timeout}\neval_every = 0\nsites = [{", ".join(repr(s).replace(chr(39), chr(34)) for s in sites)}]\n')
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
-    return path
+from shared.federation import Federation, save_federation
+from shared.transport import spare_loopback_port
 
 
 def run_federation(name: str, sites: list[str], preset: str, rounds: int, data_dir: Path, run_dir: Path,
@@ -36,8 +22,9 @@ def run_federation(name: str, sites: list[str], preset: str, rounds: int, data_d
     final = run_dir / "rounds" / f"round-{rounds:04d}.safetensors"
     if final.exists() and final.with_suffix(".json").exists():
         return final
-    fed = write_federation(run_dir.parent / f"{name}.toml", preset, rounds, sites, round_timeout)
-    port = free_port()
+    fed = save_federation(Federation(name, preset, rounds, len(sites), len(sites), round_timeout, 0, tuple(sites)),
+                          run_dir.parent / f"{name}.toml")
+    port = spare_loopback_port()
     resume = (run_dir / "rounds").is_dir() and any((run_dir / "rounds").glob("round-*.json"))
     server_cmd = [str(bindir / "server"), "--port", str(port)]
     server_cmd += ["--resume", str(run_dir)] if resume else ["--federation", str(fed), "--run-dir", str(run_dir)]
@@ -45,7 +32,7 @@ def run_federation(name: str, sites: list[str], preset: str, rounds: int, data_d
     with open(log_path, "ab") as log:
         server = subprocess.Popen(server_cmd, stdout=log, stderr=subprocess.STDOUT)
         clients = [subprocess.Popen([str(bindir / "client"), "--scenario", site, "--seed", "0", "--superlink",
-                                     f"127.0.0.1:{port}", "--data-dir", str(data_dir), "--port", str(free_port()), *extra],
+                                     f"127.0.0.1:{port}", "--data-dir", str(data_dir), "--port", str(spare_loopback_port()), *extra],
                                     stdout=log, stderr=subprocess.STDOUT) for site in sites]
         try:
             code = server.wait()

@@ -1,4 +1,5 @@
-"""Federation files (`deploy/federations/*.toml`): who takes part and how the rounds run."""
+"""Federation files (`deploy/federations/*.toml`): who takes part and how the rounds run; read by
+`server`, written by the comparison for its federations."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from shared.errors import UserError
+from shared.files import atomic_write_text
 from shared.scenario_names import SITE_SCENARIOS
 
 
@@ -60,3 +62,19 @@ def load_federation(path: Path, **overrides) -> Federation:
         if not isinstance(raw[key], kind) or isinstance(raw[key], bool):
             raise UserError(f"{path}: {key} must be {getattr(kind, '__name__', 'a number')}, got {raw[key]!r}")
     return Federation(name=path.stem, sites=tuple(raw.pop("sites", ())), **{k: raw[k] for k in types})
+
+
+def save_federation(fed: Federation, path: Path) -> Path:
+    """Write `fed` as a federation file that `load_federation` reads back (the name is the file's)."""
+    values = {k: getattr(fed, k) for k in FIELDS}
+    lines = [f"{k} = {_toml_value(v)}" for k, v in values.items() if not (k == "sites" and not v)]
+    atomic_write_text(path, "\n".join(lines) + "\n")
+    return path
+
+
+def _toml_value(value: object) -> str:
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, tuple | list):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    return repr(value)

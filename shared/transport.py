@@ -8,6 +8,7 @@ machine, tests). Files are checked here so that a mistake is one line, not a Flo
 from __future__ import annotations
 
 import ipaddress
+import socket
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -171,3 +172,10 @@ def require_secure(prog: str, host: str, tls: object | None, insecure: bool, wha
     elif tls is None and not is_loopback(host):
         raise UserError(f"{what} is not loopback: give the TLS options (see deploy/README.md), "
                         "or --insecure to run unencrypted on a network you trust")
+
+
+def spare_loopback_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]

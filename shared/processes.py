@@ -1,0 +1,41 @@
+"""Stopping the processes a command started: its child's whole session, and the helpers Flower
+detaches from it (`flower-superexec --parent-pid PID`), so that nothing outlives a run."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import subprocess
+from pathlib import Path
+
+
+def detached_helpers(pid: int) -> list[int]:
+    """Flower's helpers that a process started in their own sessions (`flower-superexec --parent-pid PID`)."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                argv = (entry / "cmdline").read_bytes().split(b"\0")
+            except OSError:  # the process ended while we looked
+                continue
+            if b"--parent-pid" in argv and argv[argv.index(b"--parent-pid") + 1:][:1] == [str(pid).encode()]:
+                found.append(int(entry.name))
+    return found
+
+
+def stop_group(proc: subprocess.Popen, grace: float = 20.0) -> None:
+    """Stop a process we started, everything it started in its session, and its detached helpers."""
+    helpers = detached_helpers(proc.pid) if Path("/proc").is_dir() else []
+    for pid in helpers:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, signal.SIGTERM)
+    if proc.poll() is None:
+        try:
+            os.killpg(proc.pid, signal.SIGTERM)
+            proc.wait(timeout=grace)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+        except ProcessLookupError:  # already gone
+            return
