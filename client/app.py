@@ -26,7 +26,7 @@ def train(msg: Message, context: Context) -> Message:
     from shared.nerf.data import ViewSampleDataset
     from shared.nerf.model import MVNeRF
     from shared.nerf.run import default_device
-    from shared.nerf.train import make_optimizer, steps_per_epoch, train_epoch
+    from shared.nerf.train import epoch_steps, make_optimizer, train_epoch
     from shared.presets import get_preset
     from shared.weights import Layout
 
@@ -51,7 +51,7 @@ def train(msg: Message, context: Context) -> Message:
     model.to(device)
     optimizer = make_optimizer(model, preset.nerf_train)
     global_round = int(config["server-round"]) + int(config["round-offset"])  # 1-based
-    per_epoch = steps_per_epoch(dataset, preset.nerf_train.batch_size)
+    per_epoch = epoch_steps(dataset, preset.nerf_train)
     result = train_epoch(model, optimizer, dataset, preset.nerf_train, epoch=global_round - 1,
                          global_step=(global_round - 1) * per_epoch, total_steps=int(config["rounds"]) * per_epoch,
                          seed=seed, device=device)

@@ -1,5 +1,6 @@
-"""What every training run directory shares (backbone and grasp runs alike): the resolved
-`config.json`, checkpoints with their optimiser state, and `metrics.jsonl`, with resume."""
+"""What every training run directory holds (backbone and grasp runs alike): the resolved
+`config.json`, `checkpoints/step-NNNNNNN.*` and `metrics.jsonl`; the loop that fills them is
+`shared.training`."""
 
 from __future__ import annotations
 
@@ -7,12 +8,8 @@ import json
 from pathlib import Path
 from typing import Any
 
-import torch
-
-from shared.checkpoint import load_checkpoint, save_checkpoint
 from shared.errors import UserError
 from shared.files import atomic_write_bytes, atomic_write_json
-from shared.nerf.checkpoints import optimizer_tensors, restore_optimizer
 
 
 def start_or_resume(run_dir: Path, resume: bool, fresh: dict[str, Any], must_match: tuple[str, ...],
@@ -45,13 +42,3 @@ def truncate_metrics(path: Path, step: int) -> None:
     if path.exists():
         keep = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln)["step"] <= step]
         atomic_write_bytes(path, ("\n".join(keep) + "\n").encode() if keep else b"")
-
-
-def save_optimizer(stem: Path, optimizer: torch.optim.Optimizer, step: int) -> None:
-    save_checkpoint(Path(f"{stem}.optimizer"), optimizer_tensors(optimizer), {"kind": "adam-state", "step": step})
-
-
-def restore_optimizer_of(model_checkpoint: Path, optimizer: torch.optim.Optimizer) -> None:
-    """Load the optimiser state saved beside `model_checkpoint` (by `save_optimizer`)."""
-    tensors, _ = load_checkpoint(Path(f"{model_checkpoint.with_suffix('')}.optimizer.safetensors"))
-    restore_optimizer(optimizer, tensors)

@@ -14,11 +14,8 @@ from scenarios.prisms import PrismSpec, centred, shape_parts
 from scenarios.rendering import Light
 from scenarios.scenario import SCENARIOS, build_scene, get_scenario
 from scenarios.world import World
-from shared.geometry import CameraIntrinsics, Pose
-from shared.geometry.gripper import GripperConfig
-from shared.geometry.transforms import matrix_to_quat
-from shared.grasp import recording
-from shared.grasp.episode import (
+from shared.evaluation import recording
+from shared.evaluation.episode import (
     EpisodeConfig,
     EpisodeScene,
     PlannedGrasp,
@@ -28,7 +25,10 @@ from shared.grasp.episode import (
     play_episode,
     run_episode,
 )
-from shared.grasp.recording import EpisodeRecorder
+from shared.evaluation.recording import EpisodeRecorder
+from shared.geometry import CameraIntrinsics, Pose
+from shared.geometry.gripper import GripperConfig
+from shared.geometry.transforms import matrix_to_quat
 
 TOP_DOWN = matrix_to_quat(np.array([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]]))  # approach -z
 HIGH_ABOVE = Pose(np.array([0.0, 0.0, 0.28]), TOP_DOWN)  # empty space, far above every object
@@ -222,7 +222,7 @@ def test_a_failed_episode_leaves_no_recording(tmp_path):
 def test_planned_grasp_from_the_policy_ranking():
     import torch
 
-    from shared.grasp.episode import planned_from_ranked
+    from shared.evaluation.planner import planned_from_ranked
     from shared.grasp.policy import RankedGrasps
 
     ranked = RankedGrasps(torch.tensor([[0.1, 0.0, 0.05], [0.0, 0.2, 0.1], [0.0, 0.0, 0.2]]),

@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from shared.grasp.scoring import (
+from shared.evaluation.scoring import (
     Attempt,
     EpisodeScore,
     aggregate,

@@ -41,10 +41,10 @@ def add_parser(sub) -> None:
 
 def run(args) -> int:
     from shared.config.policy import load_policy_config
+    from shared.evaluation.episode import evaluate_scenarios
+    from shared.evaluation.planner import model_planner_factory
     from shared.files import atomic_write_json
-    from shared.grasp.episode import evaluate_scenarios
     from shared.grasp.model import load_grasp_model
-    from shared.grasp.planning import model_planner_factory
     from shared.nerf.run import default_device
     from shared.presets import get_preset
 

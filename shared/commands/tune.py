@@ -30,16 +30,16 @@ def run(args) -> int:
 
     from shared.config.policy import save_policy_config
     from shared.errors import UserError
-    from shared.files import atomic_write_json
-    from shared.grasp.model import load_grasp_model
-    from shared.grasp.planning import model_planner_factory
-    from shared.grasp.tuning import (
+    from shared.evaluation.planner import model_planner_factory
+    from shared.evaluation.tuning import (
         held_out_records,
         history,
         plot_history,
         suggest,
         tune,
     )
+    from shared.files import atomic_write_json
+    from shared.grasp.model import load_grasp_model
     from shared.nerf.run import default_device
     from shared.presets import get_preset
 

@@ -147,9 +147,9 @@ def train_grasp(c: Comparison, name: str, backbone: dict, manifest: dict) -> dic
 
 
 def evaluate_grasping(c: Comparison, name: str, grasp_model: Path) -> dict:
-    from shared.grasp.episode import evaluate_scenarios
+    from shared.evaluation.episode import evaluate_scenarios
+    from shared.evaluation.planner import model_planner_factory
     from shared.grasp.model import load_grasp_model
-    from shared.grasp.planning import model_planner_factory
     from shared.nerf.run import default_device
 
     model, _ = load_grasp_model(grasp_model, default_device())

@@ -29,18 +29,3 @@ def grasps_json(ranked: RankedGrasps) -> list[dict]:
     """Ranked TCP poses in the world frame: position (m), quaternion (x, y, z, w), value."""
     return [{"rank": i + 1, "position": [float(x) for x in p], "quaternion_xyzw": [float(x) for x in q], "value": float(v)}
             for i, (p, q, v) in enumerate(zip(ranked.positions.cpu(), ranked.quaternions.cpu(), ranked.values.cpu()))]
-
-
-def model_planner_factory(model: GraspValueModel, cfg: PolicyConfig, keep: int = 32):
-    """factory(seed) -> planner(views) for `shared.grasp.episode`: the policy on this model's value."""
-    from shared.grasp.episode import planned_from_ranked
-    from shared.nerf.data import view_tensors
-
-    def factory(seed: int):
-        def planner(views):
-            t = view_tensors(views)
-            return planned_from_ranked(plan_grasps(model, t["images"], t["K"], t["camera_from_world"], cfg, seed), keep)
-
-        return planner
-
-    return factory

@@ -7,14 +7,11 @@ logging step), `checkpoints/step-NNNNNNN.{safetensors,json}` plus `.optimizer.sa
 
 from __future__ import annotations
 
-import json
 import logging
 from dataclasses import asdict
 from pathlib import Path
 
 import torch
-from torch.utils.data import DataLoader
-from tqdm import tqdm
 
 from shared.config.grasp import VARIANTS
 from shared.dataset.reader import fingerprint
@@ -25,13 +22,8 @@ from shared.grasp.train import make_optimizer, training_step
 from shared.nerf.checkpoints import load_backbone
 from shared.nerf.run import build_model, default_device
 from shared.presets import Preset
-from shared.rundir import (
-    latest_checkpoint,
-    restore_optimizer_of,
-    save_optimizer,
-    start_or_resume,
-    truncate_metrics,
-)
+from shared.rundir import start_or_resume
+from shared.training import LoopConfig, TrainingRun, epoch_loader, step_generator, steps_per_epoch
 
 log = logging.getLogger(__name__)
 
@@ -57,6 +49,20 @@ def _initial_model(variant: str, views: int, preset: Preset, backbone: Path | No
     return model, info
 
 
+class _GraspCheckpoints:
+    def __init__(self, model: GraspValueModel, sidecar: dict, device: torch.device):
+        self.model, self.sidecar, self.device = model, sidecar, device
+
+    def save(self, stem: Path, step: int) -> Path:
+        return save_grasp_model(stem, self.model, {**self.sidecar, "step": step})
+
+    def load(self, path: Path) -> dict:
+        loaded, sidecar = load_grasp_model(path, self.device)
+        self.model.readout.load_state_dict(loaded.readout.state_dict())
+        self.model.backbone.load_state_dict(loaded.backbone.state_dict())
+        return sidecar
+
+
 def train_grasp_run(data: list[Path], variant: str, views: int, preset: Preset, run_dir: Path, *,
                     backbone: Path | None = None, steps: int | None = None, resume: bool = False, seed: int = 0,
                     vit_weights: Path | None = None, device: torch.device | None = None) -> Path:
@@ -78,56 +84,18 @@ def train_grasp_run(data: list[Path], variant: str, views: int, preset: Preset, 
                                  Path(config["vit_weights"]) if config["vit_weights"] else None, seed)
     model.to(device)
     optimizer = make_optimizer(model, cfg)
-    step = 0
-    latest = latest_checkpoint(run_dir) if resume else None
-    if resume and latest is None:
-        truncate_metrics(run_dir / "metrics.jsonl", 0)
-    if latest is not None:
-        loaded, sidecar = load_grasp_model(latest, device)
-        model.readout.load_state_dict(loaded.readout.state_dict())
-        model.backbone.load_state_dict(loaded.backbone.state_dict())
-        restore_optimizer_of(latest, optimizer)
-        step = int(sidecar["step"])
-        truncate_metrics(run_dir / "metrics.jsonl", step)
-        log.info("resuming %s at step %d of %d", run_dir, step, total)
+    checkpoints = _GraspCheckpoints(model, {"preset": preset.name, "total_steps": total,
+                                            "data_fingerprints": fingerprints, **info}, device)
+    per_epoch = steps_per_epoch(len(dataset), cfg.batch_size, drop_last=True)  # whole batches only
+    loop = LoopConfig(total, per_epoch, cfg.log_every, cfg.checkpoint_every, f"train-grasp {variant}",
+                      postfix=(("loss", ".3f"),))
+    run = TrainingRun(run_dir, loop, optimizer, checkpoints)
+    if resume:
+        run.resume()
 
-    extra = {"preset": preset.name, "total_steps": total, "data_fingerprints": fingerprints, **info}
-    per_epoch = max(1, len(dataset) // cfg.batch_size)
-    metrics = open(run_dir / "metrics.jsonl", "a")
-    window: list[dict] = []
-    bar = tqdm(total=total, initial=step, desc=f"train-grasp {variant}", unit="step", disable=None)
+    def step_fn(batch: dict, step: int) -> dict[str, float]:
+        return training_step(model, optimizer, batch, cfg, step_generator(seed, step, device), device)
 
-    def checkpoint(at: int) -> Path:
-        stem = run_dir / "checkpoints" / f"step-{at:07d}"
-        save_optimizer(stem, optimizer, at)
-        return save_grasp_model(stem, model, {**extra, "step": at})
-
-    try:
-        while step < total:
-            epoch, start_batch = divmod(step, per_epoch)
-            dataset.epoch = epoch
-            order = torch.randperm(len(dataset), generator=torch.Generator().manual_seed(seed * 100_003 + epoch))
-            batches = [order[i * cfg.batch_size:(i + 1) * cfg.batch_size].tolist() for i in range(per_epoch)]
-            loader = DataLoader(dataset, batch_sampler=batches[start_batch:], num_workers=cfg.workers)
-            for batch in loader:
-                generator = torch.Generator(device=device).manual_seed(seed * 1_000_003 + step)
-                stats = training_step(model, optimizer, batch, cfg, generator, device)
-                step += 1
-                window.append(stats)
-                bar.update(1)
-                if step % cfg.log_every == 0 or step == total:
-                    line = {"step": step, "epoch": epoch, **{k: sum(s[k] for s in window) / len(window) for k in window[0]}}
-                    metrics.write(json.dumps(line) + "\n")
-                    metrics.flush()
-                    bar.set_postfix(loss=f"{line['loss']:.3f}")
-                    window.clear()
-                if step % cfg.checkpoint_every == 0 and step < total:
-                    checkpoint(step)
-                if step >= total:
-                    break
-        checkpoint(step)
-        final = save_grasp_model(run_dir / "model", model, {**extra, "step": step})
-    finally:
-        bar.close()
-        metrics.close()
-    return final
+    step = run.run(lambda epoch, start: epoch_loader(dataset, cfg.batch_size, cfg.workers, seed, epoch,
+                                                     start_batch=start, drop_last=True), step_fn)
+    return checkpoints.save(run_dir / "model", step)

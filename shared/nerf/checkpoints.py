@@ -1,4 +1,4 @@
-"""Saving and loading mVNeRF backbones and their optimiser state (safetensors + JSON sidecar)."""
+"""Saving and loading mVNeRF backbones (safetensors + JSON sidecar)."""
 
 from __future__ import annotations
 
@@ -30,24 +30,3 @@ def load_backbone(path: Path, device: torch.device | str = "cpu") -> tuple[MVNeR
     except (KeyError, TypeError, RuntimeError, ValueError) as e:
         raise UserError(f"{path}: weights do not match the configuration in its sidecar ({str(e).splitlines()[0]})") from None
     return model.to(device), sidecar
-
-
-def optimizer_tensors(optimizer: torch.optim.Optimizer) -> dict[str, torch.Tensor]:
-    """Adam's per-parameter state as flat named tensors ("<param index>.<name>")."""
-    out = {}
-    for idx, state in optimizer.state_dict()["state"].items():
-        for name, value in state.items():
-            out[f"{idx}.{name}"] = value if torch.is_tensor(value) else torch.tensor(value)
-    return out
-
-
-def restore_optimizer(optimizer: torch.optim.Optimizer, tensors: dict[str, torch.Tensor]) -> None:
-    state: dict[int, dict[str, torch.Tensor]] = {}
-    for key, value in tensors.items():
-        idx, name = key.split(".", 1)
-        state.setdefault(int(idx), {})[name] = value
-    current = optimizer.state_dict()
-    try:
-        optimizer.load_state_dict({"state": state, "param_groups": current["param_groups"]})
-    except (ValueError, RuntimeError) as e:
-        raise UserError(f"optimizer state does not match the model ({e})") from None

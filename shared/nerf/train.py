@@ -1,22 +1,20 @@
 """One optimisation step and one epoch of mVNeRF training (what `pool` and every federated
-client run); no files, no Flower: callers own checkpoints and logging."""
+client run); no files, no Flower: the run loop (shared.training) or the ClientApp owns the rest."""
 
 from __future__ import annotations
 
 import math
-import time
 from collections.abc import Callable
-from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
-from torch.utils.data import DataLoader
 
 from shared.config.nerf import TrainConfig
 from shared.nerf.data import ViewSampleDataset
 from shared.nerf.model import MVNeRF
 from shared.nerf.rays import pixel_rays
 from shared.nerf.schedule import lr_factor
+from shared.training import EpochResult, StepFn, epoch_loader, run_epoch, step_generator, steps_per_epoch
 
 
 def make_optimizer(model: MVNeRF, cfg: TrainConfig) -> torch.optim.Adam:
@@ -33,11 +31,6 @@ def make_optimizer(model: MVNeRF, cfg: TrainConfig) -> torch.optim.Adam:
 def set_learning_rates(optimizer: torch.optim.Optimizer, factor: float) -> None:
     for group in optimizer.param_groups:
         group["lr"] = group["base_lr"] * factor
-
-
-def step_generator(seed: int, step: int, device: torch.device) -> torch.Generator:
-    """The random stream of one step (rays, sample jitter): a function of (seed, step) only."""
-    return torch.Generator(device=device).manual_seed(seed * 1_000_003 + step)
 
 
 def sample_target_rays(batch: dict, rays: int, generator: torch.Generator):
@@ -69,52 +62,30 @@ def training_step(model: MVNeRF, optimizer: torch.optim.Optimizer, batch: dict, 
             "psnr_fine": -10.0 * math.log10(max(mse_fine.item(), 1e-10)), "grad_norm": float(grad_norm)}
 
 
-def steps_per_epoch(dataset: ViewSampleDataset, batch_size: int) -> int:
-    return math.ceil(len(dataset) / batch_size)
+def step_function(model: MVNeRF, optimizer: torch.optim.Optimizer, cfg: TrainConfig, *, seed: int, total_steps: int,
+                  device: torch.device) -> StepFn:
+    """One step of the run's schedule: learning rates at the step's place in `total_steps`, then
+    `training_step` on the step's own random stream."""
+
+    def step(batch: dict, global_step: int) -> dict[str, float]:
+        batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+        factor = lr_factor(global_step, total_steps, cfg)
+        set_learning_rates(optimizer, factor)
+        stats = training_step(model, optimizer, batch, cfg, step_generator(seed, global_step, device))
+        return {**stats, "lr_factor": factor}
+
+    return step
 
 
-def epoch_loader(dataset: ViewSampleDataset, cfg: TrainConfig, seed: int, epoch: int, start_batch: int = 0) -> DataLoader:
-    """The epoch's batches in a (seed, epoch)-determined order, from batch `start_batch` on."""
-    dataset.epoch = epoch
-    order = torch.randperm(len(dataset), generator=torch.Generator().manual_seed(seed * 100_003 + epoch)).tolist()
-    batches = [order[i:i + cfg.batch_size] for i in range(0, len(order), cfg.batch_size)][start_batch:]
-    return DataLoader(dataset, batch_sampler=batches, num_workers=cfg.workers, persistent_workers=False)
-
-
-@dataclass
-class EpochResult:
-    steps: int
-    examples: int  # samples (scenes) seen
-    loss: float  # mean over the epoch's steps
-    data_seconds: float  # waiting for the loader
-    compute_seconds: float
+def epoch_steps(dataset: ViewSampleDataset, cfg: TrainConfig) -> int:
+    return steps_per_epoch(len(dataset), cfg.batch_size, drop_last=False)
 
 
 def train_epoch(model: MVNeRF, optimizer: torch.optim.Optimizer, dataset: ViewSampleDataset, cfg: TrainConfig, *,
                 epoch: int, global_step: int, total_steps: int, seed: int, device: torch.device,
-                start_batch: int = 0, max_steps: int | None = None,
-                on_step: Callable[[int, dict[str, float]], None] | None = None) -> EpochResult:
-    """Train over one epoch of `dataset` (or until `max_steps` steps); learning rates follow the
-    run's schedule at `global_step` of `total_steps`. `on_step(step_after, stats)` sees each step."""
-    steps = examples = 0
-    loss_sum = data_s = compute_s = 0.0
-    tick = time.perf_counter()
-    for batch in epoch_loader(dataset, cfg, seed, epoch, start_batch):
-        batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
-        loaded = time.perf_counter()
-        factor = lr_factor(global_step, total_steps, cfg)
-        set_learning_rates(optimizer, factor)
-        stats = training_step(model, optimizer, batch, cfg, step_generator(seed, global_step, device))
-        done = time.perf_counter()
-        step_data, step_compute = loaded - tick, done - loaded
-        data_s, compute_s = data_s + step_data, compute_s + step_compute
-        tick = done
-        global_step += 1
-        steps += 1
-        examples += batch["tgt_image"].shape[0]
-        loss_sum += stats["loss"]
-        if on_step is not None:
-            on_step(global_step, {**stats, "lr_factor": factor, "data_seconds": step_data, "compute_seconds": step_compute})
-        if max_steps is not None and steps >= max_steps:
-            break
-    return EpochResult(steps, examples, loss_sum / max(steps, 1), data_s, compute_s)
+                max_steps: int | None = None, on_step: Callable[[int, dict[str, float]], None] | None = None) -> EpochResult:
+    """One epoch of `dataset` (what a federated site trains per round), or its first `max_steps`;
+    learning rates follow the run's schedule at `global_step` of `total_steps`."""
+    loader = epoch_loader(dataset, cfg.batch_size, cfg.workers, seed, epoch)
+    step = step_function(model, optimizer, cfg, seed=seed, total_steps=total_steps, device=device)
+    return run_epoch(loader, step, global_step, max_steps, on_step)

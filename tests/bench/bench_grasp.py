@@ -4,7 +4,7 @@ Run with `make bench` (pytest -s, so the tables are printed). It measures and re
 that every measurement ran and gave finite numbers, never a timing threshold.
 
 Inputs: for each preset one evaluation scene (prism-clutter, scene 0) is built and observed from the three
-fixed source views (`shared.grasp.episode.open_scene(...).observe()`, 0.8 m from the workspace centre,
+fixed source views (`shared.evaluation.episode.open_scene(...).observe()`, 0.8 m from the workspace centre,
 looking at it) at the preset's image size; `view_tensors` turns them into images, K and camera_from_world.
 The backbone is a freshly initialised `MVNeRF(preset.nerf)` (random weights: timing does not depend on them).
 

@@ -67,10 +67,10 @@ from shared.nerf.sampler import stratified_samples
 from shared.nerf.train import (
     make_optimizer,
     sample_target_rays,
-    step_generator,
     train_epoch,
 )
 from shared.presets import get_preset
+from shared.training import step_generator
 
 SEED = 0
 SOURCE_VIEWS = 3

@@ -23,7 +23,7 @@ only; elementwise work, grid_sample and gathers count zero) over the mean step t
 backward to the left operand (the frozen backbone's activations get gradients, its weights do not), counted
 the same way, repeated to a bounded number of FLOPs, best of its repeats, in the same run.
 
-Part 2 (simulated attempts): `shared.grasp.episode.run_episode` on the same test scenes at the tiny image
+Part 2 (simulated attempts): `shared.evaluation.episode.run_episode` on the same test scenes at the tiny image
 size (80x60, tiny renderer), with a trivial planner that always returns one fixed top-down pose and with
 the real policy (`model_planner_factory`, tiny preset policy) on tiny 1-view and 3-view models. One
 warm-up episode per planner on another scene is not counted.
@@ -55,11 +55,11 @@ from benchkit import (
     threads_row_note,
 )
 
+from shared.evaluation.episode import EpisodeConfig, PlannedGrasp, run_episode
+from shared.evaluation.planner import model_planner_factory
 from shared.geometry import Pose
 from shared.geometry.workspace import Workspace
-from shared.grasp.episode import EpisodeConfig, PlannedGrasp, run_episode
 from shared.grasp.model import GraspValueModel, observation_value_fn
-from shared.grasp.planning import model_planner_factory
 from shared.grasp.policy import optimise
 from shared.grasp.poses import uniform_poses
 from shared.nerf.model import MVNeRF

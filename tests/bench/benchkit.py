@@ -28,7 +28,7 @@ import pytest
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from shared.grasp.episode import EpisodeConfig, open_scene
+from shared.evaluation.episode import EpisodeConfig, open_scene
 from shared.grasp.model import GraspValueModel
 from shared.nerf.data import view_tensors
 from shared.nerf.model import MVNeRF

@@ -3,7 +3,7 @@
 An episode is one test scene of a scenario with n objects. Each attempt renders the three fixed
 source views of thesis table 3.2 (`test_views()[:3]`), asks the planner for a TCP pose, executes
 it with `execute_grasp`, removes a lifted object, and lets the remaining objects settle. It ends
-after 2n attempts or once the scene is empty; `shared.grasp.scoring` turns the attempts into the
+after 2n attempts or once the scene is empty; `shared.evaluation.scoring` turns the attempts into the
 strict success rate, the object-lifted rate with recovery and VGN's percent cleared.
 
 Seeds: the test scene of (seed, scenario, index) is drawn from
@@ -24,8 +24,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
 from scenarios.cameras import ViewSpec, test_views
 from scenarios.generate import scene_rng
 from scenarios.grasping import execute_grasp
@@ -34,8 +32,15 @@ from scenarios.scenario import build_scene, get_scenario
 from scenarios.world import World
 from scenarios.ycb import YcbLibrary, resolve_ycb_root
 from shared.dataset.scene import CameraView
-from shared.geometry import CameraIntrinsics, Pose
-from shared.grasp.scoring import (
+from shared.evaluation.episode_types import (
+    AttemptRecord,
+    EpisodeResult,
+    EpisodeTimings,
+    PlannedGrasp,
+    Planner,
+    PlannerFactory,
+)
+from shared.evaluation.scoring import (
     METRICS,
     Attempt,
     EpisodeScore,
@@ -43,9 +48,10 @@ from shared.grasp.scoring import (
     mean_over_scenarios,
     score_episode,
 )
+from shared.geometry import CameraIntrinsics
 
 if TYPE_CHECKING:
-    from shared.grasp.recording import EpisodeRecorder
+    from shared.evaluation.recording import EpisodeRecorder
 
 SOURCE_VIEWS = 3  # the first three of test_views(): thesis table 3.2's fixed source views
 EVAL_STREAM = "grasp-eval"
@@ -72,48 +78,6 @@ class EpisodeConfig:
             raise ValueError(f"scene index must be >= 0, got {self.scene_index}")
         if self.width < 1 or self.height < 1:
             raise ValueError(f"image size must be positive, got {self.width}x{self.height}")
-
-
-@dataclass(frozen=True)
-class PlannedGrasp:
-    """A planner's answer: the TCP pose to execute and, optionally, its ranked candidates.
-
-    `candidates` (K, 7) as x, y, z, qx, qy, qz, qw, best first, and their `values` (K,) are only
-    recorded (`--record`); the pose executed is `pose`."""
-
-    pose: Pose
-    candidates: np.ndarray | None = None
-    values: np.ndarray | None = None
-
-    def __post_init__(self) -> None:
-        if not isinstance(self.pose, Pose):
-            raise TypeError(f"PlannedGrasp.pose must be a Pose, got {type(self.pose).__name__}")
-        if not (np.all(np.isfinite(self.pose.position)) and np.all(np.isfinite(self.pose.quaternion))):
-            raise ValueError("the planned grasp pose is not finite")
-        if self.candidates is not None:
-            c = np.asarray(self.candidates, dtype=np.float64).reshape(-1, 7)
-            object.__setattr__(self, "candidates", c)
-            if self.values is not None:
-                v = np.asarray(self.values, dtype=np.float64).reshape(-1)
-                if v.shape[0] != c.shape[0]:
-                    raise ValueError(f"{c.shape[0]} candidates but {v.shape[0]} values")
-                object.__setattr__(self, "values", v)
-        elif self.values is not None:
-            raise ValueError("values given without candidates")
-
-
-def planned_from_ranked(ranked: Any, keep: int = 32) -> PlannedGrasp:
-    """A `PlannedGrasp` from the policy's `RankedGrasps`: execute the best, keep the top `keep`."""
-    if len(ranked) == 0:
-        raise ValueError("the policy returned no candidates")
-    positions = ranked.positions[:keep].detach().cpu().double().numpy()
-    quaternions = ranked.quaternions[:keep].detach().cpu().double().numpy()
-    values = ranked.values[:keep].detach().cpu().double().numpy()
-    candidates = np.concatenate([positions, quaternions], axis=1)
-    return PlannedGrasp(Pose.from_array(candidates[0]), candidates, values)
-
-
-Planner = Callable[[list[CameraView]], PlannedGrasp]
 
 
 @dataclass
@@ -174,52 +138,6 @@ def open_scene(cfg: EpisodeConfig, ycb: YcbLibrary | None = None) -> EpisodeScen
         raise
     return EpisodeScene(world, cfg.scenario, cfg.scene_index, cfg.seed, {r["index"]: r for r in records}, light,
                         CameraIntrinsics.d415(cfg.width, cfg.height), renderer_kind=cfg.renderer)
-
-
-@dataclass(frozen=True)
-class AttemptRecord:
-    attempt: Attempt
-    stage: str  # GraspOutcome.stage: "lifted", "pregrasp-collision", "approach-contact", ...
-    pose: Pose  # the TCP pose executed
-    planner_seconds: float
-    simulation_seconds: float  # execute_grasp, removal and settling
-
-
-@dataclass(frozen=True)
-class EpisodeTimings:
-    build_seconds: float  # scene construction (0 when the caller built it)
-    render_seconds: float
-    planner_seconds: float
-    simulation_seconds: float
-
-
-@dataclass(frozen=True)
-class EpisodeResult:
-    scenario: str
-    scene_index: int
-    objects: int  # n at the start
-    attempts: tuple[AttemptRecord, ...]
-    score: EpisodeScore
-    timings: EpisodeTimings
-
-    @property
-    def outcomes(self) -> list[Attempt]:
-        return [a.attempt for a in self.attempts]
-
-    @property
-    def stages(self) -> list[str]:
-        return [a.stage for a in self.attempts]
-
-    def summary(self) -> dict[str, Any]:
-        """A JSON-ready summary (recorded in the episode's MCAP metadata)."""
-        s = self.score
-        return {"scenario": self.scenario, "scene_index": self.scene_index, "objects": self.objects,
-                "attempts": s.attempts, "lifted_strict": s.lifted_strict,
-                "lifted_with_recovery": s.lifted_with_recovery, "cleared_vgn": s.cleared_vgn,
-                "attempts_vgn": s.attempts_vgn, "stages": self.stages,
-                "timings": {"build_seconds": self.timings.build_seconds, "render_seconds": self.timings.render_seconds,
-                            "planner_seconds": self.timings.planner_seconds,
-                            "simulation_seconds": self.timings.simulation_seconds}}
 
 
 def play_episode(scene: EpisodeScene, planner: Planner, recorder: EpisodeRecorder | None = None,
@@ -284,10 +202,6 @@ def run_episode(cfg: EpisodeConfig, planner: Planner, recorder: EpisodeRecorder 
 
 
 # --- evaluation over scenarios and repeats ------------------------------------------------------
-
-PlannerFactory = Callable[[int], Planner]
-"""planner_factory(seed) -> a planner whose randomness is seeded by `seed` (one per episode)."""
-
 
 def _public(stats: dict[str, Any]) -> dict[str, Any]:
     """The issue's JSON shape: each metric's mean and std, and the object and attempt counts."""
@@ -355,7 +269,7 @@ def _one_episode(cfg: EpisodeConfig, planner: Planner, ycb: YcbLibrary | None, r
                  repeat: int, planner_seed: int, record_top: int) -> EpisodeResult:
     if record_dir is None:
         return run_episode(cfg, planner, None, ycb)
-    from shared.grasp.recording import EpisodeRecorder
+    from shared.evaluation.recording import EpisodeRecorder
 
     with EpisodeRecorder(recording_path(record_dir, cfg.scenario, cfg.scene_index, repeat), top=record_top,
                          info={"repeat": repeat, "planner_seed": planner_seed}) as recorder:

@@ -19,9 +19,9 @@ from scenarios.world import World
 from scenarios.ycb import YcbLibrary
 from shared.config.policy import PolicyConfig
 from shared.dataset import DatasetReader
+from shared.evaluation.episode import EpisodeScene, play_episode
+from shared.evaluation.scoring import aggregate
 from shared.geometry import CameraIntrinsics
-from shared.grasp.episode import EpisodeScene, play_episode
-from shared.grasp.scoring import aggregate
 
 SPACE = {"steps": (8, 32), "lr_t": (0.0, 0.4), "decay_t": (0.0, 1.0), "lr_r": (0.0, math.pi / 2), "decay_r": (0.0, 1.0)}
 

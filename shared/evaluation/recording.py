@@ -32,7 +32,7 @@ from shared.dataset.writer import PROTO_TOPICS, encode_scene, register_protobuf_
 from shared.files import close_atomically, open_atomically
 
 if TYPE_CHECKING:
-    from shared.grasp.episode import AttemptRecord, PlannedGrasp
+    from shared.evaluation.episode_types import AttemptRecord, PlannedGrasp
 
 TOPIC_CANDIDATES = "/eval/candidates"
 TOPIC_GRASP = "/eval/grasp"

@@ -1,0 +1,38 @@
+"""The implicit policy on a grasp model as an episode's planner (`shared.evaluation.episode`)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from shared.config.policy import PolicyConfig
+from shared.evaluation.episode_types import PlannedGrasp, PlannerFactory
+from shared.geometry import Pose
+from shared.grasp.model import GraspValueModel
+from shared.grasp.planning import plan_grasps
+from shared.nerf.data import view_tensors
+
+
+def planned_from_ranked(ranked: Any, keep: int = 32) -> PlannedGrasp:
+    """A `PlannedGrasp` from the policy's `RankedGrasps`: execute the best, keep the top `keep`."""
+    if len(ranked) == 0:
+        raise ValueError("the policy returned no candidates")
+    positions = ranked.positions[:keep].detach().cpu().double().numpy()
+    quaternions = ranked.quaternions[:keep].detach().cpu().double().numpy()
+    values = ranked.values[:keep].detach().cpu().double().numpy()
+    candidates = np.concatenate([positions, quaternions], axis=1)
+    return PlannedGrasp(Pose.from_array(candidates[0]), candidates, values)
+
+
+def model_planner_factory(model: GraspValueModel, cfg: PolicyConfig, keep: int = 32) -> PlannerFactory:
+    """factory(seed) -> planner(views): the policy on this model's value, seeded per episode."""
+
+    def factory(seed: int):
+        def planner(views):
+            t = view_tensors(views)
+            return planned_from_ranked(plan_grasps(model, t["images"], t["K"], t["camera_from_world"], cfg, seed), keep)
+
+        return planner
+
+    return factory
