@@ -6,7 +6,8 @@ import re
 import pytest
 
 from shared.commands import main as fedgrasp
-from shared.compare.reference import BACKBONES, SCENARIOS, TABLES
+from shared.compare.reference import BACKBONES, TABLES
+from shared.scenario_names import SCENARIOS
 
 
 @pytest.mark.slow

@@ -33,40 +33,12 @@ def add_parser(sub) -> None:
 
 def run(args) -> int:
     from scenarios.ycb import resolve_ycb_root
-    from shared.compare import pipeline as P
-    from shared.compare.report import tables_text, write_report
-    from shared.errors import UserError
+    from shared.compare.pipeline import run_comparison
+    from shared.compare.report import tables_text
     from shared.presets import get_preset
 
     preset = get_preset(args.preset)
-    run_dir = args.run_dir
-    if run_dir.exists() and any(run_dir.iterdir()) and not args.resume:
-        raise UserError(f"{run_dir} already holds a comparison; pass --resume to continue it or choose a new --run-dir")
-    marker = run_dir / "compare.json"
-    if marker.exists():
-        import json
-
-        if json.loads(marker.read_text())["preset"] != preset.name:
-            raise UserError(f"--resume: {run_dir} was run with another preset")
-    run_dir.mkdir(parents=True, exist_ok=True)
-    from shared.files import atomic_write_json
-
-    atomic_write_json(marker, {"preset": preset.name})
-    ycb_root = str(resolve_ycb_root(args.ycb_root))
-    c = P.Comparison(run_dir, preset, args.only, ycb_root)
-    manifest = c.stage("data", c.path("data", "manifest.json"), lambda: P.render_data(c))
-    backbones = {}
-    for name in args.only:
-        train = (lambda: P.train_pool(c, manifest)) if name == "pool" else (lambda n=name: P.train_federated(c, n))
-        backbones[name] = c.stage(f"{name}: backbone", c.path("backbones", f"{name}.json"), train)
-    for name, backbone in backbones.items():
-        c.stage(f"{name}: novel views", c.path("nvs", f"{name}.json"), lambda: P.evaluate_nvs(c, name, backbone, manifest))
-        model = c.stage(f"{name}: grasp training", c.path("grasp", name, "model.safetensors"),
-                        lambda: P.train_grasp(c, name, backbone, manifest))
-        c.stage(f"{name}: grasp evaluation", c.path("grasp", f"{name}-eval.json"), lambda: P.evaluate_grasping(c, name, model))
-        c.stage(f"{name}: landscape", c.path("grasp", f"{name}-landscape", "landscapes.png"),
-                lambda: P.draw_landscape(c, name, model, manifest))
-    report = write_report(run_dir, preset, args.only)
-    print(tables_text(run_dir))
+    report = run_comparison(args.run_dir, preset, args.only, str(resolve_ycb_root(args.ycb_root)), args.resume)
+    print(tables_text(args.run_dir))
     print(f"compare: report written to {report}", file=sys.stderr)
     return 0

@@ -1,6 +1,5 @@
-"""The comparison's stages, each resumable: its result file is written last (atomically), and a
-stage whose result exists is skipped on `--resume`. A failing stage names itself and leaves
-the results of the earlier ones in place.
+"""The pool / pool-fed / fed comparison (thesis 5.1.2): its stages and their order
+(`run_comparison`), each a resumable `Study` stage (shared.compare.study).
 
 Run directory:
     data/           sites/ (the sites' training data, shared cache), test-*.mcap, grasp-prism-simple.mcap
@@ -14,54 +13,46 @@ Run directory:
 
 from __future__ import annotations
 
-import json
-import logging
-import time
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import ClassVar
 
-from shared.compare.reference import BACKBONES, SCENARIOS
-from shared.errors import UserError
+from shared.compare.reference import BACKBONES
+from shared.compare.report import write_report
+from shared.compare.study import Study, open_study
 from shared.files import atomic_write_json
 from shared.presets import Preset
-
-log = logging.getLogger(__name__)
+from shared.scenario_names import SCENARIOS
 
 FEDERATIONS = {"pool-fed": ["pooled", "pooled"], "fed": list(SCENARIOS)}
 TEST_SEED, GRASP_SEED = 1, 2  # the sites' data uses seed 0; test and grasp sets are other scenes
 
 
-@dataclass
-class Comparison:
-    run_dir: Path
+@dataclass(kw_only=True)
+class Comparison(Study):
+    label: ClassVar[str] = "compare"
     preset: Preset
     only: tuple[str, ...] = BACKBONES
     ycb_root: str | None = None
-    timings: dict[str, float] = field(default_factory=dict)
 
-    def path(self, *parts: str) -> Path:
-        return self.run_dir.joinpath(*parts)
 
-    def stage(self, name: str, result: Path, fn: Callable[[], Any]) -> Any:
-        """Run `fn` unless `result` exists; failures name the stage."""
-        if result.exists():
-            log.info("stage %s: done before (%s)", name, result)
-            return json.loads(result.read_text()) if result.suffix == ".json" else result
-        print(f"compare: stage {name} ...", flush=True)
-        start = time.perf_counter()
-        try:
-            out = fn()
-        except UserError as e:
-            raise UserError(f"stage {name} failed: {e}") from None
-        except Exception as e:  # a bug or a crash inside a stage: say which stage, keep earlier results
-            raise UserError(f"stage {name} failed: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}") from e
-        self.timings[name] = round(time.perf_counter() - start, 1)
-        timings_path = self.path("timings.json")
-        saved = json.loads(timings_path.read_text()) if timings_path.exists() else {}
-        atomic_write_json(timings_path, {**saved, **self.timings})
-        return out
+def run_comparison(run_dir: Path, preset: Preset, only: tuple[str, ...], ycb_root: str | None, resume: bool) -> Path:
+    """The comparison's stages in order (each skipped when its result exists); returns report.md."""
+    open_study(run_dir, "compare.json", {"preset": preset.name}, resume)
+    c = Comparison(run_dir, preset=preset, only=only, ycb_root=ycb_root)
+    manifest = c.stage("data", c.path("data", "manifest.json"), lambda: render_data(c))
+    backbones = {}
+    for name in only:
+        train = (lambda: train_pool(c, manifest)) if name == "pool" else (lambda n=name: train_federated(c, n))
+        backbones[name] = c.stage(f"{name}: backbone", c.path("backbones", f"{name}.json"), train)
+    for name, backbone in backbones.items():
+        c.stage(f"{name}: novel views", c.path("nvs", f"{name}.json"), lambda: evaluate_nvs(c, name, backbone, manifest))
+        model = c.stage(f"{name}: grasp training", c.path("grasp", name, "model.safetensors"),
+                        lambda: train_grasp(c, name, backbone, manifest))
+        c.stage(f"{name}: grasp evaluation", c.path("grasp", f"{name}-eval.json"), lambda: evaluate_grasping(c, name, model))
+        c.stage(f"{name}: landscape", c.path("grasp", f"{name}-landscape", "landscapes.png"),
+                lambda: draw_landscape(c, name, model, manifest))
+    return write_report(run_dir, preset, only)
 
 
 def render_data(c: Comparison) -> dict:

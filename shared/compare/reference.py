@@ -1,6 +1,5 @@
 """The thesis's own results for the three backbones (tables 5.1-5.5), to print beside ours."""
 
-
 BACKBONES = ("pool", "pool-fed", "fed")
 
 # per backbone: values for SCENARIOS, then the mean

@@ -7,8 +7,9 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from shared.compare.reference import SCENARIOS, TABLES, THESIS
+from shared.compare.reference import TABLES, THESIS
 from shared.presets import Preset
+from shared.scenario_names import SCENARIOS
 
 NVS = {"psnr", "ssim", "lpips"}
 

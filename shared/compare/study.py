@@ -1,0 +1,64 @@
+"""A study: named stages in one run directory, each resumable, with their wall times.
+
+A stage's result file is written last (atomically), and a stage whose result exists is skipped
+on `--resume`. A failing stage names itself and leaves the results of the earlier ones in place.
+The comparison (shared.compare.pipeline) is one; every thesis experiment is written the same way.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar
+
+from shared.errors import UserError
+from shared.files import atomic_write_json
+
+log = logging.getLogger(__name__)
+
+
+def open_study(run_dir: Path, marker_name: str, settings: dict[str, Any], resume: bool) -> None:
+    """Claim `run_dir` for a study with `settings` (kept in `marker_name`); a resume must match them."""
+    if run_dir.exists() and any(run_dir.iterdir()) and not resume:
+        raise UserError(f"{run_dir} already holds a study; pass --resume to continue it or choose a new --run-dir")
+    marker = run_dir / marker_name
+    if marker.exists():
+        stored = json.loads(marker.read_text())
+        changed = [k for k, v in settings.items() if stored.get(k) != v]
+        if changed:
+            raise UserError(f"--resume: {run_dir} was run with another {', '.join(changed)}")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(marker, settings)
+
+
+@dataclass
+class Study:
+    label: ClassVar[str] = "study"  # how its progress lines start
+    run_dir: Path
+    timings: dict[str, float] = field(default_factory=dict)
+
+    def path(self, *parts: str) -> Path:
+        return self.run_dir.joinpath(*parts)
+
+    def stage(self, name: str, result: Path, fn: Callable[[], Any]) -> Any:
+        """Run `fn` unless `result` exists; failures name the stage."""
+        if result.exists():
+            log.info("stage %s: done before (%s)", name, result)
+            return json.loads(result.read_text()) if result.suffix == ".json" else result
+        print(f"{self.label}: stage {name} ...", flush=True)
+        start = time.perf_counter()
+        try:
+            out = fn()
+        except UserError as e:
+            raise UserError(f"stage {name} failed: {e}") from None
+        except Exception as e:  # a bug or a crash inside a stage: say which stage, keep earlier results
+            raise UserError(f"stage {name} failed: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}") from e
+        self.timings[name] = round(time.perf_counter() - start, 1)
+        timings_path = self.path("timings.json")
+        saved = json.loads(timings_path.read_text()) if timings_path.exists() else {}
+        atomic_write_json(timings_path, {**saved, **self.timings})
+        return out
