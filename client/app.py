@@ -31,23 +31,44 @@ def train(msg: Message, context: Context) -> Message:
         time.sleep(10**6)
     preset = get_preset(str(config["preset"]))
     seed = int(node.get("seed", 0))
-    paths = site_datasets(str(node["scenario"]), preset, seed, Path(str(node["data-dir"])), str(node.get("ycb-root", "")) or None)
+    paths = site_datasets(
+        str(node["scenario"]), preset, seed, Path(str(node["data-dir"])), str(node.get("ycb-root", "")) or None
+    )
     global_round = int(config["server-round"]) + int(config["round-offset"])  # 1-based
-    update = train_site_round({k: v.numpy() for k, v in msg.content["arrays"].items()}, preset, paths,
-                              views=int(config["views"]), seed=seed, global_round=global_round, rounds=int(config["rounds"]))
+    update = train_site_round(
+        {k: v.numpy() for k, v in msg.content["arrays"].items()},
+        preset,
+        paths,
+        views=int(config["views"]),
+        seed=seed,
+        global_round=global_round,
+        rounds=int(config["rounds"]),
+    )
     trained, state, result = time.time(), update.state, update.result
     if fault == "nan":
         state = {k: v.clone().fill_(float("nan")) if v.is_floating_point() else v for k, v in state.items()}
     if str(node.get("record-updates", "")):  # tests compare the server's average with what the sites sent
-        record_update(Path(str(node["record-updates"])), f"round-{global_round:04d}-{context.node_id}", state,
-                      {"round": global_round, "num-examples": result.examples})
-    metrics = MetricRecord({
-        "num-examples": result.examples, "loss": result.loss, "steps": result.steps,
-        "train-seconds": result.data_seconds + result.compute_seconds, "client-seconds": time.perf_counter() - start,
-        "data-share": result.data_seconds / max(1e-9, result.data_seconds + result.compute_seconds),
-        # wall-clock stamps for the round-overhead breakdown (tests/bench/bench_federation.py)
-        "process-started-at": process_started_at(), "entered-at": entered, "trained-at": trained, "left-at": time.time(),
-    })
+        record_update(
+            Path(str(node["record-updates"])),
+            f"round-{global_round:04d}-{context.node_id}",
+            state,
+            {"round": global_round, "num-examples": result.examples},
+        )
+    metrics = MetricRecord(
+        {
+            "num-examples": result.examples,
+            "loss": result.loss,
+            "steps": result.steps,
+            "train-seconds": result.data_seconds + result.compute_seconds,
+            "client-seconds": time.perf_counter() - start,
+            "data-share": result.data_seconds / max(1e-9, result.data_seconds + result.compute_seconds),
+            # wall-clock stamps for the round-overhead breakdown (tests/bench/bench_federation.py)
+            "process-started-at": process_started_at(),
+            "entered-at": entered,
+            "trained-at": trained,
+            "left-at": time.time(),
+        }
+    )
     packed = ArrayRecord(OrderedDict((k, Array(v)) for k, v in update.layout.pack(state).items()))
     return Message(content=RecordDict({"arrays": packed, "metrics": metrics}), reply_to=msg)
 

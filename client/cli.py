@@ -22,12 +22,29 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of the site's scenes (default: 0)")
     p.add_argument("--preset", help="render the site's data for this preset now, before joining")
     p.add_argument("--port", type=positive_int, default=9094, help="local port of this SuperNode (default: 9094)")
-    p.add_argument("--tls-ca", type=Path, metavar="CA.crt", help="the federation's CA certificate: the server is checked against it")
-    p.add_argument("--site-key", type=Path, metavar="NAME.key", help="this site's private key (its .pub is registered with the server)")
-    p.add_argument("--insecure", action="store_true", help="no TLS even to a non-loopback server (warns; trusted networks only)")
-    p.add_argument("--rejoin-wait", type=float, default=90.0, metavar="SECONDS",
-                   help="after the server first refuses to activate this site, keep trying this long (default: 90; a site "
-                        "restarted after a crash counts as online for up to two 30 s heartbeats)")
+    p.add_argument(
+        "--tls-ca",
+        type=Path,
+        metavar="CA.crt",
+        help="the federation's CA certificate: the server is checked against it",
+    )
+    p.add_argument(
+        "--site-key",
+        type=Path,
+        metavar="NAME.key",
+        help="this site's private key (its .pub is registered with the server)",
+    )
+    p.add_argument(
+        "--insecure", action="store_true", help="no TLS even to a non-loopback server (warns; trusted networks only)"
+    )
+    p.add_argument(
+        "--rejoin-wait",
+        type=float,
+        default=90.0,
+        metavar="SECONDS",
+        help="after the server first refuses to activate this site, keep trying this long (default: 90; a site "
+        "restarted after a crash counts as online for up to two 30 s heartbeats)",
+    )
     p.add_argument("--ycb-root", help="YCB objects (default: $FEDGRASP_YCB_ROOT, else the per-user cache)")
     p.add_argument("--record-updates", type=Path, help=argparse.SUPPRESS)  # tests: keep a copy of every reply's weights
     p.add_argument("--fault", choices=("nan", "hang"), help=argparse.SUPPRESS)  # tests: a site that misbehaves
@@ -57,8 +74,16 @@ def serve(args) -> int:
     bindir = Path(sys.executable).parent
     env = {**os.environ, "PATH": f"{bindir}{os.pathsep}{os.environ.get('PATH', '')}"}
     security = tls.supernode_args() if tls else ["--insecure"]
-    argv = [str(bindir / "flower-supernode"), *security, "--superlink", args.superlink,
-            "--node-config", node_config, "--port", str(args.port)]
+    argv = [
+        str(bindir / "flower-supernode"),
+        *security,
+        "--superlink",
+        args.superlink,
+        "--node-config",
+        node_config,
+        "--port",
+        str(args.port),
+    ]
     return join(argv, env, args.superlink, args.rejoin_wait)
 
 

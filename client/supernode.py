@@ -12,13 +12,18 @@ from shared.errors import UserError
 from shared.processes import stop_group
 
 REJOIN_PAUSE = 5.0  # seconds between tries while the server refuses to activate this site
-NOT_ACTIVATED = ("the server refused this site: its key is not registered (`server --site-key NAME.pub`), or the server "
-                 "still counts this site as online from before a crash")
+NOT_ACTIVATED = (
+    "the server refused this site: its key is not registered (`server --site-key NAME.pub`), or the server "
+    "still counts this site as online from before a crash"
+)
 # What flower-supernode prints when it gives up at the start, and what that means for the user (first match wins)
 REFUSALS = (
     ("Failed to activate SuperNode", NOT_ACTIVATED),
-    ("mismatch, certificate is not valid", "the server's certificate does not name the address in --superlink "
-                                           "(re-issue it with python -m deploy.certs --san ADDRESS)"),
+    (
+        "mismatch, certificate is not valid",
+        "the server's certificate does not name the address in --superlink "
+        "(re-issue it with python -m deploy.certs --san ADDRESS)",
+    ),
     ("CERTIFICATE_VERIFY_FAILED", "the server's certificate is not signed by --tls-ca: use the federation's ca.crt"),
     ("WRONG_VERSION_NUMBER", "the server does not speak TLS here: it runs --insecure (or this is not its port)"),
 )
@@ -65,8 +70,11 @@ def join(argv: list[str], env: dict[str, str], superlink: str, rejoin_wait: floa
             deadline = time.monotonic() + max(0.0, rejoin_wait)
         if time.monotonic() + REJOIN_PAUSE >= deadline:
             break
-        print(f"client: the server refused to activate this site; trying again in {REJOIN_PAUSE:.0f} s "
-              f"(for up to {rejoin_wait:.0f} s)", file=sys.stderr)
+        print(
+            f"client: the server refused to activate this site; trying again in {REJOIN_PAUSE:.0f} s "
+            f"(for up to {rejoin_wait:.0f} s)",
+            file=sys.stderr,
+        )
         time.sleep(REJOIN_PAUSE)
     if refused:
         raise UserError(f"could not join {superlink}: {refused}")

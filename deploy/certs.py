@@ -69,7 +69,9 @@ def write_atomic(path: Path, data: bytes, private: bool) -> None:
 
 
 def pem_private(key: ec.EllipticCurvePrivateKey) -> bytes:
-    return key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption())
+    return key.private_bytes(
+        serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
+    )
 
 
 def split_sans(names: list[str]) -> list[x509.GeneralName]:
@@ -108,19 +110,40 @@ def make_ca(layout: Layout, days: int) -> tuple[x509.Certificate, ec.EllipticCur
             raise UserError(f"{layout.ca_key} is not an ECDSA key")
         return cert, key
     key = ec.generate_private_key(ec.SECP384R1())
-    name = x509.Name([x509.NameAttribute(NameOID.ORGANIZATION_NAME, "fedgrasp"),
-                      x509.NameAttribute(NameOID.COMMON_NAME, "fedgrasp federation CA")])
-    now = dt.datetime.now(dt.timezone.utc)
+    name = x509.Name(
+        [
+            x509.NameAttribute(NameOID.ORGANIZATION_NAME, "fedgrasp"),
+            x509.NameAttribute(NameOID.COMMON_NAME, "fedgrasp federation CA"),
+        ]
+    )
+    now = dt.datetime.now(dt.UTC)
     ski = x509.SubjectKeyIdentifier.from_public_key(key.public_key())
-    cert = (x509.CertificateBuilder().subject_name(name).issuer_name(name).public_key(key.public_key())
-            .serial_number(x509.random_serial_number())
-            .not_valid_before(now - dt.timedelta(minutes=5)).not_valid_after(now + dt.timedelta(days=days))
-            .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
-            .add_extension(x509.KeyUsage(digital_signature=False, content_commitment=False, key_encipherment=False,
-                                         data_encipherment=False, key_agreement=False, key_cert_sign=True,
-                                         crl_sign=True, encipher_only=False, decipher_only=False), critical=True)
-            .add_extension(ski, critical=False)
-            .sign(key, hashes.SHA384()))
+    cert = (
+        x509.CertificateBuilder()
+        .subject_name(name)
+        .issuer_name(name)
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - dt.timedelta(minutes=5))
+        .not_valid_after(now + dt.timedelta(days=days))
+        .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+        .add_extension(
+            x509.KeyUsage(
+                digital_signature=False,
+                content_commitment=False,
+                key_encipherment=False,
+                data_encipherment=False,
+                key_agreement=False,
+                key_cert_sign=True,
+                crl_sign=True,
+                encipher_only=False,
+                decipher_only=False,
+            ),
+            critical=True,
+        )
+        .add_extension(ski, critical=False)
+        .sign(key, hashes.SHA384())
+    )
     write_atomic(layout.ca_key, pem_private(key), private=True)
     write_atomic(layout.ca_cert, cert.public_bytes(serialization.Encoding.PEM), private=False)
     print(f"certs: new CA {layout.ca_cert} (keep {layout.ca_key} offline after issuing)", file=sys.stderr)
@@ -142,23 +165,45 @@ def make_server_cert(layout: Layout, sans: list[str], days: int) -> None:
             pass  # unreadable or from another CA: issue a new one
         print(f"certs: re-issuing {layout.server_cert} for {', '.join(sorted(wanted_text))}", file=sys.stderr)
     key = ec.generate_private_key(ec.SECP256R1())
-    now = dt.datetime.now(dt.timezone.utc)
+    now = dt.datetime.now(dt.UTC)
     first_name = next((s for s in sans if s not in LOOPBACK_NAMES), "localhost")
     ca_ski = ca_cert.extensions.get_extension_for_class(x509.SubjectKeyIdentifier).value
-    cert = (x509.CertificateBuilder()
-            .subject_name(x509.Name([x509.NameAttribute(NameOID.ORGANIZATION_NAME, "fedgrasp"),
-                                     x509.NameAttribute(NameOID.COMMON_NAME, first_name)]))
-            .issuer_name(ca_cert.subject).public_key(key.public_key()).serial_number(x509.random_serial_number())
-            .not_valid_before(now - dt.timedelta(minutes=5)).not_valid_after(now + dt.timedelta(days=days))
-            .add_extension(x509.SubjectAlternativeName(wanted), critical=False)
-            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-            .add_extension(x509.KeyUsage(digital_signature=True, content_commitment=False, key_encipherment=False,
-                                         data_encipherment=False, key_agreement=True, key_cert_sign=False,
-                                         crl_sign=False, encipher_only=False, decipher_only=False), critical=True)
-            .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH]), critical=False)
-            .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
-            .add_extension(x509.AuthorityKeyIdentifier.from_issuer_subject_key_identifier(ca_ski), critical=False)
-            .sign(ca_key, hashes.SHA256()))
+    cert = (
+        x509.CertificateBuilder()
+        .subject_name(
+            x509.Name(
+                [
+                    x509.NameAttribute(NameOID.ORGANIZATION_NAME, "fedgrasp"),
+                    x509.NameAttribute(NameOID.COMMON_NAME, first_name),
+                ]
+            )
+        )
+        .issuer_name(ca_cert.subject)
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - dt.timedelta(minutes=5))
+        .not_valid_after(now + dt.timedelta(days=days))
+        .add_extension(x509.SubjectAlternativeName(wanted), critical=False)
+        .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+        .add_extension(
+            x509.KeyUsage(
+                digital_signature=True,
+                content_commitment=False,
+                key_encipherment=False,
+                data_encipherment=False,
+                key_agreement=True,
+                key_cert_sign=False,
+                crl_sign=False,
+                encipher_only=False,
+                decipher_only=False,
+            ),
+            critical=True,
+        )
+        .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH]), critical=False)
+        .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
+        .add_extension(x509.AuthorityKeyIdentifier.from_issuer_subject_key_identifier(ca_ski), critical=False)
+        .sign(ca_key, hashes.SHA256())
+    )
     write_atomic(layout.server_key, pem_private(key), private=True)
     write_atomic(layout.server_cert, cert.public_bytes(serialization.Encoding.PEM), private=False)
     print(f"certs: {layout.server_cert} for {', '.join(sorted(wanted_text))}", file=sys.stderr)
@@ -175,23 +220,41 @@ def make_site_key(layout: Layout, name: str) -> None:
                 key = serialization.load_ssh_private_key(private.read_bytes(), password=None)
             except (ValueError, TypeError):
                 raise UserError(f"{private} exists but is not an unencrypted OpenSSH key; move it away first") from None
-            write_atomic(public, key.public_key().public_bytes(serialization.Encoding.OpenSSH,
-                                                               serialization.PublicFormat.OpenSSH) + b"\n", private=False)
+            write_atomic(
+                public,
+                key.public_key().public_bytes(serialization.Encoding.OpenSSH, serialization.PublicFormat.OpenSSH)
+                + b"\n",
+                private=False,
+            )
         return
     key = ec.generate_private_key(ec.SECP384R1())
-    write_atomic(private, key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.OpenSSH,
-                                            serialization.NoEncryption()), private=True)
+    write_atomic(
+        private,
+        key.private_bytes(
+            serialization.Encoding.PEM, serialization.PrivateFormat.OpenSSH, serialization.NoEncryption()
+        ),
+        private=True,
+    )
     openssh = key.public_key().public_bytes(serialization.Encoding.OpenSSH, serialization.PublicFormat.OpenSSH)
     write_atomic(public, openssh + f" {name}\n".encode(), private=False)
     print(f"certs: site key {private} (stays on the site) and {public} (for the server)", file=sys.stderr)
 
 
 def build_parser() -> ArgumentParser:
-    p = ArgumentParser(prog="python -m deploy.certs", description="Make the federation's CA, server certificate and site keys.")
+    p = ArgumentParser(
+        prog="python -m deploy.certs", description="Make the federation's CA, server certificate and site keys."
+    )
     p.add_argument("--out", type=Path, required=True, help="folder for the files (created; existing keys are kept)")
-    p.add_argument("--san", action="append", default=[], metavar="NAME_OR_IP",
-                   help="a host name or IP address sites dial to reach the server (repeat); makes the CA and server certificate")
-    p.add_argument("--site", action="append", default=[], metavar="NAME", help="make the key pair of site NAME (repeat)")
+    p.add_argument(
+        "--san",
+        action="append",
+        default=[],
+        metavar="NAME_OR_IP",
+        help="a host name or IP address sites dial to reach the server (repeat); makes the CA and server certificate",
+    )
+    p.add_argument(
+        "--site", action="append", default=[], metavar="NAME", help="make the key pair of site NAME (repeat)"
+    )
     p.add_argument("--days", type=int, default=825, help="validity of the server certificate in days (default: 825)")
     return p
 

@@ -41,7 +41,9 @@ def random_views(rng: np.random.Generator, n: int) -> list[ViewSpec]:
 
 def test_views() -> list[ViewSpec]:
     """The 3 source views, then the 6 target views of thesis table 3.2."""
-    return [ViewSpec(p, a, "source") for p, a in TEST_SOURCE_VIEWS] + [ViewSpec(p, a, "target") for p, a in TEST_TARGET_VIEWS]
+    return [ViewSpec(p, a, "source") for p, a in TEST_SOURCE_VIEWS] + [
+        ViewSpec(p, a, "target") for p, a in TEST_TARGET_VIEWS
+    ]
 
 
 def real_robot_views() -> list[ViewSpec]:

@@ -21,15 +21,23 @@ def build_parser() -> ArgumentParser:
     parser = ArgumentParser(prog="scenarios", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True, parser_class=ArgumentParser)
 
-    r = sub.add_parser("render", help="render scenes of one scenario into an MCAP dataset",
-                       description="Render N scenes of a scenario (RGB, depth, object ids, cameras, grasp demonstrations) into one MCAP file.")
+    r = sub.add_parser(
+        "render",
+        help="render scenes of one scenario into an MCAP dataset",
+        description="Render N scenes of a scenario (RGB, depth, object ids, cameras, grasp demonstrations) into one MCAP file.",
+    )
     r.add_argument("--scenario", required=True, help=f"one of: {', '.join(SCENARIOS)}")
     r.add_argument("--scenes", type=positive_int, help="number of scenes (default: the preset's training scenes)")
     r.add_argument("--views", type=positive_int, help="random views per scene (default: the preset's)")
     r.add_argument("--preset", default="tiny", help=f"one of: {', '.join(PRESETS)} (default: tiny)")
     r.add_argument("--seed", type=int, default=0, help="dataset seed (default: 0)")
-    r.add_argument("--first-scene", type=int, default=0, metavar="K",
-                   help="render scenes K..K+N-1, for shards of one large dataset (default: 0)")
+    r.add_argument(
+        "--first-scene",
+        type=int,
+        default=0,
+        metavar="K",
+        help="render scenes K..K+N-1, for shards of one large dataset (default: 0)",
+    )
     r.add_argument("--out", required=True, type=Path, help="output .mcap file")
     r.add_argument("--workers", type=positive_int, default=1, help="parallel rendering processes (default: 1)")
     r.add_argument("--test-views", action="store_true", help="render the 3 source + 6 target views of thesis table 3.2")
@@ -37,11 +45,16 @@ def build_parser() -> ArgumentParser:
     r.add_argument("--ycb-root", help="YCB object folder (default: $FEDGRASP_YCB_ROOT, else the per-user cache)")
     r.add_argument("--no-demos", action="store_true", help="skip grasp demonstrations (e.g. NVS test sets)")
 
-    i = sub.add_parser("info", help="print a dataset's summary as JSON", description="Print a dataset's summary as JSON.")
+    i = sub.add_parser(
+        "info", help="print a dataset's summary as JSON", description="Print a dataset's summary as JSON."
+    )
     i.add_argument("path", type=Path, help="dataset .mcap file")
 
-    f = sub.add_parser("fetch-ycb", help="download the YCB object set",
-                       description="Download and unpack the YCB objects for PyBullet (resumable, atomic).")
+    f = sub.add_parser(
+        "fetch-ycb",
+        help="download the YCB object set",
+        description="Download and unpack the YCB objects for PyBullet (resumable, atomic).",
+    )
     f.add_argument("--root", type=Path, default=None, help=f"install folder (default: {default_ycb_root()})")
     f.add_argument("--url", default=None, help="archive URL (default: the pybullet-object-models repository)")
     f.add_argument("--sha256", default=None, help="expected SHA-256 of the archive")
@@ -51,9 +64,21 @@ def build_parser() -> ArgumentParser:
 
 def cmd_render(args) -> int:
     preset = get_preset(args.preset)
-    job = RenderJob(args.scenario, args.out, preset.name, preset.render, seed=args.seed, scenes=args.scenes,
-                    views=args.views, first_scene=args.first_scene, test_views=args.test_views,
-                    demos=not args.no_demos, renderer=args.renderer, workers=args.workers, ycb_root=args.ycb_root)
+    job = RenderJob(
+        args.scenario,
+        args.out,
+        preset.name,
+        preset.render,
+        seed=args.seed,
+        scenes=args.scenes,
+        views=args.views,
+        first_scene=args.first_scene,
+        test_views=args.test_views,
+        demos=not args.no_demos,
+        renderer=args.renderer,
+        workers=args.workers,
+        ycb_root=args.ycb_root,
+    )
     done = render_dataset(job)
     kept = f"{done.demos}/{done.objects} objects demonstrated" if job.demos else "no demonstrations"
     print(f"wrote {done.path}: {done.scenes} scenes x {done.views} views, {kept}", file=sys.stderr)
@@ -66,7 +91,9 @@ def dataset_summary(path: Path) -> dict:
         info = reader.info
         summary = {k: info.get(k) for k in INFO_KEYS}
         summary["demo_kept_fraction"] = round(info["demos"] / info["objects"], 4) if info.get("objects") else None
-        summary.update({k: info[k] for k in ("first_scene", "test_views", "renderer", "schemas", "message_counts") if k in info})
+        summary.update(
+            {k: info[k] for k in ("first_scene", "test_views", "renderer", "schemas", "message_counts") if k in info}
+        )
         return summary
     finally:
         reader.close()

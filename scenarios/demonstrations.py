@@ -42,8 +42,9 @@ class TrajectorySettings:
     pregrasp_rotation_noise: float = np.radians(10.0)  # std of the tilt angle
 
 
-def _tcp_pose(centre: np.ndarray, approach: np.ndarray, closing: np.ndarray, tip_depth_point: np.ndarray,
-              tip_offset: float) -> Pose:
+def _tcp_pose(
+    centre: np.ndarray, approach: np.ndarray, closing: np.ndarray, tip_depth_point: np.ndarray, tip_offset: float
+) -> Pose:
     """TCP pose whose fingertips reach `tip_depth_point` along `approach`, closing along `closing`."""
     z = approach / np.linalg.norm(approach)
     x = closing - np.dot(closing, z) * z
@@ -53,7 +54,9 @@ def _tcp_pose(centre: np.ndarray, approach: np.ndarray, closing: np.ndarray, tip
     return Pose(tip - tip_offset * z, matrix_to_quat(np.stack([x, y, z], axis=1)))
 
 
-def prism_candidates(world: World, obj: SceneObject, parts: list[dict], settings: GraspSettings, tip_offset: float) -> list[Pose]:
+def prism_candidates(
+    world: World, obj: SceneObject, parts: list[dict], settings: GraspSettings, tip_offset: float
+) -> list[Pose]:
     """Grasps across a cuboid part: approach along its axis closest to world down, close across its narrower side."""
     pose = world.pose(obj.body)
     R = pose.rotation
@@ -78,7 +81,9 @@ def prism_candidates(world: World, obj: SceneObject, parts: list[dict], settings
     return out
 
 
-def ycb_candidates(world: World, obj: SceneObject, vertices: np.ndarray, settings: GraspSettings, tip_offset: float) -> list[Pose]:
+def ycb_candidates(
+    world: World, obj: SceneObject, vertices: np.ndarray, settings: GraspSettings, tip_offset: float
+) -> list[Pose]:
     """Top-down grasps across the mesh's horizontal principal axes, at a few points along the major one."""
     pts = world.pose(obj.body).transform_points(vertices)
     centre_xy = pts[:, :2].mean(0)
@@ -100,7 +105,15 @@ def ycb_candidates(world: World, obj: SceneObject, vertices: np.ndarray, setting
             top = band[:, 2].max()
             tip_z = max(FINGER_CLEARANCE, top - min(MAX_GRASP_DEPTH, 0.7 * (top - band[:, 2].min())))
             c = np.array([c_xy[0], c_xy[1], top])
-            out.append(_tcp_pose(c, approach, np.array([close_axis[0], close_axis[1], 0.0]), np.array([c_xy[0], c_xy[1], tip_z]), tip_offset))
+            out.append(
+                _tcp_pose(
+                    c,
+                    approach,
+                    np.array([close_axis[0], close_axis[1], 0.0]),
+                    np.array([c_xy[0], c_xy[1], tip_z]),
+                    tip_offset,
+                )
+            )
     return out
 
 
@@ -109,29 +122,45 @@ def _tilted(q: np.ndarray, rng: np.random.Generator, angle: float) -> np.ndarray
     return quat_multiply(axis_angle_to_quat(axis, angle), q)
 
 
-def trajectory(grasp: Pose, rng: np.random.Generator, world: World, settings: TrajectorySettings = TrajectorySettings()) -> np.ndarray:
+def trajectory(
+    grasp: Pose, rng: np.random.Generator, world: World, settings: TrajectorySettings = TrajectorySettings()
+) -> np.ndarray:
     """TCP poses (T, 7): random start in the upper workspace half -> perturbed pre-grasp -> grasp."""
     ws = world.workspace
-    start = Pose(rng.uniform([-ws.half_x, -ws.half_y, ws.height / 2], [ws.half_x, ws.half_y, ws.height]),
-                 _tilted(grasp.quaternion, rng, rng.uniform(0.0, settings.start_tilt)))
+    start = Pose(
+        rng.uniform([-ws.half_x, -ws.half_y, ws.height / 2], [ws.half_x, ws.half_y, ws.height]),
+        _tilted(grasp.quaternion, rng, rng.uniform(0.0, settings.start_tilt)),
+    )
     pre = grasp * Pose(np.array([0.0, 0.0, -settings.pregrasp_distance]), np.array([0.0, 0.0, 0.0, 1.0]))
-    pre = Pose(pre.position + rng.normal(scale=settings.pregrasp_position_noise, size=3),
-               _tilted(pre.quaternion, rng, abs(rng.normal(scale=settings.pregrasp_rotation_noise))))
+    pre = Pose(
+        pre.position + rng.normal(scale=settings.pregrasp_position_noise, size=3),
+        _tilted(pre.quaternion, rng, abs(rng.normal(scale=settings.pregrasp_rotation_noise))),
+    )
     dt = settings.sample_steps * world.time_step
     samples = [start.as_array()]
     for a, b in ((start, pre), (pre, grasp)):
-        duration = max(np.linalg.norm(b.position - a.position) / settings.linear_speed,
-                       quat_angle(a.quaternion, b.quaternion) / settings.angular_speed)
+        duration = max(
+            np.linalg.norm(b.position - a.position) / settings.linear_speed,
+            quat_angle(a.quaternion, b.quaternion) / settings.angular_speed,
+        )
         n = max(1, int(np.ceil(duration / dt)))
         for k in range(1, n + 1):
             s = k / n
-            samples.append(np.concatenate([a.position + s * (b.position - a.position), quat_slerp(a.quaternion, b.quaternion, s)]))
+            samples.append(
+                np.concatenate([a.position + s * (b.position - a.position), quat_slerp(a.quaternion, b.quaternion, s)])
+            )
     samples += [grasp.as_array()] * settings.hold_samples
     return np.stack(samples)
 
 
-def demonstrate(world: World, obj: SceneObject, record: dict, ycb: YcbLibrary | None, rng: np.random.Generator,
-                settings: GraspSettings = GraspSettings()) -> tuple[Demonstration | None, int]:
+def demonstrate(
+    world: World,
+    obj: SceneObject,
+    record: dict,
+    ycb: YcbLibrary | None,
+    rng: np.random.Generator,
+    settings: GraspSettings = GraspSettings(),
+) -> tuple[Demonstration | None, int]:
     """Try scripted grasps of `obj` until one lifts it; the world is restored after every try.
 
     Returns the demonstration (None if no candidate lifted it) and the number of tries.

@@ -42,8 +42,15 @@ class _ArchiveError(FetchError):
     """The downloaded file itself is unusable (so it is not worth resuming)."""
 
 
-def fetch_ycb(root: Path, url: str = DEFAULT_YCB_URL, *, sha256: str | None = None,
-              progress: bool | None = None, timeout: float = 60.0, force: bool = False) -> list[str]:
+def fetch_ycb(
+    root: Path,
+    url: str = DEFAULT_YCB_URL,
+    *,
+    sha256: str | None = None,
+    progress: bool | None = None,
+    timeout: float = 60.0,
+    force: bool = False,
+) -> list[str]:
     """Download url, verify, install the Ycb* object folders under root; return the sorted object names installed.
 
     Object folders already in root are kept (and left out of the result) unless force=True.
@@ -123,13 +130,23 @@ def _content_range_total(header: str | None) -> int | None:
     return int(match[1]) if match else None
 
 
-def _stream(response: http.client.HTTPResponse, part: Path, offset: int,
-            expected: int | None, progress: bool | None) -> None:
+def _stream(
+    response: http.client.HTTPResponse, part: Path, offset: int, expected: int | None, progress: bool | None
+) -> None:
     part.parent.mkdir(parents=True, exist_ok=True)
     disable = None if progress is None else not progress
-    with open(part, "ab" if offset else "wb") as out, tqdm(
-            total=expected, initial=offset, unit="B", unit_scale=True, unit_divisor=1024,
-            desc=part.name.removeprefix(".").removesuffix(".download.part"), disable=disable) as bar:
+    with (
+        open(part, "ab" if offset else "wb") as out,
+        tqdm(
+            total=expected,
+            initial=offset,
+            unit="B",
+            unit_scale=True,
+            unit_divisor=1024,
+            desc=part.name.removeprefix(".").removesuffix(".download.part"),
+            disable=disable,
+        ) as bar,
+    ):
         while chunk := response.read(_CHUNK):
             out.write(chunk)
             bar.update(len(chunk))

@@ -68,10 +68,15 @@ def render_scene(job: SceneJob) -> SceneData:
                 if demo is not None:
                     demos.append(demo)
         record = {
-            "scenario": job.scenario, "scene_index": job.index, "seed": job.seed,
-            "objects": objects, "light": light.to_record(), "views": [v.to_record() for v in views],
+            "scenario": job.scenario,
+            "scene_index": job.index,
+            "seed": job.seed,
+            "objects": objects,
+            "light": light.to_record(),
+            "views": [v.to_record() for v in views],
             "demos": [{"object": d.object_index, "samples": len(d.trajectory)} for d in demos],
-            "demo_tries": tries, "renderer": job.renderer,
+            "demo_tries": tries,
+            "renderer": job.renderer,
         }
         return SceneData(job.index, record, scene_views, demos)
     finally:

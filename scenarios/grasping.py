@@ -49,8 +49,9 @@ def _move(world: World, gripper: Gripper, start: Pose, goal: Pose, speed: float,
     return True
 
 
-def execute_grasp(world: World, pose: Pose, settings: GraspSettings = GraspSettings(),
-                  gripper_config: GripperConfig = GripperConfig()) -> GraspOutcome:
+def execute_grasp(
+    world: World, pose: Pose, settings: GraspSettings = GraspSettings(), gripper_config: GripperConfig = GripperConfig()
+) -> GraspOutcome:
     """Pre-grasp along the approach axis, approach (abort on contact), close, lift.
 
     `pose` is the TCP pose of the grasp. Afterwards the gripper opens and parks out of view;

@@ -70,8 +70,9 @@ class Gripper:
         self.body = p.loadURDF(str(urdf_path(cfg)), basePosition=PARK_POSITION.tolist())
         for link in (-1, *self.FINGER_JOINTS):
             p.changeDynamics(self.body, link, lateralFriction=cfg.pad_friction, spinningFriction=0.01)
-        self.constraint = p.createConstraint(self.body, -1, -1, -1, pybullet.JOINT_FIXED, [0, 0, 0], [0, 0, 0],
-                                             PARK_POSITION.tolist())
+        self.constraint = p.createConstraint(
+            self.body, -1, -1, -1, pybullet.JOINT_FIXED, [0, 0, 0], [0, 0, 0], PARK_POSITION.tolist()
+        )
         self.park()
 
     def teleport(self, pose: Pose) -> None:
@@ -80,8 +81,12 @@ class Gripper:
         self.command(pose)
 
     def command(self, pose: Pose, max_force: float = 500.0) -> None:
-        self.p.changeConstraint(self.constraint, jointChildPivot=pose.position.tolist(),
-                                jointChildFrameOrientation=pose.quaternion.tolist(), maxForce=max_force)
+        self.p.changeConstraint(
+            self.constraint,
+            jointChildPivot=pose.position.tolist(),
+            jointChildFrameOrientation=pose.quaternion.tolist(),
+            maxForce=max_force,
+        )
 
     def tcp(self) -> Pose:
         pos, orn = self.p.getBasePositionAndOrientation(self.body)
@@ -96,8 +101,14 @@ class Gripper:
 
     def drive_fingers(self, half_width: float) -> None:
         for j in self.FINGER_JOINTS:
-            self.p.setJointMotorControl2(self.body, j, pybullet.POSITION_CONTROL, targetPosition=half_width,
-                                         force=self.cfg.grip_force, maxVelocity=self.cfg.finger_speed)
+            self.p.setJointMotorControl2(
+                self.body,
+                j,
+                pybullet.POSITION_CONTROL,
+                targetPosition=half_width,
+                force=self.cfg.grip_force,
+                maxVelocity=self.cfg.finger_speed,
+            )
 
     def opening(self) -> float:
         return sum(self.p.getJointState(self.body, j)[0] for j in self.FINGER_JOINTS)

@@ -46,15 +46,23 @@ class PrismSpec:
 
     def footprint_radius(self) -> float:
         """Radius of the smallest origin-centred circle that holds the shape's outline."""
-        return max(np.hypot(abs(c.centre[0]) + c.half_extents[0], abs(c.centre[1]) + c.half_extents[1]) for c in self.parts)
+        return max(
+            np.hypot(abs(c.centre[0]) + c.half_extents[0], abs(c.centre[1]) + c.half_extents[1]) for c in self.parts
+        )
 
     @property
     def height(self) -> float:
-        return max(c.centre[2] + c.half_extents[2] for c in self.parts) - min(c.centre[2] - c.half_extents[2] for c in self.parts)
+        return max(c.centre[2] + c.half_extents[2] for c in self.parts) - min(
+            c.centre[2] - c.half_extents[2] for c in self.parts
+        )
 
     def to_record(self) -> dict:
-        return {"shape": self.shape, "colour": self.colour, "rgba": list(self.rgba),
-                "parts": [{"centre": list(c.centre), "half_extents": list(c.half_extents)} for c in self.parts]}
+        return {
+            "shape": self.shape,
+            "colour": self.colour,
+            "rgba": list(self.rgba),
+            "parts": [{"centre": list(c.centre), "half_extents": list(c.half_extents)} for c in self.parts],
+        }
 
 
 def _bar(x: float, y: float, lx: float, ly: float, h: float) -> Cuboid:
@@ -69,15 +77,23 @@ def shape_parts(shape: str, length: float, arm: float, width: float, height: flo
     if shape == "L-shape":
         return [_bar(0, 0, L, w, h), _bar(-L / 2 + w / 2, w / 2 + A / 2, w, A, h)]
     if shape == "U-shape":
-        return [_bar(0, 0, L, w, h), _bar(-L / 2 + w / 2, w / 2 + A / 2, w, A, h), _bar(L / 2 - w / 2, w / 2 + A / 2, w, A, h)]
+        return [
+            _bar(0, 0, L, w, h),
+            _bar(-L / 2 + w / 2, w / 2 + A / 2, w, A, h),
+            _bar(L / 2 - w / 2, w / 2 + A / 2, w, A, h),
+        ]
     if shape == "T-shape":
         return [_bar(0, 0, L, w, h), _bar(0, -w / 2 - A / 2, w, A, h)]
     if shape == "cross":
         return [_bar(0, 0, L, w, h), _bar(0, w / 2 + A / 2, w, A, h), _bar(0, -w / 2 - A / 2, w, A, h)]
     if shape == "block-ring":
         side = L  # outer side of a square ring
-        return [_bar(0, side / 2 - w / 2, side, w, h), _bar(0, -side / 2 + w / 2, side, w, h),
-                _bar(side / 2 - w / 2, 0, w, side - 2 * w, h), _bar(-side / 2 + w / 2, 0, w, side - 2 * w, h)]
+        return [
+            _bar(0, side / 2 - w / 2, side, w, h),
+            _bar(0, -side / 2 + w / 2, side, w, h),
+            _bar(side / 2 - w / 2, 0, w, side - 2 * w, h),
+            _bar(-side / 2 + w / 2, 0, w, side - 2 * w, h),
+        ]
     raise ValueError(f"unknown prism shape {shape!r}; valid: {', '.join(PRISM_SHAPES)}")
 
 
@@ -86,8 +102,10 @@ def centred(parts: list[Cuboid]) -> tuple[Cuboid, ...]:
     vol = np.array([np.prod(c.half_extents) for c in parts])
     centres = np.array([c.centre for c in parts])
     cx, cy, cz = (vol[:, None] * centres).sum(0) / vol.sum()
-    return tuple(Cuboid((float(c.centre[0] - cx), float(c.centre[1] - cy), float(c.centre[2] - cz)), c.half_extents)
-                 for c in parts)
+    return tuple(
+        Cuboid((float(c.centre[0] - cx), float(c.centre[1] - cy), float(c.centre[2] - cz)), c.half_extents)
+        for c in parts
+    )
 
 
 def sample_prism(rng: np.random.Generator) -> PrismSpec:

@@ -80,11 +80,34 @@ def render_dataset(job: RenderJob) -> Rendered:
     r = job.render
     views = TEST_VIEWS if job.test_views else (job.views or r.views_per_scene)
     scenes = job.scenes or r.train_scenes
-    jobs = [SceneJob(spec.name, job.first_scene + k, job.seed, views, r.width, r.height, job.test_views, job.renderer,
-                     str(ycb_root) if ycb_root else None, job.demos, position=k) for k in range(scenes)]
-    info = {"scenario": spec.name, "preset": job.preset_name, "seed": job.seed, "views_per_scene": views,
-            "width": r.width, "height": r.height, "test_views": job.test_views, "renderer": job.renderer,
-            "demonstrations": job.demos, "first_scene": job.first_scene}
+    jobs = [
+        SceneJob(
+            spec.name,
+            job.first_scene + k,
+            job.seed,
+            views,
+            r.width,
+            r.height,
+            job.test_views,
+            job.renderer,
+            str(ycb_root) if ycb_root else None,
+            job.demos,
+            position=k,
+        )
+        for k in range(scenes)
+    ]
+    info = {
+        "scenario": spec.name,
+        "preset": job.preset_name,
+        "seed": job.seed,
+        "views_per_scene": views,
+        "width": r.width,
+        "height": r.height,
+        "test_views": job.test_views,
+        "renderer": job.renderer,
+        "demonstrations": job.demos,
+        "first_scene": job.first_scene,
+    }
     with DatasetWriter(job.out, info) as writer:
         pool = multiprocessing.get_context("spawn").Pool(min(job.workers, scenes)) if job.workers > 1 else None
         results = pool.imap(render_encoded, jobs) if pool is not None else map(render_encoded, jobs)

@@ -28,7 +28,12 @@ class Light:
     specular: float = 0.05
 
     def to_record(self) -> dict:
-        return {"direction": list(self.direction), "ambient": self.ambient, "diffuse": self.diffuse, "specular": self.specular}
+        return {
+            "direction": list(self.direction),
+            "ambient": self.ambient,
+            "diffuse": self.diffuse,
+            "specular": self.specular,
+        }
 
 
 def sample_light(rng: np.random.Generator) -> Light:
@@ -54,11 +59,17 @@ class Renderer:
     def raw(self, intrinsics: CameraIntrinsics, world_from_camera: Pose, light: Light):
         """PyBullet's getCameraImage for this camera: (width, height, rgba, zbuffer, segmentation)."""
         return self.world.p.getCameraImage(
-            intrinsics.width, intrinsics.height,
+            intrinsics.width,
+            intrinsics.height,
             viewMatrix=column_major(opengl_view(world_from_camera)),
-            projectionMatrix=column_major(self._render_intrinsics(intrinsics).opengl_projection(RENDER_NEAR, RENDER_FAR)),
-            lightDirection=list(light.direction), lightAmbientCoeff=light.ambient,
-            lightDiffuseCoeff=light.diffuse, lightSpecularCoeff=light.specular, shadow=1,
+            projectionMatrix=column_major(
+                self._render_intrinsics(intrinsics).opengl_projection(RENDER_NEAR, RENDER_FAR)
+            ),
+            lightDirection=list(light.direction),
+            lightAmbientCoeff=light.ambient,
+            lightDiffuseCoeff=light.diffuse,
+            lightSpecularCoeff=light.specular,
+            shadow=1,
             renderer=self._flag,
         )
 
@@ -70,7 +81,9 @@ class Renderer:
         depth = linearize_depth(np.asarray(zbuf, dtype=np.float32).reshape(h, w), RENDER_NEAR, RENDER_FAR)
         depth[seg < 0] = 0.0
         # body id -> pixel id (0 background, TABLE_ID table, k + 1 object k); seg -1 is background
-        lut = np.zeros(max([int(seg.max()), self.world.table, *(o.body for o in self.world.objects)]) + 2, dtype=np.uint8)
+        lut = np.zeros(
+            max([int(seg.max()), self.world.table, *(o.body for o in self.world.objects)]) + 2, dtype=np.uint8
+        )
         lut[self.world.table + 1] = TABLE_ID
         for o in self.world.objects:
             lut[o.body + 1] = o.index + 1

@@ -51,7 +51,10 @@ def _add(world: World, item: dict, pose: Pose, ycb: YcbLibrary | None) -> SceneO
 def _choose_objects(spec: ScenarioSpec, rng: np.random.Generator, ycb: YcbLibrary | None) -> list[dict]:
     n = int(rng.integers(1, spec.max_objects + 1))
     if spec.object_set == "prism":
-        return [{"kind": "prism", "name": p.shape, "prism": p.to_record()} for p in (prisms.sample_prism(rng) for _ in range(n))]
+        return [
+            {"kind": "prism", "name": p.shape, "prism": p.to_record()}
+            for p in (prisms.sample_prism(rng) for _ in range(n))
+        ]
     if ycb is None or not ycb.names:
         raise UserError(f"scenario {spec.name} needs YCB objects; pass --ycb-root")
     names = rng.choice(ycb.names, size=min(n, len(ycb.names)), replace=False)
@@ -62,7 +65,9 @@ def _drop_to_table(world: World, obj: SceneObject, clearance: float = 0.002) -> 
     """Shift a body straight down/up so its lowest point is `clearance` above the table; returns its radius."""
     pose = world.pose(obj.body)
     lo, hi = world.aabb(obj.body)
-    world.p.resetBasePositionAndOrientation(obj.body, (pose.position + [0, 0, clearance - lo[2]]).tolist(), pose.quaternion.tolist())
+    world.p.resetBasePositionAndOrientation(
+        obj.body, (pose.position + [0, 0, clearance - lo[2]]).tolist(), pose.quaternion.tolist()
+    )
     corners = np.array([[lo[0], lo[1]], [lo[0], hi[1]], [hi[0], lo[1]], [hi[0], hi[1]]]) - pose.position[:2]
     return float(np.linalg.norm(corners, axis=1).max())
 
@@ -116,8 +121,10 @@ def build_scene(world: World, spec: ScenarioSpec, rng: np.random.Generator, ycb:
         items = _choose_objects(spec, rng, ycb)
         kept = (_place_apart if spec.arrangement == "simple" else _pile)(world, items, rng, ycb)
         if world.objects and _all_inside(world):
-            return [{**item, "index": o.index, "pose": world.pose(o.body).as_array().tolist()}
-                    for item, o in zip(kept, world.objects)]
+            return [
+                {**item, "index": o.index, "pose": world.pose(o.body).as_array().tolist()}
+                for item, o in zip(kept, world.objects)
+            ]
     raise RuntimeError(f"could not build a {spec.name} scene with every object inside the workspace")
 
 

@@ -78,12 +78,19 @@ class World:
         p = self.p
         half = [list(c.half_extents) for c in spec.parts]
         centres = [list(c.centre) for c in spec.parts]
-        col = p.createCollisionShapeArray([pybullet.GEOM_BOX] * len(half), halfExtents=half, collisionFramePositions=centres)
-        vis = p.createVisualShapeArray([pybullet.GEOM_BOX] * len(half), halfExtents=half, visualFramePositions=centres,
-                                       rgbaColors=[list(spec.rgba)] * len(half))
+        col = p.createCollisionShapeArray(
+            [pybullet.GEOM_BOX] * len(half), halfExtents=half, collisionFramePositions=centres
+        )
+        vis = p.createVisualShapeArray(
+            [pybullet.GEOM_BOX] * len(half),
+            halfExtents=half,
+            visualFramePositions=centres,
+            rgbaColors=[list(spec.rgba)] * len(half),
+        )
         volume = sum(8 * np.prod(c.half_extents) for c in spec.parts)
-        body = p.createMultiBody(PRISM_DENSITY * volume, col, vis, basePosition=list(pose.position),
-                                 baseOrientation=list(pose.quaternion))
+        body = p.createMultiBody(
+            PRISM_DENSITY * volume, col, vis, basePosition=list(pose.position), baseOrientation=list(pose.quaternion)
+        )
         p.changeDynamics(body, -1, lateralFriction=1.0, rollingFriction=0.0, spinningFriction=0.001)
         return self._register(body, "prism", spec.shape)
 
@@ -92,15 +99,31 @@ class World:
         model, asset = library.model(name), library.asset(name)
         # The body frame is the centre of mass (what PyBullet reports as the base pose).
         offset = [-v for v in model.inertial_position]
-        col = p.createCollisionShape(pybullet.GEOM_MESH, fileName=str(model.collision_mesh), meshScale=list(model.scale),
-                                     collisionFramePosition=offset)
-        vis = p.createVisualShape(pybullet.GEOM_MESH, fileName=str(asset.mesh), meshScale=list(model.scale),
-                                  rgbaColor=list(asset.rgba), visualFramePosition=offset)
-        body = p.createMultiBody(model.mass, col, vis, basePosition=list(pose.position), baseOrientation=list(pose.quaternion))
+        col = p.createCollisionShape(
+            pybullet.GEOM_MESH,
+            fileName=str(model.collision_mesh),
+            meshScale=list(model.scale),
+            collisionFramePosition=offset,
+        )
+        vis = p.createVisualShape(
+            pybullet.GEOM_MESH,
+            fileName=str(asset.mesh),
+            meshScale=list(model.scale),
+            rgbaColor=list(asset.rgba),
+            visualFramePosition=offset,
+        )
+        body = p.createMultiBody(
+            model.mass, col, vis, basePosition=list(pose.position), baseOrientation=list(pose.quaternion)
+        )
         if asset.texture is not None:
             p.changeVisualShape(body, -1, textureUniqueId=p.loadTexture(str(asset.texture)))
-        p.changeDynamics(body, -1, lateralFriction=model.lateral_friction, rollingFriction=model.rolling_friction,
-                         spinningFriction=0.001)
+        p.changeDynamics(
+            body,
+            -1,
+            lateralFriction=model.lateral_friction,
+            rollingFriction=model.rolling_friction,
+            spinningFriction=0.001,
+        )
         return self._register(body, "ycb", name)
 
     def _register(self, body: int, kind: str, name: str) -> SceneObject:

@@ -31,17 +31,24 @@ TEXTURE_SIZE = 512
 
 # Plain colours for objects whose texture is missing (approximate dominant colour of each item).
 FALLBACK_RGB: dict[str, tuple[float, float, float]] = {
-    "YcbChipsCan": (0.80, 0.20, 0.15), "YcbCrackerBox": (0.78, 0.16, 0.12),
-    "YcbFoamBrick": (0.85, 0.30, 0.25), "YcbGelatinBox": (0.80, 0.22, 0.25),
-    "YcbHammer": (0.42, 0.33, 0.25), "YcbMasterChefCan": (0.15, 0.35, 0.70),
-    "YcbMustardBottle": (0.95, 0.80, 0.10), "YcbPottedMeatCan": (0.20, 0.35, 0.65),
-    "YcbPowerDrill": (0.10, 0.55, 0.55), "YcbStrawberry": (0.85, 0.10, 0.15),
+    "YcbChipsCan": (0.80, 0.20, 0.15),
+    "YcbCrackerBox": (0.78, 0.16, 0.12),
+    "YcbFoamBrick": (0.85, 0.30, 0.25),
+    "YcbGelatinBox": (0.80, 0.22, 0.25),
+    "YcbHammer": (0.42, 0.33, 0.25),
+    "YcbMasterChefCan": (0.15, 0.35, 0.70),
+    "YcbMustardBottle": (0.95, 0.80, 0.10),
+    "YcbPottedMeatCan": (0.20, 0.35, 0.65),
+    "YcbPowerDrill": (0.10, 0.55, 0.55),
+    "YcbStrawberry": (0.85, 0.10, 0.15),
     "YcbTomatoSoupCan": (0.75, 0.12, 0.10),
 }
 
 
 def cache_dir() -> Path:
-    base = os.environ.get(CACHE_ENV) or os.path.join(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache", "fedgrasp")
+    base = os.environ.get(CACHE_ENV) or os.path.join(
+        os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache", "fedgrasp"
+    )
     return Path(base)
 
 
@@ -100,7 +107,9 @@ def read_model(folder: Path) -> YcbModel:
     return YcbModel(
         name=folder.name,
         mass=float(inertial.find("mass").get("value")),
-        inertial_position=_floats(inertial.find("origin").get("xyz") if inertial.find("origin") is not None else None, (0.0, 0.0, 0.0)),
+        inertial_position=_floats(
+            inertial.find("origin").get("xyz") if inertial.find("origin") is not None else None, (0.0, 0.0, 0.0)
+        ),
         lateral_friction=contact_value("lateral_friction", 1.0),
         rolling_friction=contact_value("rolling_friction", 0.0),
         collision_mesh=collision,
@@ -150,7 +159,9 @@ def _textured_mesh(src: Path, out: Path) -> None:
 
 def _fallback_rgb(name: str, texture: Path | None) -> tuple[float, float, float]:
     if texture is not None:  # a texture without a mesh to map it: use its mean colour
-        small = cv2.resize(cv2.imread(str(texture), cv2.IMREAD_COLOR), (64, 64), interpolation=cv2.INTER_AREA).reshape(-1, 3)
+        small = cv2.resize(cv2.imread(str(texture), cv2.IMREAD_COLOR), (64, 64), interpolation=cv2.INTER_AREA).reshape(
+            -1, 3
+        )
         lit = small[small.max(axis=1) > 40]  # texture atlases have black unused regions
         b, g, r = (lit if len(lit) else small).mean(0) / 255.0
         return (float(r), float(g), float(b))
@@ -162,7 +173,9 @@ def _fallback_rgb(name: str, texture: Path | None) -> tuple[float, float, float]
 
 def render_asset(model: YcbModel, cache: Path | None = None) -> RenderAsset:
     """Build (once, into the cache) the mesh and texture used to render `model`."""
-    key = hashlib.sha1(f"{model.collision_mesh.resolve()}|{model.visual_mesh}|{model.texture}|{VISUAL_FACES}|{TEXTURE_SIZE}".encode()).hexdigest()[:16]
+    key = hashlib.sha1(
+        f"{model.collision_mesh.resolve()}|{model.visual_mesh}|{model.texture}|{VISUAL_FACES}|{TEXTURE_SIZE}".encode()
+    ).hexdigest()[:16]
     folder = (cache or cache_dir()) / "ycb-render" / f"{model.name}-{key}"
     folder.mkdir(parents=True, exist_ok=True)
     fallbacks = []

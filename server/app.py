@@ -41,8 +41,11 @@ class CheckedFedAvg(FedAvg):
     def configure_train(self, server_round, arrays, config, grid):
         self.global_arrays = arrays
         messages = list(super().configure_train(server_round, arrays, config, grid))
-        self.rounds[server_round] = {"started": time.time(), "sent_bytes": record_bytes(arrays) * len(messages),
-                                     "sent_to": [m.metadata.dst_node_id for m in messages]}
+        self.rounds[server_round] = {
+            "started": time.time(),
+            "sent_bytes": record_bytes(arrays) * len(messages),
+            "sent_to": [m.metadata.dst_node_id for m in messages],
+        }
         return messages
 
     def aggregate_train(self, server_round, replies):
@@ -77,13 +80,14 @@ class CheckedFedAvg(FedAvg):
         clients += [{"node": n, "status": "no reply"} for n in info.get("sent_to", []) if n not in answered]
         info.update(clients=clients, received_bytes=received, replies_at=replies_at)
         if len(accepted) < self.min_train_nodes:
-            raise RuntimeError(f"round {server_round}: {len(accepted)} good updates, fewer than min-clients "
-                               f"{self.min_train_nodes}: {clients}")
+            raise RuntimeError(
+                f"round {server_round}: {len(accepted)} good updates, fewer than min-clients "
+                f"{self.min_train_nodes}: {clients}"
+            )
         averaged = weighted_average(accepted)
         total = sum(n for _, n in accepted)
         loss = sum(c["loss"] * c["num-examples"] for c in clients if c["status"] == "accepted") / total
-        return (packed_record(self.layout, averaged),
-                MetricRecord({"loss": loss, "num-examples": total}))
+        return (packed_record(self.layout, averaged), MetricRecord({"loss": loss, "num-examples": total}))
 
 
 def packed_record(layout: Layout, state) -> ArrayRecord:
@@ -95,7 +99,9 @@ def wait_for_sites(grid: Grid, expected: int, timeout: float) -> None:
     deadline = time.monotonic() + timeout
     while len(list(grid.get_node_ids())) < expected:
         if time.monotonic() > deadline:
-            raise RuntimeError(f"only {len(list(grid.get_node_ids()))} of {expected} sites connected within {timeout:.0f} s")
+            raise RuntimeError(
+                f"only {len(list(grid.get_node_ids()))} of {expected} sites connected within {timeout:.0f} s"
+            )
         time.sleep(1.0)
     log.info("%d sites connected", expected)
 
@@ -123,12 +129,30 @@ def main(grid: Grid, context: Context) -> None:
     initial = packed_record(layout, state)
     wait_for_sites(grid, int(cfg["clients"]), float(cfg["round-timeout"]))
     # after the start, a round needs only min-clients sites: a site that drops out does not stall the run
-    strategy = CheckedFedAvg(layout, fraction_train=1.0, fraction_evaluate=0.0, min_train_nodes=int(cfg["min-clients"]),
-                             min_available_nodes=int(cfg["min-clients"]))
-    book = RoundLog(run_dir, preset, offset, strategy, eval_every=int(cfg["eval-every"]),
-                    eval_data=[Path(p) for p in str(cfg["eval-data"]).split(",") if p], views=int(cfg["views"]))
-    strategy.start(grid=grid, initial_arrays=initial, num_rounds=rounds - offset, timeout=float(cfg["round-timeout"]),
-                   train_config=ConfigRecord({"preset": preset.name, "rounds": rounds, "round-offset": offset,
-                                              "views": int(cfg["views"])}),
-                   evaluate_fn=book.after_round)
+    strategy = CheckedFedAvg(
+        layout,
+        fraction_train=1.0,
+        fraction_evaluate=0.0,
+        min_train_nodes=int(cfg["min-clients"]),
+        min_available_nodes=int(cfg["min-clients"]),
+    )
+    book = RoundLog(
+        run_dir,
+        preset,
+        offset,
+        strategy,
+        eval_every=int(cfg["eval-every"]),
+        eval_data=[Path(p) for p in str(cfg["eval-data"]).split(",") if p],
+        views=int(cfg["views"]),
+    )
+    strategy.start(
+        grid=grid,
+        initial_arrays=initial,
+        num_rounds=rounds - offset,
+        timeout=float(cfg["round-timeout"]),
+        train_config=ConfigRecord(
+            {"preset": preset.name, "rounds": rounds, "round-offset": offset, "views": int(cfg["views"])}
+        ),
+        evaluate_fn=book.after_round,
+    )
     atomic_write_json(run_dir / "finished.json", {"rounds": rounds})

@@ -36,17 +36,40 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--federation", type=Path, help="federation file, e.g. deploy/federations/fed.toml")
     p.add_argument("--preset", help="override the file's preset (tiny, small, paper)")
     p.add_argument("--rounds", type=positive_int, help="override the file's number of rounds")
-    p.add_argument("--run-dir", type=Path, default=Path("runs/federation"), help="checkpoints, metrics, SuperLink state")
-    p.add_argument("--host", default="127.0.0.1",
-                   help="address the SuperLink listens on (default: 127.0.0.1); anything else needs TLS or --insecure")
-    p.add_argument("--port", type=positive_int, default=9092, help="SuperLink port for sites and control (default: 9092)")
-    p.add_argument("--tls-ca", type=Path, metavar="CA.crt", help="the federation's CA certificate (python -m deploy.certs)")
-    p.add_argument("--tls-cert", type=Path, metavar="SERVER.pem", help="the server certificate; its SAN names what sites dial")
+    p.add_argument(
+        "--run-dir", type=Path, default=Path("runs/federation"), help="checkpoints, metrics, SuperLink state"
+    )
+    p.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help="address the SuperLink listens on (default: 127.0.0.1); anything else needs TLS or --insecure",
+    )
+    p.add_argument(
+        "--port", type=positive_int, default=9092, help="SuperLink port for sites and control (default: 9092)"
+    )
+    p.add_argument(
+        "--tls-ca", type=Path, metavar="CA.crt", help="the federation's CA certificate (python -m deploy.certs)"
+    )
+    p.add_argument(
+        "--tls-cert", type=Path, metavar="SERVER.pem", help="the server certificate; its SAN names what sites dial"
+    )
     p.add_argument("--tls-key", type=Path, metavar="SERVER.key", help="the server certificate's private key")
-    p.add_argument("--site-key", type=Path, action="append", default=[], metavar="NAME.pub",
-                   help="a site's public key to register (repeat; TLS turns SuperNode authentication on)")
+    p.add_argument(
+        "--site-key",
+        type=Path,
+        action="append",
+        default=[],
+        metavar="NAME.pub",
+        help="a site's public key to register (repeat; TLS turns SuperNode authentication on)",
+    )
     p.add_argument("--insecure", action="store_true", help="no TLS even off loopback (warns; trusted networks only)")
-    p.add_argument("--eval-data", nargs="*", type=Path, default=[], help="held-out --test-views datasets for NVS every eval_every rounds")
+    p.add_argument(
+        "--eval-data",
+        nargs="*",
+        type=Path,
+        default=[],
+        help="held-out --test-views datasets for NVS every eval_every rounds",
+    )
     p.add_argument("--views", type=int, choices=(1, 3), default=3, help="source views of the backbone (default: 3)")
     p.add_argument("--seed", type=int, default=0, help="seed of the initial weights (default: 0)")
     p.add_argument("--resume", type=Path, metavar="DIR", help="continue the run in DIR from its last complete round")
@@ -70,7 +93,9 @@ def flwr_env(run_dir: Path, dial: str, port: int, tls: ServerTLS | None) -> dict
     home.mkdir(parents=True, exist_ok=True)
     address = f"[{dial}]:{port}" if ":" in dial else f"{dial}:{port}"
     security = f'root-certificates = "{tls.ca}"\n' if tls else "insecure = true\n"
-    (home / "config.toml").write_text(f'[superlink]\ndefault = "local"\n\n[superlink.local]\naddress = "{address}"\n{security}')
+    (home / "config.toml").write_text(
+        f'[superlink]\ndefault = "local"\n\n[superlink.local]\naddress = "{address}"\n{security}'
+    )
     # Flower's processes start helpers (flower-superexec) by name: put this environment's scripts first
     path = f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}"
     return {**os.environ, "FLWR_HOME": str(home), "PATH": path}
@@ -78,8 +103,12 @@ def flwr_env(run_dir: Path, dial: str, port: int, tls: ServerTLS | None) -> dict
 
 def list_runs(env: dict[str, str]) -> dict[str, str]:
     """Run id -> status of every run the SuperLink knows (its database outlives restarts)."""
-    out = subprocess.run([str(Path(sys.executable).with_name("flwr")), "ls", "local", "--format", "json"],
-                         capture_output=True, text=True, env=env)
+    out = subprocess.run(
+        [str(Path(sys.executable).with_name("flwr")), "ls", "local", "--format", "json"],
+        capture_output=True,
+        text=True,
+        env=env,
+    )
     try:
         runs = json.loads(out.stdout).get("runs", [])
     except json.JSONDecodeError:
@@ -94,13 +123,28 @@ def last_round(run_dir: Path) -> tuple[int, Path | None]:
     return int(json.loads(sidecars[-1].read_text())["round"]), sidecars[-1].with_suffix(".safetensors")
 
 
-def start_superlink(run_dir: Path, host: str, port: int, tls: ServerTLS | None, env: dict[str, str]) -> subprocess.Popen:
+def start_superlink(
+    run_dir: Path, host: str, port: int, tls: ServerTLS | None, env: dict[str, str]
+) -> subprocess.Popen:
     """flower-superlink with its state in RUN_DIR/superlink.db, listening (checked) on host:port."""
     security = tls.superlink_args() if tls else ["--insecure"]
     proc = subprocess.Popen(
-        [str(Path(sys.executable).with_name("flower-superlink")), *security, "--database", str(run_dir / "superlink.db"),
-         "--disable-runtime-dependency-installation", "--host", host, "--port", str(port)],
-        stdout=open(run_dir / "superlink.log", "ab"), stderr=subprocess.STDOUT, env=env, start_new_session=True)
+        [
+            str(Path(sys.executable).with_name("flower-superlink")),
+            *security,
+            "--database",
+            str(run_dir / "superlink.db"),
+            "--disable-runtime-dependency-installation",
+            "--host",
+            host,
+            "--port",
+            str(port),
+        ],
+        stdout=open(run_dir / "superlink.log", "ab"),
+        stderr=subprocess.STDOUT,
+        env=env,
+        start_new_session=True,
+    )
     try:
         wait_for_port(host, port, 60, proc)
     except BaseException:
@@ -118,7 +162,9 @@ def register_sites(run_dir: Path, tls: ServerTLS, keys: list[SiteKey]) -> None:
     if not todo:
         return
     if not names_host(load_certificate(tls.cert, "--tls-cert"), "127.0.0.1"):
-        raise UserError(f"--tls-cert {tls.cert} must also name 127.0.0.1 to register site keys (python -m deploy.certs adds it)")
+        raise UserError(
+            f"--tls-cert {tls.cert} must also name 127.0.0.1 to register site keys (python -m deploy.certs adds it)"
+        )
     port = spare_loopback_port()
     env = flwr_env(run_dir, "127.0.0.1", port, tls)
     link = start_superlink(run_dir, "127.0.0.1", port, tls, env)
@@ -137,13 +183,17 @@ def transport(args, run_dir: Path, clients: int) -> tuple[ServerTLS | None, list
     require_secure("server", args.host, tls, args.insecure, f"the SuperLink on {args.host}:{args.port}")
     if tls is None:
         if args.site_key:
-            raise UserError("--site-key needs TLS (--tls-ca, --tls-cert, --tls-key): site keys are checked only over TLS")
+            raise UserError(
+                "--site-key needs TLS (--tls-ca, --tls-cert, --tls-key): site keys are checked only over TLS"
+            )
         return None, []
     keys = load_site_keys(args.site_key)
     known = set(registered(run_dir)) | {k.fingerprint for k in keys}
     if len(known) < clients:
-        raise UserError(f"TLS turns SuperNode authentication on and the federation expects {clients} sites, but "
-                        f"only {len(known)} have a registered key: give --site-key NAME.pub for every site")
+        raise UserError(
+            f"TLS turns SuperNode authentication on and the federation expects {clients} sites, but "
+            f"only {len(known)} have a registered key: give --site-key NAME.pub for every site"
+        )
     return tls, keys
 
 
@@ -167,17 +217,31 @@ def serve(args) -> int:
             raise UserError(f"{run_dir} already holds a federated run; use --resume {run_dir} or a new --run-dir")
         tls, keys = transport(args, run_dir, fed.clients)
         run_dir.mkdir(parents=True, exist_ok=True)
-        settings = {"name": fed.name, "preset": fed.preset, "rounds": fed.rounds, "clients": fed.clients,
-                    "min-clients": fed.min_clients, "round-timeout": float(fed.round_timeout), "eval-every": fed.eval_every,
-                    "eval-data": ",".join(str(p.resolve()) for p in args.eval_data), "views": args.views, "seed": args.seed}
+        settings = {
+            "name": fed.name,
+            "preset": fed.preset,
+            "rounds": fed.rounds,
+            "clients": fed.clients,
+            "min-clients": fed.min_clients,
+            "round-timeout": float(fed.round_timeout),
+            "eval-every": fed.eval_every,
+            "eval-data": ",".join(str(p.resolve()) for p in args.eval_data),
+            "views": args.views,
+            "seed": args.seed,
+        }
         (run_dir / "federation.json").write_text(json.dumps(settings, indent=2))
         offset, checkpoint = 0, None
     if offset >= settings["rounds"]:
         print(f"server: {run_dir} already finished {offset} rounds", file=sys.stderr)
         return 0
     run_config = {k: v for k, v in settings.items() if k != "name"}
-    run_config.update({"run-dir": str(run_dir.resolve()), "round-offset": offset,
-                       "resume-from": str(checkpoint.resolve()) if checkpoint else ""})
+    run_config.update(
+        {
+            "run-dir": str(run_dir.resolve()),
+            "round-offset": offset,
+            "resume-from": str(checkpoint.resolve()) if checkpoint else "",
+        }
+    )
     if tls is not None:
         register_sites(run_dir, tls, keys)
     env = flwr_env(run_dir, dial_host(args.host), args.port, tls)
@@ -186,8 +250,9 @@ def serve(args) -> int:
     try:
         overrides = " ".join(f"{k}={json.dumps(v)}" for k, v in run_config.items())
         before = set(list_runs(env))
-        submitted = subprocess.run([str(bindir / "flwr"), "run", str(APP_DIR), "local", "--stream", "--run-config", overrides],
-                                   env=env)
+        submitted = subprocess.run(
+            [str(bindir / "flwr"), "run", str(APP_DIR), "local", "--stream", "--run-config", overrides], env=env
+        )
         ours = lambda: [st for rid, st in list_runs(env).items() if rid not in before]  # noqa: E731
         status, deadline = None, time.monotonic() + 60
         while time.monotonic() < deadline:

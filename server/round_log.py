@@ -19,8 +19,9 @@ class RoundLog:
     """`evaluate_fn` of the strategy: Flower calls it with the global weights at round 0 and after
     every round (`server_round` counts from 1 in this run; `offset` rounds ran before a resume)."""
 
-    def __init__(self, run_dir: Path, preset: Preset, offset: int, strategy, eval_every: int,
-                 eval_data: list[Path], views: int):
+    def __init__(
+        self, run_dir: Path, preset: Preset, offset: int, strategy, eval_every: int, eval_data: list[Path], views: int
+    ):
         self.run_dir, self.preset, self.offset, self.strategy = run_dir, preset, offset, strategy
         self.eval_every, self.eval_data, self.views = eval_every, eval_data, views
         (run_dir / "rounds").mkdir(parents=True, exist_ok=True)
@@ -35,15 +36,26 @@ class RoundLog:
 
         flat = {k: v.numpy() for k, v in arrays.items()}
         state = {k: torch.from_numpy(v.copy()) for k, v in self.strategy.layout.unpack(flat).items()}
-        sidecar = {"kind": "mvnerf", "nerf": self.preset.nerf.to_dict(), "preset": self.preset.name, "views": self.views,
-                   "round": global_round, "clients": [c["node"] for c in clients if c["status"] == "accepted"],
-                   "examples": sum(int(c.get("num-examples", 0)) for c in clients if c["status"] == "accepted"),
-                   "vit_pretrained": False}
+        sidecar = {
+            "kind": "mvnerf",
+            "nerf": self.preset.nerf.to_dict(),
+            "preset": self.preset.name,
+            "views": self.views,
+            "round": global_round,
+            "clients": [c["node"] for c in clients if c["status"] == "accepted"],
+            "examples": sum(int(c.get("num-examples", 0)) for c in clients if c["status"] == "accepted"),
+            "vit_pretrained": False,
+        }
         save_checkpoint(self.run_dir / "rounds" / f"round-{global_round:04d}", state, sidecar)
-        line = {"round": global_round, "clients": clients,
-                "round_seconds": time.time() - info["started"] if "started" in info else 0.0,
-                "bytes_sent": info.get("sent_bytes", 0), "bytes_received": info.get("received_bytes", 0),
-                "started_at": info.get("started"), "replies_at": info.get("replies_at")}
+        line = {
+            "round": global_round,
+            "clients": clients,
+            "round_seconds": time.time() - info["started"] if "started" in info else 0.0,
+            "bytes_sent": info.get("sent_bytes", 0),
+            "bytes_received": info.get("received_bytes", 0),
+            "started_at": info.get("started"),
+            "replies_at": info.get("replies_at"),
+        }
         if self.eval_data and self.eval_every and server_round > 0 and global_round % self.eval_every == 0:
             line["nvs"] = self._evaluate(state)
         with open(self.run_dir / "metrics.jsonl", "a") as f:

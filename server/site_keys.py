@@ -59,9 +59,19 @@ def register(keys: list[SiteKey], env: dict[str, str], run_dir: Path) -> None:
     """Register `keys` with the SuperLink of the `local` connection in env's FLWR_HOME (all at once); a
     key that is already there counts as registered. Records every success in RUN_DIR/sites.json."""
     flwr = str(Path(sys.executable).with_name("flwr"))
-    calls = [(key, subprocess.Popen([flwr, "supernode", "register", str(key.path), "local", "--name", key.name,
-                                     "--format", "json"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                                    env=env)) for key in keys]
+    calls = [
+        (
+            key,
+            subprocess.Popen(
+                [flwr, "supernode", "register", str(key.path), "local", "--name", key.name, "--format", "json"],
+                stdout=subprocess.PIPE,
+                stderr=subprocess.STDOUT,
+                text=True,
+                env=env,
+            ),
+        )
+        for key in keys
+    ]
     done, failed = registered(run_dir), []
     for key, call in calls:
         out, _ = call.communicate(timeout=120)

@@ -35,7 +35,9 @@ class Federation:
             raise UserError(f"federation {self.name}: {len(self.sites)} sites listed for {self.clients} clients")
         bad = [s for s in self.sites if s not in SITE_SCENARIOS]
         if bad:
-            raise UserError(f"federation {self.name}: unknown site scenario {bad[0]!r}; valid: {', '.join(SITE_SCENARIOS)}")
+            raise UserError(
+                f"federation {self.name}: unknown site scenario {bad[0]!r}; valid: {', '.join(SITE_SCENARIOS)}"
+            )
 
 
 FIELDS = tuple(f.name for f in dataclasses.fields(Federation) if f.name != "name")
@@ -57,7 +59,14 @@ def load_federation(path: Path, **overrides) -> Federation:
     if missing:
         raise UserError(f"{path}: missing key {missing[0]!r}")
     raw.update({k: v for k, v in overrides.items() if v is not None})
-    types = {"preset": str, "rounds": int, "clients": int, "min_clients": int, "round_timeout": (int, float), "eval_every": int}
+    types = {
+        "preset": str,
+        "rounds": int,
+        "clients": int,
+        "min_clients": int,
+        "round_timeout": (int, float),
+        "eval_every": int,
+    }
     for key, kind in types.items():
         if not isinstance(raw[key], kind) or isinstance(raw[key], bool):
             raise UserError(f"{path}: {key} must be {getattr(kind, '__name__', 'a number')}, got {raw[key]!r}")

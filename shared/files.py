@@ -61,8 +61,7 @@ def open_atomically(path: Path) -> tuple[IO[bytes], Path]:
     return open(tmp, "wb"), tmp
 
 
-def close_atomically(file: IO[bytes] | None, tmp: Path | None, path: Path,
-                     finish: Callable[[], None] | None) -> None:
+def close_atomically(file: IO[bytes] | None, tmp: Path | None, path: Path, finish: Callable[[], None] | None) -> None:
     """End a file opened by `open_atomically`: with `finish` (which completes its content), sync
     it and rename it to `path`; without (or if anything fails), remove it."""
     try:

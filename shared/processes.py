@@ -19,7 +19,7 @@ def detached_helpers(pid: int) -> list[int]:
                 argv = (entry / "cmdline").read_bytes().split(b"\0")
             except OSError:  # the process ended while we looked
                 continue
-            if b"--parent-pid" in argv and argv[argv.index(b"--parent-pid") + 1:][:1] == [str(pid).encode()]:
+            if b"--parent-pid" in argv and argv[argv.index(b"--parent-pid") + 1 :][:1] == [str(pid).encode()]:
                 found.append(int(entry.name))
     return found
 

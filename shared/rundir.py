@@ -12,8 +12,9 @@ from shared.errors import UserError
 from shared.files import atomic_write_bytes, atomic_write_json
 
 
-def start_or_resume(run_dir: Path, resume: bool, fresh: dict[str, Any], must_match: tuple[str, ...],
-                    what: str) -> dict[str, Any]:
+def start_or_resume(
+    run_dir: Path, resume: bool, fresh: dict[str, Any], must_match: tuple[str, ...], what: str
+) -> dict[str, Any]:
     """The run's config: on resume the stored one (its `must_match` entries must equal `fresh`'s;
     `what` names them for the user), otherwise `fresh`, written to a new run directory."""
     path = run_dir / "config.json"

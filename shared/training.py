@@ -36,6 +36,7 @@ log = logging.getLogger(__name__)
 
 # --- randomness --------------------------------------------------------------------------------
 
+
 def step_generator(seed: int, step: int, device: torch.device | str) -> torch.Generator:
     """The random stream of one step (rays, negatives, jitter): a function of (seed, step) only."""
     return torch.Generator(device=device).manual_seed(seed * 1_000_003 + step)
@@ -49,7 +50,7 @@ def steps_per_epoch(items: int, batch_size: int, drop_last: bool) -> int:
 def epoch_batches(items: int, batch_size: int, seed: int, epoch: int, drop_last: bool) -> list[list[int]]:
     """The epoch's batches of item indices, in a (seed, epoch)-determined order."""
     order = torch.randperm(items, generator=torch.Generator().manual_seed(seed * 100_003 + epoch)).tolist()
-    return [order[i * batch_size:(i + 1) * batch_size] for i in range(steps_per_epoch(items, batch_size, drop_last))]
+    return [order[i * batch_size : (i + 1) * batch_size] for i in range(steps_per_epoch(items, batch_size, drop_last))]
 
 
 class EpochDataset(Protocol):
@@ -58,8 +59,16 @@ class EpochDataset(Protocol):
     def __len__(self) -> int: ...
 
 
-def epoch_loader(dataset: EpochDataset, batch_size: int, workers: int, seed: int, epoch: int, *,
-                 start_batch: int = 0, drop_last: bool = False) -> DataLoader:
+def epoch_loader(
+    dataset: EpochDataset,
+    batch_size: int,
+    workers: int,
+    seed: int,
+    epoch: int,
+    *,
+    start_batch: int = 0,
+    drop_last: bool = False,
+) -> DataLoader:
     """The epoch's batches from batch `start_batch` on (the dataset told which epoch it is)."""
     dataset.epoch = epoch
     batches = epoch_batches(len(dataset), batch_size, seed, epoch, drop_last)[start_batch:]
@@ -68,6 +77,7 @@ def epoch_loader(dataset: EpochDataset, batch_size: int, workers: int, seed: int
 
 
 # --- optimiser state ---------------------------------------------------------------------------
+
 
 def optimizer_tensors(optimizer: torch.optim.Optimizer) -> dict[str, torch.Tensor]:
     """Adam's per-parameter state as flat named tensors ("<param index>.<name>")."""
@@ -102,6 +112,7 @@ def restore_optimizer_of(model_checkpoint: Path, optimizer: torch.optim.Optimize
 
 # --- the loop ----------------------------------------------------------------------------------
 
+
 class Checkpointer(Protocol):
     def save(self, stem: Path, step: int) -> Path:
         """Write the model at `step` as `stem.safetensors` (+ sidecar); returns the tensor file."""
@@ -125,8 +136,13 @@ class EpochResult:
     compute_seconds: float  # in step_fn
 
 
-def run_epoch(loader: DataLoader, step_fn: StepFn, first_step: int, max_steps: int | None = None,
-              on_step: Callable[[int, dict[str, float]], None] | None = None) -> EpochResult:
+def run_epoch(
+    loader: DataLoader,
+    step_fn: StepFn,
+    first_step: int,
+    max_steps: int | None = None,
+    on_step: Callable[[int, dict[str, float]], None] | None = None,
+) -> EpochResult:
     """The steps of one epoch's `loader` (or its first `max_steps`); `on_step(steps_done, stats)`
     sees each step's statistics with its `data_seconds` and `compute_seconds`."""
     steps = examples = 0
@@ -198,7 +214,9 @@ class TrainingRun:
 
                 while self.step < cfg.total_steps:
                     epoch, start_batch = divmod(self.step, cfg.steps_per_epoch)
-                    done = run_epoch(loader(epoch, start_batch), step_fn, self.step, cfg.total_steps - self.step, on_step)
+                    done = run_epoch(
+                        loader(epoch, start_batch), step_fn, self.step, cfg.total_steps - self.step, on_step
+                    )
                     self.step += done.steps
             self.checkpoint(self.step)
         finally:
@@ -208,8 +226,11 @@ class TrainingRun:
     def _after_step(self, at: int, window: list[dict[str, float]], metrics: Any, bar: tqdm) -> None:
         cfg = self.cfg
         if at % cfg.log_every == 0 or at == cfg.total_steps:
-            line: dict[str, Any] = {"step": at, "epoch": (at - 1) // cfg.steps_per_epoch,
-                                    **{k: sum(s[k] for s in window) / len(window) for k in window[0]}}
+            line: dict[str, Any] = {
+                "step": at,
+                "epoch": (at - 1) // cfg.steps_per_epoch,
+                **{k: sum(s[k] for s in window) / len(window) for k in window[0]},
+            }
             if cfg.summarise is not None:
                 line.update(cfg.summarise(window))
             metrics.write(json.dumps(line) + "\n")

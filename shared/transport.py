@@ -47,8 +47,11 @@ def dial_host(bind_host: str) -> str:
 
 
 def warn_insecure(prog: str, what: str) -> None:
-    print(f"{prog}: warning: --insecure: {what} is not encrypted and not authenticated; anyone on the path can "
-          "read the weights, and anyone who reaches the SuperLink can join or submit runs", file=sys.stderr)
+    print(
+        f"{prog}: warning: --insecure: {what} is not encrypted and not authenticated; anyone on the path can "
+        "read the weights, and anyone who reaches the SuperLink can join or submit runs",
+        file=sys.stderr,
+    )
 
 
 def require_file(path: Path, option: str) -> Path:
@@ -69,8 +72,10 @@ def load_site_private_key(path: Path, option: str = "--site-key") -> ec.Elliptic
     try:
         key = serialization.load_ssh_private_key(require_file(path, option).read_bytes(), password=None)
     except (ValueError, TypeError, UnsupportedAlgorithm):
-        raise UserError(f"{option}: {path} is not an unencrypted OpenSSH private key "
-                        "(make one with python -m deploy.certs --site NAME)") from None
+        raise UserError(
+            f"{option}: {path} is not an unencrypted OpenSSH private key "
+            "(make one with python -m deploy.certs --site NAME)"
+        ) from None
     if not isinstance(key, ec.EllipticCurvePrivateKey):
         raise UserError(f"{option}: {path} is not an ECDSA key (Flower needs ECDSA)")
     return key
@@ -91,8 +96,10 @@ def cert_names(cert: x509.Certificate) -> set[str]:
         san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
     except x509.ExtensionNotFound:
         return set()
-    return {*(n.lower() for n in san.get_values_for_type(x509.DNSName)),
-            *(str(a) for a in san.get_values_for_type(x509.IPAddress))}
+    return {
+        *(n.lower() for n in san.get_values_for_type(x509.DNSName)),
+        *(str(a) for a in san.get_values_for_type(x509.IPAddress)),
+    }
 
 
 def names_host(cert: x509.Certificate, host: str) -> bool:
@@ -117,28 +124,42 @@ class ServerTLS:
         if not given:
             return None
         if len(given) != 3:
-            raise UserError("TLS needs all three of --tls-ca, --tls-cert and --tls-key (python -m deploy.certs makes them)")
+            raise UserError(
+                "TLS needs all three of --tls-ca, --tls-cert and --tls-key (python -m deploy.certs makes them)"
+            )
         ca_cert, server_cert = load_certificate(ca, "--tls-ca"), load_certificate(cert, "--tls-cert")
         try:
             key_obj = serialization.load_pem_private_key(require_file(key, "--tls-key").read_bytes(), password=None)
         except (ValueError, TypeError, UnsupportedAlgorithm):
             raise UserError(f"--tls-key: {key} is not an unencrypted PEM private key") from None
-        if key_obj.public_key().public_bytes(serialization.Encoding.DER, serialization.PublicFormat.SubjectPublicKeyInfo) != \
-                server_cert.public_key().public_bytes(serialization.Encoding.DER, serialization.PublicFormat.SubjectPublicKeyInfo):
+        if key_obj.public_key().public_bytes(
+            serialization.Encoding.DER, serialization.PublicFormat.SubjectPublicKeyInfo
+        ) != server_cert.public_key().public_bytes(
+            serialization.Encoding.DER, serialization.PublicFormat.SubjectPublicKeyInfo
+        ):
             raise UserError(f"--tls-key {key} does not belong to --tls-cert {cert}")
         try:
             server_cert.verify_directly_issued_by(ca_cert)
         except (ValueError, TypeError, InvalidSignature):
             raise UserError(f"--tls-cert {cert} is not signed by --tls-ca {ca}") from None
         if not names_host(server_cert, dial):
-            raise UserError(f"--tls-cert {cert} does not name {dial} (its names: {', '.join(sorted(cert_names(server_cert)))}); "
-                            f"the server's own tools dial {dial}: re-issue it with python -m deploy.certs --san {dial}")
+            raise UserError(
+                f"--tls-cert {cert} does not name {dial} (its names: {', '.join(sorted(cert_names(server_cert)))}); "
+                f"the server's own tools dial {dial}: re-issue it with python -m deploy.certs --san {dial}"
+            )
         return cls(Path(ca).resolve(), Path(cert).resolve(), Path(key).resolve())
 
     def superlink_args(self) -> list[str]:
         """flower-superlink options: TLS on, and then SuperNode authentication always on."""
-        return ["--ssl-ca-certfile", str(self.ca), "--ssl-certfile", str(self.cert), "--ssl-keyfile", str(self.key),
-                "--enable-supernode-auth"]
+        return [
+            "--ssl-ca-certfile",
+            str(self.ca),
+            "--ssl-certfile",
+            str(self.cert),
+            "--ssl-keyfile",
+            str(self.key),
+            "--enable-supernode-auth",
+        ]
 
 
 @dataclass(frozen=True)
@@ -153,8 +174,10 @@ class ClientTLS:
         if ca is None and key is None:
             return None
         if ca is None or key is None:
-            raise UserError("TLS needs both --tls-ca (the federation's ca.crt) and --site-key (this site's key): "
-                            "a TLS server authenticates every site")
+            raise UserError(
+                "TLS needs both --tls-ca (the federation's ca.crt) and --site-key (this site's key): "
+                "a TLS server authenticates every site"
+            )
         load_certificate(ca, "--tls-ca")
         load_site_private_key(key)
         return cls(Path(ca).resolve(), Path(key).resolve())
@@ -170,8 +193,10 @@ def require_secure(prog: str, host: str, tls: object | None, insecure: bool, wha
     if insecure:
         warn_insecure(prog, what)
     elif tls is None and not is_loopback(host):
-        raise UserError(f"{what} is not loopback: give the TLS options (see deploy/README.md), "
-                        "or --insecure to run unencrypted on a network you trust")
+        raise UserError(
+            f"{what} is not loopback: give the TLS options (see deploy/README.md), "
+            "or --insecure to run unencrypted on a network you trust"
+        )
 
 
 def spare_loopback_port() -> int:

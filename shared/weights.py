@@ -67,7 +67,7 @@ class Layout:
         out = {}
         for e in self.entries:
             start = offsets[e.dtype]
-            out[e.key] = flat[e.dtype][start:start + e.size].reshape(e.shape)
+            out[e.key] = flat[e.dtype][start : start + e.size].reshape(e.shape)
             offsets[e.dtype] = start + e.size
         return out
 

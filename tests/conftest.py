@@ -35,7 +35,25 @@ def datasets(tmp_path_factory, ycb_root) -> dict[str, Path]:
     paths = {}
     for scenario in ("prism-simple", "ycb-simple", "prism-clutter", "ycb-clutter"):
         path = out / f"{scenario}.mcap"
-        assert main(["render", "--scenario", scenario, "--scenes", "4", "--views", "3", "--seed", "7",
-                     "--ycb-root", str(ycb_root), "--out", str(path)]) == 0
+        assert (
+            main(
+                [
+                    "render",
+                    "--scenario",
+                    scenario,
+                    "--scenes",
+                    "4",
+                    "--views",
+                    "3",
+                    "--seed",
+                    "7",
+                    "--ycb-root",
+                    str(ycb_root),
+                    "--out",
+                    str(path),
+                ]
+            )
+            == 0
+        )
         paths[scenario] = path
     return paths

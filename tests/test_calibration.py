@@ -65,7 +65,7 @@ def test_round_trip_images_and_geometry(scene):
         expected = torch.from_numpy(rgbs[v]).permute(2, 0, 1).float() / 255
         assert torch.allclose(obs.images[v], expected)
     assert torch.equal(obs.images[0, :, 3, 5], torch.tensor([1.0, 0.0, 0.0]))  # RGB, not BGR
-    assert 0.0 <= float(obs.images.min()) and float(obs.images.max()) <= 1.0
+    assert float(obs.images.min()) >= 0.0 and float(obs.images.max()) <= 1.0
 
 
 def test_projection_with_loaded_calibration_lands_on_the_expected_pixel(scene):
@@ -128,19 +128,22 @@ def bad_last_row_K(entry):
     entry["K"][2] = [0, 0.1, 1]
 
 
-@pytest.mark.parametrize(("change", "words"), [
-    (drop_key("K"), ["missing key", "K", "view0.png"]),
-    (drop_key("world_to_camera"), ["missing key", "world_to_camera"]),
-    (set_key("K", [[1, 0, 0], [0, 1, 0]]), ["K", "3x3"]),
-    (set_key("width", "40"), ["width", "positive integer"]),
-    (set_key("width", W + 1), ["view0.png", f"{W}x{H}", f"{W + 1}x{H}"]),
-    (set_key("height", H - 2), ["view0.png", f"{W}x{H - 2}"]),
-    (perturb_rotation, ["not orthonormal"]),
-    (reflect, ["determinant", "+1"]),
-    (bad_last_row_T, ["last row", "world_to_camera", "[0, 0, 0, 1]"]),
-    (bad_last_row_K, ["last row", "K", "[0, 0, 1]"]),
-    (set_key("image", "other.png"), ["no camera entry", "view0.png", "other.png"]),
-])
+@pytest.mark.parametrize(
+    ("change", "words"),
+    [
+        (drop_key("K"), ["missing key", "K", "view0.png"]),
+        (drop_key("world_to_camera"), ["missing key", "world_to_camera"]),
+        (set_key("K", [[1, 0, 0], [0, 1, 0]]), ["K", "3x3"]),
+        (set_key("width", "40"), ["width", "positive integer"]),
+        (set_key("width", W + 1), ["view0.png", f"{W}x{H}", f"{W + 1}x{H}"]),
+        (set_key("height", H - 2), ["view0.png", f"{W}x{H - 2}"]),
+        (perturb_rotation, ["not orthonormal"]),
+        (reflect, ["determinant", "+1"]),
+        (bad_last_row_T, ["last row", "world_to_camera", "[0, 0, 0, 1]"]),
+        (bad_last_row_K, ["last row", "K", "[0, 0, 1]"]),
+        (set_key("image", "other.png"), ["no camera entry", "view0.png", "other.png"]),
+    ],
+)
 def test_bad_calibration_entries(scene, change, words):
     paths, _, calib, _ = scene
     edit(calib, change)
@@ -164,11 +167,14 @@ def test_missing_calibration_file(scene, tmp_path):
         load_observation(paths, tmp_path / "nope.json")
 
 
-@pytest.mark.parametrize(("text", "words"), [
-    ('{"cameras": [', "not valid JSON"),
-    ('[1, 2]', "\"cameras\""),
-    ('{"cameras": [3]}', "cameras[0]"),
-])
+@pytest.mark.parametrize(
+    ("text", "words"),
+    [
+        ('{"cameras": [', "not valid JSON"),
+        ("[1, 2]", '"cameras"'),
+        ('{"cameras": [3]}', "cameras[0]"),
+    ],
+)
 def test_bad_json(scene, text, words):
     paths, _, calib, _ = scene
     calib.write_text(text)

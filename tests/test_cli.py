@@ -68,9 +68,26 @@ def test_render_then_info(tmp_path):
     assert r.returncode == 0, r.stderr
     assert r.stdout == ""  # nothing from PyBullet's C code on stdout
     info = json.loads(run("info", str(out)).stdout)
-    for key in ("scenario", "preset", "seed", "scenes", "views_per_scene", "width", "height", "demos", "objects", "schemas"):
+    for key in (
+        "scenario",
+        "preset",
+        "seed",
+        "scenes",
+        "views_per_scene",
+        "width",
+        "height",
+        "demos",
+        "objects",
+        "schemas",
+    ):
         assert key in info
-    assert (info["scenario"], info["preset"], info["seed"], info["scenes"], info["views_per_scene"]) == ("prism-simple", "tiny", 5, 2, 2)
+    assert (info["scenario"], info["preset"], info["seed"], info["scenes"], info["views_per_scene"]) == (
+        "prism-simple",
+        "tiny",
+        5,
+        2,
+        2,
+    )
     assert (info["width"], info["height"]) == (80, 60)
     assert "foxglove.CompressedImage" in info["schemas"]
     assert [p.name for p in tmp_path.iterdir()] == ["ps.mcap"]  # no temporary file left behind

@@ -42,7 +42,9 @@ def test_tiny_comparison_end_to_end(tmp_path, ycb_root, capsys):
     assert re.search(r"\| total \| \d+ \|", report)
     assert (run / "training-curves.png").exists()
     # a resume finds every stage done and rewrites the same report
-    assert fedgrasp(["compare", "--preset", "tiny", "--run-dir", str(run), "--resume", "--ycb-root", str(ycb_root)]) == 0
+    assert (
+        fedgrasp(["compare", "--preset", "tiny", "--run-dir", str(run), "--resume", "--ycb-root", str(ycb_root)]) == 0
+    )
     assert (run / "report.md").read_text() == report
     # a second comparison into the same directory without --resume is refused
     assert fedgrasp(["compare", "--preset", "tiny", "--run-dir", str(run), "--ycb-root", str(ycb_root)]) == 2

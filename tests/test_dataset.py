@@ -24,16 +24,28 @@ from shared.geometry.transforms import random_quaternion
 def synthetic_scene(index: int, rng: np.random.Generator, views: int = 3) -> SceneData:
     intr = CameraIntrinsics.d415(32, 24)
     scene_views = [
-        CameraView(intr, spherical_camera_pose(0.8, rng.uniform(30, 60), rng.uniform(-150, 150)),
-                   rng.integers(0, 256, (24, 32, 3), dtype=np.uint8),
-                   np.round(rng.uniform(0.3, 1.3, (24, 32)) / fmt.DEPTH_SCALE).astype(np.float32) * np.float32(fmt.DEPTH_SCALE),
-                   rng.integers(0, 6, (24, 32), dtype=np.uint8))
+        CameraView(
+            intr,
+            spherical_camera_pose(0.8, rng.uniform(30, 60), rng.uniform(-150, 150)),
+            rng.integers(0, 256, (24, 32, 3), dtype=np.uint8),
+            np.round(rng.uniform(0.3, 1.3, (24, 32)) / fmt.DEPTH_SCALE).astype(np.float32)
+            * np.float32(fmt.DEPTH_SCALE),
+            rng.integers(0, 6, (24, 32), dtype=np.uint8),
+        )
         for _ in range(views)
     ]
-    demos = [Demonstration(k, Pose(rng.normal(size=3), random_quaternion(rng)), rng.normal(size=(7 + k, 7))) for k in range(2)]
-    record = {"scenario": "prism-simple", "scene_index": index, "objects": [{"index": 0}, {"index": 1}],
-              "light": {"direction": [0, 0, 1]}, "views": [{} for _ in range(views)],
-              "demos": [{"object": d.object_index, "samples": len(d.trajectory)} for d in demos]}
+    demos = [
+        Demonstration(k, Pose(rng.normal(size=3), random_quaternion(rng)), rng.normal(size=(7 + k, 7)))
+        for k in range(2)
+    ]
+    record = {
+        "scenario": "prism-simple",
+        "scene_index": index,
+        "objects": [{"index": 0}, {"index": 1}],
+        "light": {"direction": [0, 0, 1]},
+        "views": [{} for _ in range(views)],
+        "demos": [{"object": d.object_index, "samples": len(d.trajectory)} for d in demos],
+    }
     return SceneData(index, record, scene_views, demos)
 
 
@@ -103,10 +115,9 @@ def test_plain_mcap_reader_sees_foxglove_schemas(tmp_path, scenes):
 
 def test_failed_write_leaves_no_file(tmp_path, scenes):
     path = tmp_path / "d.mcap"
-    with pytest.raises(RuntimeError):
-        with DatasetWriter(path, {}) as w:
-            w.write(encode_scene(scenes[0]), scenes[0].record)
-            raise RuntimeError("crash mid-way")
+    with pytest.raises(RuntimeError), DatasetWriter(path, {}) as w:
+        w.write(encode_scene(scenes[0]), scenes[0].record)
+        raise RuntimeError("crash mid-way")
     assert list(tmp_path.iterdir()) == []
 
 

@@ -28,8 +28,9 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def certs(out: Path, *args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "deploy.certs", "--out", str(out), *args], cwd=REPO,
-                          capture_output=True, text=True)
+    return subprocess.run(
+        [sys.executable, "-m", "deploy.certs", "--out", str(out), *args], cwd=REPO, capture_output=True, text=True
+    )
 
 
 @pytest.fixture(scope="module")
@@ -67,16 +68,21 @@ def test_certs_keeps_the_ca_and_site_keys_and_reissues_the_server_certificate_fo
     assert certs(tmp_path, "--san", "b.example", "--site", "s1").returncode == 0  # new names: new server certificate
     assert [p.read_bytes() for p in kept] == first[:3]
     server = x509.load_pem_x509_certificate((tmp_path / "server.pem").read_bytes())
-    names = server.extensions.get_extension_for_class(x509.SubjectAlternativeName).value.get_values_for_type(x509.DNSName)
+    names = server.extensions.get_extension_for_class(x509.SubjectAlternativeName).value.get_values_for_type(
+        x509.DNSName
+    )
     assert "b.example" in names and "a.example" not in names
 
 
-@pytest.mark.parametrize("args, message", [
-    ((), "nothing to make"),
-    (("--san", "bad name!"), "neither a host name nor an IP address"),
-    (("--site", "../evil"), "site name"),
-    (("--san", "x.example", "--days", "0"), "--days"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        ((), "nothing to make"),
+        (("--san", "bad name!"), "neither a host name nor an IP address"),
+        (("--site", "../evil"), "site name"),
+        (("--san", "x.example", "--days", "0"), "--days"),
+    ],
+)
 def test_certs_bad_input_is_one_line_and_writes_nothing(tmp_path, args, message):
     out = tmp_path / "tls"
     done = certs(out, *args)
@@ -142,7 +148,9 @@ def test_site_keys_must_be_distinct_public_keys(tls):
 
 
 def run_cli(name: str, *args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([str(Path(sys.executable).with_name(name)), *args], capture_output=True, text=True, timeout=120)
+    return subprocess.run(
+        [str(Path(sys.executable).with_name(name)), *args], capture_output=True, text=True, timeout=120
+    )
 
 
 def test_server_refuses_before_writing_anything(tls, tmp_path):
@@ -151,8 +159,21 @@ def test_server_refuses_before_writing_anything(tls, tmp_path):
     run_dir = tmp_path / "run"
     cases = [
         (("--host", "0.0.0.0"), "is not loopback"),
-        (("--host", "10.0.0.5", "--tls-ca", str(tls / "ca.crt"), "--tls-cert", str(tls / "server.pem"),
-          "--tls-key", str(tls / "server.key"), "--site-key", str(tls / "sites" / "lab-a.pub")), "only 1 have a registered key"),
+        (
+            (
+                "--host",
+                "10.0.0.5",
+                "--tls-ca",
+                str(tls / "ca.crt"),
+                "--tls-cert",
+                str(tls / "server.pem"),
+                "--tls-key",
+                str(tls / "server.key"),
+                "--site-key",
+                str(tls / "sites" / "lab-a.pub"),
+            ),
+            "only 1 have a registered key",
+        ),
         (("--site-key", str(tls / "sites" / "lab-a.pub")), "--site-key needs TLS"),
     ]
     for extra, message in cases:
@@ -170,18 +191,26 @@ def test_client_refuses_a_plain_connection_to_another_machine():
 def test_why_a_supernode_gave_up_is_told_in_words():
     # lines flower-supernode 1.42 printed here when it was refused
     assert refusal("[code: 2004] Failed to activate SuperNode.") == NOT_ACTIVATED
-    assert "not signed by --tls-ca" in refusal("[SSL: CERTIFICATE_VERIFY_FAILED] certificate verify failed: "
-                                               "unable to get local issuer certificate (_ssl.c:1006)")
-    assert "does not name the address" in refusal("[SSL: CERTIFICATE_VERIFY_FAILED] certificate verify failed: IP address "
-                                                  "mismatch, certificate is not valid for '10.0.0.9'. (_ssl.c:1006)")
+    assert "not signed by --tls-ca" in refusal(
+        "[SSL: CERTIFICATE_VERIFY_FAILED] certificate verify failed: "
+        "unable to get local issuer certificate (_ssl.c:1006)"
+    )
+    assert "does not name the address" in refusal(
+        "[SSL: CERTIFICATE_VERIFY_FAILED] certificate verify failed: IP address "
+        "mismatch, certificate is not valid for '10.0.0.9'. (_ssl.c:1006)"
+    )
     assert refusal("INFO :      Starting Flower SuperNode") is None
 
 
-def fake_supernode(tmp_path: Path, refusals: int, line: str = "[code: 2004] Failed to activate SuperNode.") -> list[str]:
+def fake_supernode(
+    tmp_path: Path, refusals: int, line: str = "[code: 2004] Failed to activate SuperNode."
+) -> list[str]:
     """A stand-in for flower-supernode: refused `refusals` times (it counts its starts in a file), then runs and exits 0."""
     count = tmp_path / "starts"
-    script = (f"import pathlib, sys; p = pathlib.Path({str(count)!r}); n = int(p.read_text()) if p.exists() else 0; "
-              f"p.write_text(str(n + 1)); print({line!r}) if n < {refusals} else None; sys.exit(1 if n < {refusals} else 0)")
+    script = (
+        f"import pathlib, sys; p = pathlib.Path({str(count)!r}); n = int(p.read_text()) if p.exists() else 0; "
+        f"p.write_text(str(n + 1)); print({line!r}) if n < {refusals} else None; sys.exit(1 if n < {refusals} else 0)"
+    )
     return [sys.executable, "-c", script]
 
 
@@ -210,6 +239,10 @@ def test_an_untrusted_certificate_is_not_retried(tmp_path):
     import client.supernode as supernode
 
     with pytest.raises(UserError, match="not signed by --tls-ca"):
-        supernode.join(fake_supernode(tmp_path, 1, "[SSL: CERTIFICATE_VERIFY_FAILED] certificate verify failed"), {},
-                       "10.0.0.5:9092", rejoin_wait=60)
+        supernode.join(
+            fake_supernode(tmp_path, 1, "[SSL: CERTIFICATE_VERIFY_FAILED] certificate verify failed"),
+            {},
+            "10.0.0.5:9092",
+            rejoin_wait=60,
+        )
     assert starts(tmp_path) == 1

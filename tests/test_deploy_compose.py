@@ -69,8 +69,12 @@ def test_the_sites_are_the_federation_files_sites_and_reach_the_server(compose):
 
 def documented_certs_command() -> list[str]:
     """`python -m deploy.certs ...` as compose.yaml and deploy/README.md give it (they must agree)."""
-    lines = {line.strip().lstrip("#").strip() for path in (DEPLOY / "compose.yaml", DEPLOY / "README.md")
-             for line in path.read_text().splitlines() if "python -m deploy.certs --out deploy/tls" in line}
+    lines = {
+        line.strip().lstrip("#").strip()
+        for path in (DEPLOY / "compose.yaml", DEPLOY / "README.md")
+        for line in path.read_text().splitlines()
+        if "python -m deploy.certs --out deploy/tls" in line
+    }
     assert len(lines) == 1, lines
     return shlex.split(lines.pop())
 
@@ -83,8 +87,10 @@ def test_the_tls_files_are_the_ones_the_certificate_script_writes(compose, tmp_p
     assert done.returncode == 0, done.stderr
     made = lambda host_file: tmp_path / "tls" / host_file.relative_to(DEPLOY / "tls")  # noqa: E731
     _, server = parsed(services["server"])
-    tls = ServerTLS.from_args(*(made(host_path(services["server"], p)) for p in (server.tls_ca, server.tls_cert, server.tls_key)),
-                              dial="server")  # the certificate names what the sites dial
+    tls = ServerTLS.from_args(
+        *(made(host_path(services["server"], p)) for p in (server.tls_ca, server.tls_cert, server.tls_key)),
+        dial="server",
+    )  # the certificate names what the sites dial
     assert tls is not None and [p.name for p in (tls.ca, tls.cert, tls.key)] == ["ca.crt", "server.pem", "server.key"]
     registered = sorted(made(host_path(services["server"], k)) for k in server.site_key)
     clients = [parsed(s)[1] for name, s in services.items() if name != "server"]
@@ -99,7 +105,9 @@ def test_the_tls_files_are_the_ones_the_certificate_script_writes(compose, tmp_p
 
 
 def test_named_volumes_are_declared_and_the_network_is_internal(compose):
-    used = {v.split(":")[0] for s in compose["services"].values() for v in s.get("volumes", []) if not v.startswith(".")}
+    used = {
+        v.split(":")[0] for s in compose["services"].values() for v in s.get("volumes", []) if not v.startswith(".")
+    }
     assert used == set(compose["volumes"])
     assert compose["networks"]["federation"]["internal"] is True
     assert all("ports" not in s for s in compose["services"].values())  # nothing published by default
@@ -134,6 +142,10 @@ def test_docker_compose_config_accepts_the_file(tmp_path):
     argv = documented_certs_command()[3:]
     argv[argv.index("--out") + 1] = str(tmp_path / "deploy" / "tls")
     subprocess.run([sys.executable, "-m", "deploy.certs", *argv], cwd=REPO, check=True, capture_output=True)
-    done = subprocess.run([*command, "-f", str(tmp_path / "deploy" / "compose.yaml"), "config", "-q"],
-                          capture_output=True, text=True, timeout=120)
+    done = subprocess.run(
+        [*command, "-f", str(tmp_path / "deploy" / "compose.yaml"), "config", "-q"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert done.returncode == 0, done.stderr

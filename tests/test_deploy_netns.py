@@ -65,8 +65,13 @@ class Lan:
 
     def run(self, name: str, argv: list[str], log: Path) -> subprocess.Popen:
         env = {**os.environ, "PATH": f"{BIN}{os.pathsep}{os.environ.get('PATH', '')}"}
-        proc = subprocess.Popen(["ip", "netns", "exec", self.hosts[name], *argv], stdout=open(log, "wb"),
-                                stderr=subprocess.STDOUT, env=env, cwd=REPO)
+        proc = subprocess.Popen(
+            ["ip", "netns", "exec", self.hosts[name], *argv],
+            stdout=open(log, "wb"),
+            stderr=subprocess.STDOUT,
+            env=env,
+            cwd=REPO,
+        )
         self.procs.append(proc)
         return proc
 
@@ -107,14 +112,27 @@ def make_lan(tag: str, hosts: list[str]) -> Lan:
 
 
 def certs(out: Path, *args: str) -> None:
-    subprocess.run([sys.executable, "-m", "deploy.certs", "--out", str(out), *args], cwd=REPO, check=True,
-                   capture_output=True)
+    subprocess.run(
+        [sys.executable, "-m", "deploy.certs", "--out", str(out), *args], cwd=REPO, check=True, capture_output=True
+    )
 
 
 def client_argv(name: str, tmp: Path, ca: Path, key: Path) -> list[str]:
-    return [str(BIN / "client"), "--scenario", "prism-simple", "--seed", str(ord(name[-1]) % 7),
-            "--superlink", f"{SERVER_IP}:{PORT}", "--data-dir", str(tmp / f"data-{name}"),
-            "--tls-ca", str(ca), "--site-key", str(key)]
+    return [
+        str(BIN / "client"),
+        "--scenario",
+        "prism-simple",
+        "--seed",
+        str(ord(name[-1]) % 7),
+        "--superlink",
+        f"{SERVER_IP}:{PORT}",
+        "--data-dir",
+        str(tmp / f"data-{name}"),
+        "--tls-ca",
+        str(ca),
+        "--site-key",
+        str(key),
+    ]
 
 
 def watch_and_cut(lan: Lan, name: str, data_dir: Path, stop: threading.Event, cut_at: list[float]) -> None:
@@ -147,15 +165,36 @@ def federation(tmp_path_factory):
         certs(tls, "--san", SERVER_IP, "--site", "a", "--site", "b", "--site", "c", "--site", "unregistered")
         certs(tmp / "other-ca", "--san", SERVER_IP)  # a CA the sites do not know
         fed = tmp / "three.toml"
-        fed.write_text('preset = "tiny"\nrounds = 2\nclients = 3\nmin_clients = 2\nround_timeout = 300\neval_every = 0\n')
-        server = lan.run("server", [str(BIN / "server"), "--federation", str(fed), "--run-dir", str(tmp / "run"),
-                                    "--host", SERVER_IP, "--port", str(PORT), "--tls-ca", str(tls / "ca.crt"),
-                                    "--tls-cert", str(tls / "server.pem"), "--tls-key", str(tls / "server.key"),
-                                    *[a for s in "abc" for a in ("--site-key", str(tls / "sites" / f"{s}.pub"))]],
-                         tmp / "server.log")
+        fed.write_text(
+            'preset = "tiny"\nrounds = 2\nclients = 3\nmin_clients = 2\nround_timeout = 300\neval_every = 0\n'
+        )
+        server = lan.run(
+            "server",
+            [
+                str(BIN / "server"),
+                "--federation",
+                str(fed),
+                "--run-dir",
+                str(tmp / "run"),
+                "--host",
+                SERVER_IP,
+                "--port",
+                str(PORT),
+                "--tls-ca",
+                str(tls / "ca.crt"),
+                "--tls-cert",
+                str(tls / "server.pem"),
+                "--tls-key",
+                str(tls / "server.key"),
+                *[a for s in "abc" for a in ("--site-key", str(tls / "sites" / f"{s}.pub"))],
+            ],
+            tmp / "server.log",
+        )
         started = time.time()
         for name in "abc":
-            lan.run(name, client_argv(name, tmp, tls / "ca.crt", tls / "sites" / f"{name}.key"), tmp / f"client-{name}.log")
+            lan.run(
+                name, client_argv(name, tmp, tls / "ca.crt", tls / "sites" / f"{name}.key"), tmp / f"client-{name}.log"
+            )
         cut_at: list[float] = []
         threading.Thread(target=watch_and_cut, args=(lan, "c", tmp / "data-c", stop, cut_at), daemon=True).start()
         yield Federation(lan, tmp, tls, server, started, cut_at)
@@ -176,7 +215,10 @@ def give_up_within(proc: subprocess.Popen, seconds: float) -> int:
 def test_a_site_with_an_unregistered_key_is_refused(federation):
     f = federation
     log = f.tmp / "client-intruder.log"
-    argv = client_argv("intruder", f.tmp, f.tls / "ca.crt", f.tls / "sites" / "unregistered.key") + ["--rejoin-wait", "12"]
+    argv = client_argv("intruder", f.tmp, f.tls / "ca.crt", f.tls / "sites" / "unregistered.key") + [
+        "--rejoin-wait",
+        "12",
+    ]
     proc = f.lan.run("intruder", argv, log)
     assert give_up_within(proc, 180) == 2
     lines = log.read_text().splitlines()
@@ -188,12 +230,25 @@ def test_a_site_with_an_unregistered_key_is_refused(federation):
 @pytest.mark.timeout(900)
 def test_a_site_without_the_federations_ca_cannot_connect(federation):
     f = federation
-    wrong_ca = f.lan.run("stranger", client_argv("stranger", f.tmp, f.tmp / "other-ca" / "ca.crt", f.tls / "sites" / "a.key"),
-                         f.tmp / "client-stranger.log")
+    wrong_ca = f.lan.run(
+        "stranger",
+        client_argv("stranger", f.tmp, f.tmp / "other-ca" / "ca.crt", f.tls / "sites" / "a.key"),
+        f.tmp / "client-stranger.log",
+    )
     # Flower's own SuperNode with no CA given trusts the system's roots only: the federation's CA is not among them
-    system_roots = f.lan.run("stranger", [str(BIN / "flower-supernode"), "--superlink", f"{SERVER_IP}:{PORT}",
-                                          "--auth-supernode-private-key", str(f.tls / "sites" / "a.key"), "--port", "9095"],
-                             f.tmp / "supernode-stranger.log")
+    system_roots = f.lan.run(
+        "stranger",
+        [
+            str(BIN / "flower-supernode"),
+            "--superlink",
+            f"{SERVER_IP}:{PORT}",
+            "--auth-supernode-private-key",
+            str(f.tls / "sites" / "a.key"),
+            "--port",
+            "9095",
+        ],
+        f.tmp / "supernode-stranger.log",
+    )
     assert give_up_within(wrong_ca, 180) == 2
     assert "not signed by --tls-ca" in (f.tmp / "client-stranger.log").read_text().splitlines()[-1]
     assert give_up_within(system_roots, 180) != 0
@@ -222,6 +277,8 @@ def test_tls_federation_across_hosts_completes_without_the_silent_site(federatio
     assert all(c["status"] in ("failed", "no reply") for c in first["clients"] if c["status"] != "accepted")
     assert [c["status"] for c in second["clients"]] == ["accepted", "accepted"]
     assert (run / "rounds" / "round-0002.safetensors").is_file() and not list(run.rglob(".*.tmp"))
-    print(f"\nnetns federation: {finished - f.started:.0f} s in all; round 1 {first['round_seconds']:.0f} s "
-          f"(c cut {f.cut_at[0] - first['started_at']:.0f} s into it, {len(first['clients'])} replies), "
-          f"round 2 {second['round_seconds']:.0f} s")
+    print(
+        f"\nnetns federation: {finished - f.started:.0f} s in all; round 1 {first['round_seconds']:.0f} s "
+        f"(c cut {f.cut_at[0] - first['started_at']:.0f} s into it, {len(first['clients'])} replies), "
+        f"round 2 {second['round_seconds']:.0f} s"
+    )

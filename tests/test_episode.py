@@ -153,8 +153,16 @@ def test_tiny_evaluation_produces_the_issue_json(tmp_path, ycb_root):
         seeds.append(seed)
         return lambda views: PlannedGrasp(INTO_TABLE)
 
-    out = evaluate_scenarios(["prism-simple", "ycb-simple"], scenes=1, repeats=2, planner_factory=factory, seed=3,
-                             ycb_root=str(ycb_root), record_dir=tmp_path / "rec", progress=False)
+    out = evaluate_scenarios(
+        ["prism-simple", "ycb-simple"],
+        scenes=1,
+        repeats=2,
+        planner_factory=factory,
+        seed=3,
+        ycb_root=str(ycb_root),
+        record_dir=tmp_path / "rec",
+        progress=False,
+    )
     out = json.loads(json.dumps(out))  # JSON-serialisable as is
     assert set(out) == {"scenarios", "mean"}
     assert set(out["scenarios"]) == {"prism-simple", "ycb-simple"}
@@ -212,9 +220,8 @@ def test_a_failed_episode_leaves_no_recording(tmp_path):
         raise RuntimeError("planner crashed")
 
     scene = block_scene([(0.0, 0.0)])
-    with pytest.raises(RuntimeError, match="planner crashed"):
-        with EpisodeRecorder(tmp_path / "x.mcap") as rec:
-            play_episode(scene, broken, rec)
+    with pytest.raises(RuntimeError, match="planner crashed"), EpisodeRecorder(tmp_path / "x.mcap") as rec:
+        play_episode(scene, broken, rec)
     scene.close()
     assert list(tmp_path.iterdir()) == []
 
@@ -225,9 +232,11 @@ def test_planned_grasp_from_the_policy_ranking():
     from shared.evaluation.planner import planned_from_ranked
     from shared.grasp.policy import RankedGrasps
 
-    ranked = RankedGrasps(torch.tensor([[0.1, 0.0, 0.05], [0.0, 0.2, 0.1], [0.0, 0.0, 0.2]]),
-                          torch.tensor([[0.0, 0.0, 0.0, 1.0], [1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0]]),
-                          torch.tensor([3.0, 2.0, 1.0]))
+    ranked = RankedGrasps(
+        torch.tensor([[0.1, 0.0, 0.05], [0.0, 0.2, 0.1], [0.0, 0.0, 0.2]]),
+        torch.tensor([[0.0, 0.0, 0.0, 1.0], [1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0]]),
+        torch.tensor([3.0, 2.0, 1.0]),
+    )
     planned = planned_from_ranked(ranked, keep=2)
     assert np.allclose(planned.pose.position, [0.1, 0.0, 0.05]) and planned.candidates.shape == (2, 7)
     assert planned.values.tolist() == [3.0, 2.0]

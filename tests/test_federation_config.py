@@ -20,14 +20,23 @@ def test_shipped_federations():
     assert set(fed.sites) == {"prism-simple", "ycb-simple", "prism-clutter", "ycb-clutter"}
 
 
-@pytest.mark.parametrize("text, words", [
-    ('preset="tiny"\nrounds=2\nclients=2\nmin_clients=2\nround_timeout=10\neval_every=1\nround_timout=5\n', ["round_timout", *FIELDS]),
-    ('preset="tiny"\nrounds=2\nclients=2\nmin_clients=2\nround_timeout=10\n', ["eval_every"]),
-    ('preset="tiny"\nrounds="two"\nclients=2\nmin_clients=2\nround_timeout=10\neval_every=1\n', ["rounds"]),
-    ('preset="tiny"\nrounds=2\nclients=2\nmin_clients=3\nround_timeout=10\neval_every=1\n', ["min_clients"]),
-    ('preset="tiny"\nrounds=2\nclients=1\nmin_clients=1\nround_timeout=10\neval_every=1\nsites=["kitchen"]\n', ["kitchen"]),
-    ("rounds = [", ["TOML"]),
-])
+@pytest.mark.parametrize(
+    "text, words",
+    [
+        (
+            'preset="tiny"\nrounds=2\nclients=2\nmin_clients=2\nround_timeout=10\neval_every=1\nround_timout=5\n',
+            ["round_timout", *FIELDS],
+        ),
+        ('preset="tiny"\nrounds=2\nclients=2\nmin_clients=2\nround_timeout=10\n', ["eval_every"]),
+        ('preset="tiny"\nrounds="two"\nclients=2\nmin_clients=2\nround_timeout=10\neval_every=1\n', ["rounds"]),
+        ('preset="tiny"\nrounds=2\nclients=2\nmin_clients=3\nround_timeout=10\neval_every=1\n', ["min_clients"]),
+        (
+            'preset="tiny"\nrounds=2\nclients=1\nmin_clients=1\nround_timeout=10\neval_every=1\nsites=["kitchen"]\n',
+            ["kitchen"],
+        ),
+        ("rounds = [", ["TOML"]),
+    ],
+)
 def test_bad_federation_files(tmp_path, text, words):
     path = tmp_path / "f.toml"
     path.write_text(text)

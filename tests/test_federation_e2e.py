@@ -18,9 +18,27 @@ BIN = Path(sys.executable).parent
 def start_clients(tmp_path, port, n=2, record=None):
     """n prism-simple sites (seeds 0..n-1) as real `client` processes; `record` keeps copies of their replies."""
     extra = ["--record-updates", str(record)] if record else []
-    return [subprocess.Popen([str(BIN / "client"), "--scenario", "prism-simple", "--seed", str(k), "--superlink",
-                              f"127.0.0.1:{port}", "--data-dir", str(tmp_path / f"site{k}"), "--port", str(spare_loopback_port()),
-                              *extra], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for k in range(n)]
+    return [
+        subprocess.Popen(
+            [
+                str(BIN / "client"),
+                "--scenario",
+                "prism-simple",
+                "--seed",
+                str(k),
+                "--superlink",
+                f"127.0.0.1:{port}",
+                "--data-dir",
+                str(tmp_path / f"site{k}"),
+                "--port",
+                str(spare_loopback_port()),
+                *extra,
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        for k in range(n)
+    ]
 
 
 def stop(procs):
@@ -37,10 +55,13 @@ def stop(procs):
 def start_server(tmp_path, port, min_clients=2, **popen):
     """`server` on a 2-site, 2-round tiny federation with `min_clients`; run directory tmp_path/run."""
     fed = tmp_path / "two.toml"
-    fed.write_text(f'preset = "tiny"\nrounds = 2\nclients = 2\nmin_clients = {min_clients}\n'
-                   'round_timeout = 600\neval_every = 0\n')
-    return subprocess.Popen([str(BIN / "server"), "--federation", str(fed), "--run-dir", str(tmp_path / "run"),
-                             "--port", str(port)], **popen)
+    fed.write_text(
+        f'preset = "tiny"\nrounds = 2\nclients = 2\nmin_clients = {min_clients}\nround_timeout = 600\neval_every = 0\n'
+    )
+    return subprocess.Popen(
+        [str(BIN / "server"), "--federation", str(fed), "--run-dir", str(tmp_path / "run"), "--port", str(port)],
+        **popen,
+    )
 
 
 @pytest.mark.slow
@@ -56,15 +77,22 @@ def test_two_sites_two_rounds(tmp_path):
         stop(clients)
     assert server.returncode == 0, out[-3000:]
     assert sorted(p.name for p in (run_dir / "rounds").glob("*.safetensors")) == [
-        "round-0000.safetensors", "round-0001.safetensors", "round-0002.safetensors"]
+        "round-0000.safetensors",
+        "round-0001.safetensors",
+        "round-0002.safetensors",
+    ]
     lines = [json.loads(s) for s in (run_dir / "metrics.jsonl").read_text().splitlines()]
     assert [ln["round"] for ln in lines] == [0, 1, 2]
     for ln in lines[1:]:
-        assert len(ln["clients"]) == 2 and all(c["status"] == "accepted" and c["num-examples"] > 0 for c in ln["clients"])
+        assert len(ln["clients"]) == 2 and all(
+            c["status"] == "accepted" and c["num-examples"] > 0 for c in ln["clients"]
+        )
         assert ln["bytes_received"] > 0 and ln["bytes_sent"] > 0
     # the final weights are the example-weighted mean of what the two sites returned in round 2
-    sent = [(load_file(p), json.loads(p.with_suffix(".json").read_text())["num-examples"])
-            for p in sorted(record.glob("round-0002-*.safetensors"))]
+    sent = [
+        (load_file(p), json.loads(p.with_suffix(".json").read_text())["num-examples"])
+        for p in sorted(record.glob("round-0002-*.safetensors"))
+    ]
     assert len(sent) == 2
     final = load_file(run_dir / "rounds" / "round-0002.safetensors")
     total = sum(n for _, n in sent)
@@ -93,8 +121,12 @@ def test_server_killed_after_round_1_resumes_at_round_2(tmp_path):
         server.send_signal(2)  # Ctrl-C: the server stops its SuperLink and exits
         assert server.wait(timeout=60) != 0
         assert not (run_dir / "rounds" / "round-0002.json").exists()
-        resumed = subprocess.run([str(BIN / "server"), "--resume", str(run_dir), "--port", str(port)],
-                                 capture_output=True, text=True, timeout=700)
+        resumed = subprocess.run(
+            [str(BIN / "server"), "--resume", str(run_dir), "--port", str(port)],
+            capture_output=True,
+            text=True,
+            timeout=700,
+        )
     finally:
         stop(clients)
     assert resumed.returncode == 0, resumed.stdout[-2000:] + resumed.stderr[-2000:]
@@ -111,7 +143,9 @@ def test_site_killed_mid_round_the_run_completes_with_the_rest(tmp_path):
     run_dir = tmp_path / "run"
     clients = start_clients(tmp_path, port)
     try:  # policy: 2 sites expected, a round may aggregate 1
-        server = start_server(tmp_path, port, min_clients=1, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        server = start_server(
+            tmp_path, port, min_clients=1, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+        )
         deadline = time.monotonic() + 400
         while not list((tmp_path / "site1").glob("*.mcap")) and time.monotonic() < deadline:
             time.sleep(0.2)  # site 1 renders its data inside round 1's ClientApp: it is mid-round now
@@ -139,14 +173,35 @@ def test_nan_update_rejected_and_silent_site_dropped_at_the_round_timeout(tmp_pa
     fed = tmp_path / "three.toml"
     fed.write_text('preset = "tiny"\nrounds = 1\nclients = 3\nmin_clients = 1\nround_timeout = 45\neval_every = 0\n')
     faults = ([], ["--fault", "nan"], ["--fault", "hang"])
-    clients = [subprocess.Popen([str(BIN / "client"), "--scenario", "prism-simple", "--seed", "0", "--superlink",
-                                 f"127.0.0.1:{port}", "--data-dir", str(tmp_path / f"site{k}"), "--port", str(spare_loopback_port()),
-                                 *extra], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-               for k, extra in enumerate(faults)]
+    clients = [
+        subprocess.Popen(
+            [
+                str(BIN / "client"),
+                "--scenario",
+                "prism-simple",
+                "--seed",
+                "0",
+                "--superlink",
+                f"127.0.0.1:{port}",
+                "--data-dir",
+                str(tmp_path / f"site{k}"),
+                "--port",
+                str(spare_loopback_port()),
+                *extra,
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        for k, extra in enumerate(faults)
+    ]
     try:
         start = time.monotonic()
-        server = subprocess.run([str(BIN / "server"), "--federation", str(fed), "--run-dir", str(tmp_path / "run"),
-                                 "--port", str(port)], capture_output=True, text=True, timeout=700)
+        server = subprocess.run(
+            [str(BIN / "server"), "--federation", str(fed), "--run-dir", str(tmp_path / "run"), "--port", str(port)],
+            capture_output=True,
+            text=True,
+            timeout=700,
+        )
         took = time.monotonic() - start
     finally:
         stop(clients)

@@ -23,8 +23,9 @@ YCB_SRC = Path(__file__).resolve().parents[2] / "shared" / "assets" / "ycb"
 SUBSET = ("YcbFoamBrick", "YcbHammer", "YcbStrawberry")
 UPSTREAM_PREFIX = "pybullet-object-models-master/pybullet_object_models/ycb_objects"
 
-pytestmark = pytest.mark.skipif(not all((YCB_SRC / n / "model.urdf").is_file() for n in SUBSET),
-                                reason=f"shared YCB assets not found at {YCB_SRC}")
+pytestmark = pytest.mark.skipif(
+    not all((YCB_SRC / n / "model.urdf").is_file() for n in SUBSET), reason=f"shared YCB assets not found at {YCB_SRC}"
+)
 
 
 # --------------------------------------------------------------------------- archives
@@ -85,7 +86,7 @@ class _Handler(BaseHTTPRequestHandler):
         self.end_headers()
         payload = body[start:]
         if state.cut_after is not None:
-            payload, state.cut_after = payload[:state.cut_after], None
+            payload, state.cut_after = payload[: state.cut_after], None
         self.wfile.write(payload)
         self.close_connection = True
 
@@ -252,9 +253,14 @@ def test_zip_archive_detected_by_content(server, out):
 
 @pytest.mark.parametrize("kind", ["dotdot", "absolute", "symlink", "hardlink"])
 def test_unsafe_members_refused(server, out, kind):
-    info = tarfile.TarInfo({"dotdot": "../evil", "absolute": "/tmp/evil-fedgrasp",
-                            "symlink": f"{UPSTREAM_PREFIX}/YcbHammer/evil",
-                            "hardlink": f"{UPSTREAM_PREFIX}/YcbHammer/evil"}[kind])
+    info = tarfile.TarInfo(
+        {
+            "dotdot": "../evil",
+            "absolute": "/tmp/evil-fedgrasp",
+            "symlink": f"{UPSTREAM_PREFIX}/YcbHammer/evil",
+            "hardlink": f"{UPSTREAM_PREFIX}/YcbHammer/evil",
+        }[kind]
+    )
     if kind == "symlink":
         info.type, info.linkname = tarfile.SYMTYPE, "/etc/passwd"
     elif kind == "hardlink":

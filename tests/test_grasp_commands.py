@@ -15,7 +15,7 @@ from shared.nerf.checkpoints import save_backbone
 from shared.nerf.model import MVNeRF
 from shared.presets import get_preset
 
-FAST_POLICY = 'candidates = 16\nsteps = 2\nbatch = 16\n'
+FAST_POLICY = "candidates = 16\nsteps = 2\nbatch = 16\n"
 
 
 @pytest.fixture(scope="module")
@@ -23,8 +23,24 @@ def grasp_model(tmp_path_factory, datasets):
     root = tmp_path_factory.mktemp("grasp")
     torch.manual_seed(0)
     backbone = save_backbone(root / "backbone", MVNeRF(get_preset("tiny").nerf), {"step": 0, "views": 1})
-    assert fedgrasp(["train-grasp", "--data", str(datasets["prism-simple"]), "--variant", "grasp", "--backbone",
-                     str(backbone), "--steps", "4", "--run-dir", str(root / "run")]) == 0
+    assert (
+        fedgrasp(
+            [
+                "train-grasp",
+                "--data",
+                str(datasets["prism-simple"]),
+                "--variant",
+                "grasp",
+                "--backbone",
+                str(backbone),
+                "--steps",
+                "4",
+                "--run-dir",
+                str(root / "run"),
+            ]
+        )
+        == 0
+    )
     policy = root / "policy.toml"
     policy.write_text(FAST_POLICY)
     return root / "run" / "model.safetensors", policy
@@ -33,9 +49,32 @@ def grasp_model(tmp_path_factory, datasets):
 def test_eval_grasp_writes_the_issue_json(grasp_model, ycb_root, tmp_path):
     model, policy = grasp_model
     out = tmp_path / "results.json"
-    assert fedgrasp(["eval-grasp", "--grasp-model", str(model), "--scenarios", "prism-simple,ycb-clutter", "--scenes", "1",
-                     "--repeats", "2", "--policy-config", str(policy), "--seed", "5", "--ycb-root", str(ycb_root), "--record", str(tmp_path / "rec"),
-                     "--out", str(out)]) == 0
+    assert (
+        fedgrasp(
+            [
+                "eval-grasp",
+                "--grasp-model",
+                str(model),
+                "--scenarios",
+                "prism-simple,ycb-clutter",
+                "--scenes",
+                "1",
+                "--repeats",
+                "2",
+                "--policy-config",
+                str(policy),
+                "--seed",
+                "5",
+                "--ycb-root",
+                str(ycb_root),
+                "--record",
+                str(tmp_path / "rec"),
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     result = json.loads(out.read_text())
     assert set(result["scenarios"]) == {"prism-simple", "ycb-clutter"}
     for entry in [*result["scenarios"].values(), result["mean"]]:
@@ -48,8 +87,24 @@ def test_eval_grasp_writes_the_issue_json(grasp_model, ycb_root, tmp_path):
 def test_tune_writes_a_loadable_policy_and_its_history(grasp_model, datasets, tmp_path):
     model, _ = grasp_model
     out = tmp_path / "best.toml"
-    assert fedgrasp(["tune", "--grasp-model", str(model), "--data", str(datasets["prism-simple"]), "--scenes", "1",
-                     "--trials", "2", "--out", str(out)]) == 0
+    assert (
+        fedgrasp(
+            [
+                "tune",
+                "--grasp-model",
+                str(model),
+                "--data",
+                str(datasets["prism-simple"]),
+                "--scenes",
+                "1",
+                "--trials",
+                "2",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     best = load_policy_config(out)
     assert 8 <= best.steps <= 32 and 0 <= best.lr_t <= 0.4 and 0 <= best.lr_r <= np.pi / 2
     hist = json.loads((tmp_path / "best-history.json").read_text())
@@ -68,8 +123,18 @@ def test_plan_from_calibrated_images(grasp_model, datasets, tmp_path, capsys):
         cams.append(CameraCalibration.from_geometry(path.name, view.intrinsics, view.world_from_camera))
     save_calibration(tmp_path / "cams.json", cams)
     out = tmp_path / "poses.json"
-    args = ["plan", "--grasp-model", str(model), *images, "--calibration", str(tmp_path / "cams.json"), "--top", "3",
-            "--policy-config", str(policy)]
+    args = [
+        "plan",
+        "--grasp-model",
+        str(model),
+        *images,
+        "--calibration",
+        str(tmp_path / "cams.json"),
+        "--top",
+        "3",
+        "--policy-config",
+        str(policy),
+    ]
     assert fedgrasp([*args, "--out", str(out)]) == 0
     grasps = json.loads(out.read_text())["grasps"]
     assert [g["rank"] for g in grasps] == [1, 2, 3]
@@ -77,7 +142,11 @@ def test_plan_from_calibrated_images(grasp_model, datasets, tmp_path, capsys):
     assert values == sorted(values, reverse=True)
     for g in grasps:
         p, q = np.array(g["position"]), np.array(g["quaternion_xyzw"])
-        assert abs(np.linalg.norm(q) - 1) < 1e-5 and np.all(p >= np.array([-0.25, -0.25, 0]) - 1e-6) and np.all(p <= np.array([0.25, 0.25, 0.3]) + 1e-6)
+        assert (
+            abs(np.linalg.norm(q) - 1) < 1e-5
+            and np.all(p >= np.array([-0.25, -0.25, 0]) - 1e-6)
+            and np.all(p <= np.array([0.25, 0.25, 0.3]) + 1e-6)
+        )
     again = tmp_path / "again.json"
     assert fedgrasp([*args, "--out", str(again)]) == 0
     assert json.loads(again.read_text())["grasps"] == grasps  # deterministic for a seed

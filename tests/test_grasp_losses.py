@@ -42,6 +42,7 @@ def quat_angle(a, b):
 
 # ---------------------------------------------------------------- pose loss and negatives
 
+
 def test_pose_loss_is_kl_to_the_one_hot_label():
     values = torch.randn(5, 192, dtype=DT, generator=torch.Generator().manual_seed(0))
     r = values.exp() / values.exp().sum(-1, keepdim=True)
@@ -107,6 +108,7 @@ def test_pose_loss_training_raises_the_positive_probability():
 
 # ---------------------------------------------------------------- trajectory windows, samples, loss
 
+
 def test_trajectory_samples_targets():
     gen = torch.Generator().manual_seed(4)
     pos, quat = uniform_poses(6, BOX, gen, dtype=DT)
@@ -141,11 +143,14 @@ def test_trajectory_loss_is_minimal_and_flat_when_aligned():
     assert loss.item() > -2.0 + 1e-3
     assert torch.autograd.grad(loss, other_p)[0].abs().max() > 1e-3
     # the mean over samples: duplicating the samples changes nothing
-    assert torch.allclose(trajectory_loss(gp.repeat(3, 1), gq.repeat(3, 1), step_p.repeat(3, 1), step_q.repeat(3, 1)),
-                          trajectory_loss(gp, gq, step_p, step_q))
+    assert torch.allclose(
+        trajectory_loss(gp.repeat(3, 1), gq.repeat(3, 1), step_p.repeat(3, 1), step_q.repeat(3, 1)),
+        trajectory_loss(gp, gq, step_p, step_q),
+    )
 
 
 # ---------------------------------------------------------------- grad_a Q: J, fast vs naive, weight gradients
+
 
 def tiny_model_embed_fn(B=1, V=2, H=24, W=32, seed=0):
     torch.manual_seed(seed)
@@ -164,7 +169,12 @@ def pose_batch(shape, seed):
     n = math.prod(shape)
     p, q = uniform_poses(n, BOX, gen, dtype=DT)
     steps = torch.randn(n, 7, dtype=DT, generator=gen)
-    return (p.reshape(*shape, 3), q.reshape(*shape, 4), steps[:, :3].reshape(*shape, 3), steps[:, 3:].reshape(*shape, 4))
+    return (
+        p.reshape(*shape, 3),
+        q.reshape(*shape, 4),
+        steps[:, :3].reshape(*shape, 3),
+        steps[:, 3:].reshape(*shape, 4),
+    )
 
 
 def test_bilinear_grid_sample_matches_grid_sample():
@@ -177,7 +187,10 @@ def test_bilinear_grid_sample_matches_grid_sample():
             b = bilinear_grid_sample(image, grid, padding, align)
             assert torch.allclose(a, b, atol=1e-12)
             w = torch.randn_like(a)
-            ga, gb = torch.autograd.grad((a * w).sum(), (image, grid)), torch.autograd.grad((b * w).sum(), (image, grid))
+            ga, gb = (
+                torch.autograd.grad((a * w).sum(), (image, grid)),
+                torch.autograd.grad((b * w).sum(), (image, grid)),
+            )
             assert all(torch.allclose(x, y, atol=1e-12) for x, y in zip(ga, gb))
 
 

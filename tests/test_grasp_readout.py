@@ -45,8 +45,8 @@ def test_encoding_once_equals_per_candidate_calls(model):
     p, q = poses(2, 4)
     batched = support_embeddings(model, model.encode(*scene), p, q)
     for n in range(4):
-        alone = support_embeddings(model, model.encode(*scene), p[:, n:n + 1], q[:, n:n + 1])
-        assert torch.allclose(batched[:, n:n + 1], alone, atol=1e-12)
+        alone = support_embeddings(model, model.encode(*scene), p[:, n : n + 1], q[:, n : n + 1])
+        assert torch.allclose(batched[:, n : n + 1], alone, atol=1e-12)
 
 
 def test_chunked_equals_unchunked(model):

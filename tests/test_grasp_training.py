@@ -18,7 +18,9 @@ from shared.presets import get_preset
 @pytest.fixture(scope="module")
 def backbone(tmp_path_factory):
     torch.manual_seed(0)
-    path = save_backbone(tmp_path_factory.mktemp("backbone") / "model", MVNeRF(get_preset("tiny").nerf), {"step": 0, "views": 1})
+    path = save_backbone(
+        tmp_path_factory.mktemp("backbone") / "model", MVNeRF(get_preset("tiny").nerf), {"step": 0, "views": 1}
+    )
     return path
 
 
@@ -46,8 +48,28 @@ def test_samples_pair_views_and_a_demonstration_of_one_scene(datasets):
 def test_dgrasp_training_lowers_both_losses_and_keeps_the_backbone_bit_identical(datasets, backbone, tmp_path):
     before = load_file(backbone)
     run = tmp_path / "dgrasp"
-    assert fedgrasp(["train-grasp", "--data", str(datasets["prism-simple"]), "--variant", "dgrasp", "--views", "1",
-                     "--backbone", str(backbone), "--preset", "tiny", "--steps", "30", "--run-dir", str(run)]) == 0
+    assert (
+        fedgrasp(
+            [
+                "train-grasp",
+                "--data",
+                str(datasets["prism-simple"]),
+                "--variant",
+                "dgrasp",
+                "--views",
+                "1",
+                "--backbone",
+                str(backbone),
+                "--preset",
+                "tiny",
+                "--steps",
+                "30",
+                "--run-dir",
+                str(run),
+            ]
+        )
+        == 0
+    )
     lines = metrics(run)
     first, last = lines[:2], lines[-2:]
     for key in ("pose_loss", "trajectory_loss"):
@@ -58,8 +80,24 @@ def test_dgrasp_training_lowers_both_losses_and_keeps_the_backbone_bit_identical
         assert np.array_equal(value.numpy(), before[key]), key  # the frozen backbone did not move, bit for bit
     # a landscape around a demonstrated grasp, from the trained model
     out = tmp_path / "landscape"
-    assert fedgrasp(["landscape", "--grasp-model", str(run / "model.safetensors"), "--data", str(datasets["prism-simple"]),
-                     "--scene", "0", "--resolution", "5", "--out", str(out)]) == 0
+    assert (
+        fedgrasp(
+            [
+                "landscape",
+                "--grasp-model",
+                str(run / "model.safetensors"),
+                "--data",
+                str(datasets["prism-simple"]),
+                "--scene",
+                "0",
+                "--resolution",
+                "5",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     assert len(list(out.glob("landscape-*.png"))) == 15 and (out / "landscapes.png").stat().st_size > 0
     data = json.loads((out / "landscape.json").read_text())
     assert len(data["pairs"]) == 15 and all(len(p["values"]) == 5 for p in data["pairs"].values())
@@ -68,8 +106,17 @@ def test_dgrasp_training_lowers_both_losses_and_keeps_the_backbone_bit_identical
 
 
 def test_resume_continues_exactly(datasets, backbone, tmp_path):
-    args = ["train-grasp", "--data", str(datasets["prism-simple"]), "--variant", "grasp", "--backbone", str(backbone),
-            "--preset", "tiny"]
+    args = [
+        "train-grasp",
+        "--data",
+        str(datasets["prism-simple"]),
+        "--variant",
+        "grasp",
+        "--backbone",
+        str(backbone),
+        "--preset",
+        "tiny",
+    ]
     whole, part = tmp_path / "whole", tmp_path / "part"
     assert fedgrasp([*args, "--steps", "25", "--run-dir", str(whole)]) == 0
     assert fedgrasp([*args, "--steps", "25", "--run-dir", str(part)]) == 0
@@ -87,24 +134,63 @@ def test_bad_inputs(datasets, backbone, tmp_path, capsys):
     data = str(datasets["prism-simple"])
     assert fedgrasp(["train-grasp", "--data", data, "--variant", "dgrasp", "--run-dir", str(tmp_path / "a")]) == 2
     assert "--backbone" in capsys.readouterr().err
-    assert fedgrasp(["train-grasp", "--data", str(tmp_path / "none.mcap"), "--variant", "grasp", "--backbone",
-                     str(backbone), "--run-dir", str(tmp_path / "b")]) == 2
+    assert (
+        fedgrasp(
+            [
+                "train-grasp",
+                "--data",
+                str(tmp_path / "none.mcap"),
+                "--variant",
+                "grasp",
+                "--backbone",
+                str(backbone),
+                "--run-dir",
+                str(tmp_path / "b"),
+            ]
+        )
+        == 2
+    )
     assert "not found" in capsys.readouterr().err
-    assert fedgrasp(["train-grasp", "--data", data, "--variant", "grasp", "--backbone", data,
-                     "--run-dir", str(tmp_path / "c")]) == 2
+    assert (
+        fedgrasp(
+            ["train-grasp", "--data", data, "--variant", "grasp", "--backbone", data, "--run-dir", str(tmp_path / "c")]
+        )
+        == 2
+    )
     with pytest.raises(SystemExit):
         fedgrasp(["train-grasp", "--data", data, "--variant", "nope", "--run-dir", str(tmp_path / "d")])
 
 
 def test_base_variant_trains_backbone_and_readout_jointly_with_three_views(datasets, tmp_path):
     run = tmp_path / "base"
-    assert fedgrasp(["train-grasp", "--data", str(datasets["prism-simple"]), "--variant", "base", "--views", "3",
-                     "--preset", "tiny", "--steps", "3", "--run-dir", str(run)]) == 0
+    assert (
+        fedgrasp(
+            [
+                "train-grasp",
+                "--data",
+                str(datasets["prism-simple"]),
+                "--variant",
+                "base",
+                "--views",
+                "3",
+                "--preset",
+                "tiny",
+                "--steps",
+                "3",
+                "--run-dir",
+                str(run),
+            ]
+        )
+        == 0
+    )
     model, sidecar = load_grasp_model(run / "model.safetensors")
     assert sidecar["variant"] == "base" and model.views == 3 and sidecar["backbone"] is None
     from shared.nerf.run import build_model
 
     init, _ = build_model(get_preset("tiny"), None, 0)
-    moved = [k for k, v in model.backbone.state_dict().items()
-             if v.is_floating_point() and not torch.equal(v, init.state_dict()[k])]
+    moved = [
+        k
+        for k, v in model.backbone.state_dict().items()
+        if v.is_floating_point() and not torch.equal(v, init.state_dict()[k])
+    ]
     assert moved  # the backbone trained too

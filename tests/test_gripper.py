@@ -66,7 +66,9 @@ def test_grasp_in_empty_space_and_below_the_table(world):
     block(world, xy=(0.15, 0.15))
     world.settle()
     assert execute_grasp(world, Pose(np.array([-0.1, -0.1, 0.03]), TOP_DOWN_Y)).stage == "nothing-grasped"
-    assert execute_grasp(world, Pose(np.array([-0.1, -0.1, -0.02]), TOP_DOWN_Y)).stage == "approach-contact"  # into the table
+    assert (
+        execute_grasp(world, Pose(np.array([-0.1, -0.1, -0.02]), TOP_DOWN_Y)).stage == "approach-contact"
+    )  # into the table
     below = execute_grasp(world, Pose(np.array([0.0, 0.0, -0.15]), TOP_DOWN_Y))  # pre-grasp inside the table
     assert below.stage == "pregrasp-collision" and not below.success
 

@@ -158,7 +158,9 @@ def test_default_path_honours_torch_home(monkeypatch, tmp_path):
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
     assert default_alexnet_path() == tmp_path / "xdg" / "torch" / "hub" / "checkpoints" / "alexnet-owt-7be5be79.pth"
     monkeypatch.delenv("XDG_CACHE_HOME")
-    assert default_alexnet_path() == Path.home() / ".cache" / "torch" / "hub" / "checkpoints" / "alexnet-owt-7be5be79.pth"
+    assert (
+        default_alexnet_path() == Path.home() / ".cache" / "torch" / "hub" / "checkpoints" / "alexnet-owt-7be5be79.pth"
+    )
 
 
 @pytest.mark.parametrize("h,w", [(60, 80), (20, 24)])

@@ -14,16 +14,35 @@ from shared.nerf.model import MVNeRF
 from shared.presets import get_preset
 
 FEDGRASP = [sys.executable, "-m", "shared.commands"]
-ALEXNET_SHAPES = {"features.0": (64, 3, 11, 11), "features.3": (192, 64, 5, 5), "features.6": (384, 192, 3, 3),
-                  "features.8": (256, 384, 3, 3), "features.10": (256, 256, 3, 3)}
+ALEXNET_SHAPES = {
+    "features.0": (64, 3, 11, 11),
+    "features.3": (192, 64, 5, 5),
+    "features.6": (384, 192, 3, 3),
+    "features.8": (256, 384, 3, 3),
+    "features.10": (256, 256, 3, 3),
+}
 
 
 @pytest.fixture(scope="module")
 def setup(tmp_path_factory):
     d = tmp_path_factory.mktemp("eval")
     for scenario in ("prism-simple", "prism-clutter"):
-        assert scenarios(["render", "--scenario", scenario, "--scenes", "1", "--test-views", "--no-demos",
-                          "--out", str(d / f"{scenario}.mcap")]) == 0
+        assert (
+            scenarios(
+                [
+                    "render",
+                    "--scenario",
+                    scenario,
+                    "--scenes",
+                    "1",
+                    "--test-views",
+                    "--no-demos",
+                    "--out",
+                    str(d / f"{scenario}.mcap"),
+                ]
+            )
+            == 0
+        )
     torch.manual_seed(0)
     save_backbone(d / "model", MVNeRF(get_preset("tiny").nerf), {"step": 0})
     g = torch.Generator().manual_seed(0)
@@ -37,10 +56,25 @@ def setup(tmp_path_factory):
 
 def evaluate(d, views, *extra):
     out = d / f"results-{views}v{len(extra)}.json"
-    r = subprocess.run(FEDGRASP + ["eval-nerf", "--checkpoint", str(d / "model.safetensors"), "--data",
-                                   str(d / "prism-simple.mcap"), str(d / "prism-clutter.mcap"), "--views", str(views),
-                                   "--out", str(out), *extra], capture_output=True, text=True,
-                       env={"TORCH_HOME": str(d / "no-torch-home"), "PATH": "/usr/bin:/bin"})
+    r = subprocess.run(
+        FEDGRASP
+        + [
+            "eval-nerf",
+            "--checkpoint",
+            str(d / "model.safetensors"),
+            "--data",
+            str(d / "prism-simple.mcap"),
+            str(d / "prism-clutter.mcap"),
+            "--views",
+            str(views),
+            "--out",
+            str(out),
+            *extra,
+        ],
+        capture_output=True,
+        text=True,
+        env={"TORCH_HOME": str(d / "no-torch-home"), "PATH": "/usr/bin:/bin"},
+    )
     assert r.returncode == 0, r.stderr
     return out, json.loads(out.read_text())
 

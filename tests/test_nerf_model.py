@@ -29,7 +29,9 @@ def views(n, seed=0, H=60, W=80):
 
 def queries(n=64):
     g = torch.Generator().manual_seed(5)
-    return (torch.rand(1, n, 3, generator=g) - 0.5) * 0.3, torch.nn.functional.normalize(torch.randn(1, n, 3, generator=g), dim=-1)
+    return (torch.rand(1, n, 3, generator=g) - 0.5) * 0.3, torch.nn.functional.normalize(
+        torch.randn(1, n, 3, generator=g), dim=-1
+    )
 
 
 @torch.no_grad()

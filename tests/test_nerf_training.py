@@ -27,8 +27,25 @@ FEDGRASP = [sys.executable, "-m", "shared.commands"]
 @pytest.fixture(scope="module")
 def scene_file(tmp_path_factory):
     path = tmp_path_factory.mktemp("nerf") / "one.mcap"
-    assert scenarios(["render", "--scenario", "prism-simple", "--scenes", "1", "--views", "4", "--seed", "2",
-                      "--no-demos", "--out", str(path)]) == 0
+    assert (
+        scenarios(
+            [
+                "render",
+                "--scenario",
+                "prism-simple",
+                "--scenes",
+                "1",
+                "--views",
+                "4",
+                "--seed",
+                "2",
+                "--no-demos",
+                "--out",
+                str(path),
+            ]
+        )
+        == 0
+    )
     return path
 
 
@@ -147,8 +164,24 @@ def test_mismatched_checkpoint_and_non_test_data(scene_file, tmp_path):
     sidecar = json.loads((tmp_path / "m.json").read_text())
     sidecar["nerf"]["field"]["width"] = 48  # claims a different architecture than the tensors hold
     (tmp_path / "m.json").write_text(json.dumps(sidecar))
-    r = run("eval-nerf", "--checkpoint", str(tmp_path / "m.safetensors"), "--data", str(scene_file), "--out", str(tmp_path / "r.json"))
+    r = run(
+        "eval-nerf",
+        "--checkpoint",
+        str(tmp_path / "m.safetensors"),
+        "--data",
+        str(scene_file),
+        "--out",
+        str(tmp_path / "r.json"),
+    )
     assert r.returncode == 2 and "do not match" in r.stderr
     save_backbone(tmp_path / "ok", model, {"step": 0})
-    r = run("eval-nerf", "--checkpoint", str(tmp_path / "ok.safetensors"), "--data", str(scene_file), "--out", str(tmp_path / "r.json"))
+    r = run(
+        "eval-nerf",
+        "--checkpoint",
+        str(tmp_path / "ok.safetensors"),
+        "--data",
+        str(scene_file),
+        "--out",
+        str(tmp_path / "r.json"),
+    )
     assert r.returncode == 2 and "--test-views" in r.stderr and not (tmp_path / "r.json").exists()

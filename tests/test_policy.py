@@ -34,8 +34,15 @@ def gen(seed: int) -> torch.Generator:
 
 
 def test_defaults_are_the_thesis_values():
-    assert PolicyConfig().to_dict() == {"candidates": 8000, "steps": 32, "lr_t": 0.01, "decay_t": 0.93, "lr_r": 0.98,
-                                        "decay_r": 0.95, "batch": 2048}
+    assert PolicyConfig().to_dict() == {
+        "candidates": 8000,
+        "steps": 32,
+        "lr_t": 0.01,
+        "decay_t": 0.93,
+        "lr_r": 0.98,
+        "decay_r": 0.95,
+        "batch": 2048,
+    }
 
 
 def test_converges_to_the_peak_with_the_thesis_schedule():
@@ -87,8 +94,13 @@ def test_step_sizes_follow_the_schedule_under_a_constant_gradient():
     box = Workspace((-10.0, -10.0, -10.0), (10.0, 10.0, 10.0))  # never reached: no clamping
     pos, quat = uniform_poses(6, box, gen(4))
     states = [(pos, quat)]
-    optimise(lambda p, q: p @ c_t + q @ c_r, box, cfg, gen(4),
-             on_step=lambda s: states.append((s.positions.clone(), s.quaternions.clone())))
+    optimise(
+        lambda p, q: p @ c_t + q @ c_r,
+        box,
+        cfg,
+        gen(4),
+        on_step=lambda s: states.append((s.positions.clone(), s.quaternions.clone())),
+    )
     for k in range(5):
         (p0, q0), (p1, q1) = states[k], states[k + 1]
         assert torch.allclose(p1 - p0, (0.01 * 0.7**k) * torch.sign(c_t).expand(6, 3), atol=1e-6)
@@ -177,20 +189,23 @@ def test_config_missing_keys_keep_defaults_and_ints_become_floats(tmp_path):
     assert cfg == PolicyConfig(steps=8, lr_t=0.0) and isinstance(cfg.lr_t, float)
 
 
-@pytest.mark.parametrize(("text", "words"), [
-    ("stepz = 3\n", ["unknown key", "stepz", "candidates", "decay_r", "batch"]),
-    ("steps = 'many'\n", ["steps", "integer"]),
-    ("steps = 3.5\n", ["steps", "integer"]),
-    ("candidates = true\n", ["candidates", "integer"]),
-    ("lr_t = 'fast'\n", ["lr_t", "number"]),
-    ("lr_t = nan\n", ["lr_t", "finite"]),
-    ("steps = -1\n", ["steps", ">= 0"]),
-    ("batch = 0\n", ["batch", ">= 1"]),
-    ("decay_r = 1.5\n", ["decay_r", "[0.0, 1.0]"]),
-    ("lr_r = -0.1\n", ["lr_r", ">= 0"]),
-    ("steps = \n", ["not valid TOML"]),
-    ("[policy]\nsteps = 3\n", ["unknown key", "policy"]),
-])
+@pytest.mark.parametrize(
+    ("text", "words"),
+    [
+        ("stepz = 3\n", ["unknown key", "stepz", "candidates", "decay_r", "batch"]),
+        ("steps = 'many'\n", ["steps", "integer"]),
+        ("steps = 3.5\n", ["steps", "integer"]),
+        ("candidates = true\n", ["candidates", "integer"]),
+        ("lr_t = 'fast'\n", ["lr_t", "number"]),
+        ("lr_t = nan\n", ["lr_t", "finite"]),
+        ("steps = -1\n", ["steps", ">= 0"]),
+        ("batch = 0\n", ["batch", ">= 1"]),
+        ("decay_r = 1.5\n", ["decay_r", "[0.0, 1.0]"]),
+        ("lr_r = -0.1\n", ["lr_r", ">= 0"]),
+        ("steps = \n", ["not valid TOML"]),
+        ("[policy]\nsteps = 3\n", ["unknown key", "policy"]),
+    ],
+)
 def test_config_errors_are_one_line_user_errors(tmp_path, text, words):
     path = tmp_path / "bad.toml"
     path.write_text(text)
@@ -207,7 +222,10 @@ def test_config_missing_file(tmp_path):
         load_policy_config(tmp_path / "nope.toml")
 
 
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="CPU/CUDA agreement of the policy can only be checked where a CUDA device exists")
+@pytest.mark.skipif(
+    not torch.cuda.is_available(),
+    reason="CPU/CUDA agreement of the policy can only be checked where a CUDA device exists",
+)
 def test_cuda_matches_cpu_for_the_same_seed():
     cfg = PolicyConfig(candidates=200, steps=8)
     cpu = optimise(peak, BOX, cfg, gen(11))

@@ -4,7 +4,9 @@ import pytest
 from scenarios.prisms import PALETTE, PRISM_SHAPES, sample_prism, shape_parts
 
 
-@pytest.mark.parametrize("shape, parts", [("block", 1), ("L-shape", 2), ("U-shape", 3), ("T-shape", 2), ("cross", 3), ("block-ring", 4)])
+@pytest.mark.parametrize(
+    "shape, parts", [("block", 1), ("L-shape", 2), ("U-shape", 3), ("T-shape", 2), ("cross", 3), ("block-ring", 4)]
+)
 def test_shapes_are_made_of_cuboids(shape, parts):
     assert len(shape_parts(shape, 0.12, 0.05, 0.03, 0.03)) == parts
 

@@ -30,7 +30,9 @@ def world():
 
 def plane_depth(intr, pose, u, v, height=0.0):
     """Depth (along the optical axis) where the ray through pixel centre (u, v) meets z = height."""
-    ray_world = pose.rotation @ np.stack([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, np.ones_like(u, dtype=float)])
+    ray_world = pose.rotation @ np.stack(
+        [(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, np.ones_like(u, dtype=float)]
+    )
     return (height - pose.position[2]) / ray_world[2]
 
 

@@ -21,8 +21,13 @@ def scene_signature(path):
     out = []
     for i in range(len(reader)):
         s = reader.scene(i)
-        out.append((s.record, [(v.rgb, v.depth, v.ids, v.world_from_camera.as_array()) for v in s.views],
-                    [(d.object_index, d.trajectory) for d in s.demos]))
+        out.append(
+            (
+                s.record,
+                [(v.rgb, v.depth, v.ids, v.world_from_camera.as_array()) for v in s.views],
+                [(d.object_index, d.trajectory) for d in s.demos],
+            )
+        )
     return out
 
 
@@ -60,8 +65,10 @@ def test_simple_scenes_have_no_overlapping_objects(datasets, ycb_root):
                 assert pose[2] < 0.12  # lying on the table, not stacked
             bodies = [o.body for o in world.objects]
             for i, a in enumerate(bodies):
-                for b in bodies[i + 1:]:
-                    assert not world.p.getClosestPoints(a, b, 0.0), f"{scenario} scene {record['scene_index']}: objects touch"
+                for b in bodies[i + 1 :]:
+                    assert not world.p.getClosestPoints(a, b, 0.0), (
+                        f"{scenario} scene {record['scene_index']}: objects touch"
+                    )
     world.close()
 
 
@@ -129,8 +136,12 @@ def test_rendering_is_deterministic_across_processes_and_workers(tmp_path, ycb_r
         paths = []
         for k, workers in enumerate(("1", "1", "2")):
             path = tmp_path / f"{scenario}-{k}.mcap"
-            subprocess.run(RENDER + ["--scenario", scenario, "--ycb-root", str(ycb_root), "--workers", workers,
-                                     "--out", str(path)], check=True, capture_output=True)
+            subprocess.run(
+                RENDER
+                + ["--scenario", scenario, "--ycb-root", str(ycb_root), "--workers", workers, "--out", str(path)],
+                check=True,
+                capture_output=True,
+            )
             paths.append(path)
         first = scene_signature(paths[0])
         for other in paths[1:]:
@@ -143,8 +154,25 @@ def test_different_seeds_give_different_scenes(tmp_path):
     sigs = []
     for seed in ("1", "2"):
         path = tmp_path / f"s{seed}.mcap"
-        assert main(["render", "--scenario", "prism-simple", "--scenes", "1", "--views", "1", "--seed", seed,
-                     "--no-demos", "--out", str(path)]) == 0
+        assert (
+            main(
+                [
+                    "render",
+                    "--scenario",
+                    "prism-simple",
+                    "--scenes",
+                    "1",
+                    "--views",
+                    "1",
+                    "--seed",
+                    seed,
+                    "--no-demos",
+                    "--out",
+                    str(path),
+                ]
+            )
+            == 0
+        )
         sigs.append(scene_signature(path))
     assert sigs[0][0][0]["objects"] != sigs[1][0][0]["objects"]
 
@@ -153,10 +181,19 @@ def test_test_views_dataset(tmp_path):
     from scenarios.cli import main
 
     path = tmp_path / "test.mcap"
-    assert main(["render", "--scenario", "prism-simple", "--scenes", "1", "--test-views", "--no-demos", "--out", str(path)]) == 0
+    assert (
+        main(
+            ["render", "--scenario", "prism-simple", "--scenes", "1", "--test-views", "--no-demos", "--out", str(path)]
+        )
+        == 0
+    )
     scene = DatasetReader(path).scene(0)
     assert [(v["polar"], v["azimuth"], v["label"]) for v in scene.record["views"]][:4] == [
-        (45.0, -120.0, "source"), (45.0, 0.0, "source"), (45.0, 120.0, "source"), (55.0, -120.0, "target")]
+        (45.0, -120.0, "source"),
+        (45.0, 0.0, "source"),
+        (45.0, 120.0, "source"),
+        (55.0, -120.0, "target"),
+    ]
     assert len(scene.views) == 9 and scene.demos == []
 
 

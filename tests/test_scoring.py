@@ -62,13 +62,16 @@ def test_lift_without_object_index_counts():
     assert (s.lifted_strict, s.lifted_with_recovery) == (1, 2)
 
 
-@pytest.mark.parametrize(("outcomes", "objects", "words"), [
-    ([F] * 5, 2, "at most 4"),
-    ([L(0), L(1), F], 2, "after the scene was empty"),
-    ([L(0), F, L(0)], 2, "already lifted"),
-    ([L(5)], 2, "outside"),
-    ([], 0, "at least one object"),
-])
+@pytest.mark.parametrize(
+    ("outcomes", "objects", "words"),
+    [
+        ([F] * 5, 2, "at most 4"),
+        ([L(0), L(1), F], 2, "after the scene was empty"),
+        ([L(0), F, L(0)], 2, "already lifted"),
+        ([L(5)], 2, "outside"),
+        ([], 0, "at least one object"),
+    ],
+)
 def test_inconsistent_recordings_are_rejected(outcomes, objects, words):
     with pytest.raises(ValueError, match=words):
         score_episode(outcomes, objects)
@@ -83,8 +86,11 @@ def test_aggregate_pools_scenes_then_averages_repeats():
     strict = [4 / 5, 1 / 5]
     recovery = [5 / 5, 2 / 5]
     cleared = [5 / 5, 1 / 5]  # r2 scene B: F L F F -> stop after one removal
-    for metric, per_repeat in (("strict_success", strict), ("lifted_with_recovery", recovery),
-                               ("percent_cleared", cleared)):
+    for metric, per_repeat in (
+        ("strict_success", strict),
+        ("lifted_with_recovery", recovery),
+        ("percent_cleared", cleared),
+    ):
         mean = sum(per_repeat) / 2
         std = math.sqrt(sum((v - mean) ** 2 for v in per_repeat) / 2)
         assert out[metric]["mean"] == pytest.approx(mean)
@@ -123,5 +129,6 @@ def test_mean_over_scenarios():
 
 def test_episode_score_is_a_plain_record():
     s = score_episode([L(0)], 1)
-    assert s == EpisodeScore(objects=1, attempts=1, lifted_strict=1, lifted_with_recovery=1, cleared_vgn=1,
-                             attempts_vgn=1)
+    assert s == EpisodeScore(
+        objects=1, attempts=1, lifted_strict=1, lifted_with_recovery=1, cleared_vgn=1, attempts_vgn=1
+    )

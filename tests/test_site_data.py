@@ -8,8 +8,15 @@ from shared.presets import get_preset
 def test_pooled_site_renders_four_scenarios_once(tmp_path, ycb_root):
     preset = get_preset("tiny")
     first = site_datasets("pooled", preset, 3, tmp_path, str(ycb_root))
-    assert [DatasetReader(p).info["scenario"] for p in first] == ["prism-simple", "ycb-simple", "prism-clutter", "ycb-clutter"]
-    assert all(DatasetReader(p).info["seed"] == 3 and len(DatasetReader(p)) == preset.render.train_scenes for p in first)
+    assert [DatasetReader(p).info["scenario"] for p in first] == [
+        "prism-simple",
+        "ycb-simple",
+        "prism-clutter",
+        "ycb-clutter",
+    ]
+    assert all(
+        DatasetReader(p).info["seed"] == 3 and len(DatasetReader(p)) == preset.render.train_scenes for p in first
+    )
     stamps = [p.stat().st_mtime_ns for p in first]
     again = site_datasets("pooled", preset, 3, tmp_path, str(ycb_root))  # a restarted client
     assert again == first and [p.stat().st_mtime_ns for p in again] == stamps

@@ -84,8 +84,9 @@ def test_decomposition_is_se3_equivariant():
 def test_decompose_passes_gradcheck():
     gen = torch.Generator().manual_seed(3)
     p = torch.rand(2, 3, dtype=DT, generator=gen).requires_grad_(True)
-    q = quat_multiply(axis_angle_to_quat(torch.randn(2, 3, dtype=DT, generator=gen)),
-                      torch.tensor([0, 0, 0, 1.0], dtype=DT)).requires_grad_(True)
+    q = quat_multiply(
+        axis_angle_to_quat(torch.randn(2, 3, dtype=DT, generator=gen)), torch.tensor([0, 0, 0, 1.0], dtype=DT)
+    ).requires_grad_(True)
     assert torch.autograd.gradcheck(lambda p, q: decompose(p, q), (p, q))
 
 

@@ -25,17 +25,34 @@ def timm_state(cfg: ViTConfig, seed: int = 0, grid: int | None = None, classes: 
     def r(*shape: int) -> torch.Tensor:
         return torch.randn(*shape, generator=gen) * 0.1
 
-    state = {"cls_token": r(1, 1, d), "pos_embed": r(1, 1 + g * g, d),
-             "patch_embed.proj.weight": r(d, 3, p, p), "patch_embed.proj.bias": r(d),
-             "norm.weight": 1 + r(d), "norm.bias": r(d), "head.weight": r(classes, d), "head.bias": r(classes)}
+    state = {
+        "cls_token": r(1, 1, d),
+        "pos_embed": r(1, 1 + g * g, d),
+        "patch_embed.proj.weight": r(d, 3, p, p),
+        "patch_embed.proj.bias": r(d),
+        "norm.weight": 1 + r(d),
+        "norm.bias": r(d),
+        "head.weight": r(classes, d),
+        "head.bias": r(classes),
+    }
     for i in range(cfg.depth):
         b = f"blocks.{i}."
-        state.update({b + "norm1.weight": 1 + r(d), b + "norm1.bias": r(d),
-                      b + "attn.qkv.weight": r(3 * d, d), b + "attn.qkv.bias": r(3 * d),
-                      b + "attn.proj.weight": r(d, d), b + "attn.proj.bias": r(d),
-                      b + "norm2.weight": 1 + r(d), b + "norm2.bias": r(d),
-                      b + "mlp.fc1.weight": r(h, d), b + "mlp.fc1.bias": r(h),
-                      b + "mlp.fc2.weight": r(d, h), b + "mlp.fc2.bias": r(d)})
+        state.update(
+            {
+                b + "norm1.weight": 1 + r(d),
+                b + "norm1.bias": r(d),
+                b + "attn.qkv.weight": r(3 * d, d),
+                b + "attn.qkv.bias": r(3 * d),
+                b + "attn.proj.weight": r(d, d),
+                b + "attn.proj.bias": r(d),
+                b + "norm2.weight": 1 + r(d),
+                b + "norm2.bias": r(d),
+                b + "mlp.fc1.weight": r(h, d),
+                b + "mlp.fc1.bias": r(h),
+                b + "mlp.fc2.weight": r(d, h),
+                b + "mlp.fc2.bias": r(d),
+            }
+        )
     return state
 
 
@@ -58,8 +75,11 @@ def test_load_is_exact_and_ignores_head(loaded, tmp_path):
     assert set(params) == set(state) - {"head.weight", "head.bias"}
     for name, param in params.items():
         assert torch.equal(param.detach(), state[name]), name
-    assert report == {"path": str(tmp_path / "model.safetensors"), "resampled_pos_embed": False,
-                      "ignored_keys": ["head.bias", "head.weight"]}
+    assert report == {
+        "path": str(tmp_path / "model.safetensors"),
+        "resampled_pos_embed": False,
+        "ignored_keys": ["head.bias", "head.weight"],
+    }
 
 
 def test_taps_shapes_determinism_and_batch_independence(loaded):
@@ -140,7 +160,9 @@ def test_pos_embed_resampled_when_grid_differs(tmp_path):
     assert torch.allclose(model.pos_embed.detach()[:, 1:], ref, atol=1e-6)
 
     same = VisionTransformer(TINY)
-    assert load_timm_weights(same, save(timm_state(TINY), tmp_path / "same.safetensors"))["resampled_pos_embed"] is False
+    assert (
+        load_timm_weights(same, save(timm_state(TINY), tmp_path / "same.safetensors"))["resampled_pos_embed"] is False
+    )
 
 
 def _assert_one_line_error(model: VisionTransformer, path: Path, needle: str) -> None:

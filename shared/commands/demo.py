@@ -7,8 +7,9 @@ from pathlib import Path
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("demo", help="the tiny end-to-end comparison (compare --preset tiny) into runs/demo",
-                       description=__doc__)
+    p = sub.add_parser(
+        "demo", help="the tiny end-to-end comparison (compare --preset tiny) into runs/demo", description=__doc__
+    )
     p.add_argument("--run-dir", type=Path, default=Path("runs/demo"), help="output folder (default: runs/demo)")
     p.add_argument("--ycb-root", help="YCB objects (default: $FEDGRASP_YCB_ROOT, else the per-user cache)")
     p.set_defaults(run=run)
@@ -20,5 +21,6 @@ def run(args) -> int:
     from shared.commands import compare
     from shared.compare.reference import BACKBONES
 
-    return compare.run(argparse.Namespace(preset="tiny", run_dir=args.run_dir, only=BACKBONES, resume=True,
-                                          ycb_root=args.ycb_root))
+    return compare.run(
+        argparse.Namespace(preset="tiny", run_dir=args.run_dir, only=BACKBONES, resume=True, ycb_root=args.ycb_root)
+    )

@@ -15,16 +15,21 @@ def scenario_list(text: str) -> list[str]:
     names = list(SCENARIO_NAMES) if text == "all" else [s.strip() for s in text.split(",") if s.strip()]
     bad = [s for s in names if s not in SCENARIO_NAMES]
     if bad or not names:
-        raise argparse.ArgumentTypeError(f"unknown scenario {', '.join(bad) or repr(text)}; valid: all or "
-                                         f"a comma-separated list of {', '.join(SCENARIO_NAMES)}")
+        raise argparse.ArgumentTypeError(
+            f"unknown scenario {', '.join(bad) or repr(text)}; valid: all or "
+            f"a comma-separated list of {', '.join(SCENARIO_NAMES)}"
+        )
     return names
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("eval-grasp", help="simulated grasping: strict success, lifted with recovery, percent cleared",
-                       description="Per scenario, N test scenes (never used for training) seen from the three fixed "
-                                   "source views, re-rendered after every attempt; the policy's best pose is executed "
-                                   "and a lifted object removed.")
+    p = sub.add_parser(
+        "eval-grasp",
+        help="simulated grasping: strict success, lifted with recovery, percent cleared",
+        description="Per scenario, N test scenes (never used for training) seen from the three fixed "
+        "source views, re-rendered after every attempt; the policy's best pose is executed "
+        "and a lifted object removed.",
+    )
     p.add_argument("--grasp-model", required=True, type=Path, help="grasp model (.safetensors from train-grasp)")
     p.add_argument("--scenarios", default="all", type=scenario_list, help="all, or e.g. prism-simple,ycb-clutter")
     p.add_argument("--scenes", type=positive_int, default=20, help="test scenes per scenario (default: 20)")
@@ -34,7 +39,9 @@ def add_parser(sub) -> None:
     p.add_argument("--renderer", choices=("tiny", "egl"), default="tiny", help="PyBullet renderer (default: tiny)")
     p.add_argument("--ycb-root", help="YCB objects (default: $FEDGRASP_YCB_ROOT, else the per-user cache)")
     p.add_argument("--seed", type=int, default=0, help="seed of the test scenes and the policy (default: 0)")
-    p.add_argument("--record", type=Path, metavar="DIR", help="write one MCAP per episode (observations, candidates, outcomes)")
+    p.add_argument(
+        "--record", type=Path, metavar="DIR", help="write one MCAP per episode (observations, candidates, outcomes)"
+    )
     p.add_argument("--out", required=True, type=output_file, help="results JSON")
     p.set_defaults(run=run)
 
@@ -51,15 +58,34 @@ def run(args) -> int:
     model, sidecar = load_grasp_model(args.grasp_model, default_device())
     preset = get_preset(args.preset or sidecar.get("preset", "tiny"))
     cfg = load_policy_config(args.policy_config) if args.policy_config else preset.policy
-    result = evaluate_scenarios(args.scenarios, args.scenes, args.repeats, model_planner_factory(model, cfg), args.seed,
-                                width=preset.render.width, height=preset.render.height, renderer=args.renderer,
-                                ycb_root=args.ycb_root, record_dir=args.record)
-    result["settings"] = {"grasp_model": str(args.grasp_model), "variant": sidecar.get("variant"), "views": model.views,
-                          "preset": preset.name, "policy": cfg.to_dict(), "scenes": args.scenes,
-                          "repeats": args.repeats, "seed": args.seed, "renderer": args.renderer}
+    result = evaluate_scenarios(
+        args.scenarios,
+        args.scenes,
+        args.repeats,
+        model_planner_factory(model, cfg),
+        args.seed,
+        width=preset.render.width,
+        height=preset.render.height,
+        renderer=args.renderer,
+        ycb_root=args.ycb_root,
+        record_dir=args.record,
+    )
+    result["settings"] = {
+        "grasp_model": str(args.grasp_model),
+        "variant": sidecar.get("variant"),
+        "views": model.views,
+        "preset": preset.name,
+        "policy": cfg.to_dict(),
+        "scenes": args.scenes,
+        "repeats": args.repeats,
+        "seed": args.seed,
+        "renderer": args.renderer,
+    }
     atomic_write_json(args.out, result)
     m = result["mean"]
-    print(f"eval-grasp: strict success {m['strict_success']['mean']:.2f}, lifted with recovery "
-          f"{m['lifted_with_recovery']['mean']:.2f}, percent cleared {m['percent_cleared']['mean']:.2f} -> {args.out}",
-          file=sys.stderr)
+    print(
+        f"eval-grasp: strict success {m['strict_success']['mean']:.2f}, lifted with recovery "
+        f"{m['lifted_with_recovery']['mean']:.2f}, percent cleared {m['percent_cleared']['mean']:.2f} -> {args.out}",
+        file=sys.stderr,
+    )
     return 0

@@ -9,17 +9,30 @@ from shared.cli import output_file, positive_int
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("plan", help="grasp poses from your own calibrated camera images",
-                       description="Run the implicit policy on calibrated RGB images and write the best TCP poses. "
-                                   "The calibration JSON format and frame conventions are in shared/grasp/calibration.py "
-                                   "and the README.")
+    p = sub.add_parser(
+        "plan",
+        help="grasp poses from your own calibrated camera images",
+        description="Run the implicit policy on calibrated RGB images and write the best TCP poses. "
+        "The calibration JSON format and frame conventions are in shared/grasp/calibration.py "
+        "and the README.",
+    )
     p.add_argument("--grasp-model", required=True, type=Path, help="grasp model (.safetensors from train-grasp)")
-    p.add_argument("--image", required=True, action="append", type=Path, metavar="IMG.png",
-                   help="an RGB image (repeat: three for the thesis's setup)")
-    p.add_argument("--calibration", required=True, type=Path, help="cameras JSON: intrinsics and world_to_camera per image")
+    p.add_argument(
+        "--image",
+        required=True,
+        action="append",
+        type=Path,
+        metavar="IMG.png",
+        help="an RGB image (repeat: three for the thesis's setup)",
+    )
+    p.add_argument(
+        "--calibration", required=True, type=Path, help="cameras JSON: intrinsics and world_to_camera per image"
+    )
     p.add_argument("--top", type=positive_int, default=5, help="poses to write, best first (default: 5)")
     p.add_argument("--policy-config", type=Path, help="policy TOML (from `fedgrasp tune`; default: the preset's)")
-    p.add_argument("--preset", default="paper", help="preset whose policy settings to use without --policy-config (default: paper)")
+    p.add_argument(
+        "--preset", default="paper", help="preset whose policy settings to use without --policy-config (default: paper)"
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of the initial candidates (default: 0)")
     p.add_argument("--out", required=True, type=output_file, help="poses JSON")
     p.set_defaults(run=run)
@@ -38,11 +51,18 @@ def run(args) -> int:
     observation = load_observation(args.image, args.calibration)
     model, sidecar = load_grasp_model(args.grasp_model, default_device())
     ranked = plan_grasps(model, observation.images, observation.K, observation.camera_from_world, cfg, args.seed)
-    atomic_write_json(args.out, {
-        "frame": "world (the calibration's world frame; metres)",
-        "tcp": "TCP pose: +z approach, +x closing direction of the fingers; fingertips 20 mm beyond the TCP",
-        "grasp_model": str(args.grasp_model), "images": list(observation.names), "policy": cfg.to_dict(),
-        "seed": args.seed, "grasps": grasps_json(ranked.top(args.top))})
+    atomic_write_json(
+        args.out,
+        {
+            "frame": "world (the calibration's world frame; metres)",
+            "tcp": "TCP pose: +z approach, +x closing direction of the fingers; fingertips 20 mm beyond the TCP",
+            "grasp_model": str(args.grasp_model),
+            "images": list(observation.names),
+            "policy": cfg.to_dict(),
+            "seed": args.seed,
+            "grasps": grasps_json(ranked.top(args.top)),
+        },
+    )
     best = ranked.values[0].item()
     print(f"plan: {min(args.top, len(ranked))} poses (best value {best:.3f}) -> {args.out}", file=sys.stderr)
     return 0

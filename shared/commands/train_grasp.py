@@ -9,12 +9,21 @@ from shared.cli import positive_int
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("train-grasp", help="train a grasp value model on demonstrations",
-                       description="Train a grasp value model on datasets with demonstrations (prism-simple in the thesis). "
-                                   "base: backbone from scratch, trained jointly; grasp: frozen --backbone, pose loss; "
-                                   "dgrasp: frozen --backbone, pose + trajectory loss.")
-    p.add_argument("--data", nargs="+", required=True, type=Path, metavar="F.mcap",
-                   help="training datasets with demonstrations (scenarios render)")
+    p = sub.add_parser(
+        "train-grasp",
+        help="train a grasp value model on demonstrations",
+        description="Train a grasp value model on datasets with demonstrations (prism-simple in the thesis). "
+        "base: backbone from scratch, trained jointly; grasp: frozen --backbone, pose loss; "
+        "dgrasp: frozen --backbone, pose + trajectory loss.",
+    )
+    p.add_argument(
+        "--data",
+        nargs="+",
+        required=True,
+        type=Path,
+        metavar="F.mcap",
+        help="training datasets with demonstrations (scenarios render)",
+    )
     p.add_argument("--variant", required=True, choices=("base", "grasp", "dgrasp"), help="which of the thesis's models")
     p.add_argument("--views", type=int, choices=(1, 3), default=1, help="source views per sample (default: 1)")
     p.add_argument("--backbone", type=Path, help="trained backbone (.safetensors) for grasp and dgrasp")
@@ -33,13 +42,27 @@ def run(args) -> int:
     from shared.presets import get_preset
 
     preset = get_preset(args.preset)
-    for path in [*args.data, *([args.backbone] if args.backbone else []), *([args.vit_weights] if args.vit_weights else [])]:
+    for path in [
+        *args.data,
+        *([args.backbone] if args.backbone else []),
+        *([args.vit_weights] if args.vit_weights else []),
+    ]:
         if not path.is_file():
             raise UserError(f"file not found: {path}")
     if args.variant == "base" and args.backbone is not None:
         raise UserError("--variant base trains its backbone from scratch; --backbone is for grasp and dgrasp")
     args.run_dir.mkdir(parents=True, exist_ok=True)
-    final = train_grasp_run(args.data, args.variant, args.views, preset, args.run_dir, backbone=args.backbone,
-                            steps=args.steps, resume=args.resume, seed=args.seed, vit_weights=args.vit_weights)
+    final = train_grasp_run(
+        args.data,
+        args.variant,
+        args.views,
+        preset,
+        args.run_dir,
+        backbone=args.backbone,
+        steps=args.steps,
+        resume=args.resume,
+        seed=args.seed,
+        vit_weights=args.vit_weights,
+    )
     print(f"train-grasp: grasp model written to {final}", file=sys.stderr)
     return 0

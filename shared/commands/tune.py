@@ -9,12 +9,20 @@ from shared.cli import output_file, positive_int
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("tune", help="tune the policy's steps and learning rates (optuna GP sampler)",
-                       description="Search steps 8-32, lr_t 0-0.4, decay_t 0-1, lr_r 0-1.57, decay_r 0-1 for the best "
-                                   "strict success on held-out scenes; writes a policy TOML that eval-grasp and plan load.")
+    p = sub.add_parser(
+        "tune",
+        help="tune the policy's steps and learning rates (optuna GP sampler)",
+        description="Search steps 8-32, lr_t 0-0.4, decay_t 0-1, lr_r 0-1.57, decay_r 0-1 for the best "
+        "strict success on held-out scenes; writes a policy TOML that eval-grasp and plan load.",
+    )
     p.add_argument("--grasp-model", required=True, type=Path, help="grasp model (.safetensors from train-grasp)")
-    p.add_argument("--data", required=True, type=Path, metavar="HELDOUT.mcap",
-                   help="held-out scenes (not used for training), rebuilt in simulation")
+    p.add_argument(
+        "--data",
+        required=True,
+        type=Path,
+        metavar="HELDOUT.mcap",
+        help="held-out scenes (not used for training), rebuilt in simulation",
+    )
     p.add_argument("--scenes", type=positive_int, help="use only the first N scenes of --data")
     p.add_argument("--trials", type=positive_int, default=60, help="optuna trials (default: 60, the thesis's)")
     p.add_argument("--repeats", type=positive_int, default=1, help="policy seeds per trial (default: 1)")
@@ -55,17 +63,37 @@ def run(args) -> int:
         bar.set_postfix(best=f"{study.best_value:.2f}")
 
     try:
-        study = tune(records, lambda cfg, seed: model_planner_factory(model, cfg)(seed), preset.policy, args.trials,
-                     args.repeats, args.seed, preset.render.width, preset.render.height, args.ycb_root, progress)
+        study = tune(
+            records,
+            lambda cfg, seed: model_planner_factory(model, cfg)(seed),
+            preset.policy,
+            args.trials,
+            args.repeats,
+            args.seed,
+            preset.render.width,
+            preset.render.height,
+            args.ycb_root,
+            progress,
+        )
     finally:
         bar.close()
     best = suggest(study.best_trial, preset.policy)
     save_policy_config(best, args.out)
     stem = args.out.with_suffix("")
-    atomic_write_json(Path(f"{stem}-history.json"), {
-        "grasp_model": str(args.grasp_model), "data": str(args.data), "scenes": len(records), "repeats": args.repeats,
-        "seed": args.seed, "objective": "strict_success", "best_value": study.best_value, "best": best.to_dict(),
-        "trials": history(study)})
+    atomic_write_json(
+        Path(f"{stem}-history.json"),
+        {
+            "grasp_model": str(args.grasp_model),
+            "data": str(args.data),
+            "scenes": len(records),
+            "repeats": args.repeats,
+            "seed": args.seed,
+            "objective": "strict_success",
+            "best_value": study.best_value,
+            "best": best.to_dict(),
+            "trials": history(study),
+        },
+    )
     plot_history(study, Path(f"{stem}-history.png"))
     print(f"tune: best strict success {study.best_value:.2f} after {args.trials} trials -> {args.out}", file=sys.stderr)
     return 0

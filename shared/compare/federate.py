@@ -15,15 +15,26 @@ from shared.federation import Federation, save_federation
 from shared.transport import spare_loopback_port
 
 
-def run_federation(name: str, sites: list[str], preset: str, rounds: int, data_dir: Path, run_dir: Path,
-                   ycb_root: str | None, round_timeout: float, log_path: Path) -> Path:
+def run_federation(
+    name: str,
+    sites: list[str],
+    preset: str,
+    rounds: int,
+    data_dir: Path,
+    run_dir: Path,
+    ycb_root: str | None,
+    round_timeout: float,
+    log_path: Path,
+) -> Path:
     """Run (or resume) the federation; returns the final round's checkpoint."""
     bindir = Path(sys.executable).parent
     final = run_dir / "rounds" / f"round-{rounds:04d}.safetensors"
     if final.exists() and final.with_suffix(".json").exists():
         return final
-    fed = save_federation(Federation(name, preset, rounds, len(sites), len(sites), round_timeout, 0, tuple(sites)),
-                          run_dir.parent / f"{name}.toml")
+    fed = save_federation(
+        Federation(name, preset, rounds, len(sites), len(sites), round_timeout, 0, tuple(sites)),
+        run_dir.parent / f"{name}.toml",
+    )
     port = spare_loopback_port()
     resume = (run_dir / "rounds").is_dir() and any((run_dir / "rounds").glob("round-*.json"))
     server_cmd = [str(bindir / "server"), "--port", str(port)]
@@ -31,9 +42,27 @@ def run_federation(name: str, sites: list[str], preset: str, rounds: int, data_d
     extra = ["--ycb-root", ycb_root] if ycb_root else []
     with open(log_path, "ab") as log:
         server = subprocess.Popen(server_cmd, stdout=log, stderr=subprocess.STDOUT)
-        clients = [subprocess.Popen([str(bindir / "client"), "--scenario", site, "--seed", "0", "--superlink",
-                                     f"127.0.0.1:{port}", "--data-dir", str(data_dir), "--port", str(spare_loopback_port()), *extra],
-                                    stdout=log, stderr=subprocess.STDOUT) for site in sites]
+        clients = [
+            subprocess.Popen(
+                [
+                    str(bindir / "client"),
+                    "--scenario",
+                    site,
+                    "--seed",
+                    "0",
+                    "--superlink",
+                    f"127.0.0.1:{port}",
+                    "--data-dir",
+                    str(data_dir),
+                    "--port",
+                    str(spare_loopback_port()),
+                    *extra,
+                ],
+                stdout=log,
+                stderr=subprocess.STDOUT,
+            )
+            for site in sites
+        ]
         try:
             code = server.wait()
         finally:

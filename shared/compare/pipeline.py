@@ -46,12 +46,22 @@ def run_comparison(run_dir: Path, preset: Preset, only: tuple[str, ...], ycb_roo
         train = (lambda: train_pool(c, manifest)) if name == "pool" else (lambda n=name: train_federated(c, n))
         backbones[name] = c.stage(f"{name}: backbone", c.path("backbones", f"{name}.json"), train)
     for name, backbone in backbones.items():
-        c.stage(f"{name}: novel views", c.path("nvs", f"{name}.json"), lambda: evaluate_nvs(c, name, backbone, manifest))
-        model = c.stage(f"{name}: grasp training", c.path("grasp", name, "model.safetensors"),
-                        lambda: train_grasp(c, name, backbone, manifest))
-        c.stage(f"{name}: grasp evaluation", c.path("grasp", f"{name}-eval.json"), lambda: evaluate_grasping(c, name, model))
-        c.stage(f"{name}: landscape", c.path("grasp", f"{name}-landscape", "landscapes.png"),
-                lambda: draw_landscape(c, name, model, manifest))
+        c.stage(
+            f"{name}: novel views", c.path("nvs", f"{name}.json"), lambda: evaluate_nvs(c, name, backbone, manifest)
+        )
+        model = c.stage(
+            f"{name}: grasp training",
+            c.path("grasp", name, "model.safetensors"),
+            lambda: train_grasp(c, name, backbone, manifest),
+        )
+        c.stage(
+            f"{name}: grasp evaluation", c.path("grasp", f"{name}-eval.json"), lambda: evaluate_grasping(c, name, model)
+        )
+        c.stage(
+            f"{name}: landscape",
+            c.path("grasp", f"{name}-landscape", "landscapes.png"),
+            lambda: draw_landscape(c, name, model, manifest),
+        )
     return write_report(run_dir, preset, only)
 
 
@@ -66,8 +76,19 @@ def render_data(c: Comparison) -> dict:
     for s in SCENARIOS:
         path = data / f"test-{s}.mcap"
         if not path.exists():
-            render_dataset(RenderJob(s, path, p.name, p.render, seed=TEST_SEED, scenes=p.render.test_scenes,
-                                     test_views=True, demos=False, ycb_root=c.ycb_root))
+            render_dataset(
+                RenderJob(
+                    s,
+                    path,
+                    p.name,
+                    p.render,
+                    seed=TEST_SEED,
+                    scenes=p.render.test_scenes,
+                    test_views=True,
+                    demos=False,
+                    ycb_root=c.ycb_root,
+                )
+            )
         tests[s] = str(path)
     grasp = data / "grasp-prism-simple.mcap"
     if not grasp.exists():
@@ -82,8 +103,14 @@ def train_pool(c: Comparison, manifest: dict) -> dict:
 
     run = c.path("runs", "pool")
     run.mkdir(parents=True, exist_ok=True)
-    final = train_run([Path(manifest["sites"][s]) for s in SCENARIOS], 3, c.preset, run, epochs=c.preset.compare.rounds,
-                      resume=(run / "config.json").exists())
+    final = train_run(
+        [Path(manifest["sites"][s]) for s in SCENARIOS],
+        3,
+        c.preset,
+        run,
+        epochs=c.preset.compare.rounds,
+        resume=(run / "config.json").exists(),
+    )
     out = {"checkpoint": str(final), "kind": "pool", "sites": 1, "epochs": c.preset.compare.rounds}
     atomic_write_json(c.path("backbones", "pool.json"), out)
     return out
@@ -93,8 +120,17 @@ def train_federated(c: Comparison, name: str) -> dict:
     from shared.compare.federate import run_federation
 
     c.path("runs").mkdir(parents=True, exist_ok=True)
-    final = run_federation(name, FEDERATIONS[name], c.preset.name, c.preset.compare.rounds, c.path("data", "sites"),
-                           c.path("runs", name), c.ycb_root, c.preset.compare.round_timeout, c.path("runs", f"{name}.log"))
+    final = run_federation(
+        name,
+        FEDERATIONS[name],
+        c.preset.name,
+        c.preset.compare.rounds,
+        c.path("data", "sites"),
+        c.path("runs", name),
+        c.ycb_root,
+        c.preset.compare.round_timeout,
+        c.path("runs", f"{name}.log"),
+    )
     out = {"checkpoint": str(final), "kind": name, "sites": len(FEDERATIONS[name]), "rounds": c.preset.compare.rounds}
     atomic_write_json(c.path("backbones", f"{name}.json"), out)
     return out
@@ -132,8 +168,15 @@ def train_grasp(c: Comparison, name: str, backbone: dict, manifest: dict) -> dic
 
     run = c.path("grasp", name)
     run.mkdir(parents=True, exist_ok=True)
-    final = train_grasp_run([Path(manifest["grasp"])], "dgrasp", 1, c.preset, run, backbone=Path(backbone["checkpoint"]),
-                            resume=(run / "config.json").exists())
+    final = train_grasp_run(
+        [Path(manifest["grasp"])],
+        "dgrasp",
+        1,
+        c.preset,
+        run,
+        backbone=Path(backbone["checkpoint"]),
+        resume=(run / "config.json").exists(),
+    )
     return final
 
 
@@ -145,10 +188,22 @@ def evaluate_grasping(c: Comparison, name: str, grasp_model: Path) -> dict:
 
     model, _ = load_grasp_model(grasp_model, default_device())
     cc, r = c.preset.compare, c.preset.render
-    result = evaluate_scenarios(list(SCENARIOS), cc.grasp_scenes, cc.grasp_repeats, model_planner_factory(model, c.preset.policy),
-                                seed=0, width=r.width, height=r.height, ycb_root=c.ycb_root)
-    result["settings"] = {"grasp_model": str(grasp_model), "policy": c.preset.policy.to_dict(), "scenes": cc.grasp_scenes,
-                          "repeats": cc.grasp_repeats}
+    result = evaluate_scenarios(
+        list(SCENARIOS),
+        cc.grasp_scenes,
+        cc.grasp_repeats,
+        model_planner_factory(model, c.preset.policy),
+        seed=0,
+        width=r.width,
+        height=r.height,
+        ycb_root=c.ycb_root,
+    )
+    result["settings"] = {
+        "grasp_model": str(grasp_model),
+        "policy": c.preset.policy.to_dict(),
+        "scenes": cc.grasp_scenes,
+        "repeats": cc.grasp_repeats,
+    }
     atomic_write_json(c.path("grasp", f"{name}-eval.json"), result)
     return result
 
@@ -168,8 +223,13 @@ def draw_landscape(c: Comparison, name: str, grasp_model: Path, manifest: dict) 
     fn = observation_value_fn(model, t["images"], t["K"], t["camera_from_world"])
     g = scene.demos[0].grasp
     pairs = (("t_x", "t_y"), ("t_x", "t_z"), ("t_y", "t_z"), ("r_x", "r_y"), ("t_z", "r_z"))
-    result = landscapes(fn, torch.tensor(g.position, dtype=torch.float32), torch.tensor(g.quaternion, dtype=torch.float32),
-                        pairs=pairs, resolution=15)
+    result = landscapes(
+        fn,
+        torch.tensor(g.position, dtype=torch.float32),
+        torch.tensor(g.quaternion, dtype=torch.float32),
+        pairs=pairs,
+        resolution=15,
+    )
     out = c.path("grasp", f"{name}-landscape")
     save_landscapes(result, out, f"{name} dGrasp 1v")
     return out / "landscapes.png"

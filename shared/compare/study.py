@@ -56,7 +56,9 @@ class Study:
         except UserError as e:
             raise UserError(f"stage {name} failed: {e}") from None
         except Exception as e:  # a bug or a crash inside a stage: say which stage, keep earlier results
-            raise UserError(f"stage {name} failed: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}") from e
+            raise UserError(
+                f"stage {name} failed: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
+            ) from e
         self.timings[name] = round(time.perf_counter() - start, 1)
         timings_path = self.path("timings.json")
         saved = json.loads(timings_path.read_text()) if timings_path.exists() else {}

@@ -9,7 +9,7 @@ from dataclasses import asdict, dataclass
 
 @dataclass(frozen=True)
 class ViTConfig:
-    image_size: int = 224      # square input side (images are resized to this by the caller)
+    image_size: int = 224  # square input side (images are resized to this by the caller)
     patch_size: int = 16
     dim: int = 768
     depth: int = 12

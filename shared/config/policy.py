@@ -34,8 +34,15 @@ class PolicyConfig:
                 raise UserError(f"policy config: {f.name} must be a finite number, got {value!r}")
             elif isinstance(value, int):
                 object.__setattr__(self, f.name, float(value))
-        limits = {"candidates": (1, None), "steps": (0, None), "batch": (1, None), "lr_t": (0.0, None),
-                  "lr_r": (0.0, None), "decay_t": (0.0, 1.0), "decay_r": (0.0, 1.0)}
+        limits = {
+            "candidates": (1, None),
+            "steps": (0, None),
+            "batch": (1, None),
+            "lr_t": (0.0, None),
+            "lr_r": (0.0, None),
+            "decay_t": (0.0, 1.0),
+            "decay_r": (0.0, 1.0),
+        }
         for name, (lo, hi) in limits.items():
             value = getattr(self, name)
             if value < lo or (hi is not None and value > hi):

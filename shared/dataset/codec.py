@@ -58,9 +58,15 @@ def calibration_message(ns: int, frame: str, intr: CameraIntrinsics) -> CameraCa
     K = intr.K
     P = np.hstack([K, np.zeros((3, 1))])
     return CameraCalibration(
-        timestamp=timestamp(ns), frame_id=frame, width=intr.width, height=intr.height,
-        distortion_model="plumb_bob", D=[0.0] * 5, K=K.flatten().tolist(),
-        R=np.eye(3).flatten().tolist(), P=P.flatten().tolist(),
+        timestamp=timestamp(ns),
+        frame_id=frame,
+        width=intr.width,
+        height=intr.height,
+        distortion_model="plumb_bob",
+        D=[0.0] * 5,
+        K=K.flatten().tolist(),
+        R=np.eye(3).flatten().tolist(),
+        P=P.flatten().tolist(),
     )
 
 

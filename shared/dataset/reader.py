@@ -42,7 +42,9 @@ class DatasetReader:
             summary = reader.get_summary()
             meta = [m for m in reader.iter_metadata() if m.name == fmt.METADATA_NAME]
         except (McapError, ValueError, EOFError, OSError, KeyError) as e:
-            raise UserError(f"{self.path} is not a readable MCAP file ({type(e).__name__}: {e})".splitlines()[0]) from None
+            raise UserError(
+                f"{self.path} is not a readable MCAP file ({type(e).__name__}: {e})".splitlines()[0]
+            ) from None
         if summary is None or not meta:
             raise UserError(f"{self.path} is not a fedgrasp dataset (no {fmt.METADATA_NAME} metadata)")
         info = {k: json.loads(v) for k, v in meta[0].metadata.items()}
@@ -79,7 +81,9 @@ class DatasetReader:
         by_time: dict[int, dict[str, Any]] = defaultdict(dict)
         record = None
         try:
-            for _, channel, msg in self._open().iter_messages(starting_at=start, ending_before=start + fmt.NS_PER_SCENE):
+            for _, channel, msg in self._open().iter_messages(
+                starting_at=start, ending_before=start + fmt.NS_PER_SCENE
+            ):
                 if channel.topic == fmt.TOPIC_SCENE:
                     record = json.loads(msg.data)
                     continue
@@ -100,11 +104,13 @@ class DatasetReader:
                 scene.views.append(_view(msgs))
             elif fmt.TOPIC_GRASP in msgs:
                 k = len(scene.demos)
-                scene.demos.append(Demonstration(
-                    object_index=int(record["demos"][k]["object"]),
-                    grasp=codec.pose_from_message(msgs[fmt.TOPIC_GRASP]),
-                    trajectory=codec.trajectory_from_message(msgs[fmt.TOPIC_TRAJECTORY]),
-                ))
+                scene.demos.append(
+                    Demonstration(
+                        object_index=int(record["demos"][k]["object"]),
+                        grasp=codec.pose_from_message(msgs[fmt.TOPIC_GRASP]),
+                        trajectory=codec.trajectory_from_message(msgs[fmt.TOPIC_TRAJECTORY]),
+                    )
+                )
         return scene
 
 

@@ -56,7 +56,9 @@ def encode_scene(scene: SceneData, position: int | None = None) -> list[EncodedM
     for d, demo in enumerate(scene.demos):
         t = fmt.demo_time(i, d)
         out.append(EncodedMessage(fmt.TOPIC_GRASP, t, codec.grasp_message(t, demo.grasp).SerializeToString()))
-        out.append(EncodedMessage(fmt.TOPIC_TRAJECTORY, t, codec.trajectory_message(t, demo.trajectory).SerializeToString()))
+        out.append(
+            EncodedMessage(fmt.TOPIC_TRAJECTORY, t, codec.trajectory_message(t, demo.trajectory).SerializeToString())
+        )
     return out
 
 
@@ -107,8 +109,14 @@ class DatasetWriter:
     def _finish(self) -> None:
         if self._writer is None:
             raise ValueError("a dataset needs at least one scene")
-        summary = {**self.info, "scenes": self.scenes, "demos": self.demos, "objects": self.objects,
-                   "format_version": fmt.FORMAT_VERSION, "depth_scale": fmt.DEPTH_SCALE}
+        summary = {
+            **self.info,
+            "scenes": self.scenes,
+            "demos": self.demos,
+            "objects": self.objects,
+            "format_version": fmt.FORMAT_VERSION,
+            "depth_scale": fmt.DEPTH_SCALE,
+        }
         self._writer.add_metadata(fmt.METADATA_NAME, {k: json.dumps(v) for k, v in summary.items()})
         self._writer.finish()
 
@@ -120,6 +128,8 @@ def register_protobuf_channels(writer: Writer, topics: dict[str, type]) -> dict[
     for topic, cls in topics.items():
         name = cls.DESCRIPTOR.full_name
         if name not in schema_ids:
-            schema_ids[name] = writer.register_schema(name, "protobuf", build_file_descriptor_set(cls).SerializeToString())
+            schema_ids[name] = writer.register_schema(
+                name, "protobuf", build_file_descriptor_set(cls).SerializeToString()
+            )
         channels[topic] = writer.register_channel(topic, "protobuf", schema_ids[name])
     return channels

@@ -113,11 +113,20 @@ class EpisodeScene:
 
     def record(self, attempt: int) -> dict[str, Any]:
         """The scene record now (objects at their current poses), in the dataset's record layout."""
-        objects = [{**self.objects[o.index], "pose": self.world.pose(o.body).as_array().tolist()}
-                   for o in self.world.objects]
-        return {"scenario": self.scenario, "scene_index": self.scene_index, "seed": self.seed,
-                "objects": objects, "light": self.light.to_record(), "views": [v.to_record() for v in self.views],
-                "demos": [], "renderer": self.renderer_kind, "attempt": attempt}
+        objects = [
+            {**self.objects[o.index], "pose": self.world.pose(o.body).as_array().tolist()} for o in self.world.objects
+        ]
+        return {
+            "scenario": self.scenario,
+            "scene_index": self.scene_index,
+            "seed": self.seed,
+            "objects": objects,
+            "light": self.light.to_record(),
+            "views": [v.to_record() for v in self.views],
+            "demos": [],
+            "renderer": self.renderer_kind,
+            "attempt": attempt,
+        }
 
     def close(self) -> None:
         self.world.close()
@@ -136,12 +145,21 @@ def open_scene(cfg: EpisodeConfig, ycb: YcbLibrary | None = None) -> EpisodeScen
     except BaseException:
         world.close()
         raise
-    return EpisodeScene(world, cfg.scenario, cfg.scene_index, cfg.seed, {r["index"]: r for r in records}, light,
-                        CameraIntrinsics.d415(cfg.width, cfg.height), renderer_kind=cfg.renderer)
+    return EpisodeScene(
+        world,
+        cfg.scenario,
+        cfg.scene_index,
+        cfg.seed,
+        {r["index"]: r for r in records},
+        light,
+        CameraIntrinsics.d415(cfg.width, cfg.height),
+        renderer_kind=cfg.renderer,
+    )
 
 
-def play_episode(scene: EpisodeScene, planner: Planner, recorder: EpisodeRecorder | None = None,
-                 build_seconds: float = 0.0) -> EpisodeResult:
+def play_episode(
+    scene: EpisodeScene, planner: Planner, recorder: EpisodeRecorder | None = None, build_seconds: float = 0.0
+) -> EpisodeResult:
     """Run the attempts of an episode on an already built scene (up to 2n, or until empty)."""
     n = scene.initial_objects
     if n < 1:
@@ -167,8 +185,9 @@ def play_episode(scene: EpisodeScene, planner: Planner, recorder: EpisodeRecorde
             scene.objects.pop(outcome.object_index, None)
         world.settle()
         t3 = time.perf_counter()
-        record = AttemptRecord(Attempt(outcome.success, outcome.object_index), outcome.stage, planned.pose,
-                               t2 - t1, t3 - t2)
+        record = AttemptRecord(
+            Attempt(outcome.success, outcome.object_index), outcome.stage, planned.pose, t2 - t1, t3 - t2
+        )
         records.append(record)
         if recorder is not None:
             recorder.attempt(k, planned, record)
@@ -178,30 +197,42 @@ def play_episode(scene: EpisodeScene, planner: Planner, recorder: EpisodeRecorde
         render_s += time.perf_counter() - t0
         recorder.observation(len(records), scene.record(len(records)), views)
     score = score_episode([r.attempt for r in records], n)
-    timings = EpisodeTimings(build_seconds, render_s, sum(r.planner_seconds for r in records),
-                             sum(r.simulation_seconds for r in records))
+    timings = EpisodeTimings(
+        build_seconds, render_s, sum(r.planner_seconds for r in records), sum(r.simulation_seconds for r in records)
+    )
     result = EpisodeResult(scene.scenario, scene.scene_index, n, tuple(records), score, timings)
     if recorder is not None:
         recorder.summary(result.summary())
     return result
 
 
-def run_episode(cfg: EpisodeConfig, planner: Planner, recorder: EpisodeRecorder | None = None,
-                ycb: YcbLibrary | None = None) -> EpisodeResult:
+def run_episode(
+    cfg: EpisodeConfig, planner: Planner, recorder: EpisodeRecorder | None = None, ycb: YcbLibrary | None = None
+) -> EpisodeResult:
     """Build the evaluation scene of `cfg` and play one episode on it with `planner`."""
     t0 = time.perf_counter()
     scene = open_scene(cfg, ycb)
     try:
         if recorder is not None:
-            recorder.start({"scenario": cfg.scenario, "scene_index": cfg.scene_index, "seed": cfg.seed,
-                            "width": cfg.width, "height": cfg.height, "renderer": cfg.renderer,
-                            "objects": scene.initial_objects, "seed_stream": eval_stream(cfg.scenario)})
+            recorder.start(
+                {
+                    "scenario": cfg.scenario,
+                    "scene_index": cfg.scene_index,
+                    "seed": cfg.seed,
+                    "width": cfg.width,
+                    "height": cfg.height,
+                    "renderer": cfg.renderer,
+                    "objects": scene.initial_objects,
+                    "seed_stream": eval_stream(cfg.scenario),
+                }
+            )
         return play_episode(scene, planner, recorder, build_seconds=time.perf_counter() - t0)
     finally:
         scene.close()
 
 
 # --- evaluation over scenarios and repeats ------------------------------------------------------
+
 
 def _public(stats: dict[str, Any]) -> dict[str, Any]:
     """The issue's JSON shape: each metric's mean and std, and the object and attempt counts."""
@@ -215,11 +246,23 @@ def recording_path(record_dir: Path, scenario: str, scene_index: int, repeat: in
     return Path(record_dir) / f"{scenario}-scene{scene_index:04d}-repeat{repeat:02d}.mcap"
 
 
-def evaluate_scenarios(scenarios: Sequence[str], scenes: int, repeats: int, planner_factory: PlannerFactory,
-                       seed: int, *, width: int = 80, height: int = 60, renderer: str = "tiny",
-                       ycb_root: str | None = None, scene_seed: int | None = None, record_dir: Path | None = None,
-                       record_top: int = 32, progress: bool = True,
-                       on_episode: Callable[[int, EpisodeResult], None] | None = None) -> dict[str, Any]:
+def evaluate_scenarios(
+    scenarios: Sequence[str],
+    scenes: int,
+    repeats: int,
+    planner_factory: PlannerFactory,
+    seed: int,
+    *,
+    width: int = 80,
+    height: int = 60,
+    renderer: str = "tiny",
+    ycb_root: str | None = None,
+    scene_seed: int | None = None,
+    record_dir: Path | None = None,
+    record_top: int = 32,
+    progress: bool = True,
+    on_episode: Callable[[int, EpisodeResult], None] | None = None,
+) -> dict[str, Any]:
     """Evaluate a planner on `scenes` test scenes per scenario, `repeats` times.
 
     Repeat r plans with `planner_factory(seed + r)` (a fresh planner per episode); the scenes are
@@ -236,8 +279,13 @@ def evaluate_scenarios(scenarios: Sequence[str], scenes: int, repeats: int, plan
         raise ValueError("no scenarios to evaluate")
     if scenes < 1 or repeats < 1:
         raise ValueError(f"scenes and repeats must be >= 1, got {scenes} and {repeats}")
-    configs = {s: [EpisodeConfig(s, i, seed if scene_seed is None else scene_seed, width, height, renderer, ycb_root)
-                   for i in range(scenes)] for s in names}
+    configs = {
+        s: [
+            EpisodeConfig(s, i, seed if scene_seed is None else scene_seed, width, height, renderer, ycb_root)
+            for i in range(scenes)
+        ]
+        for s in names
+    }
     ycb = None
     if any(get_scenario(s).object_set == "ycb" for s in names):
         from scenarios.generate import prepare_ycb
@@ -246,8 +294,9 @@ def evaluate_scenarios(scenarios: Sequence[str], scenes: int, repeats: int, plan
     if record_dir is not None:
         Path(record_dir).mkdir(parents=True, exist_ok=True)
     per_scenario: dict[str, Any] = {}
-    bar = tqdm(total=len(names) * scenes * repeats, desc="grasp episodes", unit="episode",
-               disable=None if progress else True)
+    bar = tqdm(
+        total=len(names) * scenes * repeats, desc="grasp episodes", unit="episode", disable=None if progress else True
+    )
     try:
         for s in names:
             scores: list[list[EpisodeScore]] = [[] for _ in range(repeats)]
@@ -261,16 +310,28 @@ def evaluate_scenarios(scenarios: Sequence[str], scenes: int, repeats: int, plan
             per_scenario[s] = aggregate(scores)
     finally:
         bar.close()
-    return {"scenarios": {s: _public(v) for s, v in per_scenario.items()},
-            "mean": _public(mean_over_scenarios(list(per_scenario.values())))}
+    return {
+        "scenarios": {s: _public(v) for s, v in per_scenario.items()},
+        "mean": _public(mean_over_scenarios(list(per_scenario.values()))),
+    }
 
 
-def _one_episode(cfg: EpisodeConfig, planner: Planner, ycb: YcbLibrary | None, record_dir: Path | None,
-                 repeat: int, planner_seed: int, record_top: int) -> EpisodeResult:
+def _one_episode(
+    cfg: EpisodeConfig,
+    planner: Planner,
+    ycb: YcbLibrary | None,
+    record_dir: Path | None,
+    repeat: int,
+    planner_seed: int,
+    record_top: int,
+) -> EpisodeResult:
     if record_dir is None:
         return run_episode(cfg, planner, None, ycb)
     from shared.evaluation.recording import EpisodeRecorder
 
-    with EpisodeRecorder(recording_path(record_dir, cfg.scenario, cfg.scene_index, repeat), top=record_top,
-                         info={"repeat": repeat, "planner_seed": planner_seed}) as recorder:
+    with EpisodeRecorder(
+        recording_path(record_dir, cfg.scenario, cfg.scene_index, repeat),
+        top=record_top,
+        info={"repeat": repeat, "planner_seed": planner_seed},
+    ) as recorder:
         return run_episode(cfg, planner, recorder, ycb)

@@ -87,10 +87,20 @@ class EpisodeResult:
     def summary(self) -> dict[str, Any]:
         """A JSON-ready summary (recorded in the episode's MCAP metadata)."""
         s = self.score
-        return {"scenario": self.scenario, "scene_index": self.scene_index, "objects": self.objects,
-                "attempts": s.attempts, "lifted_strict": s.lifted_strict,
-                "lifted_with_recovery": s.lifted_with_recovery, "cleared_vgn": s.cleared_vgn,
-                "attempts_vgn": s.attempts_vgn, "stages": self.stages,
-                "timings": {"build_seconds": self.timings.build_seconds, "render_seconds": self.timings.render_seconds,
-                            "planner_seconds": self.timings.planner_seconds,
-                            "simulation_seconds": self.timings.simulation_seconds}}
+        return {
+            "scenario": self.scenario,
+            "scene_index": self.scene_index,
+            "objects": self.objects,
+            "attempts": s.attempts,
+            "lifted_strict": s.lifted_strict,
+            "lifted_with_recovery": s.lifted_with_recovery,
+            "cleared_vgn": s.cleared_vgn,
+            "attempts_vgn": s.attempts_vgn,
+            "stages": self.stages,
+            "timings": {
+                "build_seconds": self.timings.build_seconds,
+                "render_seconds": self.timings.render_seconds,
+                "planner_seconds": self.timings.planner_seconds,
+                "simulation_seconds": self.timings.simulation_seconds,
+            },
+        }

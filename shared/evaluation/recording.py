@@ -37,7 +37,14 @@ if TYPE_CHECKING:
 TOPIC_CANDIDATES = "/eval/candidates"
 TOPIC_GRASP = "/eval/grasp"
 TOPIC_OUTCOME = "/eval/outcome"
-OBSERVATION_TOPICS = (fmt.TOPIC_SCENE, fmt.TOPIC_TF, fmt.TOPIC_CALIBRATION, fmt.TOPIC_RGB, fmt.TOPIC_DEPTH, fmt.TOPIC_IDS)
+OBSERVATION_TOPICS = (
+    fmt.TOPIC_SCENE,
+    fmt.TOPIC_TF,
+    fmt.TOPIC_CALIBRATION,
+    fmt.TOPIC_RGB,
+    fmt.TOPIC_DEPTH,
+    fmt.TOPIC_IDS,
+)
 ATTEMPT_OFFSET_NS = 500_000_000
 METADATA_NAME = "fedgrasp.episode"
 OUTCOME_SCHEMA_NAME = "fedgrasp.GraspAttempt"
@@ -92,7 +99,9 @@ class EpisodeRecorder:
 
     def _register(self) -> None:
         w = self._writer
-        scene_schema = w.register_schema(fmt.SCENE_SCHEMA_NAME, "jsonschema", json.dumps(fmt.SCENE_JSON_SCHEMA).encode())
+        scene_schema = w.register_schema(
+            fmt.SCENE_SCHEMA_NAME, "jsonschema", json.dumps(fmt.SCENE_JSON_SCHEMA).encode()
+        )
         outcome_schema = w.register_schema(OUTCOME_SCHEMA_NAME, "jsonschema", json.dumps(OUTCOME_JSON_SCHEMA).encode())
         self._channels[fmt.TOPIC_SCENE] = w.register_channel(fmt.TOPIC_SCENE, "json", scene_schema)
         self._channels[TOPIC_OUTCOME] = w.register_channel(TOPIC_OUTCOME, "json", outcome_schema)
@@ -126,15 +135,22 @@ class EpisodeRecorder:
     def attempt(self, attempt: int, planned: PlannedGrasp, record: AttemptRecord) -> None:
         t = attempt_time(attempt)
         if planned.candidates is not None and len(planned.candidates):
-            candidates = planned.candidates[:self.top]
+            candidates = planned.candidates[: self.top]
         else:
             candidates = planned.pose.as_array()[None]
-        values = None if planned.values is None else [float(v) for v in planned.values[:self.top]]
+        values = None if planned.values is None else [float(v) for v in planned.values[: self.top]]
         self._add(TOPIC_CANDIDATES, t, codec.trajectory_message(t, candidates).SerializeToString())
         self._add(TOPIC_GRASP, t, codec.grasp_message(t, record.pose).SerializeToString())
-        outcome = {"attempt": attempt, "lifted": record.attempt.lifted, "object_index": record.attempt.object_index,
-                   "stage": record.stage, "pose": record.pose.as_array().tolist(), "values": values,
-                   "planner_seconds": record.planner_seconds, "simulation_seconds": record.simulation_seconds}
+        outcome = {
+            "attempt": attempt,
+            "lifted": record.attempt.lifted,
+            "object_index": record.attempt.object_index,
+            "stage": record.stage,
+            "pose": record.pose.as_array().tolist(),
+            "values": values,
+            "planner_seconds": record.planner_seconds,
+            "simulation_seconds": record.simulation_seconds,
+        }
         self._add(TOPIC_OUTCOME, t, json.dumps(outcome).encode())
         self.attempts += 1
 

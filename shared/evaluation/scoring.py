@@ -54,8 +54,11 @@ class EpisodeScore:
 
     def count(self, metric: str) -> int:
         """Objects counted by `metric` (one of METRICS)."""
-        return {"strict_success": self.lifted_strict, "lifted_with_recovery": self.lifted_with_recovery,
-                "percent_cleared": self.cleared_vgn}[metric]
+        return {
+            "strict_success": self.lifted_strict,
+            "lifted_with_recovery": self.lifted_with_recovery,
+            "percent_cleared": self.cleared_vgn,
+        }[metric]
 
     def rate(self, metric: str) -> float:
         return self.count(metric) / self.objects
@@ -105,7 +108,7 @@ def score_episode(outcomes: Sequence[Attempt], objects: int) -> EpisodeScore:
         objects=objects,
         attempts=len(outcomes),
         lifted_strict=sum(a.lifted for a in outcomes[:objects]),
-        lifted_with_recovery=sum(a.lifted for a in outcomes[:2 * objects]),
+        lifted_with_recovery=sum(a.lifted for a in outcomes[: 2 * objects]),
         cleared_vgn=cleared,
         attempts_vgn=attempts_vgn,
     )
@@ -124,8 +127,9 @@ def aggregate(scores_per_repeat: Sequence[Sequence[EpisodeScore]]) -> dict[str, 
         raise ValueError("aggregate needs at least one repeat, each with at least one scored episode")
     result: dict[str, Any] = {}
     for metric in METRICS:
-        per_repeat = [sum(s.count(metric) for s in repeat) / sum(s.objects for s in repeat)
-                      for repeat in scores_per_repeat]
+        per_repeat = [
+            sum(s.count(metric) for s in repeat) / sum(s.objects for s in repeat) for repeat in scores_per_repeat
+        ]
         result[metric] = {**_mean_std(per_repeat), "per_repeat": per_repeat}
     result["objects"] = sum(s.objects for repeat in scores_per_repeat for s in repeat)
     result["attempts"] = sum(s.attempts for repeat in scores_per_repeat for s in repeat)

@@ -26,8 +26,9 @@ from shared.geometry import CameraIntrinsics
 SPACE = {"steps": (8, 32), "lr_t": (0.0, 0.4), "decay_t": (0.0, 1.0), "lr_r": (0.0, math.pi / 2), "decay_r": (0.0, 1.0)}
 
 
-def recorded_scene(record: dict[str, Any], width: int, height: int, renderer: str = "tiny",
-                   ycb: YcbLibrary | None = None) -> EpisodeScene:
+def recorded_scene(
+    record: dict[str, Any], width: int, height: int, renderer: str = "tiny", ycb: YcbLibrary | None = None
+) -> EpisodeScene:
     """An evaluation scene rebuilt from a dataset's scene record (objects at their settled poses)."""
     world = World(renderer=renderer)
     try:
@@ -36,9 +37,16 @@ def recorded_scene(record: dict[str, Any], width: int, height: int, renderer: st
         world.close()
         raise
     light = Light(**{**record["light"], "direction": tuple(record["light"]["direction"])})
-    return EpisodeScene(world, record["scenario"], int(record["scene_index"]), int(record["seed"]),
-                        {o["index"]: o for o in record["objects"]}, light, CameraIntrinsics.d415(width, height),
-                        renderer_kind=renderer)
+    return EpisodeScene(
+        world,
+        record["scenario"],
+        int(record["scene_index"]),
+        int(record["seed"]),
+        {o["index"]: o for o in record["objects"]},
+        light,
+        CameraIntrinsics.d415(width, height),
+        renderer_kind=renderer,
+    )
 
 
 def held_out_records(path: Path) -> list[dict[str, Any]]:
@@ -53,8 +61,16 @@ def suggest(trial, base: PolicyConfig) -> PolicyConfig:
     return replace(base, **values)
 
 
-def strict_success(records: list[dict], planner_factory, cfg: PolicyConfig, repeats: int, seed: int, width: int,
-                   height: int, ycb: YcbLibrary | None) -> float:
+def strict_success(
+    records: list[dict],
+    planner_factory,
+    cfg: PolicyConfig,
+    repeats: int,
+    seed: int,
+    width: int,
+    height: int,
+    ycb: YcbLibrary | None,
+) -> float:
     scores = []
     for r in range(repeats):
         per_repeat = []
@@ -68,8 +84,18 @@ def strict_success(records: list[dict], planner_factory, cfg: PolicyConfig, repe
     return float(aggregate(scores)["strict_success"]["mean"])
 
 
-def tune(records: list[dict], planner_factory, base: PolicyConfig, trials: int, repeats: int, seed: int, width: int,
-         height: int, ycb_root: str | None = None, progress=None):
+def tune(
+    records: list[dict],
+    planner_factory,
+    base: PolicyConfig,
+    trials: int,
+    repeats: int,
+    seed: int,
+    width: int,
+    height: int,
+    ycb_root: str | None = None,
+    progress=None,
+):
     """Run the study; planner_factory(cfg, seed) -> planner. Returns the optuna study."""
     import optuna
 
@@ -105,7 +131,7 @@ def plot_history(study, path: Path) -> Path:
     from shared.plots import save_figure
 
     values = [t.value for t in study.trials if t.value is not None]
-    best = [max(values[:i + 1]) for i in range(len(values))]
+    best = [max(values[: i + 1]) for i in range(len(values))]
     fig, ax = plt.subplots(figsize=(5, 3.2))
     ax.plot(range(len(values)), values, "o", label="trial", alpha=0.6)
     ax.plot(range(len(best)), best, "-", label="best so far")

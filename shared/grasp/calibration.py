@@ -56,13 +56,18 @@ class CameraCalibration:
     @staticmethod
     def from_geometry(image: str, intrinsics: CameraIntrinsics, world_from_camera: Pose) -> CameraCalibration:
         """An entry from `shared.geometry` objects (the camera's pose in the world)."""
-        return CameraCalibration(image, intrinsics.width, intrinsics.height, intrinsics.K,
-                                 world_from_camera.inverse().matrix())
+        return CameraCalibration(
+            image, intrinsics.width, intrinsics.height, intrinsics.K, world_from_camera.inverse().matrix()
+        )
 
     def to_json(self) -> dict[str, Any]:
-        return {"image": self.image, "width": self.width, "height": self.height,
-                "K": np.asarray(self.K, dtype=np.float64).tolist(),
-                "world_to_camera": np.asarray(self.world_to_camera, dtype=np.float64).tolist()}
+        return {
+            "image": self.image,
+            "width": self.width,
+            "height": self.height,
+            "K": np.asarray(self.K, dtype=np.float64).tolist(),
+            "world_to_camera": np.asarray(self.world_to_camera, dtype=np.float64).tolist(),
+        }
 
 
 @dataclass(frozen=True)
@@ -89,10 +94,14 @@ class Observation:
 
 
 def _matrix(value: Any, shape: tuple[int, int], where: str) -> np.ndarray:
-    ok = (isinstance(value, list) and len(value) == shape[0]
-          and all(isinstance(row, list) and len(row) == shape[1] for row in value)
-          and all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
-                  for row in value for x in row))
+    ok = (
+        isinstance(value, list)
+        and len(value) == shape[0]
+        and all(isinstance(row, list) and len(row) == shape[1] for row in value)
+        and all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for row in value for x in row
+        )
+    )
     if not ok:
         raise UserError(f"{where} must be a {shape[0]}x{shape[1]} matrix of finite numbers (a list of rows)")
     return np.array(value, dtype=np.float64)
@@ -127,8 +136,10 @@ def _parse_entry(entry: Any, index: int, path: Path) -> CameraCalibration:
     R = T[:3, :3]
     error = float(np.abs(R @ R.T - np.eye(3)).max())
     if error > ROTATION_TOLERANCE:
-        raise UserError(f"{label}: the rotation of world_to_camera is not orthonormal "
-                        f"(max |R R^T - I| = {error:.2g} > {ROTATION_TOLERANCE:g})")
+        raise UserError(
+            f"{label}: the rotation of world_to_camera is not orthonormal "
+            f"(max |R R^T - I| = {error:.2g} > {ROTATION_TOLERANCE:g})"
+        )
     det = float(np.linalg.det(R))
     if abs(det - 1.0) > ROTATION_TOLERANCE:
         raise UserError(f"{label}: the rotation of world_to_camera has determinant {det:.4g}, not +1 (a reflection)")
@@ -147,10 +158,11 @@ def load_calibration(path: Path) -> dict[str, CameraCalibration]:
     try:
         data = json.loads(text)
     except json.JSONDecodeError as e:
-        raise UserError(f"calibration file {path} is not valid JSON ({e.msg} at line {e.lineno} column {e.colno})") \
-            from None
+        raise UserError(
+            f"calibration file {path} is not valid JSON ({e.msg} at line {e.lineno} column {e.colno})"
+        ) from None
     if not isinstance(data, dict) or not isinstance(data.get("cameras"), list):
-        raise UserError(f"{path}: expected an object with a list \"cameras\" (see shared.grasp.calibration)")
+        raise UserError(f'{path}: expected an object with a list "cameras" (see shared.grasp.calibration)')
     entries: dict[str, CameraCalibration] = {}
     for i, raw in enumerate(data["cameras"]):
         entry = _parse_entry(raw, i, path)
@@ -187,8 +199,9 @@ def load_observation(image_paths: Sequence[Path], calibration_path: Path) -> Obs
     names = [p.name for p in paths]
     duplicates = sorted({n for n in names if names.count(n) > 1})
     if duplicates:
-        raise UserError(f"image file names must be unique (calibration entries are matched by name): "
-                        f"{', '.join(duplicates)}")
+        raise UserError(
+            f"image file names must be unique (calibration entries are matched by name): {', '.join(duplicates)}"
+        )
     entries = load_calibration(calibration_path)
     images, Ks, extrinsics = [], [], []
     for path in paths:
@@ -199,8 +212,9 @@ def load_observation(image_paths: Sequence[Path], calibration_path: Path) -> Obs
         rgb = _read_rgb(path)
         h, w = rgb.shape[:2]
         if (w, h) != (entry.width, entry.height):
-            raise UserError(f"image {path} is {w}x{h} pixels but its calibration entry says "
-                            f"{entry.width}x{entry.height}")
+            raise UserError(
+                f"image {path} is {w}x{h} pixels but its calibration entry says {entry.width}x{entry.height}"
+            )
         if images and rgb.shape != images[0].shape:
             h0, w0 = images[0].shape[:2]
             raise UserError(f"images differ in size: {paths[0].name} is {w0}x{h0}, {path.name} is {w}x{h}")
@@ -208,7 +222,9 @@ def load_observation(image_paths: Sequence[Path], calibration_path: Path) -> Obs
         Ks.append(entry.K)
         extrinsics.append(entry.world_to_camera)
     stacked = torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).contiguous()
-    return Observation(images=stacked.to(torch.float32) / 255.0,
-                       K=torch.from_numpy(np.stack(Ks)).to(torch.float32),
-                       camera_from_world=torch.from_numpy(np.stack(extrinsics)).to(torch.float32),
-                       names=tuple(names))
+    return Observation(
+        images=stacked.to(torch.float32) / 255.0,
+        K=torch.from_numpy(np.stack(Ks)).to(torch.float32),
+        camera_from_world=torch.from_numpy(np.stack(extrinsics)).to(torch.float32),
+        names=tuple(names),
+    )

@@ -38,10 +38,16 @@ class GraspSampleDataset(Dataset):
         for r in self.readers:
             if r.info["views_per_scene"] < num_views:
                 raise UserError(f"{r.path} has {r.info['views_per_scene']} views per scene; {num_views} needed")
-        self.items = [(k, i, len(rec.get("demos", []))) for k, r in enumerate(self.readers)
-                      for i, rec in enumerate(r.records()) if rec.get("demos")]
+        self.items = [
+            (k, i, len(rec.get("demos", [])))
+            for k, r in enumerate(self.readers)
+            for i, rec in enumerate(r.records())
+            if rec.get("demos")
+        ]
         if not self.items:
-            raise UserError(f"no demonstrations in {', '.join(str(p) for p in paths)}; render the data without --no-demos")
+            raise UserError(
+                f"no demonstrations in {', '.join(str(p) for p in paths)}; render the data without --no-demos"
+            )
         self.num_views, self.seed, self.epoch = num_views, seed, 0
 
     def __len__(self) -> int:
@@ -59,7 +65,9 @@ class GraspSampleDataset(Dataset):
         start = int(rng.integers(max(1, len(demo.trajectory) - 1)))
         current, following = trajectory_window(demo.trajectory, start)
         return {
-            "images": views["images"], "K": views["K"], "camera_from_world": views["camera_from_world"],
+            "images": views["images"],
+            "K": views["K"],
+            "camera_from_world": views["camera_from_world"],
             "grasp": torch.tensor(demo.grasp.as_array(), dtype=torch.float32),
             "window": torch.tensor(current, dtype=torch.float32),
             "window_next": torch.tensor(following, dtype=torch.float32),

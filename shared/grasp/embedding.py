@@ -28,9 +28,15 @@ def stack_activations(acts: FieldActivations) -> torch.Tensor:
     return torch.stack([acts.f1_mean, *acts.f2], dim=-2)
 
 
-def support_embeddings(model: MVNeRF, sources: SourceViews, position: torch.Tensor, quaternion: torch.Tensor,
-                       geometry: SupportPoseGeometry = SupportPoseGeometry(), chunk: int | None = None,
-                       fine: bool = True) -> torch.Tensor:
+def support_embeddings(
+    model: MVNeRF,
+    sources: SourceViews,
+    position: torch.Tensor,
+    quaternion: torch.Tensor,
+    geometry: SupportPoseGeometry = SupportPoseGeometry(),
+    chunk: int | None = None,
+    fine: bool = True,
+) -> torch.Tensor:
     """Embeddings (B, N, 42, 4, W) of candidate poses (B, N, 3) / (B, N, 4) in the scenes `sources`.
 
     chunk: at most this many candidates (per batch element) per field call, to bound memory;
@@ -43,13 +49,21 @@ def support_embeddings(model: MVNeRF, sources: SourceViews, position: torch.Tens
         return _embed(model, sources, position, quaternion, geometry, fine)
     if chunk < 1:
         raise ValueError(f"chunk must be >= 1, got {chunk}")
-    parts = [_embed(model, sources, position[:, i:i + chunk], quaternion[:, i:i + chunk], geometry, fine)
-             for i in range(0, N, chunk)]
+    parts = [
+        _embed(model, sources, position[:, i : i + chunk], quaternion[:, i : i + chunk], geometry, fine)
+        for i in range(0, N, chunk)
+    ]
     return torch.cat(parts, dim=1)
 
 
-def _embed(model: MVNeRF, sources: SourceViews, position: torch.Tensor, quaternion: torch.Tensor,
-           geometry: SupportPoseGeometry, fine: bool) -> torch.Tensor:
+def _embed(
+    model: MVNeRF,
+    sources: SourceViews,
+    position: torch.Tensor,
+    quaternion: torch.Tensor,
+    geometry: SupportPoseGeometry,
+    fine: bool,
+) -> torch.Tensor:
     B, N = position.shape[:2]
     points, dirs = decompose(position, quaternion, geometry)  # (B, N, P, 3)
     P = points.shape[-2]

@@ -54,8 +54,9 @@ def _unnormalise(coord: torch.Tensor, size: int, align_corners: bool) -> torch.T
     return ((coord + 1) * size - 1) / 2
 
 
-def bilinear_grid_sample(input: torch.Tensor, grid: torch.Tensor, padding_mode: str = "zeros",
-                         align_corners: bool = False) -> torch.Tensor:
+def bilinear_grid_sample(
+    input: torch.Tensor, grid: torch.Tensor, padding_mode: str = "zeros", align_corners: bool = False
+) -> torch.Tensor:
     """`F.grid_sample(input, grid, "bilinear", padding_mode, align_corners)` for 4-D input, in gather form.
 
     input (N, C, H, W), grid (N, Ho, Wo, 2) with (x, y) in [-1, 1] -> (N, C, Ho, Wo). Supports
@@ -108,8 +109,12 @@ def _basis_tangents(position: torch.Tensor, quaternion: torch.Tensor) -> tuple[t
     return tp.contiguous(), tq.contiguous()
 
 
-def embedding_jacobian(embed_fn: EmbedFn, position: torch.Tensor, quaternion: torch.Tensor,
-                       method: Literal["forward", "double_vjp"] = "forward") -> tuple[torch.Tensor, torch.Tensor]:
+def embedding_jacobian(
+    embed_fn: EmbedFn,
+    position: torch.Tensor,
+    quaternion: torch.Tensor,
+    method: Literal["forward", "double_vjp"] = "forward",
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Embeddings E (*L, D...) = embed_fn(position (*L, 3), quaternion (*L, 4)) and J (7, *L, D...).
 
     J[k, l] = dE[l] / da[l, k] (pose coordinate k of candidate l). Neither carries a graph.
@@ -138,8 +143,9 @@ def _double_vjp_jacobian(embed_fn: EmbedFn, position: torch.Tensor, quaternion: 
         u = torch.zeros_like(E, requires_grad=True)
         gp, gq = torch.autograd.grad(E, (p, q), u, create_graph=True)  # linear in u
         g = torch.cat([gp, gq], -1)  # (*L, 7)
-        J = torch.stack([torch.autograd.grad(g[..., k].sum(), u, retain_graph=k < POSE_DIMS - 1)[0]
-                         for k in range(POSE_DIMS)])
+        J = torch.stack(
+            [torch.autograd.grad(g[..., k].sum(), u, retain_graph=k < POSE_DIMS - 1)[0] for k in range(POSE_DIMS)]
+        )
     return E.detach(), J
 
 
@@ -149,8 +155,9 @@ def _contract(J: torch.Tensor, dQ_dE: torch.Tensor, lead: int) -> tuple[torch.Te
     return g[..., :3], g[..., 3:]
 
 
-def value_and_pose_gradient(readout: nn.Module, E: torch.Tensor, J: torch.Tensor,
-                            create_graph: bool = True) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def value_and_pose_gradient(
+    readout: nn.Module, E: torch.Tensor, J: torch.Tensor, create_graph: bool = True
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Q (*L,), grad_pos (*L, 3), grad_quat (*L, 4) from embeddings E and their pose Jacobian J.
 
     E and J are data (detached); Q and, with create_graph, the gradients are differentiable
@@ -165,9 +172,9 @@ def value_and_pose_gradient(readout: nn.Module, E: torch.Tensor, J: torch.Tensor
     return Q, grad_pos, grad_quat
 
 
-def naive_value_and_pose_gradient(readout: nn.Module, embed_fn: EmbedFn, position: torch.Tensor,
-                                  quaternion: torch.Tensor,
-                                  create_graph: bool = True) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def naive_value_and_pose_gradient(
+    readout: nn.Module, embed_fn: EmbedFn, position: torch.Tensor, quaternion: torch.Tensor, create_graph: bool = True
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The same as `value_and_pose_gradient(readout, *embedding_jacobian(...))`, by autograd through
     everything (create_graph=True keeps the backbone's backward graph for the weight update).
 

@@ -21,11 +21,22 @@ AXES = ("t_x", "t_y", "t_z", "r_x", "r_y", "r_z")
 PAIRS = tuple(itertools.combinations(AXES, 2))
 
 
-def perturbed_grid(position: torch.Tensor, quaternion: torch.Tensor, a: str, b: str, resolution: int,
-                   translation: float, rotation: float) -> tuple[torch.Tensor, torch.Tensor, np.ndarray, np.ndarray]:
+def perturbed_grid(
+    position: torch.Tensor,
+    quaternion: torch.Tensor,
+    a: str,
+    b: str,
+    resolution: int,
+    translation: float,
+    rotation: float,
+) -> tuple[torch.Tensor, torch.Tensor, np.ndarray, np.ndarray]:
     """Poses (R*R, 3), (R*R, 4) on the a-b grid (row = b, column = a) and the two axes' offsets."""
-    ranges = {ax: np.linspace(-(translation if ax[0] == "t" else rotation), translation if ax[0] == "t" else rotation,
-                              resolution) for ax in (a, b)}
+    ranges = {
+        ax: np.linspace(
+            -(translation if ax[0] == "t" else rotation), translation if ax[0] == "t" else rotation, resolution
+        )
+        for ax in (a, b)
+    }
     ua, ub = np.meshgrid(ranges[a], ranges[b])
     t = torch.zeros(resolution * resolution, 3, dtype=position.dtype)
     r = torch.zeros_like(t)
@@ -37,15 +48,25 @@ def perturbed_grid(position: torch.Tensor, quaternion: torch.Tensor, a: str, b: 
     return pos, quat, ranges[a], ranges[b]
 
 
-def landscapes(value_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], position: torch.Tensor,
-               quaternion: torch.Tensor, pairs=PAIRS, resolution: int = 21, translation: float = 0.05,
-               rotation: float = math.radians(30)) -> dict[tuple[str, str], dict]:
+def landscapes(
+    value_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+    position: torch.Tensor,
+    quaternion: torch.Tensor,
+    pairs=PAIRS,
+    resolution: int = 21,
+    translation: float = 0.05,
+    rotation: float = math.radians(30),
+) -> dict[tuple[str, str], dict]:
     """{(a, b): {"values": (R, R), "a": offsets, "b": offsets}} with value_fn(pos (n,3), quat (n,4)) -> (n,)."""
     out = {}
     with torch.no_grad():
         for a, b in pairs:
             pos, quat, ra, rb = perturbed_grid(position, quaternion, a, b, resolution, translation, rotation)
-            out[(a, b)] = {"values": value_fn(pos, quat).reshape(resolution, resolution).cpu().numpy(), "a": ra, "b": rb}
+            out[(a, b)] = {
+                "values": value_fn(pos, quat).reshape(resolution, resolution).cpu().numpy(),
+                "a": ra,
+                "b": rb,
+            }
     return out
 
 
@@ -80,7 +101,7 @@ def save_landscapes(result: dict[tuple[str, str], dict], out_dir: Path, title: s
     fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.8 * rows), squeeze=False)
     for ax, ((a, b), grid) in zip(axes.flat, result.items()):
         draw(ax, a, b, grid)
-    for ax in list(axes.flat)[len(result):]:
+    for ax in list(axes.flat)[len(result) :]:
         ax.axis("off")
     fig.suptitle(title)
     fig.tight_layout()

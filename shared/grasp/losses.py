@@ -37,10 +37,16 @@ NEAR_TRANSLATION = 0.02  # m, std per axis
 NEAR_ROTATION = math.radians(15.0)  # rad, std per rotation-vector axis
 
 
-def pose_negatives(position: torch.Tensor, quaternion: torch.Tensor, box: Workspace = Workspace(),
-                   total: int = 191, near: int = 24, near_translation: float = NEAR_TRANSLATION,
-                   near_rotation: float = NEAR_ROTATION,
-                   generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+def pose_negatives(
+    position: torch.Tensor,
+    quaternion: torch.Tensor,
+    box: Workspace = Workspace(),
+    total: int = 191,
+    near: int = 24,
+    near_translation: float = NEAR_TRANSLATION,
+    near_rotation: float = NEAR_ROTATION,
+    generator: torch.Generator | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Negatives (B, total, 3) / (B, total, 4) for demonstrations (B, 3) / (B, 4).
 
     Columns [0, near) are near the demonstration, [near, total) uniform in the workspace.
@@ -70,9 +76,14 @@ class TrajectorySamples:
     step_quaternion: torch.Tensor
 
 
-def trajectory_samples(current: torch.Tensor, next_poses: torch.Tensor, n: int = 32,
-                       translation: float = NEAR_TRANSLATION, rotation: float = NEAR_ROTATION,
-                       generator: torch.Generator | None = None) -> TrajectorySamples:
+def trajectory_samples(
+    current: torch.Tensor,
+    next_poses: torch.Tensor,
+    n: int = 32,
+    translation: float = NEAR_TRANSLATION,
+    rotation: float = NEAR_ROTATION,
+    generator: torch.Generator | None = None,
+) -> TrajectorySamples:
     """n poses a_r near each current pose a_t (..., 7), and the steps a_{t+1} - a_r towards the next pose.
 
     The perturbation is the near-negative one (Gaussian, `translation` m and `rotation` rad std).
@@ -84,8 +95,13 @@ def trajectory_samples(current: torch.Tensor, next_poses: torch.Tensor, n: int =
     return TrajectorySamples(pos, quat, next_pos - pos, sign * next_quat - quat)
 
 
-def trajectory_loss(grad_position: torch.Tensor, grad_quaternion: torch.Tensor, step_position: torch.Tensor,
-                    step_quaternion: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
+def trajectory_loss(
+    grad_position: torch.Tensor,
+    grad_quaternion: torch.Tensor,
+    step_position: torch.Tensor,
+    step_quaternion: torch.Tensor,
+    eps: float = 1e-12,
+) -> torch.Tensor:
     """Mean over samples of -(cos(grad_t, step_t) + cos(grad_r, step_r)); inputs (..., 3) and (..., 4)."""
     cos_t = F.cosine_similarity(grad_position, step_position, dim=-1, eps=eps)
     cos_r = F.cosine_similarity(grad_quaternion, step_quaternion, dim=-1, eps=eps)

@@ -27,15 +27,21 @@ KIND = "grasp-value-model"
 
 
 class GraspValueModel(nn.Module):
-    def __init__(self, backbone: MVNeRF, readout: GraspValueReadout, geometry: SupportPoseGeometry, views: int,
-                 variant: str):
+    def __init__(
+        self, backbone: MVNeRF, readout: GraspValueReadout, geometry: SupportPoseGeometry, views: int, variant: str
+    ):
         super().__init__()
         self.backbone, self.readout, self.geometry = backbone, readout, geometry
         self.views, self.variant = views, variant
 
     @staticmethod
-    def create(backbone: MVNeRF, views: int, variant: str, geometry: SupportPoseGeometry | None = None,
-               readout_cfg: ReadoutConfig | None = None) -> GraspValueModel:
+    def create(
+        backbone: MVNeRF,
+        views: int,
+        variant: str,
+        geometry: SupportPoseGeometry | None = None,
+        readout_cfg: ReadoutConfig | None = None,
+    ) -> GraspValueModel:
         from shared.geometry.gripper import GripperConfig
 
         geometry = geometry or SupportPoseGeometry.for_gripper(GripperConfig())
@@ -56,23 +62,33 @@ class GraspValueModel(nn.Module):
         """Image features of (B, V) calibrated views: computed once, reused for every candidate."""
         return self.backbone.encode(images, K, camera_from_world)
 
-    def embeddings(self, sources: SourceViews, position: torch.Tensor, quaternion: torch.Tensor,
-                   chunk: int | None = None) -> torch.Tensor:
+    def embeddings(
+        self, sources: SourceViews, position: torch.Tensor, quaternion: torch.Tensor, chunk: int | None = None
+    ) -> torch.Tensor:
         return support_embeddings(self.backbone, sources, position, quaternion, self.geometry, chunk=chunk)
 
-    def values(self, sources: SourceViews, position: torch.Tensor, quaternion: torch.Tensor,
-               chunk: int | None = None) -> torch.Tensor:
+    def values(
+        self, sources: SourceViews, position: torch.Tensor, quaternion: torch.Tensor, chunk: int | None = None
+    ) -> torch.Tensor:
         """Q for (B, N) candidate poses -> (B, N)."""
         return self.readout(self.embeddings(sources, position, quaternion, chunk))
 
     def sidecar(self) -> dict[str, Any]:
-        return {"kind": KIND, "variant": self.variant, "views": self.views, "nerf": self.backbone.cfg.to_dict(),
-                "readout": asdict(self.readout.cfg), "geometry": asdict(self.geometry)}
+        return {
+            "kind": KIND,
+            "variant": self.variant,
+            "views": self.views,
+            "nerf": self.backbone.cfg.to_dict(),
+            "readout": asdict(self.readout.cfg),
+            "geometry": asdict(self.geometry),
+        }
 
 
 def save_grasp_model(stem: Path, model: GraspValueModel, extra: dict[str, Any]) -> Path:
-    tensors = {**{f"backbone.{k}": v for k, v in model.backbone.state_dict().items()},
-               **{f"readout.{k}": v for k, v in model.readout.state_dict().items()}}
+    tensors = {
+        **{f"backbone.{k}": v for k, v in model.backbone.state_dict().items()},
+        **{f"readout.{k}": v for k, v in model.readout.state_dict().items()},
+    }
     return save_checkpoint(stem, tensors, {**extra, **model.sidecar()})
 
 
@@ -80,7 +96,9 @@ def load_grasp_model(path: Path, device: torch.device | str = "cpu") -> tuple[Gr
     """The grasp model a file describes, weights loaded exactly; UserError if it is not one."""
     tensors, sidecar = load_checkpoint(path)
     if sidecar.get("kind") != KIND:
-        raise UserError(f"{path} is not a grasp model (kind {sidecar.get('kind')!r}); train one with `fedgrasp train-grasp`")
+        raise UserError(
+            f"{path} is not a grasp model (kind {sidecar.get('kind')!r}); train one with `fedgrasp train-grasp`"
+        )
     try:
         backbone = MVNeRF(NerfConfig.from_dict(sidecar["nerf"]))
         backbone.load_state_dict({k[9:]: v for k, v in tensors.items() if k.startswith("backbone.")}, strict=True)
@@ -88,15 +106,22 @@ def load_grasp_model(path: Path, device: torch.device | str = "cpu") -> tuple[Gr
         readout = GraspValueReadout(ReadoutConfig(**sidecar["readout"]), backbone.cfg.field.width)
         readout.load_state_dict({k[8:]: v for k, v in tensors.items() if k.startswith("readout.")}, strict=True)
     except (KeyError, TypeError, RuntimeError, ValueError) as e:
-        raise UserError(f"{path}: weights do not match the configuration in its sidecar ({str(e).splitlines()[0]})") from None
+        raise UserError(
+            f"{path}: weights do not match the configuration in its sidecar ({str(e).splitlines()[0]})"
+        ) from None
     model = GraspValueModel(backbone, readout, geometry, int(sidecar["views"]), str(sidecar["variant"]))
     model.freeze_backbone()
     model.readout.eval()
     return model.to(device), sidecar
 
 
-def observation_value_fn(model: GraspValueModel, images: torch.Tensor, K: torch.Tensor, camera_from_world: torch.Tensor,
-                         chunk: int | None = None):
+def observation_value_fn(
+    model: GraspValueModel,
+    images: torch.Tensor,
+    K: torch.Tensor,
+    camera_from_world: torch.Tensor,
+    chunk: int | None = None,
+):
     """Q(o, ·) for one observation of V calibrated views (V, 3, H, W): value_fn(pos (n,3), quat (n,4)) -> (n,).
 
     The image features are computed here, once. A 1-view model given several views sums its
@@ -104,15 +129,19 @@ def observation_value_fn(model: GraspValueModel, images: torch.Tensor, K: torch.
     """
     V = images.shape[0]
     if model.views == 1:
-        sources = model.encode(images[:, None], K[:, None], camera_from_world[:, None])  # batch of V one-view observations
-    elif V == model.views:
+        sources = model.encode(
+            images[:, None], K[:, None], camera_from_world[:, None]
+        )  # batch of V one-view observations
+    elif model.views == V:
         sources = model.encode(images[None], K[None], camera_from_world[None])
     else:
         raise UserError(f"this {model.views}-view grasp model needs {model.views} views, got {V}")
     batch = sources.images.shape[0]
 
     def value_fn(position: torch.Tensor, quaternion: torch.Tensor) -> torch.Tensor:
-        values = model.values(sources, position[None].expand(batch, -1, -1), quaternion[None].expand(batch, -1, -1), chunk)
+        values = model.values(
+            sources, position[None].expand(batch, -1, -1), quaternion[None].expand(batch, -1, -1), chunk
+        )
         return values.sum(0)
 
     return value_fn

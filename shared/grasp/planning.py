@@ -14,8 +14,16 @@ from shared.grasp.model import GraspValueModel, observation_value_fn
 from shared.grasp.policy import RankedGrasps, optimise
 
 
-def plan_grasps(model: GraspValueModel, images: torch.Tensor, K: torch.Tensor, camera_from_world: torch.Tensor,
-                cfg: PolicyConfig, seed: int, box: Workspace = Workspace(), chunk: int | None = None) -> RankedGrasps:
+def plan_grasps(
+    model: GraspValueModel,
+    images: torch.Tensor,
+    K: torch.Tensor,
+    camera_from_world: torch.Tensor,
+    cfg: PolicyConfig,
+    seed: int,
+    box: Workspace = Workspace(),
+    chunk: int | None = None,
+) -> RankedGrasps:
     """All candidates ranked by value, best first, for V views (V, 3, H, W) with K (V, 3, 3) and
     camera_from_world (V, 4, 4). Deterministic for a given seed."""
     device = next(model.parameters()).device
@@ -27,5 +35,7 @@ def plan_grasps(model: GraspValueModel, images: torch.Tensor, K: torch.Tensor, c
 
 def grasps_json(ranked: RankedGrasps) -> list[dict]:
     """Ranked TCP poses in the world frame: position (m), quaternion (x, y, z, w), value."""
-    return [{"rank": i + 1, "position": [float(x) for x in p], "quaternion_xyzw": [float(x) for x in q], "value": float(v)}
-            for i, (p, q, v) in enumerate(zip(ranked.positions.cpu(), ranked.quaternions.cpu(), ranked.values.cpu()))]
+    return [
+        {"rank": i + 1, "position": [float(x) for x in p], "quaternion_xyzw": [float(x) for x in q], "value": float(v)}
+        for i, (p, q, v) in enumerate(zip(ranked.positions.cpu(), ranked.quaternions.cpu(), ranked.values.cpu()))
+    ]

@@ -75,8 +75,15 @@ def _pose_gradients(value_fn: ValueFn, pos: torch.Tensor, quat: torch.Tensor) ->
     return (torch.zeros_like(pos) if g_pos is None else g_pos), (torch.zeros_like(quat) if g_quat is None else g_quat)
 
 
-def _ascend(value_fn: ValueFn, pos0: torch.Tensor, quat0: torch.Tensor, box: Workspace, cfg: PolicyConfig,
-            batch: int, on_step: Callable[[PolicyStep], None] | None) -> tuple[torch.Tensor, torch.Tensor]:
+def _ascend(
+    value_fn: ValueFn,
+    pos0: torch.Tensor,
+    quat0: torch.Tensor,
+    box: Workspace,
+    cfg: PolicyConfig,
+    batch: int,
+    on_step: Callable[[PolicyStep], None] | None,
+) -> tuple[torch.Tensor, torch.Tensor]:
     pos = pos0.clone().requires_grad_(True)
     quat = quat0.clone().requires_grad_(True)
     opt_t = torch.optim.Adam([pos], lr=cfg.lr_t, maximize=True)
@@ -93,14 +100,22 @@ def _ascend(value_fn: ValueFn, pos0: torch.Tensor, quat0: torch.Tensor, box: Wor
             quat.div_(quat.norm(dim=-1, keepdim=True).clamp_min(1e-12))
             pos.copy_(clamp_to_box(pos, box))
         if on_step is not None:
-            on_step(PolicyStep(batch, k + 1, pos.detach(), quat.detach(), opt_t.param_groups[0]["lr"],
-                               opt_r.param_groups[0]["lr"]))
+            on_step(
+                PolicyStep(
+                    batch, k + 1, pos.detach(), quat.detach(), opt_t.param_groups[0]["lr"], opt_r.param_groups[0]["lr"]
+                )
+            )
     return pos.detach(), quat.detach()
 
 
-def optimise(value_fn: ValueFn, box: Workspace, cfg: PolicyConfig = PolicyConfig(),
-             generator: torch.Generator | None = None, device: torch.device | str | None = None,
-             on_step: Callable[[PolicyStep], None] | None = None) -> RankedGrasps:
+def optimise(
+    value_fn: ValueFn,
+    box: Workspace,
+    cfg: PolicyConfig = PolicyConfig(),
+    generator: torch.Generator | None = None,
+    device: torch.device | str | None = None,
+    on_step: Callable[[PolicyStep], None] | None = None,
+) -> RankedGrasps:
     """Run the implicit policy on `value_fn` and return all candidates ranked by final value.
 
     Candidates are drawn with `generator` (torch's global RNG when None) on the generator's
@@ -114,8 +129,9 @@ def optimise(value_fn: ValueFn, box: Workspace, cfg: PolicyConfig = PolicyConfig
     positions, quaternions, values = [], [], []
     for b, start in enumerate(range(0, cfg.candidates, cfg.batch)):
         with torch.enable_grad():
-            pos, quat = _ascend(value_fn, pos0[start:start + cfg.batch], quat0[start:start + cfg.batch], box, cfg,
-                                b, on_step)
+            pos, quat = _ascend(
+                value_fn, pos0[start : start + cfg.batch], quat0[start : start + cfg.batch], box, cfg, b, on_step
+            )
         with torch.no_grad():
             values.append(value_fn(pos, quat).detach())
         positions.append(pos)

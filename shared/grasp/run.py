@@ -28,8 +28,9 @@ from shared.training import LoopConfig, TrainingRun, epoch_loader, step_generato
 log = logging.getLogger(__name__)
 
 
-def _initial_model(variant: str, views: int, preset: Preset, backbone: Path | None, vit_weights: Path | None,
-                   seed: int) -> tuple[GraspValueModel, dict]:
+def _initial_model(
+    variant: str, views: int, preset: Preset, backbone: Path | None, vit_weights: Path | None, seed: int
+) -> tuple[GraspValueModel, dict]:
     if variant == "base":
         net, report = build_model(preset, vit_weights, seed)
         info = {"backbone": None, "vit_pretrained": report is not None}
@@ -39,8 +40,11 @@ def _initial_model(variant: str, views: int, preset: Preset, backbone: Path | No
         net, sidecar = load_backbone(backbone)
         if net.cfg.to_dict() != preset.nerf.to_dict():
             log.warning("the backbone's configuration differs from preset %s's; using the backbone's", preset.name)
-        info = {"backbone": str(backbone), "backbone_step": sidecar.get("step", sidecar.get("round")),
-                "vit_pretrained": bool(sidecar.get("vit_pretrained"))}
+        info = {
+            "backbone": str(backbone),
+            "backbone_step": sidecar.get("step", sidecar.get("round")),
+            "vit_pretrained": bool(sidecar.get("vit_pretrained")),
+        }
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed + 1)
         model = GraspValueModel.create(net, views, variant)
@@ -63,9 +67,20 @@ class _GraspCheckpoints:
         return sidecar
 
 
-def train_grasp_run(data: list[Path], variant: str, views: int, preset: Preset, run_dir: Path, *,
-                    backbone: Path | None = None, steps: int | None = None, resume: bool = False, seed: int = 0,
-                    vit_weights: Path | None = None, device: torch.device | None = None) -> Path:
+def train_grasp_run(
+    data: list[Path],
+    variant: str,
+    views: int,
+    preset: Preset,
+    run_dir: Path,
+    *,
+    backbone: Path | None = None,
+    steps: int | None = None,
+    resume: bool = False,
+    seed: int = 0,
+    vit_weights: Path | None = None,
+    device: torch.device | None = None,
+) -> Path:
     """Train (or resume) a grasp value model; returns the final model file."""
     if variant not in VARIANTS:
         raise UserError(f"unknown variant {variant!r}; valid: {', '.join(VARIANTS)}")
@@ -73,22 +88,44 @@ def train_grasp_run(data: list[Path], variant: str, views: int, preset: Preset, 
     cfg = preset.grasp
     dataset = GraspSampleDataset(data, views, seed)
     fingerprints = [fingerprint(p) for p in data]
-    fresh = {"preset": preset.name, "variant": variant, "views": views, "seed": seed, "data": [str(p) for p in data],
-             "data_fingerprints": fingerprints, "total_steps": steps or cfg.steps, "train": asdict(cfg),
-             "backbone": str(backbone) if backbone else None, "vit_weights": str(vit_weights) if vit_weights else None}
-    config = start_or_resume(run_dir, resume, fresh, ("data_fingerprints", "views", "preset", "variant"),
-                             "data, --views, --preset or --variant")
+    fresh = {
+        "preset": preset.name,
+        "variant": variant,
+        "views": views,
+        "seed": seed,
+        "data": [str(p) for p in data],
+        "data_fingerprints": fingerprints,
+        "total_steps": steps or cfg.steps,
+        "train": asdict(cfg),
+        "backbone": str(backbone) if backbone else None,
+        "vit_weights": str(vit_weights) if vit_weights else None,
+    }
+    config = start_or_resume(
+        run_dir,
+        resume,
+        fresh,
+        ("data_fingerprints", "views", "preset", "variant"),
+        "data, --views, --preset or --variant",
+    )
     total, seed = config["total_steps"], config["seed"]
     dataset.seed = seed
-    model, info = _initial_model(variant, views, preset, Path(config["backbone"]) if config["backbone"] else None,
-                                 Path(config["vit_weights"]) if config["vit_weights"] else None, seed)
+    model, info = _initial_model(
+        variant,
+        views,
+        preset,
+        Path(config["backbone"]) if config["backbone"] else None,
+        Path(config["vit_weights"]) if config["vit_weights"] else None,
+        seed,
+    )
     model.to(device)
     optimizer = make_optimizer(model, cfg)
-    checkpoints = _GraspCheckpoints(model, {"preset": preset.name, "total_steps": total,
-                                            "data_fingerprints": fingerprints, **info}, device)
+    checkpoints = _GraspCheckpoints(
+        model, {"preset": preset.name, "total_steps": total, "data_fingerprints": fingerprints, **info}, device
+    )
     per_epoch = steps_per_epoch(len(dataset), cfg.batch_size, drop_last=True)  # whole batches only
-    loop = LoopConfig(total, per_epoch, cfg.log_every, cfg.checkpoint_every, f"train-grasp {variant}",
-                      postfix=(("loss", ".3f"),))
+    loop = LoopConfig(
+        total, per_epoch, cfg.log_every, cfg.checkpoint_every, f"train-grasp {variant}", postfix=(("loss", ".3f"),)
+    )
     run = TrainingRun(run_dir, loop, optimizer, checkpoints)
     if resume:
         run.resume()
@@ -96,6 +133,10 @@ def train_grasp_run(data: list[Path], variant: str, views: int, preset: Preset, 
     def step_fn(batch: dict, step: int) -> dict[str, float]:
         return training_step(model, optimizer, batch, cfg, step_generator(seed, step, device), device)
 
-    step = run.run(lambda epoch, start: epoch_loader(dataset, cfg.batch_size, cfg.workers, seed, epoch,
-                                                     start_batch=start, drop_last=True), step_fn)
+    step = run.run(
+        lambda epoch, start: epoch_loader(
+            dataset, cfg.batch_size, cfg.workers, seed, epoch, start_batch=start, drop_last=True
+        ),
+        step_fn,
+    )
     return checkpoints.save(run_dir / "model", step)

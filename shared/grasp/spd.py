@@ -59,8 +59,9 @@ class SupportPoseGeometry:
         return NUM_BASE_FRAMES * self.poses_per_axis
 
     @classmethod
-    def for_gripper(cls, cfg: GripperConfig, spacing: float = 0.005, half_steps: int = 3,
-                    finger_x: float = 0.02) -> SupportPoseGeometry:
+    def for_gripper(
+        cls, cfg: GripperConfig, spacing: float = 0.005, half_steps: int = 3, finger_x: float = 0.02
+    ) -> SupportPoseGeometry:
         """The SPD tied to a gripper's geometry.
 
         - finger_z = tip_offset - 7.5 mm: the finger axes run 7.5 mm behind the fingertips, as in
@@ -72,21 +73,34 @@ class SupportPoseGeometry:
           which puts the finger queries at |x| in [5, 35] mm.
         """
         half_width = max(1, round(cfg.pad_width / 2 / spacing)) * spacing
-        return cls(palm_y=half_width, finger_x=finger_x, finger_y=half_width,
-                   finger_z=cfg.tip_offset - FINGER_AXIS_BEHIND_TIPS, spacing=spacing, half_steps=half_steps)
+        return cls(
+            palm_y=half_width,
+            finger_x=finger_x,
+            finger_y=half_width,
+            finger_z=cfg.tip_offset - FINGER_AXIS_BEHIND_TIPS,
+            spacing=spacing,
+            half_steps=half_steps,
+        )
 
-    def base_frames(self, dtype: torch.dtype = torch.float32,
-                    device: torch.device | str | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def base_frames(
+        self, dtype: torch.dtype = torch.float32, device: torch.device | str | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Origins (6, 3) and z axes (6, 3) of the base frames in the gripper frame (order above)."""
         px, fx, fy, fz = self.palm_y, self.finger_x, self.finger_y, self.finger_z
-        origins = torch.tensor([[0, px, 0], [0, -px, 0], [fx, fy, fz], [fx, -fy, fz], [-fx, fy, fz], [-fx, -fy, fz]],
-                               dtype=dtype, device=device)
+        origins = torch.tensor(
+            [[0, px, 0], [0, -px, 0], [fx, fy, fz], [fx, -fy, fz], [-fx, fy, fz], [-fx, -fy, fz]],
+            dtype=dtype,
+            device=device,
+        )
         # R_y(-90 deg) maps z to -x (the +x fingers), R_y(+90 deg) maps z to +x (the -x fingers)
-        axes = torch.tensor([[0, 0, 1], [0, 0, 1], [-1, 0, 0], [-1, 0, 0], [1, 0, 0], [1, 0, 0]], dtype=dtype, device=device)
+        axes = torch.tensor(
+            [[0, 0, 1], [0, 0, 1], [-1, 0, 0], [-1, 0, 0], [1, 0, 0], [1, 0, 0]], dtype=dtype, device=device
+        )
         return origins, axes
 
-    def support_frames(self, dtype: torch.dtype = torch.float32,
-                       device: torch.device | str | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def support_frames(
+        self, dtype: torch.dtype = torch.float32, device: torch.device | str | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """The fixed gripper-frame support poses: positions (42, 3) and z directions (42, 3), in query order."""
         origins, axes = self.base_frames(dtype, device)
         k = torch.arange(-self.half_steps, self.half_steps + 1, dtype=dtype, device=device) * self.spacing
@@ -95,8 +109,9 @@ class SupportPoseGeometry:
         return positions.reshape(-1, 3), directions.reshape(-1, 3)
 
 
-def decompose(position: torch.Tensor, quaternion: torch.Tensor,
-              geometry: SupportPoseGeometry = SupportPoseGeometry()) -> tuple[torch.Tensor, torch.Tensor]:
+def decompose(
+    position: torch.Tensor, quaternion: torch.Tensor, geometry: SupportPoseGeometry = SupportPoseGeometry()
+) -> tuple[torch.Tensor, torch.Tensor]:
     """World-frame queries of TCP poses (..., 3) / (..., 4): points (..., 42, 3) and unit dirs (..., 42, 3).
 
     point_i = R(q) p_i + position, dir_i = R(q) z_i with (p_i, z_i) = `geometry.support_frames()`.

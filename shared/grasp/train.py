@@ -34,13 +34,20 @@ def make_optimizer(model: GraspValueModel, cfg: GraspTrainConfig) -> torch.optim
     groups = [{"params": list(model.readout.parameters()), "lr": cfg.lr_readout}]
     if not model.frozen_backbone:
         vit = set(id(p) for p in model.backbone.encoder.vit.parameters())
-        groups += [{"params": [p for p in model.backbone.parameters() if id(p) not in vit], "lr": cfg.lr_field},
-                   {"params": list(model.backbone.encoder.vit.parameters()), "lr": cfg.lr_encoder}]
+        groups += [
+            {"params": [p for p in model.backbone.parameters() if id(p) not in vit], "lr": cfg.lr_field},
+            {"params": list(model.backbone.encoder.vit.parameters()), "lr": cfg.lr_encoder},
+        ]
     return torch.optim.Adam(groups)
 
 
-def grasp_losses(model: GraspValueModel, batch: dict[str, torch.Tensor], cfg: GraspTrainConfig,
-                 generator: torch.Generator, box: Workspace = Workspace()) -> dict[str, torch.Tensor]:
+def grasp_losses(
+    model: GraspValueModel,
+    batch: dict[str, torch.Tensor],
+    cfg: GraspTrainConfig,
+    generator: torch.Generator,
+    box: Workspace = Workspace(),
+) -> dict[str, torch.Tensor]:
     """The losses of one batch (tensors on the model's device); `loss` is what to minimise."""
     with torch.set_grad_enabled(torch.is_grad_enabled() and not model.frozen_backbone):
         sources = model.encode(batch["images"], batch["K"], batch["camera_from_world"])
@@ -61,16 +68,25 @@ def grasp_losses(model: GraspValueModel, batch: dict[str, torch.Tensor], cfg: Gr
             _, grad_pos, grad_quat = value_and_pose_gradient(model.readout, *embedding_jacobian(embed, pos_r, quat_r))
         else:
             _, grad_pos, grad_quat = naive_value_and_pose_gradient(model.readout, embed, pos_r, quat_r)
-        out["trajectory_loss"] = trajectory_loss(grad_pos.reshape(near.step_position.shape),
-                                                 grad_quat.reshape(near.step_quaternion.shape),
-                                                 near.step_position, near.step_quaternion)
+        out["trajectory_loss"] = trajectory_loss(
+            grad_pos.reshape(near.step_position.shape),
+            grad_quat.reshape(near.step_quaternion.shape),
+            near.step_position,
+            near.step_quaternion,
+        )
         loss = loss + cfg.trajectory_weight * out["trajectory_loss"]
     out["loss"] = loss
     return out
 
 
-def training_step(model: GraspValueModel, optimizer: torch.optim.Optimizer, batch: dict[str, torch.Tensor],
-                  cfg: GraspTrainConfig, generator: torch.Generator, device: torch.device) -> dict[str, float]:
+def training_step(
+    model: GraspValueModel,
+    optimizer: torch.optim.Optimizer,
+    batch: dict[str, torch.Tensor],
+    cfg: GraspTrainConfig,
+    generator: torch.Generator,
+    device: torch.device,
+) -> dict[str, float]:
     t0 = time.perf_counter()
     batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
     model.readout.train()

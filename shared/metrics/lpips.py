@@ -89,7 +89,7 @@ class LPIPS(nn.Module):
         _check(alexnet_state, {k: tuple(v.shape) for k, v in expected.items()}, "AlexNet weights", "classifier.")
         lin_shapes = {f"lin{i}.model.1.weight": (1, cout, 1, 1) for i, (_, _, cout, _) in enumerate(CONVS)}
         _check(linear_state, lin_shapes, "LPIPS linear weights")
-        self.features.load_state_dict({k[len("features."):]: alexnet_state[k].float() for k in expected})
+        self.features.load_state_dict({k[len("features.") :]: alexnet_state[k].float() for k in expected})
         self.lins = nn.ParameterList(nn.Parameter(linear_state[k].float()) for k in lin_shapes)
         self.register_buffer("shift", torch.tensor(SHIFT).view(1, 3, 1, 1))
         self.register_buffer("scale", torch.tensor(SCALE).view(1, 3, 1, 1))
@@ -109,7 +109,9 @@ class LPIPS(nn.Module):
 
     def forward(self, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
         if a.shape != b.shape or a.dim() != 4 or a.shape[1] != 3:
-            raise ValueError(f"LPIPS needs two (N,3,H,W) batches of equal shape, got {tuple(a.shape)}, {tuple(b.shape)}")
+            raise ValueError(
+                f"LPIPS needs two (N,3,H,W) batches of equal shape, got {tuple(a.shape)}, {tuple(b.shape)}"
+            )
         x = torch.cat([a, b]).to(self.shift.dtype)
         if min(x.shape[-2:]) < MIN_SIDE:
             s = UPSAMPLE_SIDE / min(x.shape[-2:])
@@ -132,7 +134,9 @@ def _load(path: Path, what: str) -> dict[str, torch.Tensor]:
         raise LpipsUnavailable(f"cannot read {what} {path}: {type(e).__name__}: {reason}") from e
 
 
-def load_lpips(alexnet_path: Path | None = None, linear_path: Path | None = None, device: str | torch.device = "cpu") -> LPIPS:
+def load_lpips(
+    alexnet_path: Path | None = None, linear_path: Path | None = None, device: str | torch.device = "cpu"
+) -> LPIPS:
     """Build LPIPS from checkpoint files (defaults: torch hub cache, torchmetrics package data)."""
     alex = Path(alexnet_path) if alexnet_path is not None else default_alexnet_path()
     lin = Path(linear_path) if linear_path is not None else linear_weights_path()

@@ -28,5 +28,7 @@ def load_backbone(path: Path, device: torch.device | str = "cpu") -> tuple[MVNeR
         model = MVNeRF(NerfConfig.from_dict(sidecar["nerf"]))
         model.load_state_dict(tensors, strict=True)
     except (KeyError, TypeError, RuntimeError, ValueError) as e:
-        raise UserError(f"{path}: weights do not match the configuration in its sidecar ({str(e).splitlines()[0]})") from None
+        raise UserError(
+            f"{path}: weights do not match the configuration in its sidecar ({str(e).splitlines()[0]})"
+        ) from None
     return model.to(device), sidecar

@@ -17,7 +17,9 @@ def view_tensors(views: list[CameraView]) -> dict[str, torch.Tensor]:
     return {
         "images": torch.from_numpy(np.stack([v.rgb for v in views])).permute(0, 3, 1, 2).float() / 255.0,
         "K": torch.tensor(np.stack([v.intrinsics.K for v in views]), dtype=torch.float32),
-        "camera_from_world": torch.tensor(np.stack([v.world_from_camera.inverse().matrix() for v in views]), dtype=torch.float32),
+        "camera_from_world": torch.tensor(
+            np.stack([v.world_from_camera.inverse().matrix() for v in views]), dtype=torch.float32
+        ),
         "world_from_camera": torch.tensor(np.stack([v.world_from_camera.matrix() for v in views]), dtype=torch.float32),
     }
 
@@ -38,8 +40,10 @@ class ViewSampleDataset(Dataset):
             raise UserError(f"datasets differ in image size: {sorted(sizes)}; render them with the same preset")
         for r in self.readers:
             if r.info["views_per_scene"] < num_sources + 1:
-                raise UserError(f"{r.path} has {r.info['views_per_scene']} views per scene; {num_sources} source views "
-                                f"need at least {num_sources + 1}")
+                raise UserError(
+                    f"{r.path} has {r.info['views_per_scene']} views per scene; {num_sources} source views "
+                    f"need at least {num_sources + 1}"
+                )
         self.width, self.height = sizes.pop()
         self.items = [(k, i) for k, r in enumerate(self.readers) for i in range(len(r))]
         self.num_sources = num_sources
@@ -59,6 +63,10 @@ class ViewSampleDataset(Dataset):
         views = [by_index[v] for v in chosen]
         src, tgt = view_tensors(views[1:]), view_tensors(views[:1])
         return {
-            "src_images": src["images"], "src_K": src["K"], "src_camera_from_world": src["camera_from_world"],
-            "tgt_image": tgt["images"][0], "tgt_K": tgt["K"][0], "tgt_world_from_camera": tgt["world_from_camera"][0],
+            "src_images": src["images"],
+            "src_K": src["K"],
+            "src_camera_from_world": src["camera_from_world"],
+            "tgt_image": tgt["images"][0],
+            "tgt_K": tgt["K"][0],
+            "tgt_world_from_camera": tgt["world_from_camera"][0],
         }

@@ -51,7 +51,9 @@ class VisualEmbedding(nn.Module):
         size, grid = cfg.vit.image_size, cfg.vit.grid
         for s in VIT_SCALES:
             if size % s or not math.log2(size / s / grid).is_integer():
-                raise ValueError(f"ViT input {size} with grid {grid} cannot make a 1/{s} map by a power-of-two resampling")
+                raise ValueError(
+                    f"ViT input {size} with grid {grid} cannot make a 1/{s} map by a power-of-two resampling"
+                )
         self.reassemble = nn.ModuleList(
             _resampler(cfg.vit.dim, ch, (size // s) / grid) for s, ch in zip(VIT_SCALES, cfg.vit_channels)
         )
@@ -65,6 +67,8 @@ class VisualEmbedding(nn.Module):
         size = self.cfg.vit.image_size
         vit_in = F.interpolate(images, size=(size, size), mode="bilinear", align_corners=False)
         taps = self.vit((vit_in - self.mean) / self.std)
-        maps = [F.interpolate(r(t), size=local.shape[-2:], mode="bilinear", align_corners=False)
-                for r, t in zip(self.reassemble, taps)]
+        maps = [
+            F.interpolate(r(t), size=local.shape[-2:], mode="bilinear", align_corners=False)
+            for r, t in zip(self.reassemble, taps)
+        ]
         return self.fuse(torch.cat([local, *maps], 1))

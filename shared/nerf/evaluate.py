@@ -25,19 +25,22 @@ log = logging.getLogger(__name__)
 
 
 @torch.no_grad()
-def render_view(model: MVNeRF, sources, K: torch.Tensor, world_from_camera: torch.Tensor, height: int, width: int,
-                chunk: int = 4096) -> tuple[np.ndarray, np.ndarray]:
+def render_view(
+    model: MVNeRF, sources, K: torch.Tensor, world_from_camera: torch.Tensor, height: int, width: int, chunk: int = 4096
+) -> tuple[np.ndarray, np.ndarray]:
     """Fine rendering of a full image: RGB (H, W, 3) in [0, 1] and depth (H, W) in metres."""
     model.eval()
     uv = pixel_grid(height, width, device=K.device)
     rgb, depth = [], []
     for start in range(0, len(uv), chunk):
-        o, d = pixel_rays(K[None], world_from_camera[None], uv[None, start:start + chunk])
+        o, d = pixel_rays(K[None], world_from_camera[None], uv[None, start : start + chunk])
         out = model.render_rays(sources, o, d, perturb=False).fine
         rgb.append(out.rgb[0])
         depth.append(out.depth[0])
-    return (torch.cat(rgb).reshape(height, width, 3).clamp(0, 1).cpu().numpy(),
-            torch.cat(depth).reshape(height, width).cpu().numpy())
+    return (
+        torch.cat(rgb).reshape(height, width, 3).clamp(0, 1).cpu().numpy(),
+        torch.cat(depth).reshape(height, width).cpu().numpy(),
+    )
 
 
 def split_views(scene: SceneData) -> tuple[list[int], list[int]]:
@@ -45,7 +48,9 @@ def split_views(scene: SceneData) -> tuple[list[int], list[int]]:
     sources = [i for i, label in enumerate(labels) if label == "source"]
     targets = [i for i, label in enumerate(labels) if label == "target"]
     if len(sources) != 3 or len(targets) != 6:
-        raise UserError("evaluation needs test-view datasets (scenarios render --test-views): 3 source and 6 target views")
+        raise UserError(
+            "evaluation needs test-view datasets (scenarios render --test-views): 3 source and 6 target views"
+        )
     return sources, targets
 
 
@@ -57,7 +62,9 @@ def nearest_source(scene: SceneData, sources: list[int], target: int) -> int:
 def side_by_side(render: np.ndarray, depth: np.ndarray, truth: np.ndarray, near: float, far: float) -> np.ndarray:
     d = np.clip((depth - near) / (far - near), 0, 1)
     depth_img = cv2.applyColorMap((255 * (1 - d)).astype(np.uint8), cv2.COLORMAP_VIRIDIS)[..., ::-1]
-    return np.concatenate([(render * 255).round().astype(np.uint8), depth_img, (truth * 255).round().astype(np.uint8)], 1)
+    return np.concatenate(
+        [(render * 255).round().astype(np.uint8), depth_img, (truth * 255).round().astype(np.uint8)], 1
+    )
 
 
 @dataclass
@@ -70,8 +77,9 @@ class ImageScore:
     lpips: float | None
 
 
-def evaluate_dataset(model: MVNeRF, path: Path, views: int, device: torch.device, png_dir: Path | None,
-                     lpips_model=None) -> list[ImageScore]:
+def evaluate_dataset(
+    model: MVNeRF, path: Path, views: int, device: torch.device, png_dir: Path | None, lpips_model=None
+) -> list[ImageScore]:
     reader = DatasetReader(path)
     if not reader.info.get("test_views"):
         raise UserError(f"{path} was not rendered with --test-views; evaluation needs the table 3.2 views")
@@ -87,8 +95,9 @@ def evaluate_dataset(model: MVNeRF, path: Path, views: int, device: torch.device
             key = tuple(used)
             if key not in encoded:
                 idx = torch.tensor(used, device=device)
-                encoded[key] = model.encode(tensors["images"][idx][None], tensors["K"][idx][None],
-                                            tensors["camera_from_world"][idx][None])
+                encoded[key] = model.encode(
+                    tensors["images"][idx][None], tensors["K"][idx][None], tensors["camera_from_world"][idx][None]
+                )
             H, W = scene.views[t].rgb.shape[:2]
             rgb, depth = render_view(model, encoded[key], tensors["K"][t], tensors["world_from_camera"][t], H, W)
             truth = scene.views[t].rgb.astype(np.float64) / 255.0
@@ -97,7 +106,9 @@ def evaluate_dataset(model: MVNeRF, path: Path, views: int, device: torch.device
                 with torch.no_grad():
                     pair = [torch.from_numpy(x).permute(2, 0, 1)[None].float().to(device) for x in (rgb, truth)]
                     lp = float(lpips_model(*pair)[0])
-            scores.append(ImageScore(scene.record["scenario"], i, t, psnr(rgb, truth), ssim(rgb.astype(np.float64), truth), lp))
+            scores.append(
+                ImageScore(scene.record["scenario"], i, t, psnr(rgb, truth), ssim(rgb.astype(np.float64), truth), lp)
+            )
             if png_dir is not None:
                 png = side_by_side(rgb, depth, truth, s.near, s.far)
                 cv2.imwrite(str(png_dir / f"{scene.record['scenario']}-scene{i:03d}-view{t}.png"), png[..., ::-1])
@@ -110,10 +121,17 @@ def summarise(scores: list[ImageScore], lpips_reason: str | None) -> dict:
     per: dict[str, dict] = {}
     for name in dict.fromkeys(sc.scenario for sc in scores):
         group = [sc for sc in scores if sc.scenario == name]
-        per[name] = {"psnr": float(np.mean([g.psnr for g in group])), "ssim": float(np.mean([g.ssim for g in group])),
-                     "lpips": None if lpips_reason else float(np.mean([g.lpips for g in group])), "images": len(group)}
+        per[name] = {
+            "psnr": float(np.mean([g.psnr for g in group])),
+            "ssim": float(np.mean([g.ssim for g in group])),
+            "lpips": None if lpips_reason else float(np.mean([g.lpips for g in group])),
+            "images": len(group),
+        }
     keys = ("psnr", "ssim", "lpips")
-    mean = {k: (None if per and per[next(iter(per))][k] is None else float(np.mean([v[k] for v in per.values()]))) for k in keys}
+    mean = {
+        k: (None if per and per[next(iter(per))][k] is None else float(np.mean([v[k] for v in per.values()])))
+        for k in keys
+    }
     out = {"scenarios": per, "mean": mean}
     if lpips_reason:
         out["lpips_unavailable"] = lpips_reason

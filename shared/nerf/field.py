@@ -81,7 +81,12 @@ class MultiViewField(nn.Module):
     def __init__(self, cfg: FieldConfig, feature_channels: int):
         super().__init__()
         self.cfg = cfg
-        in_dim = encoded_size(3, cfg.position_frequencies) + encoded_size(3, cfg.direction_frequencies) + feature_channels + 3
+        in_dim = (
+            encoded_size(3, cfg.position_frequencies)
+            + encoded_size(3, cfg.direction_frequencies)
+            + feature_channels
+            + 3
+        )
         self.input = nn.Linear(in_dim, cfg.width)
         self.f1 = nn.ModuleList(ResBlock(cfg.width) for _ in range(cfg.f1_blocks))
         self.f2 = nn.ModuleList(ResBlock(cfg.width) for _ in range(cfg.f2_blocks))
@@ -92,8 +97,16 @@ class MultiViewField(nn.Module):
         """points, dirs: (B, N, 3) in the world frame."""
         x, d, sampled = sample_views(sources, points, dirs)
         d = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-8)
-        h = self.input(torch.cat([positional_encoding(x, self.cfg.position_frequencies),
-                                  positional_encoding(d, self.cfg.direction_frequencies), sampled], -1))
+        h = self.input(
+            torch.cat(
+                [
+                    positional_encoding(x, self.cfg.position_frequencies),
+                    positional_encoding(d, self.cfg.direction_frequencies),
+                    sampled,
+                ],
+                -1,
+            )
+        )
         for block in self.f1:
             h = block(h)
         h = h.mean(dim=1)  # over source views

@@ -41,8 +41,14 @@ class MVNeRF(nn.Module):
         """The field at world points/directions (B, N, 3), activations included (for the grasp model)."""
         return (self.fine if fine else self.coarse)(points, dirs, sources)
 
-    def render_rays(self, sources: SourceViews, origins: torch.Tensor, dirs: torch.Tensor, perturb: bool,
-                    generator: torch.Generator | None = None) -> RayOutputs:
+    def render_rays(
+        self,
+        sources: SourceViews,
+        origins: torch.Tensor,
+        dirs: torch.Tensor,
+        perturb: bool,
+        generator: torch.Generator | None = None,
+    ) -> RayOutputs:
         """Coarse and fine renderings of rays (B, R, 3) whose parameter t is camera depth."""
         s = self.cfg.sampling
         B, R = origins.shape[:2]

@@ -54,9 +54,19 @@ class _BackboneCheckpoints:
         return sidecar
 
 
-def train_run(data: list[Path], views: int, preset: Preset, run_dir: Path, *, steps: int | None = None,
-              epochs: int | None = None, resume: bool = False, seed: int = 0, vit_weights: Path | None = None,
-              device: torch.device | None = None) -> Path:
+def train_run(
+    data: list[Path],
+    views: int,
+    preset: Preset,
+    run_dir: Path,
+    *,
+    steps: int | None = None,
+    epochs: int | None = None,
+    resume: bool = False,
+    seed: int = 0,
+    vit_weights: Path | None = None,
+    device: torch.device | None = None,
+) -> Path:
     """Train (or resume) a backbone; returns the final model checkpoint."""
     device = device or default_device()
     cfg = preset.nerf_train
@@ -64,28 +74,53 @@ def train_run(data: list[Path], views: int, preset: Preset, run_dir: Path, *, st
     per_epoch = epoch_steps(dataset, cfg)
     fingerprints = [fingerprint(p) for p in data]
     total = steps if steps is not None else (epochs * per_epoch if epochs is not None else cfg.steps)
-    fresh = {"preset": preset.name, "views": views, "seed": seed, "data": [str(p) for p in data],
-             "data_fingerprints": fingerprints, "total_steps": total, "steps_per_epoch": per_epoch,
-             "train": asdict(cfg), "nerf": preset.nerf.to_dict(), "vit_weights": str(vit_weights) if vit_weights else None}
-    config = start_or_resume(run_dir, resume, fresh, ("data_fingerprints", "views", "preset"), "data, --views or --preset")
+    fresh = {
+        "preset": preset.name,
+        "views": views,
+        "seed": seed,
+        "data": [str(p) for p in data],
+        "data_fingerprints": fingerprints,
+        "total_steps": total,
+        "steps_per_epoch": per_epoch,
+        "train": asdict(cfg),
+        "nerf": preset.nerf.to_dict(),
+        "vit_weights": str(vit_weights) if vit_weights else None,
+    }
+    config = start_or_resume(
+        run_dir, resume, fresh, ("data_fingerprints", "views", "preset"), "data, --views or --preset"
+    )
     total, seed = config["total_steps"], config["seed"]  # a resumed run keeps its own seed and length
     dataset.seed = seed
 
     model, vit_report = build_model(preset, Path(config["vit_weights"]) if config["vit_weights"] else None, seed)
     model.to(device)
     optimizer = make_optimizer(model, cfg)
-    sidecar = {"preset": preset.name, "views": views, "total_steps": total, "data_fingerprints": fingerprints,
-               "vit_weights": config["vit_weights"], "vit_pretrained": vit_report is not None}
+    sidecar = {
+        "preset": preset.name,
+        "views": views,
+        "total_steps": total,
+        "data_fingerprints": fingerprints,
+        "vit_weights": config["vit_weights"],
+        "vit_pretrained": vit_report is not None,
+    }
     checkpoints = _BackboneCheckpoints(model, sidecar, per_epoch, device)
     rays = cfg.rays_per_sample * cfg.batch_size
-    loop = LoopConfig(total, per_epoch, cfg.log_every, cfg.checkpoint_every, "train-nerf",
-                      postfix=(("loss", ".4f"), ("psnr_fine", ".1f")), summarise=lambda w: _rays_per_second(w, rays))
+    loop = LoopConfig(
+        total,
+        per_epoch,
+        cfg.log_every,
+        cfg.checkpoint_every,
+        "train-nerf",
+        postfix=(("loss", ".4f"), ("psnr_fine", ".1f")),
+        summarise=lambda w: _rays_per_second(w, rays),
+    )
     run = TrainingRun(run_dir, loop, optimizer, checkpoints)
     if resume:
         run.resume()
     step_fn = step_function(model, optimizer, cfg, seed=seed, total_steps=total, device=device)
-    step = run.run(lambda epoch, start: epoch_loader(dataset, cfg.batch_size, cfg.workers, seed, epoch,
-                                                     start_batch=start), step_fn)
+    step = run.run(
+        lambda epoch, start: epoch_loader(dataset, cfg.batch_size, cfg.workers, seed, epoch, start_batch=start), step_fn
+    )
     return checkpoints.save(run_dir / "model", step)
 
 

@@ -28,8 +28,17 @@ class SiteUpdate:
     result: EpochResult
 
 
-def train_site_round(packed: dict[str, np.ndarray], preset: Preset, datasets: list[Path], *, views: int, seed: int,
-                     global_round: int, rounds: int, device: torch.device | None = None) -> SiteUpdate:
+def train_site_round(
+    packed: dict[str, np.ndarray],
+    preset: Preset,
+    datasets: list[Path],
+    *,
+    views: int,
+    seed: int,
+    global_round: int,
+    rounds: int,
+    device: torch.device | None = None,
+) -> SiteUpdate:
     """Load the packed global weights, train one local epoch (round `global_round`, 1-based, of
     `rounds`: the learning-rate schedule runs over the whole federation), return the result."""
     device = device or default_device()
@@ -43,8 +52,16 @@ def train_site_round(packed: dict[str, np.ndarray], preset: Preset, datasets: li
     model.to(device)
     optimizer = make_optimizer(model, preset.nerf_train)
     per_epoch = epoch_steps(dataset, preset.nerf_train)
-    result = train_epoch(model, optimizer, dataset, preset.nerf_train, epoch=global_round - 1,
-                         global_step=(global_round - 1) * per_epoch, total_steps=rounds * per_epoch, seed=seed,
-                         device=device)
+    result = train_epoch(
+        model,
+        optimizer,
+        dataset,
+        preset.nerf_train,
+        epoch=global_round - 1,
+        global_step=(global_round - 1) * per_epoch,
+        total_steps=rounds * per_epoch,
+        seed=seed,
+        device=device,
+    )
     state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
     return SiteUpdate(state, layout, result)

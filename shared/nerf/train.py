@@ -22,10 +22,12 @@ def make_optimizer(model: MVNeRF, cfg: TrainConfig) -> torch.optim.Adam:
     encoder = list(model.encoder.parameters())
     ids = {id(p) for p in encoder}
     fields = [p for p in model.parameters() if id(p) not in ids]
-    return torch.optim.Adam([
-        {"params": encoder, "lr": cfg.lr_encoder, "base_lr": cfg.lr_encoder, "name": "encoder"},
-        {"params": fields, "lr": cfg.lr_field, "base_lr": cfg.lr_field, "name": "field"},
-    ])
+    return torch.optim.Adam(
+        [
+            {"params": encoder, "lr": cfg.lr_encoder, "base_lr": cfg.lr_encoder, "name": "encoder"},
+            {"params": fields, "lr": cfg.lr_field, "base_lr": cfg.lr_field, "name": "field"},
+        ]
+    )
 
 
 def set_learning_rates(optimizer: torch.optim.Optimizer, factor: float) -> None:
@@ -44,8 +46,9 @@ def sample_target_rays(batch: dict, rays: int, generator: torch.Generator):
     return origins, dirs, colours
 
 
-def training_step(model: MVNeRF, optimizer: torch.optim.Optimizer, batch: dict, cfg: TrainConfig,
-                  generator: torch.Generator) -> dict[str, float]:
+def training_step(
+    model: MVNeRF, optimizer: torch.optim.Optimizer, batch: dict, cfg: TrainConfig, generator: torch.Generator
+) -> dict[str, float]:
     """Loss = coarse MSE + fine MSE on random rays of the target view; gradient clipping."""
     model.train()
     sources = model.encode(batch["src_images"], batch["src_K"], batch["src_camera_from_world"])
@@ -58,12 +61,24 @@ def training_step(model: MVNeRF, optimizer: torch.optim.Optimizer, batch: dict, 
     loss.backward()
     grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
     optimizer.step()
-    return {"loss": loss.item(), "mse_coarse": mse_coarse.item(), "mse_fine": mse_fine.item(),
-            "psnr_fine": -10.0 * math.log10(max(mse_fine.item(), 1e-10)), "grad_norm": float(grad_norm)}
+    return {
+        "loss": loss.item(),
+        "mse_coarse": mse_coarse.item(),
+        "mse_fine": mse_fine.item(),
+        "psnr_fine": -10.0 * math.log10(max(mse_fine.item(), 1e-10)),
+        "grad_norm": float(grad_norm),
+    }
 
 
-def step_function(model: MVNeRF, optimizer: torch.optim.Optimizer, cfg: TrainConfig, *, seed: int, total_steps: int,
-                  device: torch.device) -> StepFn:
+def step_function(
+    model: MVNeRF,
+    optimizer: torch.optim.Optimizer,
+    cfg: TrainConfig,
+    *,
+    seed: int,
+    total_steps: int,
+    device: torch.device,
+) -> StepFn:
     """One step of the run's schedule: learning rates at the step's place in `total_steps`, then
     `training_step` on the step's own random stream."""
 
@@ -81,9 +96,20 @@ def epoch_steps(dataset: ViewSampleDataset, cfg: TrainConfig) -> int:
     return steps_per_epoch(len(dataset), cfg.batch_size, drop_last=False)
 
 
-def train_epoch(model: MVNeRF, optimizer: torch.optim.Optimizer, dataset: ViewSampleDataset, cfg: TrainConfig, *,
-                epoch: int, global_step: int, total_steps: int, seed: int, device: torch.device,
-                max_steps: int | None = None, on_step: Callable[[int, dict[str, float]], None] | None = None) -> EpochResult:
+def train_epoch(
+    model: MVNeRF,
+    optimizer: torch.optim.Optimizer,
+    dataset: ViewSampleDataset,
+    cfg: TrainConfig,
+    *,
+    epoch: int,
+    global_step: int,
+    total_steps: int,
+    seed: int,
+    device: torch.device,
+    max_steps: int | None = None,
+    on_step: Callable[[int, dict[str, float]], None] | None = None,
+) -> EpochResult:
     """One epoch of `dataset` (what a federated site trains per round), or its first `max_steps`;
     learning rates follow the run's schedule at `global_step` of `total_steps`."""
     loader = epoch_loader(dataset, cfg.batch_size, cfg.workers, seed, epoch)

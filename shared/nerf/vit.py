@@ -85,7 +85,7 @@ class VisionTransformer(nn.Module):
             raise ValueError(f"ViT image_size {cfg.image_size} is not a multiple of patch_size {cfg.patch_size}")
         self.cfg = cfg
         self.cls_token = nn.Parameter(torch.zeros(1, 1, cfg.dim))
-        self.pos_embed = nn.Parameter(torch.zeros(1, 1 + cfg.grid ** 2, cfg.dim))
+        self.pos_embed = nn.Parameter(torch.zeros(1, 1 + cfg.grid**2, cfg.dim))
         self.patch_embed = PatchEmbed(cfg)
         self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.depth))
         self.norm = nn.LayerNorm(cfg.dim, eps=1e-6)
@@ -143,15 +143,23 @@ def load_timm_weights(model: VisionTransformer, path: Path) -> dict:
     if unexpected:
         raise ViTWeightsError(f"ViT weights {path}: unexpected key {unexpected[0]!r} (different architecture?)")
     pos, want, resampled = state.get("pos_embed"), expected["pos_embed"].shape, False
-    if pos is not None and pos.shape != want and pos.ndim == 3 and pos.shape[::2] == want[::2] and pos.shape[1] > 1 \
-            and math.isqrt(pos.shape[1] - 1) ** 2 == pos.shape[1] - 1:  # a square grid of another size
+    if (
+        pos is not None
+        and pos.shape != want
+        and pos.ndim == 3
+        and pos.shape[::2] == want[::2]
+        and pos.shape[1] > 1
+        and math.isqrt(pos.shape[1] - 1) ** 2 == pos.shape[1] - 1
+    ):  # a square grid of another size
         state["pos_embed"], resampled = resample_pos_embed(pos, model.cfg.grid), True
     for key, target in expected.items():
         if key not in state:
             raise ViTWeightsError(f"ViT weights {path}: missing key {key!r}")
         if state[key].shape != target.shape:
-            raise ViTWeightsError(f"ViT weights {path}: key {key!r} has shape {tuple(state[key].shape)}, "
-                                  f"model expects {tuple(target.shape)}")
+            raise ViTWeightsError(
+                f"ViT weights {path}: key {key!r} has shape {tuple(state[key].shape)}, "
+                f"model expects {tuple(target.shape)}"
+            )
     with torch.no_grad():
         for key, target in expected.items():
             target.copy_(state[key])

@@ -29,19 +29,57 @@ def free_port() -> int:
 
 def federate(tmp: Path, preset: str, rounds: int) -> list[dict]:
     fed = tmp / f"{preset}.toml"
-    fed.write_text(f'preset = "{preset}"\nrounds = {rounds}\nclients = 2\nmin_clients = 2\nround_timeout = 3600\neval_every = 0\n')
+    fed.write_text(
+        f'preset = "{preset}"\nrounds = {rounds}\nclients = 2\nmin_clients = 2\nround_timeout = 3600\neval_every = 0\n'
+    )
     port = free_port()
     sites = [tmp / f"{preset}-site{k}" for k in range(2)]
     for k, site in enumerate(sites):  # render the sites' data up front: rounds then time training, not rendering
-        subprocess.run([str(BIN / "python"), "-c", "import sys; from scenarios.site_data import site_datasets; "
-                        "from shared.presets import get_preset; "
-                        f"site_datasets('prism-simple', get_preset('{preset}'), {k}, '{site}')"], check=True)
-    clients = [subprocess.Popen([str(BIN / "client"), "--scenario", "prism-simple", "--seed", str(k), "--superlink",
-                                 f"127.0.0.1:{port}", "--data-dir", str(site), "--port", str(free_port())],
-                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for k, site in enumerate(sites)]
+        subprocess.run(
+            [
+                str(BIN / "python"),
+                "-c",
+                "import sys; from scenarios.site_data import site_datasets; "
+                "from shared.presets import get_preset; "
+                f"site_datasets('prism-simple', get_preset('{preset}'), {k}, '{site}')",
+            ],
+            check=True,
+        )
+    clients = [
+        subprocess.Popen(
+            [
+                str(BIN / "client"),
+                "--scenario",
+                "prism-simple",
+                "--seed",
+                str(k),
+                "--superlink",
+                f"127.0.0.1:{port}",
+                "--data-dir",
+                str(site),
+                "--port",
+                str(free_port()),
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        for k, site in enumerate(sites)
+    ]
     try:
-        r = subprocess.run([str(BIN / "server"), "--federation", str(fed), "--run-dir", str(tmp / f"{preset}-run"),
-                            "--port", str(port)], capture_output=True, text=True, timeout=3000)
+        r = subprocess.run(
+            [
+                str(BIN / "server"),
+                "--federation",
+                str(fed),
+                "--run-dir",
+                str(tmp / f"{preset}-run"),
+                "--port",
+                str(port),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=3000,
+        )
     finally:
         for c in clients:
             c.terminate()
@@ -62,12 +100,18 @@ def test_round_overhead(tmp_path, preset, rounds):
         model_bytes = ln["bytes_received"] / len(ln["clients"])
         ideal = 2 * model_bytes * len(ln["clients"])
         moved = ln["bytes_sent"] + ln["bytes_received"]
-        rows.append(f"| {preset} | {ln['round']} | {wall:.1f} | {train:.1f} | {client:.1f} | {(wall - train) / wall:.0%} "
-                    f"| {(wall - client) / wall:.0%} | {moved / 1e6:.2f} | {ideal / 1e6:.2f} | {moved / ideal:.2f} |")
-    table = "\n".join([
-        f"\n## {preset}: 2 sites, {rounds} rounds, loopback, {os.cpu_count()} cores",
-        "| preset | round | round s | slowest local training s | slowest ClientApp s | overhead | overhead outside the ClientApp | MB moved | 2 x model x clients MB | ratio |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|", *rows])
+        rows.append(
+            f"| {preset} | {ln['round']} | {wall:.1f} | {train:.1f} | {client:.1f} | {(wall - train) / wall:.0%} "
+            f"| {(wall - client) / wall:.0%} | {moved / 1e6:.2f} | {ideal / 1e6:.2f} | {moved / ideal:.2f} |"
+        )
+    table = "\n".join(
+        [
+            f"\n## {preset}: 2 sites, {rounds} rounds, loopback, {os.cpu_count()} cores",
+            "| preset | round | round s | slowest local training s | slowest ClientApp s | overhead | overhead outside the ClientApp | MB moved | 2 x model x clients MB | ratio |",
+            "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+            *rows,
+        ]
+    )
     table += "\n" + breakdown(preset, lines)
     print(table)
     OUT.mkdir(parents=True, exist_ok=True)
@@ -81,16 +125,22 @@ def breakdown(preset: str, lines: list[dict]) -> str:
     for ln in lines:
         c = max(ln["clients"], key=lambda c: c.get("left-at", 0.0))
         t0, wall = ln["started_at"], ln["round_seconds"]
-        parts = [c["process-started-at"] - t0,  # SuperNode pull (idle poll every 3 s) + ClientApp process spawn
-                 c["entered-at"] - c["process-started-at"],  # interpreter, flwr, torch, app import
-                 c["client-seconds"] - c["train-seconds"] - (c["left-at"] - c["trained-at"]),  # data and model set-up
-                 c["train-seconds"],
-                 c["left-at"] - c["trained-at"],  # weights out of the model into the reply
-                 ln["replies_at"] - c["left-at"],  # reply pushed (SuperNode loop, up to 3 s) and pulled by the ServerApp
-                 t0 + wall - ln["replies_at"]]  # validation, FedAvg, checkpoint
+        parts = [
+            c["process-started-at"] - t0,  # SuperNode pull (idle poll every 3 s) + ClientApp process spawn
+            c["entered-at"] - c["process-started-at"],  # interpreter, flwr, torch, app import
+            c["client-seconds"] - c["train-seconds"] - (c["left-at"] - c["trained-at"]),  # data and model set-up
+            c["train-seconds"],
+            c["left-at"] - c["trained-at"],  # weights out of the model into the reply
+            ln["replies_at"] - c["left-at"],  # reply pushed (SuperNode loop, up to 3 s) and pulled by the ServerApp
+            t0 + wall - ln["replies_at"],
+        ]  # validation, FedAvg, checkpoint
         rows.append(f"| {preset} | {ln['round']} | {wall:.1f} | " + " | ".join(f"{x:.1f}" for x in parts) + " |")
-    return "\n".join([
-        f"\n### {preset}: where a round goes (seconds, last site to reply)",
-        "| preset | round | round s | to ClientApp process | process start to app | set-up | training | reply built "
-        "| reply to server | aggregate + checkpoint |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|", *rows])
+    return "\n".join(
+        [
+            f"\n### {preset}: where a round goes (seconds, last site to reply)",
+            "| preset | round | round s | to ClientApp process | process start to app | set-up | training | reply built "
+            "| reply to server | aggregate + checkpoint |",
+            "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+            *rows,
+        ]
+    )

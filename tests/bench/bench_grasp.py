@@ -82,8 +82,11 @@ matmul_rate = benchkit.MatmulReference(SEED).rate
 
 
 # --- fixtures -----------------------------------------------------------------------------------
-report = benchkit.report_fixture("grasp.md", "# Grasp value model: training step and evaluations (`tests/bench/bench_grasp.py`)",
-                                 ("machine", "train", "eval", "notes"))
+report = benchkit.report_fixture(
+    "grasp.md",
+    "# Grasp value model: training step and evaluations (`tests/bench/bench_grasp.py`)",
+    ("machine", "train", "eval", "notes"),
+)
 threads = benchkit.threads_fixture()
 
 
@@ -106,8 +109,9 @@ def demonstration_batch(obs: dict[str, torch.Tensor], views: int, batch: int) ->
     yaw[:, 2] = (torch.rand(batch, generator=g) - 0.5) * 2 * math.pi
     quat = quat_multiply(axis_angle_to_quat(yaw), down)
     lift = torch.linspace(0.10, 0.0, 7)  # height above the grasp along the approach
-    traj = torch.cat([position[:, None] + lift[None, :, None] * torch.tensor([0.0, 0.0, 1.0]),
-                      quat[:, None].expand(batch, 7, 4)], -1)  # (B, 7, 7)
+    traj = torch.cat(
+        [position[:, None] + lift[None, :, None] * torch.tensor([0.0, 0.0, 1.0]), quat[:, None].expand(batch, 7, 4)], -1
+    )  # (B, 7, 7)
     return {
         "images": obs["images"][:views][None].repeat(batch, 1, 1, 1, 1),
         "K": obs["K"][:views][None].repeat(batch, 1, 1, 1),
@@ -147,8 +151,11 @@ def test_training_step(report, threads, observations):
             for variant, gradient in VARIANTS:
                 cfg = gcfg if gradient == "-" else dataclasses.replace(gcfg, pose_gradient=gradient)
                 model = grasp_model(backbone, views, variant, SEED + 1)
-                runs.append(StepVariant((variant, gradient), model, make_optimizer(model, cfg), cfg,
-                                        torch.Generator().manual_seed(SEED)))
+                runs.append(
+                    StepVariant(
+                        (variant, gradient), model, make_optimizer(model, cfg), cfg, torch.Generator().manual_seed(SEED)
+                    )
+                )
             for run in runs:  # warm-up, counted
                 log(f"training: {name}, {views} view(s), {run.label[0]} {run.label[1]}: {warm} warm-up step(s)")
                 _, run.flops = counted(lambda: run.step(batch))
@@ -156,12 +163,14 @@ def test_training_step(report, threads, observations):
                     run.step(batch)
             log(f"training: {name}, {views} view(s): {rounds} timed round(s) of {len(runs)} variants")
             for r in range(rounds):
-                for run in runs[r % len(runs):] + runs[:r % len(runs)]:
+                for run in runs[r % len(runs) :] + runs[: r % len(runs)]:
                     t = time.perf_counter()
                     run.step(batch)
                     run.times.append(time.perf_counter() - t)
             with torch.no_grad():
-                encode_s = best_of(lambda: backbone.encode(batch["images"], batch["K"], batch["camera_from_world"]), REPEATS)
+                encode_s = best_of(
+                    lambda: backbone.encode(batch["images"], batch["K"], batch["camera_from_world"]), REPEATS
+                )
             pose_rows = gcfg.batch_size * (1 + gcfg.negatives) * SUPPORT_POSES * views
             ref = matmul_rate(pose_rows, width, backward=True)
             base = min(runs[0].times)
@@ -174,21 +183,25 @@ def test_training_step(report, threads, observations):
                     f"| {name} | {views} | {gcfg.batch_size} x {1 + gcfg.negatives} | {trajectory} | {run.label[0]} | "
                     f"{run.label[1]} | {len(run.times)} | {best:.3f} | {median:.3f} | **{best / base:.2f}** | "
                     f"{1e3 * encode_s:.0f} | {run.flops / 1e9:.1f} | {rate / 1e9:.1f} | {ref / 1e9:.1f} | {rate / ref:.2f} | "
-                    f"{torch.get_num_threads()} |")
+                    f"{torch.get_num_threads()} |"
+                )
                 assert best > 0 and run.flops > 0
     report["train"] = [
-        "## Readout training step: pose loss only against pose + trajectory loss", "",
+        "## Readout training step: pose loss only against pose + trajectory loss",
+        "",
         "`training_step` on one batch (frozen random backbone, readout + Adam). *pose-loss poses* = batch x (demonstration +",
         "negatives); *trajectory samples* = batch x window of 6 demonstration poses x perturbations (dGrasp only). The step",
         "includes encoding the batch's images (no grad; *encode ms*, timed alone). *s/step*: best and median of the timed steps",
         "(variants interleaved, after a counted warm-up step each). *x pose-only* = best s/step over the pose-only variant's",
         "best in the same rows: the price of the trajectory loss's double backward (naive: create_graph through the backbone;",
         "jacobian: forward-mode J, then the readout twice). GFLOP/step counted with FlopCounterMode; the reference is",
-        "(M, W) @ (W, W) forward + backward to the left operand with M = the pose loss's poses x 42 x views.", "",
+        "(M, W) @ (W, W) forward + backward to the left operand with M = the pose loss's poses x 42 x views.",
+        "",
         "| preset | views | pose-loss poses | trajectory samples | variant | pose_gradient | timed steps | s/step best | "
         "s/step median | x pose-only | encode ms | GFLOP/step | GFLOP/s | matmul GFLOP/s | ratio | threads |",
         "|---|---:|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
-        *rows, "",
+        *rows,
+        "",
     ]
 
 
@@ -205,8 +218,9 @@ def test_value_evaluations(report, threads, observations):
             model = grasp_model(backbone, views, "dgrasp", SEED + 1)
             model.readout.eval()
             with torch.no_grad():
-                sources = model.encode(obs["images"][None, :views], obs["K"][None, :views],
-                                       obs["camera_from_world"][None, :views])
+                sources = model.encode(
+                    obs["images"][None, :views], obs["K"][None, :views], obs["camera_from_world"][None, :views]
+                )
             pos, quat = uniform_poses(EVAL_CANDIDATES, box, torch.Generator().manual_seed(SEED))
             pos, quat = pos[None], quat[None]
             rows_m = EVAL_CANDIDATES * SUPPORT_POSES * views
@@ -224,34 +238,46 @@ def test_value_evaluations(report, threads, observations):
                 assert torch.isfinite(gp).all() and torch.isfinite(gq).all()
                 return gp
 
-            cases = [("forward (no grad)", "-", forward, False),
-                     ("forward + backward to the poses", "-", forward_backward, True),
-                     ("forward + backward to the poses", f"what-if: {WHAT_IF_CHUNK}",
-                      lambda: forward_backward(WHAT_IF_CHUNK), True)]
+            cases = [
+                ("forward (no grad)", "-", forward, False),
+                ("forward + backward to the poses", "-", forward_backward, True),
+                (
+                    "forward + backward to the poses",
+                    f"what-if: {WHAT_IF_CHUNK}",
+                    lambda: forward_backward(WHAT_IF_CHUNK),
+                    True,
+                ),
+            ]
             for mode, chunk, run, backward in cases:
                 log(f"evaluations: {name}, {views} view(s), {EVAL_CANDIDATES} candidates, {mode}, chunk {chunk}")
                 _, flops = counted(run)  # doubles as the warm-up
                 seconds = best_of(run, REPEATS, warm=False)
                 rate, ref = flops / seconds, matmul_rate(rows_m, width, backward)
-                rows.append(f"| {name} | {views} | {EVAL_CANDIDATES} | {mode} | {chunk} | {1e3 * seconds:.0f} | "
-                            f"**{EVAL_CANDIDATES / seconds:,.0f}** | {flops / 1e9 / EVAL_CANDIDATES * 1e3:.1f} | "
-                            f"{rate / 1e9:.1f} | {ref / 1e9:.1f} | **{rate / ref:.2f}** | {torch.get_num_threads()} |")
+                rows.append(
+                    f"| {name} | {views} | {EVAL_CANDIDATES} | {mode} | {chunk} | {1e3 * seconds:.0f} | "
+                    f"**{EVAL_CANDIDATES / seconds:,.0f}** | {flops / 1e9 / EVAL_CANDIDATES * 1e3:.1f} | "
+                    f"{rate / 1e9:.1f} | {ref / 1e9:.1f} | **{rate / ref:.2f}** | {torch.get_num_threads()} |"
+                )
                 assert seconds > 0 and flops > 0
     report["eval"] = [
-        "## Grasp-value evaluations per second", "",
+        "## Grasp-value evaluations per second",
+        "",
         f"Q(o, a) of {EVAL_CANDIDATES} candidates uniform in the workspace (one (1, N) call of `GraspValueModel.values`), "
         "1-view model on one view, 3-view model on three; the image features are encoded beforehand (not timed).",
         "*forward + backward to the poses* = the values and `torch.autograd.grad` w.r.t. position and quaternion (a policy",
         "step's work without Adam). *chunk* = candidates per field call (`-`: all at once, as the planning path calls it).",
         f"Best of {REPEATS} after a counted warm-up. MFLOP per candidate counted with FlopCounterMode; the reference is "
-        "(M, W) @ (W, W) with M = candidates x 42 x views, forward only or forward + backward to the left operand.", "",
+        "(M, W) @ (W, W) with M = candidates x 42 x views, forward only or forward + backward to the left operand.",
+        "",
         "| preset | views | candidates | mode | chunk | ms per batch | evaluations/s | MFLOP per candidate | GFLOP/s "
         "| matmul GFLOP/s | ratio | threads |",
         "|---|---:|---:|---|---|---:|---:|---:|---:|---:|---:|---:|",
-        *rows, "",
+        *rows,
+        "",
     ]
     report["notes"] = [
-        "## Notes", "",
+        "## Notes",
+        "",
         *report.get("late_notes", []),
         threads_row_note(),
         "- Backbone and readout are randomly initialised: the cost does not depend on the weights.",

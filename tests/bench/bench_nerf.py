@@ -88,11 +88,17 @@ log = benchkit.logger("bench_nerf")
 
 
 # --- fixtures -----------------------------------------------------------------------------------
-report = benchkit.report_fixture("nerf.md", "# mVNeRF training throughput (`tests/bench/bench_nerf.py`)",
-                                 ("machine", "threads", "steps", "flops", "pieces", "notes"))
+report = benchkit.report_fixture(
+    "nerf.md",
+    "# mVNeRF training throughput (`tests/bench/bench_nerf.py`)",
+    ("machine", "threads", "steps", "flops", "pieces", "notes"),
+)
 threads = benchkit.threads_fixture(
     probe_in_reason=False,
-    details=lambda: f"; interop threads {torch.get_num_interop_threads()}; DataLoader workers run with 1 torch thread each")
+    details=lambda: (
+        f"; interop threads {torch.get_num_interop_threads()}; DataLoader workers run with 1 torch thread each"
+    ),
+)
 
 
 @pytest.fixture(scope="module")
@@ -105,8 +111,27 @@ def datasets(tmp_path_factory, threads) -> dict[str, Path]:
         scenes = batch * max(warm + timed for warm, timed in plans)
         path = out / f"{name}.mcap"
         t = time.perf_counter()
-        assert scenarios_main(["render", "--scenario", "prism-simple", "--scenes", str(scenes), "--views", str(VIEWS_PER_SCENE),
-                               "--preset", name, "--seed", str(SEED), "--no-demos", "--out", str(path)]) == 0
+        assert (
+            scenarios_main(
+                [
+                    "render",
+                    "--scenario",
+                    "prism-simple",
+                    "--scenes",
+                    str(scenes),
+                    "--views",
+                    str(VIEWS_PER_SCENE),
+                    "--preset",
+                    name,
+                    "--seed",
+                    str(SEED),
+                    "--no-demos",
+                    "--out",
+                    str(path),
+                ]
+            )
+            == 0
+        )
         log(f"rendered {name}: {scenes} scenes x {VIEWS_PER_SCENE} views in {time.perf_counter() - t:.1f} s")
         paths[name] = path
     return paths
@@ -138,8 +163,9 @@ class StepRun:
         return sum(self.data) / (sum(self.data) + sum(self.compute))
 
 
-def run_steps(model: MVNeRF, optimizer, dataset: ViewSampleDataset, name: str, workers: int, warm: int, timed: int,
-              epoch: int) -> StepRun:
+def run_steps(
+    model: MVNeRF, optimizer, dataset: ViewSampleDataset, name: str, workers: int, warm: int, timed: int, epoch: int
+) -> StepRun:
     cfg = dataclasses.replace(get_preset(name).nerf_train, workers=workers)
     records: list[tuple[float, float, float, int]] = []
 
@@ -147,13 +173,31 @@ def run_steps(model: MVNeRF, optimizer, dataset: ViewSampleDataset, name: str, w
         usage = resource.getrusage(resource.RUSAGE_SELF)  # this process only (not DataLoader workers)
         records.append((stats["data_seconds"], stats["compute_seconds"], usage.ru_stime, usage.ru_minflt))
 
-    result = train_epoch(model, optimizer, dataset, cfg, epoch=epoch, global_step=1000 * epoch, total_steps=10_000,
-                         seed=SEED, device=torch.device("cpu"), max_steps=warm + timed, on_step=on_step)
+    result = train_epoch(
+        model,
+        optimizer,
+        dataset,
+        cfg,
+        epoch=epoch,
+        global_step=1000 * epoch,
+        total_steps=10_000,
+        seed=SEED,
+        device=torch.device("cpu"),
+        max_steps=warm + timed,
+        on_step=on_step,
+    )
     assert result.steps == warm + timed == len(records), "the run ended early (dataset too small for one epoch?)"
     assert math.isfinite(result.loss)
     kept = records[warm:]
-    return StepRun(workers, timed, [r[0] for r in kept], [r[1] for r in kept], records[0][0],
-                   kept[-1][2] - records[warm - 1][2], kept[-1][3] - records[warm - 1][3])
+    return StepRun(
+        workers,
+        timed,
+        [r[0] for r in kept],
+        [r[1] for r in kept],
+        records[0][0],
+        kept[-1][2] - records[warm - 1][2],
+        kept[-1][3] - records[warm - 1][3],
+    )
 
 
 def item_seconds(dataset: ViewSampleDataset, count: int = 8) -> float:
@@ -198,7 +242,8 @@ def test_training_throughput(report, threads, datasets):
             assert step > 0 and run.steps > 0
     report["step_compute"] = step_times
     report["steps"] = [
-        "## Training steps (`train_epoch`, real DataLoader path)", "",
+        "## Training steps (`train_epoch`, real DataLoader path)",
+        "",
         f"prism-simple, {VIEWS_PER_SCENE} views per scene, {SOURCE_VIEWS} source views + 1 target per sample, fresh model "
         "(random ViT), Adam. Steps after the warm-up, all in one epoch. *step s* = mean of data wait + compute per step;",
         "rays/s = batch x rays per sample / step s; samples/s counts field queries per ray (coarse field + fine field, "
@@ -206,11 +251,13 @@ def test_training_throughput(report, threads, datasets):
         f"*data share* = data wait / (data wait + compute) over the timed steps (goal < {100 * DATA_GOAL:.0f}%). "
         "*first wait* = the run's first batch (DataLoader and worker start, once per epoch; not in the share). "
         "*item ms* = one `dataset[k]` in the main process (x batch in brackets). *sys / faults* = this process's kernel CPU",
-        "time as a share of the steps' wall time, and minor page faults per step (fresh memory the allocator maps and touches).", "",
+        "time as a share of the steps' wall time, and minor page faults per step (fresh memory the allocator maps and touches).",
+        "",
         "| preset | image | batch x rays | field queries/ray (coarse + fine field) | workers | timed steps | step s | steps/s | rays/s "
         "| samples/s | ms/step data / compute | data share | meets goal | first wait s | item ms (x batch) | sys / faults per step |",
         "|---|---|---|---|---|---:|---:|---:|---:|---:|---|---:|---|---:|---:|---:|",
-        *rows, "",
+        *rows,
+        "",
     ]
 
 
@@ -235,8 +282,11 @@ class FieldCall:
 
 def linear_shapes(call: FieldCall) -> list[tuple[int, nn.Linear]]:
     """(rows, layer) for every Linear of the field in one forward pass."""
-    return [(call.rows_per_view if name.startswith(("input", "f1")) else call.rows, module)
-            for name, module in call.field.named_modules() if isinstance(module, nn.Linear)]
+    return [
+        (call.rows_per_view if name.startswith(("input", "f1")) else call.rows, module)
+        for name, module in call.field.named_modules()
+        if isinstance(module, nn.Linear)
+    ]
 
 
 def forward_flops(call: FieldCall) -> int:
@@ -258,16 +308,30 @@ def step_calls(model: MVNeRF, name: str, batch: dict) -> list[FieldCall]:
     for label, field, count in zip(("coarse", "fine"), (model.coarse, model.fine), samples_per_ray(name)):
         t = stratified_samples(s.near, s.far, count, (B, R), True, generator)
         points = (origins[:, :, None] + t[..., None] * dirs[:, :, None]).reshape(B, R * count, 3)
-        calls.append(FieldCall(label, field, points, dirs[:, :, None].expand(B, R, count, 3).reshape(B, R * count, 3),
-                               sources, sources.num_views))
+        calls.append(
+            FieldCall(
+                label,
+                field,
+                points,
+                dirs[:, :, None].expand(B, R, count, 3).reshape(B, R * count, 3),
+                sources,
+                sources.num_views,
+            )
+        )
     return calls
 
 
 def encode_inputs(field: MultiViewField, x, d, sampled):
     """The field's input assembly (as in `MultiViewField.forward`): normalised directions, encodings, concat."""
     d = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-8)
-    return torch.cat([positional_encoding(x, field.cfg.position_frequencies),
-                      positional_encoding(d, field.cfg.direction_frequencies), sampled], -1)
+    return torch.cat(
+        [
+            positional_encoding(x, field.cfg.position_frequencies),
+            positional_encoding(d, field.cfg.direction_frequencies),
+            sampled,
+        ],
+        -1,
+    )
 
 
 def mlp_stack(field: MultiViewField, h):
@@ -339,8 +403,13 @@ def call_pieces(call: FieldCall) -> dict[str, Piece]:
         # The same weights, used in two parts: the positional encodings (which need no gradient) and the
         # sampled features and colours (which do); nothing of the input's full width is materialised.
         d_unit = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-8)
-        encoded = torch.cat([positional_encoding(x, field.cfg.position_frequencies),
-                             positional_encoding(d_unit, field.cfg.direction_frequencies)], -1)
+        encoded = torch.cat(
+            [
+                positional_encoding(x, field.cfg.position_frequencies),
+                positional_encoding(d_unit, field.cfg.direction_frequencies),
+            ],
+            -1,
+        )
         k = encoded.shape[-1]
         weight = field.input.weight
         return [F.linear(encoded, weight[:, :k], field.input.bias) + F.linear(sampled, weight[:, k:])]
@@ -356,9 +425,14 @@ def call_pieces(call: FieldCall) -> dict[str, Piece]:
         "sample": Piece(lambda: [sample_views(call.sources, call.points, call.dirs)[2]], [features], []),
         "encoding": Piece(lambda: [encode_inputs(field, x, d, sampled)], [sampled], []),
         "mlp": Piece(lambda: mlp_stack(field, h_in), [h_in], params),
-        "linear": Piece(lambda: [F.linear(inp, layer.weight, layer.bias) for inp, layer in layers], layer_inputs, params),
-        "linear_nobias": Piece(lambda: [F.linear(inp, layer.weight) for inp, layer in layers], layer_inputs,
-                               [layer.weight for _, layer in layers]),
+        "linear": Piece(
+            lambda: [F.linear(inp, layer.weight, layer.bias) for inp, layer in layers], layer_inputs, params
+        ),
+        "linear_nobias": Piece(
+            lambda: [F.linear(inp, layer.weight) for inp, layer in layers],
+            layer_inputs,
+            [layer.weight for _, layer in layers],
+        ),
         "input": Piece(lambda: [field.input(encode_inputs(field, x, d, sampled))], [sampled], input_params),
         "input_split": Piece(input_split, [sampled], input_params),
     }
@@ -398,9 +472,11 @@ class FlopTotals:
 def flop_row(name: str, label: str, width: int | str, rows: str, t: FlopTotals) -> str:
     ref_rate = t.ref_flops / t.ref
     fwd_rate, fb_rate = t.flops / t.fwd, 3 * t.flops / t.fwdbwd
-    return (f"| {name} | {label} | {rows} | {width} | {t.flops / 1e9:.2f} | {1e3 * t.fwd:.0f} / {1e3 * t.fwdbwd:.0f} | "
-            f"{fwd_rate / 1e9:.1f} | {fb_rate / 1e9:.1f} | {ref_rate / 1e9:.1f} | {fwd_rate / ref_rate:.2f} | "
-            f"**{fb_rate / ref_rate:.2f}** | {'yes' if fb_rate / ref_rate >= FLOP_GOAL else 'no'} |")
+    return (
+        f"| {name} | {label} | {rows} | {width} | {t.flops / 1e9:.2f} | {1e3 * t.fwd:.0f} / {1e3 * t.fwdbwd:.0f} | "
+        f"{fwd_rate / 1e9:.1f} | {fb_rate / 1e9:.1f} | {ref_rate / 1e9:.1f} | {fwd_rate / ref_rate:.2f} | "
+        f"**{fb_rate / ref_rate:.2f}** | {'yes' if fb_rate / ref_rate >= FLOP_GOAL else 'no'} |"
+    )
 
 
 def time_call(call: FieldCall, pieces: tuple[str, ...]) -> tuple[dict[str, tuple[float, float]], float, int]:
@@ -433,7 +509,9 @@ def test_field_flops(report, threads, datasets):
             one = FlopTotals()
             one.add(forward_flops(call), *timed["field"], ref_s, ref_flops)
             total.add(forward_flops(call), *timed["field"], ref_s, ref_flops)
-            flop_rows.append(flop_row(name, call.label, call.field.cfg.width, f"{call.rows_per_view:,} / {call.rows:,}", one))
+            flop_rows.append(
+                flop_row(name, call.label, call.field.cfg.width, f"{call.rows_per_view:,} / {call.rows:,}", one)
+            )
         step = report.get("step_compute", {}).get(name)
         share = f" ({100 * total.fwdbwd / step:.0f}% of a step's compute)" if step else ""
         flop_rows.append(flop_row(name, f"**both calls**{share}", preset.nerf.field.width, "", total))
@@ -456,40 +534,54 @@ def test_field_flops(report, threads, datasets):
             rate = ""
             if key in ("mlp", "linear", "linear_nobias"):
                 rate = f"{total.flops / pf / 1e9:.1f} / {3 * total.flops / pfb / 1e9:.1f}"
-            piece_rows.append(f"| {name} | {PIECES[key]} | {1e3 * pf:.1f} | {1e3 * pfb:.1f} | {100 * pfb / whole_fb:.0f}% | {rate} |")
+            piece_rows.append(
+                f"| {name} | {PIECES[key]} | {1e3 * pf:.1f} | {1e3 * pfb:.1f} | {100 * pfb / whole_fb:.0f}% | {rate} |"
+            )
         derived = {
-            "= MLP stack - Linear layers (ReLUs, residual adds, mean, heads' nonlinearities)":
-                [piece_times["mlp"][i] - piece_times["linear"][i] for i in (0, 1)],
-            "= field - (sample_views + encoding + MLP stack) (glue, allocation, noise)":
-                [piece_times["field"][i] - sum(piece_times[k][i] for k in PARTITION) for i in (0, 1)],
+            "= MLP stack - Linear layers (ReLUs, residual adds, mean, heads' nonlinearities)": [
+                piece_times["mlp"][i] - piece_times["linear"][i] for i in (0, 1)
+            ],
+            "= field - (sample_views + encoding + MLP stack) (glue, allocation, noise)": [
+                piece_times["field"][i] - sum(piece_times[k][i] for k in PARTITION) for i in (0, 1)
+            ],
         }
         for label, (pf, pfb) in derived.items():
-            piece_rows.append(f"| {name} | {label} | {1e3 * pf:.1f} | {1e3 * pfb:.1f} | {100 * pfb / whole_fb:.0f}% | |")
-        piece_rows.append(f"| {name} | reference matmul at the field's FLOPs | {1e3 * total.ref:.1f} | {1e3 * 3 * total.ref:.1f} (x3) "
-                          f"| {100 * 3 * total.ref / whole_fb:.0f}% | {total.ref_flops / total.ref / 1e9:.1f} |")
+            piece_rows.append(
+                f"| {name} | {label} | {1e3 * pf:.1f} | {1e3 * pfb:.1f} | {100 * pfb / whole_fb:.0f}% | |"
+            )
+        piece_rows.append(
+            f"| {name} | reference matmul at the field's FLOPs | {1e3 * total.ref:.1f} | {1e3 * 3 * total.ref:.1f} (x3) "
+            f"| {100 * 3 * total.ref / whole_fb:.0f}% | {total.ref_flops / total.ref / 1e9:.1f} |"
+        )
     report["flops"] = [
-        "## Field FLOP/s against `torch.matmul` (same run, same threads)", "",
+        "## Field FLOP/s against `torch.matmul` (same run, same threads)",
+        "",
         "The two field calls of one training step (coarse: coarse samples; fine: coarse + fine samples), on a real",
         "batch's sources and rays. FLOPs: the Linear layers' matmuls only, counted analytically "
         "(2 * rows * in * out per layer; rows = B*V*R*S for the input layer and f1, B*R*S for f2 and the heads).",
         "Forward is timed with autograd recording (as in training); forward + backward counts 3x the forward FLOPs.",
         "Reference: `torch.matmul` of (B*V*R*S, width) @ (width, width) repeated to the same FLOPs. "
         f"Best of {REPEATS} after a warm-up. Goal: field / matmul >= {FLOP_GOAL} (bold: forward + backward).",
-        "*What-if* rows: freshly initialised fields of twice the preset's width on the same inputs (not a preset).", "",
+        "*What-if* rows: freshly initialised fields of twice the preset's width on the same inputs (not a preset).",
+        "",
         "| preset | call | rows per view / after mean | width | fwd GFLOP | ms fwd / fwd+bwd | field GFLOP/s fwd | field GFLOP/s fwd+bwd "
         "| matmul GFLOP/s | ratio fwd | ratio fwd+bwd | meets goal |",
         "|---|---|---|---:|---:|---|---:|---:|---:|---:|---:|---|",
-        *flop_rows, "",
+        *flop_rows,
+        "",
     ]
     report["pieces"] = [
-        "## Where the field's time goes (both calls of a step summed)", "",
+        "## Where the field's time goes (both calls of a step summed)",
+        "",
         "Each piece is timed alone on the same inputs (inputs that need gradients in training get them here too).",
         "sample_views + encoding + MLP stack make up the field; the other rows break the stack down or try an alternative.",
         "*share* = piece's forward + backward over the whole field's forward + backward. GFLOP/s for the MLP stack and the",
-        "bare Linear layers use the field's Linear FLOPs (fwd / fwd+bwd = 3x).", "",
+        "bare Linear layers use the field's Linear FLOPs (fwd / fwd+bwd = 3x).",
+        "",
         "| preset | piece | ms fwd | ms fwd+bwd | share | GFLOP/s fwd / fwd+bwd |",
         "|---|---|---:|---:|---:|---|",
-        *piece_rows, "",
+        *piece_rows,
+        "",
     ]
 
 
@@ -498,8 +590,11 @@ def test_thread_scaling(report, threads):
     """The reference matmul (tiny and small f1 shapes) and the elementwise probe at 1 thread and at each core."""
     one, many, usable = report["threads_probe"]
     counts = sorted({1, usable, threads})
-    rows = ["| exp over 64k floats (us) | " + " | ".join(
-        f"{1e6 * (one if n == 1 else many if n == usable else elementwise_probe(n)):.0f}" for n in counts) + " |"]
+    rows = [
+        "| exp over 64k floats (us) | "
+        + " | ".join(f"{1e6 * (one if n == 1 else many if n == usable else elementwise_probe(n)):.0f}" for n in counts)
+        + " |"
+    ]
     saved = torch.get_num_threads()
     try:
         for name in STEP_PLAN:
@@ -512,23 +607,29 @@ def test_thread_scaling(report, threads):
             for n in counts:
                 torch.set_num_threads(n)
                 rates.append(2 * rows_v * width * width / best_of(lambda: torch.matmul(a, b, out=out), 5) / 1e9)
-            rows.append(f"| matmul ({rows_v:,}, {width}) @ ({width}, {width}), {name} fine f1 (GFLOP/s) | "
-                        + " | ".join(f"{r:.1f}" for r in rates) + " |")
+            rows.append(
+                f"| matmul ({rows_v:,}, {width}) @ ({width}, {width}), {name} fine f1 (GFLOP/s) | "
+                + " | ".join(f"{r:.1f}" for r in rates)
+                + " |"
+            )
             assert all(r > 0 for r in rates)
     finally:
         torch.set_num_threads(saved)
     report["threads"] = [
-        "## Thread probe (before and after the choice above)", "",
+        "## Thread probe (before and after the choice above)",
+        "",
         "| measurement | " + " | ".join(f"{n} thread{'s' if n > 1 else ''}" for n in counts) + " |",
         "|---|" + "---:|" * len(counts),
         *rows,
         "",
         "An N-thread elementwise op far slower than the 1-thread one means another process holds a core: every parallel",
-        "region then waits for a descheduled OpenMP thread (about one scheduler slice).", "",
+        "region then waits for a descheduled OpenMP thread (about one scheduler slice).",
+        "",
     ]
     load = load_average()
     report["notes"] = [
-        "## Notes", "",
+        "## Notes",
+        "",
         *report.get("late_notes", []),
         f"- All timings use {threads} torch thread(s) in this process; wall clock on a possibly shared machine "
         f"(load average at the end: {load}).",

@@ -87,8 +87,11 @@ matmul_rate = benchkit.MatmulReference(SEED).rate
 
 
 # --- fixtures -----------------------------------------------------------------------------------
-report = benchkit.report_fixture("policy.md", "# Implicit grasp policy and simulated attempts (`tests/bench/bench_policy.py`)",
-                                 ("machine", "policy", "split", "episodes", "notes"))
+report = benchkit.report_fixture(
+    "policy.md",
+    "# Implicit grasp policy and simulated attempts (`tests/bench/bench_policy.py`)",
+    ("machine", "policy", "split", "episodes", "notes"),
+)
 threads = benchkit.threads_fixture()
 
 
@@ -112,8 +115,13 @@ class PolicyRun:
 def timed_optimise(value_fn, box: Workspace, cfg) -> PolicyRun:
     stamps: list[float] = []
     t0 = time.perf_counter()
-    ranked = optimise(value_fn, box, cfg, generator=torch.Generator().manual_seed(SEED),
-                      on_step=lambda _: stamps.append(time.perf_counter()))
+    ranked = optimise(
+        value_fn,
+        box,
+        cfg,
+        generator=torch.Generator().manual_seed(SEED),
+        on_step=lambda _: stamps.append(time.perf_counter()),
+    )
     total = time.perf_counter() - t0
     assert len(ranked) == cfg.candidates and torch.isfinite(ranked.values).all()
     assert len(stamps) == cfg.steps
@@ -158,10 +166,14 @@ def test_policy_throughput(report, threads):
                 with torch.no_grad():
                     return value_fn(pos0, quat0)
 
-            log(f"policy: {name}, {model_label(views)}: counting one step and one ranking pass on {cfg.batch} candidates")
+            log(
+                f"policy: {name}, {model_label(views)}: counting one step and one ranking pass on {cfg.batch} candidates"
+            )
             _, step_flops = counted(step_work)
             _, rank_flops = counted(ranking_work)
-            log(f"policy: {name}, {model_label(views)}: {runs} timed run(s) of {cfg.candidates} candidates x {cfg.steps} steps")
+            log(
+                f"policy: {name}, {model_label(views)}: {runs} timed run(s) of {cfg.candidates} candidates x {cfg.steps} steps"
+            )
             run = min((timed_optimise(value_fn, box, cfg) for _ in range(runs)), key=lambda r: r.ascent)
             step_s = run.ascent / cfg.steps
             ranking_s = run.total - run.ascent
@@ -169,13 +181,17 @@ def test_policy_throughput(report, threads):
             rate = step_flops / step_s
             ref = matmul_rate(cfg.batch * SUPPORT_POSES * SOURCE_VIEWS, width)
             reduced = cfg.candidates != full.candidates or cfg.steps != full.steps
-            run_label = (f"{cfg.candidates} x {cfg.steps} (preset {full.candidates} x {full.steps}, batch {full.batch})"
-                         if reduced else f"{cfg.candidates} x {cfg.steps} (the preset's)")
+            run_label = (
+                f"{cfg.candidates} x {cfg.steps} (preset {full.candidates} x {full.steps}, batch {full.batch})"
+                if reduced
+                else f"{cfg.candidates} x {cfg.steps} (the preset's)"
+            )
             rows.append(
                 f"| {name} | {model_label(views)} | {run_label} | {cfg.batch} | {1e3 * step_s:,.0f} "
                 f"({1e3 * min(run.step_times):,.0f}) | **{throughput:,.0f}** | {step_flops / cfg.batch / 1e6:.0f} | "
                 f"{rate / 1e9:.1f} | {ref / 1e9:.1f} | **{rate / ref:.2f}** | "
-                f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20:.1f} | {torch.get_num_threads()} |")
+                f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20:.1f} | {torch.get_num_threads()} |"
+            )
             # The whole preset plan: the encoder once, every candidate-step at the measured rate, the ranking
             # pass of every candidate at the measured rate (identical to the measurement when not reduced).
             full_steps_s = full.candidates * full.steps / throughput
@@ -187,10 +203,12 @@ def test_policy_throughput(report, threads):
                 f"{cfg.candidates} x {cfg.steps}: {run.ascent:.2f} | {ranking_s:.2f} ({rank_flops / cfg.batch / 1e6:.0f} "
                 f"MFLOP/cand.) | {100 * encoder_s / run_plan_s:.1f}% | {full.candidates} x {full.steps} | "
                 f"{plan_s:,.1f} | **{100 * encoder_s / plan_s:.2f}%** | {'extrapolated' if reduced else 'measured'} | "
-                f"{torch.get_num_threads()} |")
+                f"{torch.get_num_threads()} |"
+            )
             assert run.ascent > 0 and step_flops > 0 and math.isfinite(throughput)
     report["policy"] = [
-        "## Policy throughput and FLOP/s", "",
+        "## Policy throughput and FLOP/s",
+        "",
         "`optimise` on the value function of one observation (three source views of prism-clutter scene 0 at the preset's",
         "image size), the preset's policy settings (two Adams with decays, quaternion renormalised, position clamped).",
         "*candidates x steps*: what ran (a reduced run is one batch of the preset's batch size for a few steps).",
@@ -198,23 +216,28 @@ def test_policy_throughput(report, threads):
         "whole batch, then the two Adam steps. *candidate-steps/s* = candidates x steps / ascent time (ranking pass",
         "excluded). MFLOP per candidate-step counted with FlopCounterMode on one step's work; GFLOP/s over the mean step.",
         "Reference: (M, W) @ (W, W) forward + backward to the left operand, M = batch x 42 x 3 views. *peak RSS*: this",
-        "process's peak resident memory so far (all rows before included).", "",
+        "process's peak resident memory so far (all rows before included).",
+        "",
         "| preset | model | candidates x steps | batch | ms/step (best) | candidate-steps/s | MFLOP per candidate-step "
         "| GFLOP/s | matmul GFLOP/s | ratio | peak RSS GiB | threads |",
         "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
-        *rows, "",
+        *rows,
+        "",
     ]
     report["split"] = [
-        "## Time split: encoder (once per observation) and value steps", "",
+        "## Time split: encoder (once per observation) and value steps",
+        "",
         "*encoder*: `observation_value_fn` (the backbone's image features of the three views; best of its repeats after a",
         "counted warm-up). *value steps*: the ascent of the run above; *ranking*: `optimise`'s final no-grad pass over the",
         "candidates and the sort. *encoder share (run)* = encoder / (encoder + the whole `optimise` call). *full preset plan*:",
         "encoder + preset candidates x steps at the measured candidate-steps/s + the ranking pass of every candidate at the",
-        "measured rate: *extrapolated* where the run was reduced, the measured run itself otherwise.", "",
+        "measured rate: *extrapolated* where the run was reduced, the measured run itself otherwise.",
+        "",
         "| preset | model | encoder ms | value steps s | ranking s | encoder share (run) | full preset plan | plan s "
         "| encoder share (plan) | plan s is | threads |",
         "|---|---|---:|---|---|---:|---|---:|---:|---|---:|",
-        *split_rows, "",
+        *split_rows,
+        "",
     ]
 
 
@@ -230,7 +253,9 @@ def test_simulated_attempts(report, threads):
     backbone = fresh_backbone("tiny", SEED)
     planners = {"fixed top-down pose (no model)": lambda seed: fixed_planner}
     for views in (1, 3):
-        planners[f"policy, tiny {model_label(views)}"] = model_planner_factory(grasp_model(backbone, views), tiny.policy)
+        planners[f"policy, tiny {model_label(views)}"] = model_planner_factory(
+            grasp_model(backbone, views), tiny.policy
+        )
     rows, base = [], None
     for label, factory in planners.items():
         recheck_threads(report)
@@ -242,38 +267,50 @@ def test_simulated_attempts(report, threads):
         lifted = 0
         for k, (scenario, index) in enumerate(EPISODES):
             t = time.perf_counter()
-            result = run_episode(EpisodeConfig(scenario, index, seed=SEED, width=width, height=height), factory(SEED + k))
+            result = run_episode(
+                EpisodeConfig(scenario, index, seed=SEED, width=width, height=height), factory(SEED + k)
+            )
             wall += time.perf_counter() - t
             attempts += len(result.attempts)
             lifted += sum(a.attempt.lifted for a in result.attempts)
             stages.update(result.stages)
             tm = result.timings
-            for key, value in (("build", tm.build_seconds), ("render", tm.render_seconds),
-                               ("planner", tm.planner_seconds), ("simulation", tm.simulation_seconds)):
+            for key, value in (
+                ("build", tm.build_seconds),
+                ("render", tm.render_seconds),
+                ("planner", tm.planner_seconds),
+                ("simulation", tm.simulation_seconds),
+            ):
                 parts[key] += value
         assert attempts > 0 and wall > 0
         rate = attempts / wall
         base = base or rate
         ms = " / ".join(f"{1e3 * parts[k] / attempts:.1f}" for k in ("build", "render", "planner", "simulation"))
         outcome = ", ".join(f"{s} {n}" for s, n in stages.most_common())
-        rows.append(f"| {label} | {len(EPISODES)} | {attempts} | {lifted} | {wall:.2f} | **{rate:.2f}** | "
-                    f"{rate / base:.3f} | {ms} | {outcome} | {torch.get_num_threads()} |")
+        rows.append(
+            f"| {label} | {len(EPISODES)} | {attempts} | {lifted} | {wall:.2f} | **{rate:.2f}** | "
+            f"{rate / base:.3f} | {ms} | {outcome} | {torch.get_num_threads()} |"
+        )
     scenes = ", ".join(f"{s} {i}" for s, i in EPISODES)
     report["episodes"] = [
-        "## Simulated grasp attempts per second (`run_episode`)", "",
+        "## Simulated grasp attempts per second (`run_episode`)",
+        "",
         f"Test scenes {scenes} (grasp-evaluation seed stream, seed {SEED}) at {width}x{height}, tiny renderer; each",
         "episode renders the three source views before every attempt, plans, executes with `execute_grasp`, removes a",
         "lifted object and lets the rest settle, for up to 2n attempts. The policy planners run the tiny preset policy",
         f"({tiny.policy.candidates} candidates x {tiny.policy.steps} steps, encoder included) on randomly initialised tiny "
         "models, so their grasps are arbitrary; the fixed planner's pose is top-down at the workspace centre, 3 cm up.",
-        "*attempts/s* = attempts / wall time of the episodes (scene build included); *x fixed* = over the fixed planner's.", "",
+        "*attempts/s* = attempts / wall time of the episodes (scene build included); *x fixed* = over the fixed planner's.",
+        "",
         "| planner | episodes | attempts | lifted | wall s | attempts/s | x fixed | ms per attempt: build / render / "
         "planner / simulation | outcome stages | threads |",
         "|---|---:|---:|---:|---:|---:|---:|---|---|---:|",
-        *rows, "",
+        *rows,
+        "",
     ]
     report["notes"] = [
-        "## Notes", "",
+        "## Notes",
+        "",
         *report.get("late_notes", []),
         threads_row_note(),
         "- Backbones and readouts are randomly initialised: the cost does not depend on the weights.",

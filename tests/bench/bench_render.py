@@ -53,7 +53,9 @@ from shared.errors import UserError
 from shared.geometry.camera import CameraIntrinsics
 from shared.presets import get_preset
 
-YCB_ROOT = Path(os.environ.get("FEDGRASP_TEST_YCB_ROOT") or Path(__file__).resolve().parents[3] / "shared" / "assets" / "ycb")
+YCB_ROOT = Path(
+    os.environ.get("FEDGRASP_TEST_YCB_ROOT") or Path(__file__).resolve().parents[3] / "shared" / "assets" / "ycb"
+)
 SEED = 0
 GOAL = 0.9
 
@@ -95,13 +97,18 @@ def quiet_if(kind: str):
 
 # --- fixtures -----------------------------------------------------------------------------------
 NOTES = [
-    "## Notes", "",
+    "## Notes",
+    "",
     "- An image is one camera view (RGB + depth + ids from one getCameraImage call).",
     "- Timings are wall clock on a shared machine: expect a few per cent of noise between runs.",
     "- Per-image conversion = best `Renderer.render` - best bare call, so noise can make it slightly negative.",
 ]
-report = benchkit.report_fixture("render.md", "# Rendering throughput (`tests/bench/bench_render.py`)",
-                                 ("machine", "per_image", "command", "notes"), initial={"notes": NOTES})
+report = benchkit.report_fixture(
+    "render.md",
+    "# Rendering throughput (`tests/bench/bench_render.py`)",
+    ("machine", "per_image", "command", "notes"),
+    initial={"notes": NOTES},
+)
 
 
 @pytest.fixture(scope="module")
@@ -132,7 +139,8 @@ def machine(report, egl):
     import numpy as np
 
     report["machine"] = [
-        "## Machine", "",
+        "## Machine",
+        "",
         f"- CPU: {cpu}; cores: {os.cpu_count()} ({usable} usable by this process)",
         f"- load average at start (1/5/15 min): {load}",
         f"- Python {platform.python_version()}, pybullet {metadata.version('pybullet')} "
@@ -150,7 +158,10 @@ def ycb(machine) -> tuple[Path | None, str]:
         return None, f"no YCB objects at {YCB_ROOT}"
     t = time.perf_counter()
     library = prepare_ycb(YCB_ROOT)
-    return YCB_ROOT, f"{len(library.names)} objects from {YCB_ROOT}; render cache built in {time.perf_counter() - t:.1f} s (not timed below)"
+    return (
+        YCB_ROOT,
+        f"{len(library.names)} objects from {YCB_ROOT}; render cache built in {time.perf_counter() - t:.1f} s (not timed below)",
+    )
 
 
 # --- part 1: per image --------------------------------------------------------------------------
@@ -183,9 +194,11 @@ def measure_per_image(kind: str, width: int, height: int, scenes: int, views: in
                 record = {"scenario": spec.name, "scene_index": k, "seed": SEED, "objects": objects, "renderer": kind}
                 renderer = Renderer(world)
                 renderer.raw(intrinsics, poses[0], light)  # warm-up (EGL: creates the GL context and buffers)
-                runs: dict[str, list[float]] = {name: [] for name in ("bare", "render", "encode", "write", "ours", "ours_write")}
+                runs: dict[str, list[float]] = {
+                    name: [] for name in ("bare", "render", "encode", "write", "ours", "ours_write")
+                }
                 for rep in range(repeats):
-                    for mode in (("bare", "ours") if rep % 2 == 0 else ("ours", "bare")):
+                    for mode in ("bare", "ours") if rep % 2 == 0 else ("ours", "bare"):
                         if mode == "bare":
                             t = time.perf_counter()
                             for pose in poses:
@@ -193,7 +206,9 @@ def measure_per_image(kind: str, width: int, height: int, scenes: int, views: in
                             runs["bare"].append(time.perf_counter() - t)
                             continue
                         t0 = time.perf_counter()
-                        cams = [CameraView(intrinsics, pose, *renderer.render(intrinsics, pose, light)) for pose in poses]
+                        cams = [
+                            CameraView(intrinsics, pose, *renderer.render(intrinsics, pose, light)) for pose in poses
+                        ]
                         t1 = time.perf_counter()
                         messages = encode_scene(SceneData(k, record, cams))
                         t2 = time.perf_counter()
@@ -221,7 +236,9 @@ def test_per_image_throughput(machine, egl, tmp_path):
         for (width, height), (scenes, views, repeats) in PER_IMAGE_PLAN.items():
             log(f"per image: {kind} {width}x{height}, {scenes} scenes x {views} views, best of {repeats}")
             with quiet_if(kind):
-                r = measure_per_image(kind, width, height, scenes, views, repeats, tmp_path / f"{kind}-{width}x{height}.mcap")
+                r = measure_per_image(
+                    kind, width, height, scenes, views, repeats, tmp_path / f"{kind}-{width}x{height}.mcap"
+                )
             ms = lambda s: 1e3 * s / r.images  # noqa: E731 - per-image milliseconds
             bare_ips, ours_ips, write_ips = r.images / r.bare, r.images / r.ours, r.images / r.ours_write
             rows.append(
@@ -234,14 +251,17 @@ def test_per_image_throughput(machine, egl, tmp_path):
     if not egl[0]:
         rows.append(f"| egl | - | - | - | EGL: not available ({egl[1]}) | | | | | | |")
     report["per_image"] = [
-        "## Per image: bare `getCameraImage` vs our per-view pipeline (same scenes, same worlds, same process)", "",
+        "## Per image: bare `getCameraImage` vs our per-view pipeline (same scenes, same worlds, same process)",
+        "",
         "prism-clutter scenes, random training views, D415 intrinsics; each scene built once, then bare and ours",
         "timed alternately, best repeat per scene. *Ours* = `Renderer.render` (raw call + RGB/depth/ids conversion)",
-        "+ `encode_scene` (PNG of RGB, depth, ids; protobuf messages). *+ MCAP write* adds `DatasetWriter.write` (zstd chunks).", "",
+        "+ `encode_scene` (PNG of RGB, depth, ids; protobuf messages). *+ MCAP write* adds `DatasetWriter.write` (zstd chunks).",
+        "",
         f"| renderer | resolution | scenes x views | repeats | bare img/s | ours img/s | ours / bare (goal >= {GOAL}) | meets goal "
         "| ours + MCAP write img/s | (+ write) / bare | ms per image: bare / conversion / encode / write |",
         "|---|---|---|---|---:|---:|---:|---|---:|---:|---|",
-        *rows, "",
+        *rows,
+        "",
     ]
 
 
@@ -257,8 +277,23 @@ class Command:
     demos: bool = True
 
     def argv(self, out: Path, ycb_root: Path | None) -> list[str]:
-        args = ["render", "--scenario", self.scenario, "--preset", self.preset, "--scenes", str(self.scenes),
-                "--workers", str(self.workers), "--renderer", self.renderer, "--seed", str(SEED), "--out", str(out)]
+        args = [
+            "render",
+            "--scenario",
+            self.scenario,
+            "--preset",
+            self.preset,
+            "--scenes",
+            str(self.scenes),
+            "--workers",
+            str(self.workers),
+            "--renderer",
+            self.renderer,
+            "--seed",
+            str(SEED),
+            "--out",
+            str(out),
+        ]
         args += ["--views", str(self.views)] if self.views else []
         args += [] if self.demos else ["--no-demos"]
         args += ["--ycb-root", str(ycb_root)] if self.scenario.startswith("ycb") else []
@@ -368,7 +403,11 @@ def test_command_throughput(machine, egl, ycb, tmp_path):
         images = cmd.scenes * cmd.view_count
         width, height = cmd.size
         bare_ips, ips = images / bare_cache[key], images / wall
-        flags = [f"--preset {cmd.preset}"] + ([f"--views {cmd.views}"] if cmd.views else []) + ([] if cmd.demos else ["--no-demos"])
+        flags = (
+            [f"--preset {cmd.preset}"]
+            + ([f"--views {cmd.views}"] if cmd.views else [])
+            + ([] if cmd.demos else ["--no-demos"])
+        )
         rows.append(
             f"| {cmd.scenario} {' '.join(flags)} | {width}x{height} | {cmd.renderer} | "
             f"{cmd.scenes} x {cmd.view_count} | {cmd.workers} | {'on' if cmd.demos else 'off'} | {wall:.2f} | "
@@ -376,12 +415,14 @@ def test_command_throughput(machine, egl, ycb, tmp_path):
         )
     assert rows, "no command ran"
     report["command"] = [
-        "## Whole command: `scenarios render` end to end", "",
+        "## Whole command: `scenarios render` end to end",
+        "",
         f"A fresh interpreter per run (`python -m scenarios.cli render ...`), best of {COMMAND_REPEATS} runs. The wall time includes",
         f"interpreter start-up and imports (alone: {startup:.2f} s), YCB library preparation, scene building with physics",
         "settling, rendering, PNG encoding, grasp demonstrations where *demos* is on, and writing the MCAP file.",
         "*Bare img/s* is getCameraImage alone on the very same scenes and views, rebuilt in this process.",
-        f"YCB: {ycb_note}.", "",
+        f"YCB: {ycb_note}.",
+        "",
         "| command | resolution | renderer | scenes x views | workers | demos | wall s | scenes/s | images/s | bare img/s (same scenes) | command / bare |",
         "|---|---|---|---|---:|---|---:|---:|---:|---:|---:|",
         *rows,

@@ -43,8 +43,10 @@ LATE_NOTE_ROWS = "the rows from there on use 1 thread (*threads* column)"
 
 def logger(name: str) -> Callable[[str], None]:
     """A progress logger to stderr, each line tagged `[name]` (pytest -s shows it as it happens)."""
+
     def log(message: str) -> None:
         print(f"[{name}] {message}", file=sys.stderr, flush=True)
+
     return log
 
 
@@ -69,8 +71,14 @@ def usable_cores() -> int:
 def cpu_model() -> str:
     cpu = "unknown CPU"
     with contextlib.suppress(OSError):
-        cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                    if line.startswith("model name")), cpu)
+        cpu = next(
+            (
+                line.split(":", 1)[1].strip()
+                for line in Path("/proc/cpuinfo").read_text().splitlines()
+                if line.startswith("model name")
+            ),
+            cpu,
+        )
     return cpu
 
 
@@ -141,7 +149,8 @@ def threads_fixture(probe_in_reason: bool = True, details: Callable[[], str] | N
         torch.set_num_threads(chosen)
         cpu, load = cpu_model(), load_average()
         report["machine"] = [
-            "## Machine", "",
+            "## Machine",
+            "",
             f"- CPU: {cpu}; cores: {os.cpu_count()} ({usable} usable by this process); "
             f"torch CPU capability: {torch.backends.cpu.get_cpu_capability()}",
             f"- load average at start (1/5/15 min): {load}",
@@ -167,13 +176,16 @@ def recheck_threads(report, after: str = LATE_NOTE_ROWS) -> None:
         torch.set_num_threads(1)
         report.setdefault("late_notes", []).append(
             f"- The cores became busy during the run (exp over 64k floats {1e6 * many:.0f} us with {current} threads vs "
-            f"{1e6 * one:.0f} us with 1): {after}.")
+            f"{1e6 * one:.0f} us with 1): {after}."
+        )
 
 
 def threads_row_note() -> str:
     """The notes line of benches whose rows carry a *threads* column (load average read now, at the end)."""
-    return (f"- *threads*: the torch threads a row ran with (in this process); wall clock on a possibly shared "
-            f"machine (load average at the end: {load_average()}).")
+    return (
+        f"- *threads*: the torch threads a row ran with (in this process); wall clock on a possibly shared "
+        f"machine (load average at the end: {load_average()})."
+    )
 
 
 # --- FLOP counting --------------------------------------------------------------------------------
