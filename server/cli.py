@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING
 
 from shared.cli import ArgumentParser, positive_int, run_command
 from shared.errors import UserError
+from shared.files import atomic_write_text
 from shared.processes import stop_group
 from shared.transport import (
     ServerTLS,
@@ -197,40 +198,63 @@ def transport(args, run_dir: Path, clients: int) -> tuple[ServerTLS | None, list
     return tls, keys
 
 
-def serve(args) -> int:
+def resumed_run(args) -> tuple[Path, dict, ServerTLS | None, list[SiteKey], int, Path | None]:
+    run_dir = args.resume
+    saved = run_dir / "federation.json"
+    if not saved.is_file():
+        raise UserError(f"--resume: {run_dir} holds no federated run (no federation.json)")
+    settings = json.loads(saved.read_text())
+    tls, keys = transport(args, run_dir, int(settings["clients"]))
+    return (run_dir, settings, tls, keys, *last_round(run_dir))
+
+
+def new_run(args) -> tuple[Path, dict, ServerTLS | None, list[SiteKey], int, Path | None]:
     from shared.federation import load_federation
 
-    if args.resume is not None:
-        run_dir = args.resume
-        saved = run_dir / "federation.json"
-        if not saved.is_file():
-            raise UserError(f"--resume: {run_dir} holds no federated run (no federation.json)")
-        settings = json.loads(saved.read_text())
-        tls, keys = transport(args, run_dir, int(settings["clients"]))
-        offset, checkpoint = last_round(run_dir)
-    else:
-        if args.federation is None:
-            raise UserError("give --federation FILE (or --resume DIR)")
-        fed = load_federation(args.federation, preset=args.preset, rounds=args.rounds)
-        run_dir = args.run_dir
-        if (run_dir / "federation.json").exists():
-            raise UserError(f"{run_dir} already holds a federated run; use --resume {run_dir} or a new --run-dir")
-        tls, keys = transport(args, run_dir, fed.clients)
-        run_dir.mkdir(parents=True, exist_ok=True)
-        settings = {
-            "name": fed.name,
-            "preset": fed.preset,
-            "rounds": fed.rounds,
-            "clients": fed.clients,
-            "min-clients": fed.min_clients,
-            "round-timeout": float(fed.round_timeout),
-            "eval-every": fed.eval_every,
-            "eval-data": ",".join(str(p.resolve()) for p in args.eval_data),
-            "views": args.views,
-            "seed": args.seed,
-        }
-        (run_dir / "federation.json").write_text(json.dumps(settings, indent=2))
-        offset, checkpoint = 0, None
+    if args.federation is None:
+        raise UserError("give --federation FILE (or --resume DIR)")
+    fed = load_federation(args.federation, preset=args.preset, rounds=args.rounds)
+    run_dir = args.run_dir
+    if (run_dir / "federation.json").exists():
+        raise UserError(f"{run_dir} already holds a federated run; use --resume {run_dir} or a new --run-dir")
+    tls, keys = transport(args, run_dir, fed.clients)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    settings = {
+        "name": fed.name,
+        "preset": fed.preset,
+        "rounds": fed.rounds,
+        "clients": fed.clients,
+        "min-clients": fed.min_clients,
+        "round-timeout": float(fed.round_timeout),
+        "eval-every": fed.eval_every,
+        "eval-data": ",".join(str(p.resolve()) for p in args.eval_data),
+        "views": args.views,
+        "seed": args.seed,
+    }
+    atomic_write_text(run_dir / "federation.json", json.dumps(settings, indent=2))
+    return run_dir, settings, tls, keys, 0, None
+
+
+def submit_and_wait(env: dict[str, str], run_config: dict) -> tuple[str | None, int]:
+    """Submit the run to the SuperLink (`flwr run`) and wait for its final status."""
+    overrides = " ".join(f"{k}={json.dumps(v)}" for k, v in run_config.items())
+    before = set(list_runs(env))
+    flwr = Path(sys.executable).parent / "flwr"
+    submitted = subprocess.run(
+        [str(flwr), "run", str(APP_DIR), "local", "--stream", "--run-config", overrides], env=env
+    )
+    status, deadline = None, time.monotonic() + 60
+    while time.monotonic() < deadline:
+        found = [st for rid, st in list_runs(env).items() if rid not in before]
+        status = found[0] if found else None
+        if status is not None and status.startswith("finished"):
+            break
+        time.sleep(1)
+    return status, submitted.returncode
+
+
+def serve(args) -> int:
+    run_dir, settings, tls, keys, offset, checkpoint = resumed_run(args) if args.resume is not None else new_run(args)
     if offset >= settings["rounds"]:
         print(f"server: {run_dir} already finished {offset} rounds", file=sys.stderr)
         return 0
@@ -245,24 +269,11 @@ def serve(args) -> int:
     if tls is not None:
         register_sites(run_dir, tls, keys)
     env = flwr_env(run_dir, dial_host(args.host), args.port, tls)
-    bindir = Path(sys.executable).parent
     superlink = start_superlink(run_dir, args.host, args.port, tls, env)
     try:
-        overrides = " ".join(f"{k}={json.dumps(v)}" for k, v in run_config.items())
-        before = set(list_runs(env))
-        submitted = subprocess.run(
-            [str(bindir / "flwr"), "run", str(APP_DIR), "local", "--stream", "--run-config", overrides], env=env
-        )
-        ours = lambda: [st for rid, st in list_runs(env).items() if rid not in before]  # noqa: E731
-        status, deadline = None, time.monotonic() + 60
-        while time.monotonic() < deadline:
-            found = ours()
-            status = found[0] if found else None
-            if status is not None and status.startswith("finished"):
-                break
-            time.sleep(1)
+        status, code = submit_and_wait(env, run_config)
         if status != "finished:completed":
-            print(f"server: the run ended as {status!r} (flwr run exited {submitted.returncode})", file=sys.stderr)
+            print(f"server: the run ended as {status!r} (flwr run exited {code})", file=sys.stderr)
             return 1
         print(f"server: {settings['rounds']} rounds completed; checkpoints in {run_dir / 'rounds'}", file=sys.stderr)
         return 0

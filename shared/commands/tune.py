@@ -39,14 +39,7 @@ def run(args) -> int:
     from shared.config.policy import save_policy_config
     from shared.errors import UserError
     from shared.evaluation.planner import model_planner_factory
-    from shared.evaluation.tuning import (
-        held_out_records,
-        history,
-        plot_history,
-        suggest,
-        tune,
-    )
-    from shared.files import atomic_write_json
+    from shared.evaluation.tuning import held_out_records, plot_history, suggest, tune
     from shared.grasp.model import load_grasp_model
     from shared.nerf.run import default_device
     from shared.presets import get_preset
@@ -80,20 +73,18 @@ def run(args) -> int:
     best = suggest(study.best_trial, preset.policy)
     save_policy_config(best, args.out)
     stem = args.out.with_suffix("")
-    atomic_write_json(
-        Path(f"{stem}-history.json"),
-        {
-            "grasp_model": str(args.grasp_model),
-            "data": str(args.data),
-            "scenes": len(records),
-            "repeats": args.repeats,
-            "seed": args.seed,
-            "objective": "strict_success",
-            "best_value": study.best_value,
-            "best": best.to_dict(),
-            "trials": history(study),
-        },
-    )
+    save_history(Path(f"{stem}-history.json"), args, study, best, len(records))
     plot_history(study, Path(f"{stem}-history.png"))
     print(f"tune: best strict success {study.best_value:.2f} after {args.trials} trials -> {args.out}", file=sys.stderr)
     return 0
+
+
+def save_history(path: Path, args, study, best, scenes: int) -> None:
+    from shared.evaluation.tuning import history
+    from shared.files import atomic_write_json
+
+    atomic_write_json(path, {
+        "grasp_model": str(args.grasp_model), "data": str(args.data), "scenes": scenes, "repeats": args.repeats,
+        "seed": args.seed, "objective": "strict_success", "best_value": study.best_value, "best": best.to_dict(),
+        "trials": history(study),
+    })  # fmt: skip

@@ -43,37 +43,29 @@ def run_federation(
     with open(log_path, "ab") as log:
         server = subprocess.Popen(server_cmd, stdout=log, stderr=subprocess.STDOUT)
         clients = [
-            subprocess.Popen(
-                [
-                    str(bindir / "client"),
-                    "--scenario",
-                    site,
-                    "--seed",
-                    "0",
-                    "--superlink",
-                    f"127.0.0.1:{port}",
-                    "--data-dir",
-                    str(data_dir),
-                    "--port",
-                    str(spare_loopback_port()),
-                    *extra,
-                ],
-                stdout=log,
-                stderr=subprocess.STDOUT,
-            )
+            subprocess.Popen(_client_command(bindir, site, port, data_dir, extra), stdout=log, stderr=subprocess.STDOUT)
             for site in sites
         ]
         try:
             code = server.wait()
         finally:
-            for proc in [server, *clients]:
-                if proc.poll() is None:
-                    proc.terminate()
-            for proc in [server, *clients]:
-                try:
-                    proc.wait(timeout=60)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
+            _stop_all([server, *clients])
     if code != 0 or not final.exists():
         raise UserError(f"the {name} federation did not complete (server exit code {code}); see {log_path}")
     return final
+
+
+def _client_command(bindir: Path, site: str, port: int, data_dir: Path, extra: list[str]) -> list[str]:
+    return [str(bindir / "client"), "--scenario", site, "--seed", "0", "--superlink", f"127.0.0.1:{port}",
+            "--data-dir", str(data_dir), "--port", str(spare_loopback_port()), *extra]  # fmt: skip
+
+
+def _stop_all(procs: list[subprocess.Popen]) -> None:
+    for proc in procs:
+        if proc.poll() is None:
+            proc.terminate()
+    for proc in procs:
+        try:
+            proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            proc.kill()

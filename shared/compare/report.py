@@ -123,7 +123,6 @@ def curves(run_dir: Path, backbones: tuple[str, ...]) -> Path | None:
 def write_report(run_dir: Path, preset: Preset, backbones: tuple[str, ...]) -> Path:
     from shared.files import atomic_write_bytes
 
-    timings = _load(run_dir / "timings.json") or {}
     lines = [
         "# pool / pool-fed / fed comparison",
         "",
@@ -150,7 +149,14 @@ def write_report(run_dir: Path, preset: Preset, backbones: tuple[str, ...]) -> P
     lines += ["## Results", ""]
     for number, metric, title in TABLES:
         lines += table(run_dir, backbones, number, metric, title)
-    lines += [
+    lines += _wall_time(_load(run_dir / "timings.json") or {}) + _pictures(run_dir, backbones)
+    path = run_dir / "report.md"
+    atomic_write_bytes(path, "\n".join(lines).encode())
+    return path
+
+
+def _wall_time(timings: dict[str, float]) -> list[str]:
+    return [
         "## Wall time",
         "",
         "| stage | seconds |",
@@ -160,9 +166,11 @@ def write_report(run_dir: Path, preset: Preset, backbones: tuple[str, ...]) -> P
         "",
         "From `timings.json` (stages skipped on a resume keep their first time).",
         "",
-        "## Pictures",
-        "",
     ]
+
+
+def _pictures(run_dir: Path, backbones: tuple[str, ...]) -> list[str]:
+    lines = ["## Pictures", ""]
     plot = curves(run_dir, backbones)
     if plot is not None:
         lines += ["Training curves:", "", f"![training curves]({plot.name})", ""]
@@ -183,9 +191,7 @@ def write_report(run_dir: Path, preset: Preset, backbones: tuple[str, ...]) -> P
                 f"![{b} landscape]({land.relative_to(run_dir)})",
                 "",
             ]
-    path = run_dir / "report.md"
-    atomic_write_bytes(path, "\n".join(lines).encode())
-    return path
+    return lines
 
 
 def tables_text(run_dir: Path) -> str:

@@ -274,11 +274,7 @@ def evaluate_scenarios(
     `scoring.mean_over_scenarios`. `on_episode(repeat, result)` sees every episode."""
     from tqdm import tqdm
 
-    names = list(dict.fromkeys(scenarios))
-    if not names:
-        raise ValueError("no scenarios to evaluate")
-    if scenes < 1 or repeats < 1:
-        raise ValueError(f"scenes and repeats must be >= 1, got {scenes} and {repeats}")
+    names = _checked(scenarios, scenes, repeats)
     configs = {
         s: [
             EpisodeConfig(s, i, seed if scene_seed is None else scene_seed, width, height, renderer, ycb_root)
@@ -286,11 +282,7 @@ def evaluate_scenarios(
         ]
         for s in names
     }
-    ycb = None
-    if any(get_scenario(s).object_set == "ycb" for s in names):
-        from scenarios.generate import prepare_ycb
-
-        ycb = prepare_ycb(resolve_ycb_root(ycb_root))  # reports each object's fallbacks once
+    ycb = _shared_ycb(names, ycb_root)
     if record_dir is not None:
         Path(record_dir).mkdir(parents=True, exist_ok=True)
     per_scenario: dict[str, Any] = {}
@@ -314,6 +306,24 @@ def evaluate_scenarios(
         "scenarios": {s: _public(v) for s, v in per_scenario.items()},
         "mean": _public(mean_over_scenarios(list(per_scenario.values()))),
     }
+
+
+def _checked(scenarios: Sequence[str], scenes: int, repeats: int) -> list[str]:
+    names = list(dict.fromkeys(scenarios))
+    if not names:
+        raise ValueError("no scenarios to evaluate")
+    if scenes < 1 or repeats < 1:
+        raise ValueError(f"scenes and repeats must be >= 1, got {scenes} and {repeats}")
+    return names
+
+
+def _shared_ycb(names: list[str], ycb_root: str | None) -> YcbLibrary | None:
+    """One YCB library for all episodes (it reports each object's fallbacks once)."""
+    if not any(get_scenario(s).object_set == "ycb" for s in names):
+        return None
+    from scenarios.generate import prepare_ycb
+
+    return prepare_ycb(resolve_ycb_root(ycb_root))
 
 
 def _one_episode(

@@ -64,8 +64,8 @@ def matrix_to_quat(m: np.ndarray) -> np.ndarray:
     else:
         s = 2.0 * np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
         q = [(m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s, (m[1, 0] - m[0, 1]) / s]
-    q = quat_normalize(np.array(q))
-    return -q if q[3] < 0 else q
+    qn = quat_normalize(np.array(q))
+    return -qn if qn[3] < 0 else qn
 
 
 def axis_angle_to_quat(axis: np.ndarray, angle: float) -> np.ndarray:

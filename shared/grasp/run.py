@@ -13,7 +13,7 @@ from pathlib import Path
 
 import torch
 
-from shared.config.grasp import VARIANTS
+from shared.config.grasp import VARIANTS, GraspTrainConfig
 from shared.dataset.reader import fingerprint
 from shared.errors import UserError
 from shared.grasp.data import GraspSampleDataset
@@ -100,33 +100,19 @@ def train_grasp_run(
         "backbone": str(backbone) if backbone else None,
         "vit_weights": str(vit_weights) if vit_weights else None,
     }
-    config = start_or_resume(
-        run_dir,
-        resume,
-        fresh,
-        ("data_fingerprints", "views", "preset", "variant"),
-        "data, --views, --preset or --variant",
-    )
+    matching = ("data_fingerprints", "views", "preset", "variant")
+    config = start_or_resume(run_dir, resume, fresh, matching, "data, --views, --preset or --variant")
     total, seed = config["total_steps"], config["seed"]
     dataset.seed = seed
-    model, info = _initial_model(
-        variant,
-        views,
-        preset,
-        Path(config["backbone"]) if config["backbone"] else None,
-        Path(config["vit_weights"]) if config["vit_weights"] else None,
-        seed,
-    )
+    stored = {k: Path(config[k]) if config[k] else None for k in ("backbone", "vit_weights")}
+    model, info = _initial_model(variant, views, preset, stored["backbone"], stored["vit_weights"], seed)
     model.to(device)
     optimizer = make_optimizer(model, cfg)
     checkpoints = _GraspCheckpoints(
         model, {"preset": preset.name, "total_steps": total, "data_fingerprints": fingerprints, **info}, device
     )
     per_epoch = steps_per_epoch(len(dataset), cfg.batch_size, drop_last=True)  # whole batches only
-    loop = LoopConfig(
-        total, per_epoch, cfg.log_every, cfg.checkpoint_every, f"train-grasp {variant}", postfix=(("loss", ".3f"),)
-    )
-    run = TrainingRun(run_dir, loop, optimizer, checkpoints)
+    run = TrainingRun(run_dir, _loop_config(cfg, total, per_epoch, variant), optimizer, checkpoints)
     if resume:
         run.resume()
 
@@ -140,3 +126,9 @@ def train_grasp_run(
         step_fn,
     )
     return checkpoints.save(run_dir / "model", step)
+
+
+def _loop_config(cfg: GraspTrainConfig, total: int, per_epoch: int, variant: str) -> LoopConfig:
+    return LoopConfig(
+        total, per_epoch, cfg.log_every, cfg.checkpoint_every, f"train-grasp {variant}", postfix=(("loss", ".3f"),)
+    )

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import torch
 
+from shared.config.nerf import TrainConfig
 from shared.dataset.reader import fingerprint
 from shared.nerf.checkpoints import load_backbone, save_backbone
 from shared.nerf.data import ViewSampleDataset
@@ -75,16 +76,9 @@ def train_run(
     fingerprints = [fingerprint(p) for p in data]
     total = steps if steps is not None else (epochs * per_epoch if epochs is not None else cfg.steps)
     fresh = {
-        "preset": preset.name,
-        "views": views,
-        "seed": seed,
-        "data": [str(p) for p in data],
-        "data_fingerprints": fingerprints,
+        **_run_settings(preset, views, seed, data, fingerprints, vit_weights),
         "total_steps": total,
         "steps_per_epoch": per_epoch,
-        "train": asdict(cfg),
-        "nerf": preset.nerf.to_dict(),
-        "vit_weights": str(vit_weights) if vit_weights else None,
     }
     config = start_or_resume(
         run_dir, resume, fresh, ("data_fingerprints", "views", "preset"), "data, --views or --preset"
@@ -104,8 +98,34 @@ def train_run(
         "vit_pretrained": vit_report is not None,
     }
     checkpoints = _BackboneCheckpoints(model, sidecar, per_epoch, device)
+    run = TrainingRun(run_dir, _loop_config(cfg, total, per_epoch), optimizer, checkpoints)
+    if resume:
+        run.resume()
+    step_fn = step_function(model, optimizer, cfg, seed=seed, total_steps=total, device=device)
+    step = run.run(
+        lambda epoch, start: epoch_loader(dataset, cfg.batch_size, cfg.workers, seed, epoch, start_batch=start), step_fn
+    )
+    return checkpoints.save(run_dir / "model", step)
+
+
+def _run_settings(
+    preset: Preset, views: int, seed: int, data: list[Path], fingerprints: list[str], vit_weights: Path | None
+) -> dict:
+    return {
+        "preset": preset.name,
+        "views": views,
+        "seed": seed,
+        "data": [str(p) for p in data],
+        "data_fingerprints": fingerprints,
+        "train": asdict(preset.nerf_train),
+        "nerf": preset.nerf.to_dict(),
+        "vit_weights": str(vit_weights) if vit_weights else None,
+    }
+
+
+def _loop_config(cfg: TrainConfig, total: int, per_epoch: int) -> LoopConfig:
     rays = cfg.rays_per_sample * cfg.batch_size
-    loop = LoopConfig(
+    return LoopConfig(
         total,
         per_epoch,
         cfg.log_every,
@@ -114,14 +134,6 @@ def train_run(
         postfix=(("loss", ".4f"), ("psnr_fine", ".1f")),
         summarise=lambda w: _rays_per_second(w, rays),
     )
-    run = TrainingRun(run_dir, loop, optimizer, checkpoints)
-    if resume:
-        run.resume()
-    step_fn = step_function(model, optimizer, cfg, seed=seed, total_steps=total, device=device)
-    step = run.run(
-        lambda epoch, start: epoch_loader(dataset, cfg.batch_size, cfg.workers, seed, epoch, start_batch=start), step_fn
-    )
-    return checkpoints.save(run_dir / "model", step)
 
 
 def _rays_per_second(window: list[dict], rays_per_step: int) -> dict[str, float]:
