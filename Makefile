@@ -18,11 +18,12 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e '.[test,lint]'
 	touch $(STAMP)
 
-# Style, formatting, the layers of ARCHITECTURE.md (import-linter contracts in pyproject.toml) and types.
+# Style, formatting, the layers of ARCHITECTURE.md (import-linter contracts in pyproject.toml) and types (mypy).
 lint: install
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 	$(VENV)/bin/lint-imports --no-cache
+	$(VENV)/bin/mypy
 
 test: install
 	$(PY) -m pytest -q

@@ -7,10 +7,10 @@ Flower starts this in a fresh process per message, so the site's data lives on d
 from __future__ import annotations
 
 import time
-from collections import OrderedDict
 from pathlib import Path
+from typing import cast
 
-from flwr.app import Array, ArrayRecord, Context, Message, MetricRecord, RecordDict
+from flwr.app import ArrayRecord, ConfigRecord, Context, Message, MetricRecord, RecordDict
 from flwr.clientapp import ClientApp
 
 from client.timing import process_started_at
@@ -23,9 +23,10 @@ def train(msg: Message, context: Context) -> Message:
     from scenarios.site_data import site_datasets
     from shared.nerf.site_round import train_site_round
     from shared.presets import get_preset
+    from shared.weights import array_record
 
     entered, start = time.time(), time.perf_counter()
-    node, config = context.node_config, msg.content["config"]
+    node, config = context.node_config, cast(ConfigRecord, msg.content["config"])
     fault = str(node.get("fault", ""))  # test-only: "hang" never answers, "nan" sends non-finite weights
     if fault == "hang":
         time.sleep(10**6)
@@ -34,15 +35,16 @@ def train(msg: Message, context: Context) -> Message:
     paths = site_datasets(
         str(node["scenario"]), preset, seed, Path(str(node["data-dir"])), str(node.get("ycb-root", "")) or None
     )
-    global_round = int(config["server-round"]) + int(config["round-offset"])  # 1-based
+    # the config values are ints (server/app.py, Flower's server-round): int(str(v)) == int(v)
+    global_round = int(str(config["server-round"])) + int(str(config["round-offset"]))  # 1-based
     update = train_site_round(
-        {k: v.numpy() for k, v in msg.content["arrays"].items()},
+        {k: v.numpy() for k, v in cast(ArrayRecord, msg.content["arrays"]).items()},
         preset,
         paths,
-        views=int(config["views"]),
+        views=int(str(config["views"])),
         seed=seed,
         global_round=global_round,
-        rounds=int(config["rounds"]),
+        rounds=int(str(config["rounds"])),
     )
     trained, state, result = time.time(), update.state, update.result
     if fault == "nan":
@@ -69,7 +71,7 @@ def train(msg: Message, context: Context) -> Message:
             "left-at": time.time(),
         }
     )
-    packed = ArrayRecord(OrderedDict((k, Array(v)) for k, v in update.layout.pack(state).items()))
+    packed = array_record(update.layout, state)
     return Message(content=RecordDict({"arrays": packed, "metrics": metrics}), reply_to=msg)
 
 

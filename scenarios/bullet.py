@@ -40,7 +40,8 @@ def connect(egl: bool = False) -> BulletClient:
         client = BulletClient(connection_mode=pybullet.DIRECT)
         if egl:
             loader = pkgutil.get_loader("eglRenderer")
-            if loader is None or client.loadPlugin(loader.get_filename(), "_eglRendererPlugin") < 0:
+            # typeshed types the loader as LoaderProtocol; for an installed module it is a FileLoader
+            if loader is None or client.loadPlugin(loader.get_filename(), "_eglRendererPlugin") < 0:  # type: ignore[attr-defined]
                 client.disconnect()
                 raise EGLUnavailable("the EGL renderer plugin does not load on this machine")
     return client

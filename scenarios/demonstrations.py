@@ -10,6 +10,7 @@ pre-grasp and ends at the grasp; it is time-parametrised with speed limits and s
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 
@@ -139,9 +140,12 @@ def trajectory(
     dt = settings.sample_steps * world.time_step
     samples = [start.as_array()]
     for a, b in ((start, pre), (pre, grasp)):
-        duration = max(
-            np.linalg.norm(b.position - a.position) / settings.linear_speed,
-            quat_angle(a.quaternion, b.quaternion) / settings.angular_speed,
+        duration = cast(
+            float,
+            max(
+                np.linalg.norm(b.position - a.position) / settings.linear_speed,
+                quat_angle(a.quaternion, b.quaternion) / settings.angular_speed,
+            ),
         )
         n = max(1, int(np.ceil(duration / dt)))
         for k in range(1, n + 1):
@@ -169,6 +173,7 @@ def demonstrate(
     if record["kind"] == "prism":
         candidates = prism_candidates(world, obj, record["prism"]["parts"], settings, gripper.cfg.tip_offset)
     else:
+        assert ycb is not None  # ycb objects are only built with a library
         candidates = ycb_candidates(world, obj, ycb.vertices(obj.name), settings, gripper.cfg.tip_offset)
     state = world.p.saveState()
     try:

@@ -24,6 +24,7 @@ import urllib.request
 import zipfile
 import zlib
 from pathlib import Path, PurePosixPath
+from typing import Any
 
 from tqdm import tqdm
 
@@ -188,7 +189,7 @@ def _extract(archive: Path, dest: Path) -> None:
                     if not (member.isfile() or member.isdir()):
                         raise _ArchiveError(f"refusing link or special file in archive: {member.name!r}")
                 # filter="data" exists from Python 3.11.4; members were checked above anyway
-                extra = {"filter": "data"} if hasattr(tarfile, "data_filter") else {}
+                extra: dict[str, Any] = {"filter": "data"} if hasattr(tarfile, "data_filter") else {}
                 tar.extractall(dest, members, **extra)
         elif zipfile.is_zipfile(archive):
             with zipfile.ZipFile(archive) as zf:

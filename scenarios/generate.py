@@ -10,6 +10,7 @@ from __future__ import annotations
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 
@@ -47,7 +48,8 @@ def render_scene(job: SceneJob) -> SceneData:
     spec = get_scenario(job.scenario)
     rng = scene_rng(job.seed, job.scenario, job.index)
     # Fallbacks are reported by whoever prepares the job (see `prepare_ycb`), not once per scene.
-    ycb = YcbLibrary(Path(job.ycb_root), report=False) if spec.object_set == "ycb" else None
+    # render_dataset always sets ycb_root for ycb scenarios
+    ycb = YcbLibrary(Path(cast(str, job.ycb_root)), report=False) if spec.object_set == "ycb" else None
     world = World(renderer=job.renderer)
     try:
         objects = build_scene(world, spec, rng, ycb)

@@ -82,7 +82,7 @@ def execute_grasp(
         _move(world, gripper, pose, lifted, settings.lift_speed, stop_on_contact=False)
         world.step(int(settings.hold_time / world.time_step))
         rises = {o.index: world.pose(o.body).position[2] - heights[o.index] for o in held}
-        best = max(rises, key=rises.get)
+        best = max(rises, key=rises.__getitem__)
         obj = world.object(best)
         if rises[best] >= settings.lifted_fraction * settings.lift_height and gripper.touching(obj.body):
             return GraspOutcome(True, best, "lifted")

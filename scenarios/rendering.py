@@ -41,7 +41,7 @@ def sample_light(rng: np.random.Generator) -> Light:
     elevation = np.radians(rng.uniform(30.0, 85.0))
     azimuth = rng.uniform(-np.pi, np.pi)
     d = (np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation))
-    return Light(direction=tuple(float(v) for v in d))
+    return Light(direction=(float(d[0]), float(d[1]), float(d[2])))
 
 
 class Renderer:

@@ -35,7 +35,9 @@ class ScenarioSpec:
     max_objects: int = MAX_OBJECTS
 
 
-SCENARIOS: dict[str, ScenarioSpec] = {name: ScenarioSpec(name, *name.split("-")) for name in SCENARIO_NAMES}
+SCENARIOS: dict[str, ScenarioSpec] = {
+    name: ScenarioSpec(name, name.split("-")[0], name.split("-")[1]) for name in SCENARIO_NAMES
+}
 
 
 def get_scenario(name: str) -> ScenarioSpec:
@@ -45,6 +47,7 @@ def get_scenario(name: str) -> ScenarioSpec:
 def _add(world: World, item: dict, pose: Pose, ycb: YcbLibrary | None) -> SceneObject:
     if item["kind"] == "prism":
         return world.add_prism(prisms.prism_from_record(item["prism"]), pose)
+    assert ycb is not None  # ycb objects are only chosen or recorded with a library
     return world.add_ycb(ycb, item["name"], pose)
 
 

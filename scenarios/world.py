@@ -7,6 +7,7 @@ World frame: origin at the centre of the table top, z up; the workspace is
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -16,6 +17,9 @@ from scenarios.ycb import YcbLibrary
 from shared.errors import UserError
 from shared.geometry import Pose
 from shared.geometry.workspace import Workspace
+
+if TYPE_CHECKING:
+    from scenarios.gripper import Gripper
 
 TIME_STEP = 1.0 / 240.0
 TABLE_HALF_EXTENTS = (0.75, 0.75, 0.025)
@@ -61,7 +65,7 @@ class World:
         self.table = p.createMultiBody(0.0, col, vis, basePosition=[0, 0, -TABLE_HALF_EXTENTS[2]])
         p.changeDynamics(self.table, -1, lateralFriction=1.0)
         self.objects = []
-        self.gripper = None  # scenarios.gripper.Gripper, loaded by the first grasp
+        self.gripper: Gripper | None = None  # loaded by the first grasp
 
     time_step = TIME_STEP
 

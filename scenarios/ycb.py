@@ -130,7 +130,8 @@ class RenderAsset:
 
 
 def _read_obj(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    verts, faces = [], []
+    verts: list[list[float]] = []
+    faces: list[list[int]] = []
     for line in path.read_text(errors="replace").splitlines():
         if line.startswith("v "):
             verts.append([float(v) for v in line.split()[1:4]])
@@ -183,6 +184,7 @@ def render_asset(model: YcbModel, cache: Path | None = None) -> RenderAsset:
     mesh = folder / "visual.obj"
     if not mesh.exists():
         if textured:
+            assert model.visual_mesh is not None  # textured: both visual mesh and texture
             _textured_mesh(model.visual_mesh, mesh)
         else:
             _decimated_mesh(model.visual_mesh or model.collision_mesh, mesh)

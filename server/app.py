@@ -11,15 +11,14 @@ from __future__ import annotations
 
 import logging
 import time
-from collections import OrderedDict
 from pathlib import Path
 
-from flwr.app import Array, ArrayRecord, ConfigRecord, Context, MetricRecord
+from flwr.app import ArrayRecord, ConfigRecord, Context, MetricRecord
 from flwr.serverapp import Grid, ServerApp
 from flwr.serverapp.strategy import FedAvg
 
 from server.validation import update_problem, weighted_average
-from shared.weights import Layout
+from shared.weights import Layout, array_record
 
 log = logging.getLogger("fedgrasp.server")
 app = ServerApp()
@@ -87,11 +86,7 @@ class CheckedFedAvg(FedAvg):
         averaged = weighted_average(accepted)
         total = sum(n for _, n in accepted)
         loss = sum(c["loss"] * c["num-examples"] for c in clients if c["status"] == "accepted") / total
-        return (packed_record(self.layout, averaged), MetricRecord({"loss": loss, "num-examples": total}))
-
-
-def packed_record(layout: Layout, state) -> ArrayRecord:
-    return ArrayRecord(OrderedDict((k, Array(v)) for k, v in layout.pack(state).items()))
+        return (array_record(self.layout, averaged), MetricRecord({"loss": loss, "num-examples": total}))
 
 
 def wait_for_sites(grid: Grid, expected: int, timeout: float) -> None:
@@ -126,7 +121,7 @@ def main(grid: Grid, context: Context) -> None:
         model, _ = build_model(preset, None, int(cfg["seed"]))
         state = model.state_dict()
     layout = Layout.of(state)
-    initial = packed_record(layout, state)
+    initial = array_record(layout, state)
     wait_for_sites(grid, int(cfg["clients"]), float(cfg["round-timeout"]))
     # after the start, a round needs only min-clients sites: a site that drops out does not stall the run
     strategy = CheckedFedAvg(

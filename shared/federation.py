@@ -59,7 +59,7 @@ def load_federation(path: Path, **overrides) -> Federation:
     if missing:
         raise UserError(f"{path}: missing key {missing[0]!r}")
     raw.update({k: v for k, v in overrides.items() if v is not None})
-    types = {
+    types: dict[str, type | tuple[type, ...]] = {
         "preset": str,
         "rounds": int,
         "clients": int,

@@ -127,6 +127,7 @@ class ServerTLS:
             raise UserError(
                 "TLS needs all three of --tls-ca, --tls-cert and --tls-key (python -m deploy.certs makes them)"
             )
+        assert ca is not None and cert is not None and key is not None  # all three given (checked above)
         ca_cert, server_cert = load_certificate(ca, "--tls-ca"), load_certificate(cert, "--tls-cert")
         try:
             key_obj = serialization.load_pem_private_key(require_file(key, "--tls-key").read_bytes(), password=None)

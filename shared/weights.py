@@ -76,3 +76,12 @@ def _numpy(value) -> np.ndarray:
     if hasattr(value, "detach"):
         return value.detach().cpu().numpy()
     return np.asarray(value)
+
+
+def array_record(layout: Layout, state: Mapping[str, object]):
+    """`state` packed by `layout` as the Flower `ArrayRecord` both apps send."""
+    from collections import OrderedDict
+
+    from flwr.app import Array, ArrayRecord
+
+    return ArrayRecord(OrderedDict((k, Array(v)) for k, v in layout.pack(state).items()))

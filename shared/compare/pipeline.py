@@ -43,7 +43,8 @@ def run_comparison(run_dir: Path, preset: Preset, only: tuple[str, ...], ycb_roo
     manifest = c.stage("data", c.path("data", "manifest.json"), lambda: render_data(c))
     backbones = {}
     for name in only:
-        train = (lambda: train_pool(c, manifest)) if name == "pool" else (lambda n=name: train_federated(c, n))
+        # mypy cannot infer a lambda with a default argument in a conditional expression
+        train = (lambda: train_pool(c, manifest)) if name == "pool" else (lambda n=name: train_federated(c, n))  # type: ignore[misc]
         backbones[name] = c.stage(f"{name}: backbone", c.path("backbones", f"{name}.json"), train)
     for name, backbone in backbones.items():
         c.stage(
@@ -163,7 +164,7 @@ def evaluate_nvs(c: Comparison, name: str, backbone: dict, manifest: dict) -> di
     return out
 
 
-def train_grasp(c: Comparison, name: str, backbone: dict, manifest: dict) -> dict:
+def train_grasp(c: Comparison, name: str, backbone: dict, manifest: dict) -> Path:
     from shared.grasp.run import train_grasp_run
 
     run = c.path("grasp", name)

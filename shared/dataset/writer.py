@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import IO, TYPE_CHECKING, Any
 
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
@@ -14,6 +14,9 @@ from shared.dataset import codec
 from shared.dataset import format as fmt
 from shared.dataset.scene import SceneData
 from shared.files import close_atomically, open_atomically
+
+if TYPE_CHECKING:
+    from google.protobuf.message import Message
 
 PROTO_TOPICS = {
     fmt.TOPIC_TF: codec.FrameTransform,
@@ -45,7 +48,7 @@ def encode_scene(scene: SceneData, position: int | None = None) -> list[EncodedM
     out = [EncodedMessage(fmt.TOPIC_SCENE, fmt.scene_start(i), json.dumps(scene.record, sort_keys=True).encode())]
     for v, view in enumerate(scene.views):
         t, frame = fmt.view_time(i, v), fmt.camera_frame(v)
-        msgs = {
+        msgs: dict[str, Message] = {
             fmt.TOPIC_TF: codec.transform_message(t, frame, view.world_from_camera),
             fmt.TOPIC_CALIBRATION: codec.calibration_message(t, frame, view.intrinsics),
             fmt.TOPIC_RGB: codec.image_message(t, frame, codec.encode_png(view.rgb)),
@@ -72,7 +75,7 @@ class DatasetWriter:
         self.path = Path(path)
         self.info = dict(info)
         self._tmp: Path | None = None
-        self._file = None
+        self._file: IO[bytes] | None = None
         self._writer: Writer | None = None
         self._channels: dict[str, int] = {}
         self.scenes = 0
@@ -85,6 +88,7 @@ class DatasetWriter:
 
     def _start(self, first_scene_bytes: int) -> Writer:
         # Chunks of about one scene, so reading a scene decompresses little else.
+        assert self._file is not None  # opened by __enter__
         writer = Writer(self._file, chunk_size=max(64 * 1024, first_scene_bytes), compression=CompressionType.ZSTD)
         writer.start(profile="", library="fedgrasp")
         scene_schema = writer.register_schema(
@@ -121,7 +125,7 @@ class DatasetWriter:
         self._writer.finish()
 
 
-def register_protobuf_channels(writer: Writer, topics: dict[str, type]) -> dict[str, int]:
+def register_protobuf_channels(writer: Writer, topics: dict[str, type[Message]]) -> dict[str, int]:
     """A protobuf channel per topic (one schema per message type); topic -> channel id."""
     schema_ids: dict[str, int] = {}
     channels = {}

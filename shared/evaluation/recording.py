@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import IO, TYPE_CHECKING, Any
 
 from mcap.writer import CompressionType, Writer
 
@@ -83,7 +83,7 @@ class EpisodeRecorder:
         self.info: dict[str, Any] = dict(info or {})
         self.result: dict[str, Any] = {}
         self._tmp: Path | None = None
-        self._file = None
+        self._file: IO[bytes] | None = None
         self._writer: Writer | None = None
         self._channels: dict[str, int] = {}
         self.observations = 0
@@ -99,6 +99,7 @@ class EpisodeRecorder:
 
     def _register(self) -> None:
         w = self._writer
+        assert w is not None  # started by __enter__
         scene_schema = w.register_schema(
             fmt.SCENE_SCHEMA_NAME, "jsonschema", json.dumps(fmt.SCENE_JSON_SCHEMA).encode()
         )
@@ -114,6 +115,7 @@ class EpisodeRecorder:
         close_atomically(self._file, self._tmp, self.path, self._finish if exc_type is None else None)
 
     def _finish(self) -> None:
+        assert self._writer is not None  # started by __enter__
         meta = {**self.info, **self.result, "observations": self.observations, "attempts_recorded": self.attempts}
         self._writer.add_metadata(METADATA_NAME, {k: json.dumps(v) for k, v in meta.items()})
         self._writer.finish()

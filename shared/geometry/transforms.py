@@ -6,8 +6,12 @@ Quaternions are stored (x, y, z, w), the order PyBullet and Foxglove use.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
 
 
 def quat_normalize(q: np.ndarray) -> np.ndarray:
@@ -68,10 +72,10 @@ def matrix_to_quat(m: np.ndarray) -> np.ndarray:
     return -qn if qn[3] < 0 else qn
 
 
-def axis_angle_to_quat(axis: np.ndarray, angle: float) -> np.ndarray:
-    axis = np.asarray(axis, dtype=np.float64)
-    axis = axis / np.linalg.norm(axis)
-    return np.concatenate([axis * np.sin(angle / 2.0), [np.cos(angle / 2.0)]])
+def axis_angle_to_quat(axis: ArrayLike, angle: float) -> np.ndarray:
+    unit = np.asarray(axis, dtype=np.float64)
+    unit = unit / np.linalg.norm(unit)
+    return np.concatenate([unit * np.sin(angle / 2.0), [np.cos(angle / 2.0)]])
 
 
 def quat_slerp(a: np.ndarray, b: np.ndarray, t: float) -> np.ndarray:

@@ -203,7 +203,8 @@ def load_observation(image_paths: Sequence[Path], calibration_path: Path) -> Obs
             f"image file names must be unique (calibration entries are matched by name): {', '.join(duplicates)}"
         )
     entries = load_calibration(calibration_path)
-    images, Ks, extrinsics = [], [], []
+    images: list[np.ndarray] = []
+    Ks, extrinsics = [], []
     for path in paths:
         entry = entries.get(path.name)
         if entry is None:

@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import inspect
 from collections.abc import Callable
-from typing import Literal
+from typing import Literal, cast
 
 import torch
 import torch.nn.functional as F
@@ -126,10 +126,11 @@ def embedding_jacobian(
         tp, tq = _basis_tangents(position, quaternion)
 
         def tangent(dp: torch.Tensor, dq: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-            return torch.func.jvp(embed_fn, (position, quaternion), (dp, dq))
+            return cast(tuple[torch.Tensor, torch.Tensor], torch.func.jvp(embed_fn, (position, quaternion), (dp, dq)))
 
         with torch.no_grad(), ForwardADGridSample():
-            E, J = torch.func.vmap(tangent, out_dims=(None, 0))(tp, tq)
+            # torch annotates out_dims without the None entries it accepts inside a tuple
+            E, J = torch.func.vmap(tangent, out_dims=(None, 0))(tp, tq)  # type: ignore[arg-type]
         return E, J
     if method == "double_vjp":
         return _double_vjp_jacobian(embed_fn, position, quaternion)

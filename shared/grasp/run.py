@@ -10,6 +10,7 @@ from __future__ import annotations
 import logging
 from dataclasses import asdict
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -33,7 +34,7 @@ def _initial_model(
 ) -> tuple[GraspValueModel, dict]:
     if variant == "base":
         net, report = build_model(preset, vit_weights, seed)
-        info = {"backbone": None, "vit_pretrained": report is not None}
+        info: dict[str, Any] = {"backbone": None, "vit_pretrained": report is not None}
     else:
         if backbone is None:
             raise UserError(f"--variant {variant} freezes a trained backbone: give it with --backbone")

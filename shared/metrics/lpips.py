@@ -20,7 +20,9 @@ from __future__ import annotations
 
 import importlib.util
 import os
+from collections.abc import Mapping
 from pathlib import Path
+from typing import cast
 
 import torch
 from torch import nn
@@ -65,7 +67,7 @@ def _features() -> nn.Sequential:
     return nn.Sequential(*layers, nn.MaxPool2d(3, 2))
 
 
-def _check(state: object, expected: dict[str, tuple[int, ...]], what: str, ignore: str | None = None) -> None:
+def _check(state: object, expected: Mapping[str, tuple[int, ...]], what: str, ignore: str | None = None) -> None:
     if not isinstance(state, dict):
         raise LpipsUnavailable(f"{what}: expected a state_dict, got {type(state).__name__}")
     keys = {k for k in state if not (ignore and str(k).startswith(ignore))}
@@ -81,6 +83,9 @@ def _check(state: object, expected: dict[str, tuple[int, ...]], what: str, ignor
 
 class LPIPS(nn.Module):
     """LPIPS v0.1 with an AlexNet trunk; ``forward(a, b)`` takes (N,3,H,W) images in [0, 1]."""
+
+    shift: torch.Tensor  # buffers (register_buffer below)
+    scale: torch.Tensor
 
     def __init__(self, alexnet_state: dict[str, torch.Tensor], linear_state: dict[str, torch.Tensor]) -> None:
         super().__init__()
@@ -101,7 +106,7 @@ class LPIPS(nn.Module):
         """The 5 ReLU feature maps for images ``x`` in [0, 1] (no resizing here)."""
         h = ((x * 2 - 1) - self.shift) / self.scale
         out = []
-        for i, layer in enumerate(self.features[: self.taps_at[-1] + 1]):
+        for i, layer in enumerate(cast(nn.Sequential, self.features[: self.taps_at[-1] + 1])):
             h = layer(h)
             if i in self.taps_at:
                 out.append(h)

@@ -41,6 +41,9 @@ def _resampler(channels_in: int, channels_out: int, factor: float) -> nn.Module:
 
 
 class VisualEmbedding(nn.Module):
+    mean: torch.Tensor  # buffers (register_buffer below)
+    std: torch.Tensor
+
     def __init__(self, cfg: EncoderConfig):
         super().__init__()
         self.cfg = cfg

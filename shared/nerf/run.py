@@ -109,7 +109,7 @@ def train_run(
 
 
 def _run_settings(
-    preset: Preset, views: int, seed: int, data: list[Path], fingerprints: list[str], vit_weights: Path | None
+    preset: Preset, views: int, seed: int, data: list[Path], fingerprints: list[dict], vit_weights: Path | None
 ) -> dict:
     return {
         "preset": preset.name,
