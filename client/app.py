@@ -35,16 +35,15 @@ def train(msg: Message, context: Context) -> Message:
     paths = site_datasets(
         str(node["scenario"]), preset, seed, Path(str(node["data-dir"])), str(node.get("ycb-root", "")) or None
     )
-    # the config values are ints (server/app.py, Flower's server-round): int(str(v)) == int(v)
-    global_round = int(str(config["server-round"])) + int(str(config["round-offset"]))  # 1-based
+    global_round = config_int(config, "server-round") + config_int(config, "round-offset")  # 1-based
     update = train_site_round(
         {k: v.numpy() for k, v in cast(ArrayRecord, msg.content["arrays"]).items()},
         preset,
         paths,
-        views=int(str(config["views"])),
+        views=config_int(config, "views"),
         seed=seed,
         global_round=global_round,
-        rounds=int(str(config["rounds"])),
+        rounds=config_int(config, "rounds"),
     )
     trained, state, result = time.time(), update.state, update.result
     if fault == "nan":
@@ -73,6 +72,11 @@ def train(msg: Message, context: Context) -> Message:
     )
     packed = array_record(update.layout, state)
     return Message(content=RecordDict({"arrays": packed, "metrics": metrics}), reply_to=msg)
+
+
+def config_int(config: ConfigRecord, key: str) -> int:
+    """An integer the server put in the round's config (server/app.py; Flower's own server-round)."""
+    return int(cast(int, config[key]))
 
 
 def record_update(folder: Path, name: str, state, sidecar: dict) -> None:

@@ -63,12 +63,10 @@ def build_parser() -> ArgumentParser:
 
 
 def cmd_render(args) -> int:
-    preset = get_preset(args.preset)
     job = RenderJob(
         args.scenario,
         args.out,
-        preset.name,
-        preset.render,
+        get_preset(args.preset),
         seed=args.seed,
         scenes=args.scenes,
         views=args.views,

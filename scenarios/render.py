@@ -15,9 +15,9 @@ from tqdm import tqdm
 
 from scenarios.scenario import get_scenario
 from scenarios.ycb import resolve_ycb_root
-from shared.config.render import RenderPreset
 from shared.dataset import DatasetWriter
 from shared.errors import UserError
+from shared.presets import Preset
 
 TEST_VIEWS = 9  # the 3 source + 6 target views of thesis table 3.2
 
@@ -28,8 +28,7 @@ class RenderJob:
 
     scenario: str
     out: Path
-    preset_name: str
-    render: RenderPreset
+    preset: Preset  # its image size and scene counts; its name is recorded in the file
     seed: int = 0
     scenes: int | None = None
     views: int | None = None
@@ -77,7 +76,7 @@ def render_dataset(job: RenderJob) -> Rendered:
     if spec.object_set == "ycb":
         ycb_root = resolve_ycb_root(job.ycb_root)
         prepare_ycb(ycb_root)
-    r = job.render
+    r = job.preset.render
     views = TEST_VIEWS if job.test_views else (job.views or r.views_per_scene)
     scenes = job.scenes or r.train_scenes
     jobs = [
@@ -98,7 +97,7 @@ def render_dataset(job: RenderJob) -> Rendered:
     ]
     info = {
         "scenario": spec.name,
-        "preset": job.preset_name,
+        "preset": job.preset.name,
         "seed": job.seed,
         "views_per_scene": views,
         "width": r.width,

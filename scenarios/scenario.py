@@ -35,9 +35,12 @@ class ScenarioSpec:
     max_objects: int = MAX_OBJECTS
 
 
-SCENARIOS: dict[str, ScenarioSpec] = {
-    name: ScenarioSpec(name, name.split("-")[0], name.split("-")[1]) for name in SCENARIO_NAMES
-}
+def _spec(name: str) -> ScenarioSpec:
+    object_set, arrangement = name.split("-")  # e.g. "prism-clutter"
+    return ScenarioSpec(name, object_set, arrangement)
+
+
+SCENARIOS: dict[str, ScenarioSpec] = {name: _spec(name) for name in SCENARIO_NAMES}
 
 
 def get_scenario(name: str) -> ScenarioSpec:

@@ -19,6 +19,6 @@ def site_datasets(site: str, preset: Preset, seed: int, data_dir: Path, ycb_root
     for name in site_scenarios(site):
         path = data_dir / f"{name}-{preset.name}-seed{seed}-n{r.train_scenes}-v{r.views_per_scene}.mcap"
         if not path.exists():
-            render_dataset(RenderJob(name, path, preset.name, r, seed=seed, demos=False, ycb_root=ycb_root))
+            render_dataset(RenderJob(name, path, preset, seed=seed, demos=False, ycb_root=ycb_root))
         paths.append(path)
     return paths

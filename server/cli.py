@@ -198,28 +198,24 @@ def transport(args, run_dir: Path, clients: int) -> tuple[ServerTLS | None, list
     return tls, keys
 
 
-def resumed_run(args) -> tuple[Path, dict, ServerTLS | None, list[SiteKey], int, Path | None]:
-    run_dir = args.resume
-    saved = run_dir / "federation.json"
+def resumed_settings(args) -> tuple[Path, dict]:
+    """The run directory and settings of the run `--resume` names."""
+    saved = args.resume / "federation.json"
     if not saved.is_file():
-        raise UserError(f"--resume: {run_dir} holds no federated run (no federation.json)")
-    settings = json.loads(saved.read_text())
-    tls, keys = transport(args, run_dir, int(settings["clients"]))
-    return (run_dir, settings, tls, keys, *last_round(run_dir))
+        raise UserError(f"--resume: {args.resume} holds no federated run (no federation.json)")
+    return args.resume, json.loads(saved.read_text())
 
 
-def new_run(args) -> tuple[Path, dict, ServerTLS | None, list[SiteKey], int, Path | None]:
+def new_settings(args) -> tuple[Path, dict]:
+    """The run directory and settings of a new run from `--federation` and the options."""
     from shared.federation import load_federation
 
     if args.federation is None:
         raise UserError("give --federation FILE (or --resume DIR)")
     fed = load_federation(args.federation, preset=args.preset, rounds=args.rounds)
-    run_dir = args.run_dir
-    if (run_dir / "federation.json").exists():
-        raise UserError(f"{run_dir} already holds a federated run; use --resume {run_dir} or a new --run-dir")
-    tls, keys = transport(args, run_dir, fed.clients)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    settings = {
+    if (args.run_dir / "federation.json").exists():
+        raise UserError(f"{args.run_dir} already holds a federated run; use --resume {args.run_dir} or a new --run-dir")
+    return args.run_dir, {
         "name": fed.name,
         "preset": fed.preset,
         "rounds": fed.rounds,
@@ -231,8 +227,6 @@ def new_run(args) -> tuple[Path, dict, ServerTLS | None, list[SiteKey], int, Pat
         "views": args.views,
         "seed": args.seed,
     }
-    atomic_write_text(run_dir / "federation.json", json.dumps(settings, indent=2))
-    return run_dir, settings, tls, keys, 0, None
 
 
 def submit_and_wait(env: dict[str, str], run_config: dict) -> tuple[str | None, int]:
@@ -254,7 +248,12 @@ def submit_and_wait(env: dict[str, str], run_config: dict) -> tuple[str | None, 
 
 
 def serve(args) -> int:
-    run_dir, settings, tls, keys, offset, checkpoint = resumed_run(args) if args.resume is not None else new_run(args)
+    run_dir, settings = resumed_settings(args) if args.resume is not None else new_settings(args)
+    tls, keys = transport(args, run_dir, int(settings["clients"]))  # checked before anything is written
+    if args.resume is None:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(run_dir / "federation.json", json.dumps(settings, indent=2))
+    offset, checkpoint = last_round(run_dir) if args.resume is not None else (0, None)
     if offset >= settings["rounds"]:
         print(f"server: {run_dir} already finished {offset} rounds", file=sys.stderr)
         return 0

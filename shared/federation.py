@@ -9,7 +9,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from shared.errors import UserError
-from shared.files import atomic_write_text
+from shared.files import atomic_write_text, read_user_file
 from shared.scenario_names import SITE_SCENARIOS
 
 
@@ -46,11 +46,10 @@ FIELDS = tuple(f.name for f in dataclasses.fields(Federation) if f.name != "name
 def load_federation(path: Path, **overrides) -> Federation:
     """Read a federation file; `overrides` (e.g. preset, rounds from the command line) win."""
     path = Path(path)
+    text = read_user_file(path, "federation file")
     try:
-        raw = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise UserError(f"federation file not found: {path}") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
         raise UserError(f"{path} is not valid TOML ({e})") from None
     unknown = sorted(set(raw) - set(FIELDS))
     if unknown:

@@ -15,6 +15,19 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import IO, Any
 
+from shared.errors import UserError
+
+
+def read_user_file(path: Path, what: str) -> str:
+    """The text of a file the user named (`what` says what it is); a missing or unreadable one is
+    a one-line `UserError`."""
+    try:
+        return Path(path).read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise UserError(f"{what} not found: {path}") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise UserError(f"cannot read {what} {path}: {e}".splitlines()[0]) from None
+
 
 def temporary_name(path: Path) -> Path:
     """A fresh, empty temporary file beside `path` (its folder is created if missing)."""

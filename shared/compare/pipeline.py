@@ -14,6 +14,7 @@ Run directory:
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import ClassVar
 
@@ -43,8 +44,7 @@ def run_comparison(run_dir: Path, preset: Preset, only: tuple[str, ...], ycb_roo
     manifest = c.stage("data", c.path("data", "manifest.json"), lambda: render_data(c))
     backbones = {}
     for name in only:
-        # mypy cannot infer a lambda with a default argument in a conditional expression
-        train = (lambda: train_pool(c, manifest)) if name == "pool" else (lambda n=name: train_federated(c, n))  # type: ignore[misc]
+        train = partial(train_pool, c, manifest) if name == "pool" else partial(train_federated, c, name)
         backbones[name] = c.stage(f"{name}: backbone", c.path("backbones", f"{name}.json"), train)
     for name, backbone in backbones.items():
         c.stage(
@@ -81,8 +81,7 @@ def render_data(c: Comparison) -> dict:
                 RenderJob(
                     s,
                     path,
-                    p.name,
-                    p.render,
+                    p,
                     seed=TEST_SEED,
                     scenes=p.render.test_scenes,
                     test_views=True,
@@ -93,7 +92,7 @@ def render_data(c: Comparison) -> dict:
         tests[s] = str(path)
     grasp = data / "grasp-prism-simple.mcap"
     if not grasp.exists():
-        render_dataset(RenderJob("prism-simple", grasp, p.name, p.render, seed=GRASP_SEED, ycb_root=c.ycb_root))
+        render_dataset(RenderJob("prism-simple", grasp, p, seed=GRASP_SEED, ycb_root=c.ycb_root))
     manifest = {"sites": sites, "test": tests, "grasp": str(grasp)}
     atomic_write_json(c.path("data", "manifest.json"), manifest)
     return manifest

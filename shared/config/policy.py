@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from shared.errors import UserError
-from shared.files import atomic_write_bytes
+from shared.files import atomic_write_bytes, read_user_file
 
 
 @dataclass(frozen=True)
@@ -69,12 +69,7 @@ class PolicyConfig:
 def load_policy_config(path: Path) -> PolicyConfig:
     """Read a TOML file of top-level `key = value` lines (keys: the PolicyConfig fields)."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise UserError(f"policy config not found: {path}") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise UserError(f"cannot read policy config {path}: {e}".splitlines()[0]) from None
+    text = read_user_file(path, "policy config")
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:

@@ -37,7 +37,7 @@ import numpy as np
 import torch
 
 from shared.errors import UserError
-from shared.files import atomic_write_bytes
+from shared.files import atomic_write_bytes, read_user_file
 from shared.geometry.camera import CameraIntrinsics
 from shared.geometry.transforms import Pose
 
@@ -149,12 +149,7 @@ def _parse_entry(entry: Any, index: int, path: Path) -> CameraCalibration:
 def load_calibration(path: Path) -> dict[str, CameraCalibration]:
     """The validated entries of a calibration file, by image file name."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise UserError(f"calibration file not found: {path}") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise UserError(f"cannot read calibration file {path}: {e}".splitlines()[0]) from None
+    text = read_user_file(path, "calibration file")
     try:
         data = json.loads(text)
     except json.JSONDecodeError as e:
