@@ -21,6 +21,7 @@ app = ClientApp()
 @app.train()
 def train(msg: Message, context: Context) -> Message:
     from scenarios.site_data import site_datasets
+    from shared.federation import site_sampling_seed
     from shared.nerf.site_round import train_site_round
     from shared.presets import get_preset
     from shared.weights import array_record
@@ -31,17 +32,20 @@ def train(msg: Message, context: Context) -> Message:
     if fault == "hang":
         time.sleep(10**6)
     preset = get_preset(str(config["preset"]))
-    seed = int(node.get("seed", 0))
+    data_seed = int(node.get("seed", 0))
     paths = site_datasets(
-        str(node["scenario"]), preset, seed, Path(str(node["data-dir"])), str(node.get("ycb-root", "")) or None
+        str(node["scenario"]), preset, data_seed, Path(str(node["data-dir"])), str(node.get("ycb-root", "")) or None
     )
+    # this site's index: `client --site-index` if given, else the one the server assigned (server/app.py)
+    site_index = int(cast(int, node["site-index"])) if "site-index" in node else config_int(config, "site-index")
+    sampling_seed = site_sampling_seed(config_int(config, "seed"), site_index)
     global_round = config_int(config, "server-round") + config_int(config, "round-offset")  # 1-based
     update = train_site_round(
         {k: v.numpy() for k, v in cast(ArrayRecord, msg.content["arrays"]).items()},
         preset,
         paths,
         views=config_int(config, "views"),
-        seed=seed,
+        seed=sampling_seed,
         global_round=global_round,
         rounds=config_int(config, "rounds"),
     )
@@ -63,6 +67,8 @@ def train(msg: Message, context: Context) -> Message:
             "train-seconds": result.data_seconds + result.compute_seconds,
             "client-seconds": time.perf_counter() - start,
             "data-share": result.data_seconds / max(1e-9, result.data_seconds + result.compute_seconds),
+            "site-index": site_index,
+            "sampling-seed": sampling_seed,
             # wall-clock stamps for the round-overhead breakdown (tests/bench/bench_federation.py)
             "process-started-at": process_started_at(),
             "entered-at": entered,

@@ -20,6 +20,13 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--superlink", default="127.0.0.1:9092", help="HOST:PORT of the server's SuperLink")
     p.add_argument("--data-dir", type=Path, default=Path("site-data"), help="where the site's rendered data is cached")
     p.add_argument("--seed", type=int, default=0, help="seed of the site's scenes (default: 0)")
+    p.add_argument(
+        "--site-index",
+        type=int,
+        metavar="N",
+        help="this site's index in the federation: its training draws use a seed derived from the server's --seed "
+        "and N (default: the server numbers the sites in the order of their node ids; give all sites one or none)",
+    )
     p.add_argument("--preset", help="render the site's data for this preset now, before joining")
     p.add_argument("--port", type=positive_int, default=9094, help="local port of this SuperNode (default: 9094)")
     p.add_argument(
@@ -67,6 +74,8 @@ def serve(args) -> int:
 
         site_datasets(args.scenario, get_preset(args.preset), args.seed, data_dir, ycb_root or None)
     node_config = f"scenario='{args.scenario}' data-dir='{data_dir}' seed={args.seed} ycb-root='{ycb_root}'"
+    if args.site_index is not None:
+        node_config += f" site-index={args.site_index}"
     if args.record_updates:
         node_config += f" record-updates='{args.record_updates.resolve()}'"
     if args.fault:

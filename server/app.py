@@ -13,7 +13,7 @@ import logging
 import time
 from pathlib import Path
 
-from flwr.app import ArrayRecord, ConfigRecord, Context, MetricRecord
+from flwr.app import ArrayRecord, ConfigRecord, Context, Message, MetricRecord, RecordDict
 from flwr.serverapp import Grid, ServerApp
 from flwr.serverapp.strategy import FedAvg
 
@@ -29,23 +29,38 @@ def record_bytes(record: ArrayRecord) -> int:
 
 
 class CheckedFedAvg(FedAvg):
-    """FedAvg that validates every update and remembers each round's per-client figures."""
+    """FedAvg that validates every update and remembers each round's per-client figures.
+
+    Each site's message also carries its `site-index` (0, 1, ... in the order of the node ids first
+    seen; a new node gets the next free one), from which the site derives its own sampling seed
+    (shared.federation.site_sampling_seed): two sites holding the same data train independently.
+    """
 
     def __init__(self, layout: Layout, **kwargs):
         super().__init__(**kwargs)
         self.layout = layout  # the model travels packed (shared.weights)
         self.global_arrays: ArrayRecord | None = None
         self.rounds: dict[int, dict] = {}
+        self.site_indices: dict[int, int] = {}
 
     def configure_train(self, server_round, arrays, config, grid):
         self.global_arrays = arrays
-        messages = list(super().configure_train(server_round, arrays, config, grid))
+        messages = [self._for_site(m) for m in super().configure_train(server_round, arrays, config, grid)]
         self.rounds[server_round] = {
             "started": time.time(),
             "sent_bytes": record_bytes(arrays) * len(messages),
             "sent_to": [m.metadata.dst_node_id for m in messages],
         }
         return messages
+
+    def _for_site(self, msg: Message) -> Message:
+        """`msg` with its own config record, which names the destination's site index."""
+        node = msg.metadata.dst_node_id
+        if node not in self.site_indices:
+            self.site_indices[node] = len(self.site_indices)
+        config = ConfigRecord({**dict(msg.content[self.configrecord_key]), "site-index": self.site_indices[node]})
+        content = RecordDict({self.arrayrecord_key: msg.content[self.arrayrecord_key], self.configrecord_key: config})
+        return Message(content=content, message_type=msg.metadata.message_type, dst_node_id=node)
 
     def aggregate_train(self, server_round, replies):
         replies_at = time.time()  # every reply is in (or the round timed out)
@@ -89,16 +104,15 @@ class CheckedFedAvg(FedAvg):
         return (array_record(self.layout, averaged), MetricRecord({"loss": loss, "num-examples": total}))
 
 
-def wait_for_sites(grid: Grid, expected: int, timeout: float) -> None:
-    """Block until `expected` SuperNodes are connected (the federation file's `clients`)."""
+def wait_for_sites(grid: Grid, expected: int, timeout: float) -> list[int]:
+    """Block until `expected` SuperNodes are connected (the federation file's `clients`); their node ids."""
     deadline = time.monotonic() + timeout
-    while len(list(grid.get_node_ids())) < expected:
+    while len(nodes := list(grid.get_node_ids())) < expected:
         if time.monotonic() > deadline:
-            raise RuntimeError(
-                f"only {len(list(grid.get_node_ids()))} of {expected} sites connected within {timeout:.0f} s"
-            )
+            raise RuntimeError(f"only {len(nodes)} of {expected} sites connected within {timeout:.0f} s")
         time.sleep(1.0)
-    log.info("%d sites connected", expected)
+    log.info("%d sites connected", len(nodes))
+    return nodes
 
 
 @app.main()
@@ -122,7 +136,7 @@ def main(grid: Grid, context: Context) -> None:
         state = model.state_dict()
     layout = Layout.of(state)
     initial = array_record(layout, state)
-    wait_for_sites(grid, int(cfg["clients"]), float(cfg["round-timeout"]))
+    nodes = wait_for_sites(grid, int(cfg["clients"]), float(cfg["round-timeout"]))
     # after the start, a round needs only min-clients sites: a site that drops out does not stall the run
     strategy = CheckedFedAvg(
         layout,
@@ -131,6 +145,7 @@ def main(grid: Grid, context: Context) -> None:
         min_train_nodes=int(cfg["min-clients"]),
         min_available_nodes=int(cfg["min-clients"]),
     )
+    strategy.site_indices = {node: i for i, node in enumerate(sorted(nodes))}
     book = RoundLog(
         run_dir,
         preset,
@@ -146,7 +161,13 @@ def main(grid: Grid, context: Context) -> None:
         num_rounds=rounds - offset,
         timeout=float(cfg["round-timeout"]),
         train_config=ConfigRecord(
-            {"preset": preset.name, "rounds": rounds, "round-offset": offset, "views": int(cfg["views"])}
+            {
+                "preset": preset.name,
+                "rounds": rounds,
+                "round-offset": offset,
+                "views": int(cfg["views"]),
+                "seed": int(cfg["seed"]),
+            }
         ),
         evaluate_fn=book.after_round,
     )

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -86,3 +87,11 @@ def _toml_value(value: object) -> str:
     if isinstance(value, tuple | list):
         return "[" + ", ".join(_toml_value(v) for v in value) + "]"
     return repr(value)
+
+
+def site_sampling_seed(federation_seed: int, site_index: int) -> int:
+    """The seed of a site's training draws (scene, view and ray order): one per (federation seed,
+    site index), so sites that hold the same data (pool-fed) still train independently. Their data
+    keeps its own seed (`client --seed`)."""
+    digest = hashlib.blake2b(f"fedgrasp-site:{federation_seed}:{site_index}".encode(), digest_size=4).digest()
+    return int.from_bytes(digest, "little") & 0x7FFFFFFF

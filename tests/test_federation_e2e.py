@@ -10,22 +10,27 @@ import numpy as np
 import pytest
 from safetensors.numpy import load_file
 
+from shared.federation import site_sampling_seed
 from shared.transport import spare_loopback_port
 
 BIN = Path(sys.executable).parent
 
 
-def start_clients(tmp_path, port, n=2, record=None):
-    """n prism-simple sites (seeds 0..n-1) as real `client` processes; `record` keeps copies of their replies."""
+def start_clients(tmp_path, port, n=2, record=None, data_seeds=None, site_index=None):
+    """n prism-simple sites (data seeds 0..n-1 unless given) as real `client` processes; `record` keeps
+    copies of their replies; `site_index` (one per site, None: the server's) goes to --site-index."""
     extra = ["--record-updates", str(record)] if record else []
+    data_seeds = data_seeds or list(range(n))
+    site_index = site_index or [None] * n
     return [
         subprocess.Popen(
             [
                 str(BIN / "client"),
                 "--scenario",
                 "prism-simple",
+                *(["--site-index", str(site_index[k])] if site_index[k] is not None else []),
                 "--seed",
-                str(k),
+                str(data_seeds[k]),
                 "--superlink",
                 f"127.0.0.1:{port}",
                 "--data-dir",
@@ -67,10 +72,11 @@ def start_server(tmp_path, port, min_clients=2, **popen):
 @pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_two_sites_two_rounds(tmp_path):
+    """Two sites holding the same data (as pool-fed's do): independent sampling, a true average."""
     port = spare_loopback_port()
     run_dir, record = tmp_path / "run", tmp_path / "updates"
     server = start_server(tmp_path, port, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    clients = start_clients(tmp_path, port, record=record)
+    clients = start_clients(tmp_path, port, record=record, data_seeds=[0, 0], site_index=[7, None])
     try:
         out, _ = server.communicate(timeout=840)
     finally:
@@ -88,6 +94,20 @@ def test_two_sites_two_rounds(tmp_path):
             c["status"] == "accepted" and c["num-examples"] > 0 for c in ln["clients"]
         )
         assert ln["bytes_received"] > 0 and ln["bytes_sent"] > 0
+    # same data, but each site's own sampling seed (site 7 by --site-index, the other numbered by the server)
+    data = [sorted((tmp_path / f"site{k}").rglob("*.mcap")) for k in (0, 1)]
+    assert data[0] and [p.read_bytes() for p in data[0]] == [p.read_bytes() for p in data[1]]
+    first = lines[1]["clients"]
+    assert sorted(c["site-index"] for c in first) in ([0, 7], [1, 7])
+    seeds = {c["sampling-seed"] for c in first}
+    assert len(seeds) == 2 and all(c["sampling-seed"] == site_sampling_seed(0, c["site-index"]) for c in first)
+    assert first[0]["loss"] != first[1]["loss"]
+    round1 = [load_file(p) for p in sorted(record.glob("round-0001-*.safetensors"))]
+    averaged = load_file(run_dir / "rounds" / "round-0001.safetensors")
+    floats = [k for k, v in averaged.items() if np.issubdtype(v.dtype, np.floating)]
+    assert len(round1) == 2 and any(not np.array_equal(round1[0][k], round1[1][k]) for k in floats)
+    for update in round1:
+        assert any(not np.allclose(averaged[k], update[k], rtol=0, atol=1e-7) for k in floats)
     # the final weights are the example-weighted mean of what the two sites returned in round 2
     sent = [
         (load_file(p), json.loads(p.with_suffix(".json").read_text())["num-examples"])

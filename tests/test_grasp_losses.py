@@ -133,20 +133,46 @@ def test_trajectory_loss_is_minimal_and_flat_when_aligned():
     step_p, step_q = torch.randn(10, 3, dtype=DT, generator=gen), torch.randn(10, 4, dtype=DT, generator=gen)
     gp = (3.0 * step_p).requires_grad_(True)
     gq = (0.5 * step_q).requires_grad_(True)
-    loss = trajectory_loss(gp, gq, step_p, step_q)
+    loss = trajectory_loss(gp, gq, step_p, step_q, "mean")
     assert loss.item() == pytest.approx(-2.0)
     dp, dq = torch.autograd.grad(loss, (gp, gq))
     assert dp.abs().max() < 1e-12 and dq.abs().max() < 1e-12
-    assert trajectory_loss(-step_p, -step_q, step_p, step_q).item() == pytest.approx(2.0)
+    assert trajectory_loss(-step_p, -step_q, step_p, step_q, "mean").item() == pytest.approx(2.0)
     other_p = torch.randn(10, 3, dtype=DT, generator=gen).requires_grad_(True)
-    loss = trajectory_loss(other_p, gq, step_p, step_q)
+    loss = trajectory_loss(other_p, gq, step_p, step_q, "mean")
     assert loss.item() > -2.0 + 1e-3
     assert torch.autograd.grad(loss, other_p)[0].abs().max() > 1e-3
-    # the mean over samples: duplicating the samples changes nothing
-    assert torch.allclose(
-        trajectory_loss(gp.repeat(3, 1), gq.repeat(3, 1), step_p.repeat(3, 1), step_q.repeat(3, 1)),
-        trajectory_loss(gp, gq, step_p, step_q),
+
+
+def test_trajectory_loss_sums_over_a_pairs_perturbed_poses_as_eq_4_3():
+    gen = torch.Generator().manual_seed(6)
+    B, pairs, n = 3, 6, 5
+    step_p, step_q = (
+        torch.randn(B, pairs, n, 3, dtype=DT, generator=gen),
+        torch.randn(B, pairs, n, 4, dtype=DT, generator=gen),
     )
+    grad_p, grad_q = torch.randn_like(step_p), torch.randn_like(step_q)
+    cos = torch.nn.functional.cosine_similarity
+    by_hand = sum(  # eq. 4.3 written out: per pair, the sum over its perturbed poses; pairs and batch averaged
+        -sum(
+            float(cos(grad_p[b, t, r], step_p[b, t, r], 0) + cos(grad_q[b, t, r], step_q[b, t, r], 0)) for r in range(n)
+        )
+        for b in range(B)
+        for t in range(pairs)
+    ) / (B * pairs)
+    assert trajectory_loss(grad_p, grad_q, step_p, step_q).item() == pytest.approx(by_hand)  # "sum" is the default
+    assert trajectory_loss(grad_p, grad_q, step_p, step_q, "mean").item() == pytest.approx(by_hand / n)
+    aligned = trajectory_loss(step_p, step_q, step_p, step_q)
+    assert aligned.item() == pytest.approx(-2.0 * n)
+    # more perturbed poses per pair weigh more; more pairs or batch elements do not
+    assert trajectory_loss(*(x.repeat(1, 1, 2, 1) for x in (step_p, step_q, step_p, step_q))).item() == pytest.approx(
+        -4.0 * n
+    )
+    assert trajectory_loss(*(x.repeat(2, 3, 1, 1) for x in (step_p, step_q, step_p, step_q))).item() == pytest.approx(
+        -2.0 * n
+    )
+    with pytest.raises(ValueError, match="reduction"):
+        trajectory_loss(grad_p, grad_q, step_p, step_q, "max")
 
 
 # ---------------------------------------------------------------- grad_a Q: J, fast vs naive, weight gradients
@@ -218,7 +244,7 @@ def readout_for(width, seed=0):
 
 def fast_trajectory_loss(readout, E, J, step_p, step_q):
     _, gp, gq = value_and_pose_gradient(readout, E, J, create_graph=True)
-    return trajectory_loss(gp, gq, step_p, step_q)
+    return trajectory_loss(gp, gq, step_p, step_q, "mean")
 
 
 def check_weight_gradient_by_finite_differences(readout, embed, p, q, step_p, step_q):

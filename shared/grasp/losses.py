@@ -16,10 +16,11 @@ the rest are uniform in the workspace box with uniformly random rotations.
 Trajectory loss: for a window of consecutive demonstration poses a_t -> a_{t+1}, perturbed poses
 a_r near a_t are supervised so that grad_a Q(a_r) points along a_{t+1} - a_r: the translation
 difference and the naive linear quaternion difference (a_{t+1}'s quaternion first flipped into
-a_r's hemisphere, so that q and -q, the same rotation, give the same target). The loss is the
-mean over all samples of -(cos_t + cos_r), in [-2, 2]. The thesis's eq. 4.3 sums over the
-samples instead; the mean keeps the term on the pose loss's (batch-mean) scale whatever the
-number of windows and samples, so "weighted equally" means the same thing at every preset.
+a_r's hemisphere, so that q and -q, the same rotation, give the same target). Per pose pair
+(a_t, a_{t+1}) the loss is the thesis's eq. 4.3: the sum over the perturbed poses a_r of
+-(cos_t + cos_r), in [-2n, 2n] for n perturbations; pairs and batch elements are averaged, as
+the pose loss averages its batch. `reduction="mean"` (a measured option, GraspTrainConfig.
+trajectory_reduction) averages over the perturbations too, which divides the term by n.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from shared.config.grasp import TRAJECTORY_REDUCTIONS
 from shared.geometry.workspace import Workspace
 from shared.grasp.poses import clamp_to_box, perturbed_poses, uniform_poses
 
@@ -100,9 +102,15 @@ def trajectory_loss(
     grad_quaternion: torch.Tensor,
     step_position: torch.Tensor,
     step_quaternion: torch.Tensor,
+    reduction: str = "sum",
     eps: float = 1e-12,
 ) -> torch.Tensor:
-    """Mean over samples of -(cos(grad_t, step_t) + cos(grad_r, step_r)); inputs (..., 3) and (..., 4)."""
+    """-(cos(grad_t, step_t) + cos(grad_r, step_r)) per sample; inputs (..., n, 3) and (..., n, 4), the
+    n perturbed poses of a pose pair on the second-last axis. "sum" (eq. 4.3): summed over the n
+    samples, averaged over everything before them; "mean": averaged over all."""
+    if reduction not in TRAJECTORY_REDUCTIONS:
+        raise ValueError(f"unknown trajectory-loss reduction {reduction!r}; valid: {', '.join(TRAJECTORY_REDUCTIONS)}")
     cos_t = F.cosine_similarity(grad_position, step_position, dim=-1, eps=eps)
     cos_r = F.cosine_similarity(grad_quaternion, step_quaternion, dim=-1, eps=eps)
-    return -(cos_t + cos_r).mean()
+    per_sample = -(cos_t + cos_r)
+    return per_sample.sum(-1).mean() if reduction == "sum" else per_sample.mean()
