@@ -121,6 +121,7 @@ def main(grid: Grid, context: Context) -> None:
     from shared.checkpoint import load_checkpoint
     from shared.files import atomic_write_json
     from shared.nerf.run import build_model
+    from shared.nerf.vit import PROVENANCE_KEYS, weights_provenance
     from shared.presets import get_preset
 
     cfg = context.run_config
@@ -130,10 +131,12 @@ def main(grid: Grid, context: Context) -> None:
     rounds = int(cfg["rounds"])
     resume_from = str(cfg["resume-from"])
     if resume_from:
-        state, _ = load_checkpoint(Path(resume_from))
+        state, sidecar = load_checkpoint(Path(resume_from))
+        provenance = {k: sidecar.get(k) for k in PROVENANCE_KEYS}
     else:
-        model, _ = build_model(preset, None, int(cfg["seed"]))
-        state = model.state_dict()
+        vit_weights = str(cfg.get("vit-weights", ""))
+        model, report = build_model(preset, Path(vit_weights) if vit_weights else None, int(cfg["seed"]))
+        state, provenance = model.state_dict(), weights_provenance(report)
     layout = Layout.of(state)
     initial = array_record(layout, state)
     nodes = wait_for_sites(grid, int(cfg["clients"]), float(cfg["round-timeout"]))
@@ -154,6 +157,7 @@ def main(grid: Grid, context: Context) -> None:
         eval_every=int(cfg["eval-every"]),
         eval_data=[Path(p) for p in str(cfg["eval-data"]).split(",") if p],
         views=int(cfg["views"]),
+        provenance=provenance,
     )
     strategy.start(
         grid=grid,

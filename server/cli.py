@@ -71,8 +71,18 @@ def build_parser() -> ArgumentParser:
         default=[],
         help="held-out --test-views datasets for NVS every eval_every rounds",
     )
-    p.add_argument("--views", type=int, choices=(1, 3), default=3, help="source views of the backbone (default: 3)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the initial weights (default: 0)")
+    p.add_argument(
+        "--views", type=int, choices=(1, 3), default=1, help="source views of the backbone (default: 1, thesis 5.1)"
+    )
+    p.add_argument(
+        "--seed", type=int, default=0, help="seed of the initial weights and of the sites' sampling (default: 0)"
+    )
+    p.add_argument(
+        "--vit-weights",
+        type=Path,
+        metavar="VIT.safetensors",
+        help="pretrained ViT for the initial weights (timm key names); default: random initialisation",
+    )
     p.add_argument("--resume", type=Path, metavar="DIR", help="continue the run in DIR from its last complete round")
     return p
 
@@ -206,6 +216,16 @@ def resumed_settings(args) -> tuple[Path, dict]:
     return args.resume, json.loads(saved.read_text())
 
 
+def check_vit_weights(preset: str, path: Path) -> None:
+    """Fail here, with one line, if `path` cannot initialise the preset's ViT (not later in the ServerApp)."""
+    from shared.nerf.run import build_model
+    from shared.presets import get_preset
+
+    if not path.is_file():
+        raise UserError(f"--vit-weights: file not found: {path}")
+    build_model(get_preset(preset), path)
+
+
 def new_settings(args) -> tuple[Path, dict]:
     """The run directory and settings of a new run from `--federation` and the options."""
     from shared.federation import load_federation
@@ -215,6 +235,8 @@ def new_settings(args) -> tuple[Path, dict]:
     fed = load_federation(args.federation, preset=args.preset, rounds=args.rounds)
     if (args.run_dir / "federation.json").exists():
         raise UserError(f"{args.run_dir} already holds a federated run; use --resume {args.run_dir} or a new --run-dir")
+    if args.vit_weights is not None:
+        check_vit_weights(fed.preset, args.vit_weights)
     return args.run_dir, {
         "name": fed.name,
         "preset": fed.preset,
@@ -226,6 +248,7 @@ def new_settings(args) -> tuple[Path, dict]:
         "eval-data": ",".join(str(p.resolve()) for p in args.eval_data),
         "views": args.views,
         "seed": args.seed,
+        "vit-weights": str(args.vit_weights.resolve()) if args.vit_weights else "",
     }
 
 

@@ -20,10 +20,19 @@ class RoundLog:
     every round (`server_round` counts from 1 in this run; `offset` rounds ran before a resume)."""
 
     def __init__(
-        self, run_dir: Path, preset: Preset, offset: int, strategy, eval_every: int, eval_data: list[Path], views: int
+        self,
+        run_dir: Path,
+        preset: Preset,
+        offset: int,
+        strategy,
+        eval_every: int,
+        eval_data: list[Path],
+        views: int,
+        provenance: dict,
     ):
         self.run_dir, self.preset, self.offset, self.strategy = run_dir, preset, offset, strategy
         self.eval_every, self.eval_data, self.views = eval_every, eval_data, views
+        self.provenance = provenance  # where the initial ViT weights came from (shared.nerf.vit.weights_provenance)
         (run_dir / "rounds").mkdir(parents=True, exist_ok=True)
 
     def after_round(self, server_round: int, arrays: ArrayRecord) -> MetricRecord | None:
@@ -44,7 +53,7 @@ class RoundLog:
             "round": global_round,
             "clients": [c["node"] for c in clients if c["status"] == "accepted"],
             "examples": sum(int(c.get("num-examples", 0)) for c in clients if c["status"] == "accepted"),
-            "vit_pretrained": False,
+            **self.provenance,
         }
         save_checkpoint(self.run_dir / "rounds" / f"round-{global_round:04d}", state, sidecar)
         line = {

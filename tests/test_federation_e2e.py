@@ -1,5 +1,6 @@
 """The federation through Flower's real engine on 127.0.0.1: a server and two client processes."""
 
+import hashlib
 import json
 import subprocess
 import sys
@@ -9,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from safetensors.numpy import load_file
+from timm_checkpoint import write_timm_checkpoint
 
 from shared.federation import site_sampling_seed
 from shared.transport import spare_loopback_port
@@ -57,14 +59,23 @@ def stop(procs):
             p.kill()
 
 
-def start_server(tmp_path, port, min_clients=2, **popen):
+def start_server(tmp_path, port, min_clients=2, extra=(), **popen):
     """`server` on a 2-site, 2-round tiny federation with `min_clients`; run directory tmp_path/run."""
     fed = tmp_path / "two.toml"
     fed.write_text(
         f'preset = "tiny"\nrounds = 2\nclients = 2\nmin_clients = {min_clients}\nround_timeout = 600\neval_every = 0\n'
     )
     return subprocess.Popen(
-        [str(BIN / "server"), "--federation", str(fed), "--run-dir", str(tmp_path / "run"), "--port", str(port)],
+        [
+            str(BIN / "server"),
+            "--federation",
+            str(fed),
+            "--run-dir",
+            str(tmp_path / "run"),
+            "--port",
+            str(port),
+            *extra,
+        ],
         **popen,
     )
 
@@ -75,7 +86,10 @@ def test_two_sites_two_rounds(tmp_path):
     """Two sites holding the same data (as pool-fed's do): independent sampling, a true average."""
     port = spare_loopback_port()
     run_dir, record = tmp_path / "run", tmp_path / "updates"
-    server = start_server(tmp_path, port, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    vit = write_timm_checkpoint(tmp_path / "vit.safetensors")
+    server = start_server(
+        tmp_path, port, extra=["--vit-weights", str(vit)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
     clients = start_clients(tmp_path, port, record=record, data_seeds=[0, 0], site_index=[7, None])
     try:
         out, _ = server.communicate(timeout=840)
@@ -87,6 +101,14 @@ def test_two_sites_two_rounds(tmp_path):
         "round-0001.safetensors",
         "round-0002.safetensors",
     ]
+    # the initial weights hold the pretrained ViT, and every round's sidecar says where it came from
+    start = load_file(run_dir / "rounds" / "round-0000.safetensors")
+    pretrained = load_file(vit)
+    assert np.array_equal(start["encoder.vit.blocks.0.attn.qkv.weight"], pretrained["blocks.0.attn.qkv.weight"])
+    for n in (0, 2):
+        sidecar = json.loads((run_dir / "rounds" / f"round-{n:04d}.json").read_text())
+        assert sidecar["vit_pretrained"] and sidecar["vit_weights"] == str(vit.resolve())
+        assert sidecar["vit_sha256"] == hashlib.sha256(vit.read_bytes()).hexdigest()
     lines = [json.loads(s) for s in (run_dir / "metrics.jsonl").read_text().splitlines()]
     assert [ln["round"] for ln in lines] == [0, 1, 2]
     for ln in lines[1:]:
@@ -217,7 +239,16 @@ def test_nan_update_rejected_and_silent_site_dropped_at_the_round_timeout(tmp_pa
     try:
         start = time.monotonic()
         server = subprocess.run(
-            [str(BIN / "server"), "--federation", str(fed), "--run-dir", str(tmp_path / "run"), "--port", str(port)],
+            [
+                str(BIN / "server"),
+                "--federation",
+                str(fed),
+                "--run-dir",
+                str(tmp_path / "run"),
+                "--port",
+                str(port),
+                *extra,
+            ],
             capture_output=True,
             text=True,
             timeout=700,

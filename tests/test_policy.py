@@ -238,3 +238,28 @@ def test_cuda_matches_cpu_for_the_same_seed():
     assert gpu.positions.device.type == "cuda"
     assert torch.allclose(gpu.values.cpu(), cpu.values, atol=1e-3)  # sorted values: robust to near-ties
     assert torch.allclose(gpu.positions[0].cpu(), cpu.positions[0], atol=1e-3)
+
+
+def test_thesis_policies_ship_as_files_and_load_by_name_over_the_presets_candidates():
+    from shared.config.policy import THESIS_POLICIES, policy_path, tuned_policy_name
+
+    table_4_2 = {  # steps, lr_t, gamma_t, lr_r, gamma_r as printed in the thesis
+        "default": (32, 0.01, 0.93, 0.98, 0.95),
+        "base-grasp-1v": (27, 0.020, 0.47, 1.08, 0.76),
+        "mvnerf-grasp-1v": (21, 0.020, 0.86, 0.77, 0.92),
+        "mvnerf-dgrasp-1v": (29, 0.025, 0.90, 1.50, 0.62),
+        "base-grasp-3v": (26, 0.060, 0.44, 1.39, 0.87),
+        "mvnerf-grasp-3v": (27, 0.0028, 0.95, 1.28, 0.93),
+        "mvnerf-dgrasp-3v": (31, 0.267, 0.682, 1.284, 0.985),
+    }
+    assert set(THESIS_POLICIES) == set(table_4_2)
+    base = PolicyConfig(candidates=64, steps=8, batch=64)
+    for name, (steps, lr_t, decay_t, lr_r, decay_r) in table_4_2.items():
+        assert policy_path(name).is_file()
+        cfg = load_policy_config(name, base)
+        assert (cfg.steps, cfg.lr_t, cfg.decay_t, cfg.lr_r, cfg.decay_r) == (steps, lr_t, decay_t, lr_r, decay_r)
+        assert (cfg.candidates, cfg.batch) == (64, 64)
+    assert load_policy_config("default") == PolicyConfig()  # the thesis's untuned policy is our default
+    assert tuned_policy_name("dgrasp", 1) == "mvnerf-dgrasp-1v" and tuned_policy_name("base", 3) == "base-grasp-3v"
+    with pytest.raises(UserError, match="not found"):
+        load_policy_config("mvnerf-dgrasp-2v")

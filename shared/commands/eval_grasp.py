@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 from shared.cli import output_file, positive_int
+from shared.config.policy import THESIS_POLICIES
 from shared.scenario_names import SCENARIOS as SCENARIO_NAMES
 
 
@@ -34,7 +35,12 @@ def add_parser(sub) -> None:
     p.add_argument("--scenarios", default="all", type=scenario_list, help="all, or e.g. prism-simple,ycb-clutter")
     p.add_argument("--scenes", type=positive_int, default=20, help="test scenes per scenario (default: 20)")
     p.add_argument("--repeats", type=positive_int, default=1, help="policy repeats with seeds K, K+1, ... (default: 1)")
-    p.add_argument("--policy-config", type=Path, help="policy TOML (from `fedgrasp tune`); default: the preset's")
+    p.add_argument(
+        "--policy-config",
+        metavar="NAME|FILE",
+        help=f"policy: a thesis table 4.2 row ({', '.join(THESIS_POLICIES)}) or a TOML file (from `fedgrasp tune`); "
+        "its keys override the preset's policy (default: the preset's)",
+    )
     p.add_argument("--preset", help="image size and default policy (default: the grasp model's preset)")
     p.add_argument("--renderer", choices=("tiny", "egl"), default="tiny", help="PyBullet renderer (default: tiny)")
     p.add_argument("--ycb-root", help="YCB objects (default: $FEDGRASP_YCB_ROOT, else the per-user cache)")
@@ -47,7 +53,7 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    from shared.config.policy import load_policy_config
+    from shared.config.policy import load_policy_config, policy_path
     from shared.evaluation.episode import evaluate_scenarios
     from shared.evaluation.planner import model_planner_factory
     from shared.files import atomic_write_json
@@ -57,7 +63,7 @@ def run(args) -> int:
 
     model, sidecar = load_grasp_model(args.grasp_model, default_device())
     preset = get_preset(args.preset or sidecar.get("preset", "tiny"))
-    cfg = load_policy_config(args.policy_config) if args.policy_config else preset.policy
+    cfg = load_policy_config(args.policy_config, preset.policy) if args.policy_config else preset.policy
     result = evaluate_scenarios(
         args.scenarios,
         args.scenes,
@@ -76,6 +82,7 @@ def run(args) -> int:
         "views": model.views,
         "preset": preset.name,
         "policy": cfg.to_dict(),
+        "policy_file": str(policy_path(args.policy_config)) if args.policy_config else None,
         "scenes": args.scenes,
         "repeats": args.repeats,
         "seed": args.seed,

@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 from shared.cli import output_file, positive_int
+from shared.config.policy import THESIS_POLICIES
 
 
 def add_parser(sub) -> None:
@@ -29,7 +30,12 @@ def add_parser(sub) -> None:
         "--calibration", required=True, type=Path, help="cameras JSON: intrinsics and world_to_camera per image"
     )
     p.add_argument("--top", type=positive_int, default=5, help="poses to write, best first (default: 5)")
-    p.add_argument("--policy-config", type=Path, help="policy TOML (from `fedgrasp tune`; default: the preset's)")
+    p.add_argument(
+        "--policy-config",
+        metavar="NAME|FILE",
+        help=f"policy: a thesis table 4.2 row ({', '.join(THESIS_POLICIES)}) or a TOML file (from `fedgrasp tune`); "
+        "its keys override the preset's policy (default: the preset's)",
+    )
     p.add_argument(
         "--preset", default="paper", help="preset whose policy settings to use without --policy-config (default: paper)"
     )
@@ -39,7 +45,7 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    from shared.config.policy import load_policy_config
+    from shared.config.policy import load_policy_config, policy_path
     from shared.files import atomic_write_json
     from shared.grasp.calibration import load_observation
     from shared.grasp.model import load_grasp_model
@@ -47,7 +53,8 @@ def run(args) -> int:
     from shared.nerf.run import default_device
     from shared.presets import get_preset
 
-    cfg = load_policy_config(args.policy_config) if args.policy_config else get_preset(args.preset).policy
+    base = get_preset(args.preset).policy
+    cfg = load_policy_config(args.policy_config, base) if args.policy_config else base
     observation = load_observation(args.image, args.calibration)
     model, sidecar = load_grasp_model(args.grasp_model, default_device())
     ranked = plan_grasps(model, observation.images, observation.K, observation.camera_from_world, cfg, args.seed)
@@ -59,6 +66,7 @@ def run(args) -> int:
             "grasp_model": str(args.grasp_model),
             "images": list(observation.names),
             "policy": cfg.to_dict(),
+            "policy_file": str(policy_path(args.policy_config)) if args.policy_config else None,
             "seed": args.seed,
             "grasps": grasps_json(ranked.top(args.top)),
         },

@@ -57,6 +57,8 @@ def run(args) -> int:
     ]:
         if not path.is_file():
             raise UserError(f"file not found: {path}")
+    if args.variant != "base" and args.vit_weights is not None:
+        raise UserError("--vit-weights is for --variant base; grasp and dgrasp keep the ViT of their --backbone")
     if args.variant == "base" and args.backbone is not None:
         raise UserError("--variant base trains its backbone from scratch; --backbone is for grasp and dgrasp")
     args.run_dir.mkdir(parents=True, exist_ok=True)

@@ -1,12 +1,17 @@
 """The implicit policy's settings (thesis 3.2.4, table 4.2) and their TOML file
-(`eval-grasp --policy`, `tune`'s output): top-level `key = value` lines, one per field."""
+(`eval-grasp --policy-config`, `tune`'s output): top-level `key = value` lines, one per field.
+
+The thesis's seven policies of table 4.2 ship as files in `policies/` and load by name
+(`default`, `mvnerf-dgrasp-1v`, ...). A file's keys override a base configuration (the
+preset's): the shipped ones set the steps and optimiser settings, the preset the candidates.
+"""
 
 from __future__ import annotations
 
 import math
 import tomllib
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -66,16 +71,42 @@ class PolicyConfig:
         return asdict(self)
 
 
-def load_policy_config(path: Path) -> PolicyConfig:
-    """Read a TOML file of top-level `key = value` lines (keys: the PolicyConfig fields)."""
-    path = Path(path)
+POLICY_DIR = Path(__file__).with_name("policies")
+THESIS_POLICIES = (
+    "default",
+    "base-grasp-1v",
+    "mvnerf-grasp-1v",
+    "mvnerf-dgrasp-1v",
+    "base-grasp-3v",
+    "mvnerf-grasp-3v",
+    "mvnerf-dgrasp-3v",
+)  # thesis table 4.2, in its order
+VARIANT_POLICY = {"base": "base-grasp", "grasp": "mvnerf-grasp", "dgrasp": "mvnerf-dgrasp"}
+
+
+def tuned_policy_name(variant: str, views: int) -> str:
+    """The table 4.2 row tuned for a grasp model variant (shared.config.grasp.VARIANTS) with 1 or 3 views."""
+    return f"{VARIANT_POLICY[variant]}-{views}v"
+
+
+def policy_path(name_or_path: str | Path) -> Path:
+    """A shipped policy's file by name (THESIS_POLICIES), else the path as given."""
+    text = str(name_or_path)
+    return POLICY_DIR / f"{text}.toml" if text in THESIS_POLICIES else Path(text)
+
+
+def load_policy_config(name_or_path: str | Path, base: PolicyConfig | None = None) -> PolicyConfig:
+    """Read a policy file (a THESIS_POLICIES name or a path): top-level `key = value` lines whose
+    keys are PolicyConfig fields, overriding `base` (default: PolicyConfig())."""
+    path = policy_path(name_or_path)
     text = read_user_file(path, "policy config")
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise UserError(f"policy config {path} is not valid TOML ({e})".splitlines()[0]) from None
     try:
-        return PolicyConfig.from_dict(data)
+        PolicyConfig.from_dict(data)  # names the first bad key or value
+        return replace(base or PolicyConfig(), **data)
     except UserError as e:
         raise UserError(f"{path}: {e}") from None
 

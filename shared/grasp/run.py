@@ -22,6 +22,7 @@ from shared.grasp.model import GraspValueModel, load_grasp_model, save_grasp_mod
 from shared.grasp.train import make_optimizer, training_step
 from shared.nerf.checkpoints import load_backbone
 from shared.nerf.run import build_model, default_device
+from shared.nerf.vit import PROVENANCE_KEYS, weights_provenance
 from shared.presets import Preset
 from shared.rundir import start_or_resume
 from shared.training import LoopConfig, TrainingRun, epoch_loader, step_generator, steps_per_epoch
@@ -34,7 +35,7 @@ def _initial_model(
 ) -> tuple[GraspValueModel, dict]:
     if variant == "base":
         net, report = build_model(preset, vit_weights, seed)
-        info: dict[str, Any] = {"backbone": None, "vit_pretrained": report is not None}
+        info: dict[str, Any] = {"backbone": None, **weights_provenance(report)}
     else:
         if backbone is None:
             raise UserError(f"--variant {variant} freezes a trained backbone: give it with --backbone")
@@ -44,6 +45,7 @@ def _initial_model(
         info = {
             "backbone": str(backbone),
             "backbone_step": sidecar.get("step", sidecar.get("round")),
+            **{k: sidecar.get(k) for k in PROVENANCE_KEYS},  # the backbone's ViT, as its sidecar says
             "vit_pretrained": bool(sidecar.get("vit_pretrained")),
         }
     with torch.random.fork_rng(devices=[]):

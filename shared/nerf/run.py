@@ -19,7 +19,7 @@ from shared.nerf.checkpoints import load_backbone, save_backbone
 from shared.nerf.data import ViewSampleDataset
 from shared.nerf.model import MVNeRF
 from shared.nerf.train import epoch_steps, make_optimizer, step_function
-from shared.nerf.vit import load_timm_weights
+from shared.nerf.vit import load_timm_weights, weights_provenance
 from shared.presets import Preset
 from shared.rundir import start_or_resume
 from shared.training import LoopConfig, TrainingRun, epoch_loader
@@ -94,8 +94,7 @@ def train_run(
         "views": views,
         "total_steps": total,
         "data_fingerprints": fingerprints,
-        "vit_weights": config["vit_weights"],
-        "vit_pretrained": vit_report is not None,
+        **weights_provenance(vit_report),
     }
     checkpoints = _BackboneCheckpoints(model, sidecar, per_epoch, device)
     run = TrainingRun(run_dir, _loop_config(cfg, total, per_epoch), optimizer, checkpoints)

@@ -8,6 +8,7 @@ blocks, the last one after the final ``norm``, each reshaped to a ``(B, D, grid,
 
 from __future__ import annotations
 
+import hashlib
 import math
 from pathlib import Path
 
@@ -163,4 +164,16 @@ def load_timm_weights(model: VisionTransformer, path: Path) -> dict:
     with torch.no_grad():
         for key, target in expected.items():
             target.copy_(state[key])
-    return {"path": str(path), "resampled_pos_embed": resampled, "ignored_keys": ignored}
+    sha256 = hashlib.sha256(path.read_bytes()).hexdigest()
+    return {"path": str(path), "sha256": sha256, "resampled_pos_embed": resampled, "ignored_keys": ignored}
+
+
+PROVENANCE_KEYS = ("vit_pretrained", "vit_weights", "vit_sha256")
+
+
+def weights_provenance(report: dict | None) -> dict:
+    """What a checkpoint's sidecar records of where its ViT's initial weights came from, given
+    `load_timm_weights`'s report (None: random initialisation)."""
+    if report is None:
+        return {"vit_pretrained": False, "vit_weights": None, "vit_sha256": None}
+    return {"vit_pretrained": True, "vit_weights": report["path"], "vit_sha256": report["sha256"]}
