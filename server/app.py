@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 import time
 from pathlib import Path
+from typing import cast
 
 from flwr.app import ArrayRecord, ConfigRecord, Context, Message, MetricRecord, RecordDict
 from flwr.serverapp import Grid, ServerApp
@@ -58,7 +59,9 @@ class CheckedFedAvg(FedAvg):
         node = msg.metadata.dst_node_id
         if node not in self.site_indices:
             self.site_indices[node] = len(self.site_indices)
-        config = ConfigRecord({**dict(msg.content[self.configrecord_key]), "site-index": self.site_indices[node]})
+        config = ConfigRecord(
+            {**cast(ConfigRecord, msg.content[self.configrecord_key]), "site-index": self.site_indices[node]}
+        )
         content = RecordDict({self.arrayrecord_key: msg.content[self.arrayrecord_key], self.configrecord_key: config})
         return Message(content=content, message_type=msg.metadata.message_type, dst_node_id=node)
 

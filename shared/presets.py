@@ -83,7 +83,7 @@ PRESETS: dict[str, Preset] = {
             checkpoint_every=20,
         ),
         PolicyConfig(candidates=64, steps=8, batch=64),
-        CompareConfig(rounds=2, grasp_scenes=1, grasp_repeats=1, round_timeout=900.0),
+        CompareConfig(rounds=2, grasp_scenes=1, grasp_repeats=1, default_policy_repeats=1, round_timeout=900.0),
     ),
     "small": Preset(
         "small",
@@ -101,7 +101,7 @@ PRESETS: dict[str, Preset] = {
         ),
         GraspTrainConfig(batch_size=8, steps=1500, log_every=25, checkpoint_every=250, workers=1),
         PolicyConfig(candidates=2000, steps=32, batch=1000),
-        CompareConfig(rounds=20, grasp_scenes=5, grasp_repeats=2, round_timeout=3600.0),
+        CompareConfig(rounds=20, grasp_scenes=5, grasp_repeats=2, default_policy_repeats=2, round_timeout=3600.0),
     ),
     "paper": Preset(
         "paper",

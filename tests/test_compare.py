@@ -1,25 +1,51 @@
 """`fedgrasp compare --preset tiny` end to end: three backbones, the report, every number traceable."""
 
+import hashlib
 import json
 import re
 
 import pytest
+from timm_checkpoint import write_timm_checkpoint
 
 from shared.commands import main as fedgrasp
-from shared.compare.reference import BACKBONES, TABLES
 from shared.scenario_names import SCENARIOS
+from shared.studies.reference import BACKBONES, TABLES
 
 
 @pytest.mark.slow
 @pytest.mark.timeout(1500)
 def test_tiny_comparison_end_to_end(tmp_path, ycb_root, capsys):
-    run = tmp_path / "cmp"
-    assert fedgrasp(["compare", "--preset", "tiny", "--run-dir", str(run), "--ycb-root", str(ycb_root)]) == 0
+    run, vit = tmp_path / "cmp", write_timm_checkpoint(tmp_path / "vit.safetensors")
+    args = [
+        "compare",
+        "--preset",
+        "tiny",
+        "--run-dir",
+        str(run),
+        "--ycb-root",
+        str(ycb_root),
+        "--vit-weights",
+        str(vit),
+    ]
+    assert fedgrasp(args) == 0
     printed = capsys.readouterr().out
+    sha = hashlib.sha256(vit.read_bytes()).hexdigest()
     for b in BACKBONES:
         backbone = json.loads((run / "backbones" / f"{b}.json").read_text())
         assert (run / "grasp" / b / "model.safetensors").exists() and backbone["checkpoint"].endswith(".safetensors")
+        assert backbone["views"] == 1  # thesis 5.1 compares 1-view backbones
+        sidecar = json.loads(open(backbone["checkpoint"].replace(".safetensors", ".json")).read())
+        assert sidecar["views"] == 1 and sidecar["vit_sha256"] == sha  # every path started from the given ViT
+        grasp = json.loads((run / "grasp" / b / "model.json").read_text())
+        assert (grasp["variant"], grasp["views"]) == ("dgrasp", 1)
+        settings = json.loads((run / "grasp" / f"{b}-eval.json").read_text())["settings"]
+        assert settings["policy_name"] == "mvnerf-dgrasp-1v" and settings["policy"]["steps"] == 29
+        assert settings["policy"]["candidates"] == 64 and settings["repeats"] == 1
     assert json.loads((run / "backbones" / "fed.json").read_text())["sites"] == 4
+    # pool-fed: two sites with the same data, each its own sampling seed, so their round-1 updates differ
+    round1 = [json.loads(s) for s in (run / "runs" / "pool-fed" / "metrics.jsonl").read_text().splitlines()][1]
+    clients = round1["clients"]
+    assert sorted(c["site-index"] for c in clients) == [0, 1] and clients[0]["loss"] != clients[1]["loss"]
     report = (run / "report.md").read_text()
     for number, metric, _ in TABLES:
         assert f"Table {number}" in report and f"Table {number}" in printed
@@ -38,13 +64,14 @@ def test_tiny_comparison_end_to_end(tmp_path, ycb_root, capsys):
                 assert float(cells[0]) == pytest.approx(data["scenarios"][SCENARIOS[0]][metric], abs=0.01)
             elif metric != "lpips":
                 assert float(cells[-1]) == pytest.approx(data["mean"][metric]["mean"], abs=0.01)
-    assert "not meaningful science" in report
+    assert "not meaningful science" in report and "`mvnerf-dgrasp-1v`" in report
+    real = report.split("### Table 5.6")[1].split("## ")[0]
+    assert "Not reproducible in simulation" in real and "| pool | 71 % |" in real and "| fed | 44 % |" in real
     assert re.search(r"\| total \| \d+ \|", report)
     assert (run / "training-curves.png").exists()
     # a resume finds every stage done and rewrites the same report
-    assert (
-        fedgrasp(["compare", "--preset", "tiny", "--run-dir", str(run), "--resume", "--ycb-root", str(ycb_root)]) == 0
-    )
+    assert fedgrasp(["study", "federated", *args[1:], "--resume"]) == 0  # `compare` is `study federated`
     assert (run / "report.md").read_text() == report
-    # a second comparison into the same directory without --resume is refused
-    assert fedgrasp(["compare", "--preset", "tiny", "--run-dir", str(run), "--ycb-root", str(ycb_root)]) == 2
+    # a second comparison into the same directory without --resume is refused; so is a resume with other views
+    assert fedgrasp(args) == 2
+    assert fedgrasp([*args, "--resume", "--views", "3"]) == 2

@@ -247,7 +247,6 @@ def test_nan_update_rejected_and_silent_site_dropped_at_the_round_timeout(tmp_pa
                 str(tmp_path / "run"),
                 "--port",
                 str(port),
-                *extra,
             ],
             capture_output=True,
             text=True,

@@ -194,3 +194,26 @@ def test_base_variant_trains_backbone_and_readout_jointly_with_three_views(datas
         if v.is_floating_point() and not torch.equal(v, init.state_dict()[k])
     ]
     assert moved  # the backbone trained too
+
+
+def test_base_variant_starts_from_given_vit_weights_and_records_them(datasets, backbone, tmp_path, capsys):
+    import hashlib
+
+    from safetensors.torch import load_file
+    from timm_checkpoint import write_timm_checkpoint
+
+    vit = write_timm_checkpoint(tmp_path / "vit.safetensors", seed=3)
+    run = tmp_path / "base"
+    args = ["train-grasp", "--data", str(datasets["prism-simple"]), "--variant", "base", "--steps", "1"]
+    assert fedgrasp([*args, "--vit-weights", str(vit), "--run-dir", str(run)]) == 0
+    model, sidecar = load_grasp_model(run / "model.safetensors")
+    assert sidecar["vit_pretrained"] and sidecar["vit_weights"] == str(vit)
+    assert sidecar["vit_sha256"] == hashlib.sha256(vit.read_bytes()).hexdigest()
+    # one step at the ViT's rate (1e-4) moves the weights only a little away from the checkpoint's
+    start = load_file(str(vit))["blocks.0.mlp.fc1.weight"]
+    now = model.backbone.encoder.vit.state_dict()["blocks.0.mlp.fc1.weight"]
+    assert (now - start).abs().max() < 1e-3 < start.abs().max()
+    # grasp and dgrasp keep their backbone's ViT: --vit-weights is refused there
+    frozen = ["--variant", "dgrasp", "--backbone", str(backbone), "--vit-weights", str(vit)]
+    assert fedgrasp([*args[:3], *frozen, "--run-dir", str(tmp_path / "d")]) == 2
+    assert "--variant base" in capsys.readouterr().err

@@ -1,6 +1,6 @@
 """`fedgrasp`: local (pool) NeRF training, novel-view evaluation, grasp-value training and
-landscapes, simulated grasp evaluation, policy tuning, planning from your own images, and the
-end-to-end demo."""
+landscapes, simulated grasp evaluation, policy tuning, planning from your own images, the
+thesis's experiments as studies, and the end-to-end demo."""
 
 from __future__ import annotations
 
@@ -14,12 +14,13 @@ from shared.commands import (
     eval_nerf,
     landscape,
     plan,
+    study,
     train_grasp,
     train_nerf,
     tune,
 )
 
-COMMANDS = (train_nerf, eval_nerf, train_grasp, landscape, eval_grasp, tune, plan, compare, demo)
+COMMANDS = (train_nerf, eval_nerf, train_grasp, landscape, eval_grasp, tune, plan, study, compare, demo)
 
 
 def build_parser() -> ArgumentParser:

@@ -16,11 +16,9 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    import argparse
+    from shared.commands import study
 
-    from shared.commands import compare
-    from shared.compare.reference import BACKBONES
-
-    return compare.run(
-        argparse.Namespace(preset="tiny", run_dir=args.run_dir, only=BACKBONES, resume=True, ycb_root=args.ycb_root)
+    ycb = ["--ycb-root", args.ycb_root] if args.ycb_root else []
+    return study.run(
+        study.study_args(["federated", "--preset", "tiny", "--run-dir", str(args.run_dir), "--resume", *ycb])
     )

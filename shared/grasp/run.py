@@ -90,25 +90,12 @@ def train_grasp_run(
     if variant not in VARIANTS:
         raise UserError(f"unknown variant {variant!r}; valid: {', '.join(VARIANTS)}")
     device = device or default_device()
-    cfg = (
-        preset.grasp
-        if trajectory_reduction is None
-        else replace(preset.grasp, trajectory_reduction=trajectory_reduction)
-    )
+    cfg = preset.grasp
+    if trajectory_reduction is not None:
+        cfg = replace(cfg, trajectory_reduction=trajectory_reduction)
     dataset = GraspSampleDataset(data, views, seed)
     fingerprints = [fingerprint(p) for p in data]
-    fresh = {
-        "preset": preset.name,
-        "variant": variant,
-        "views": views,
-        "seed": seed,
-        "data": [str(p) for p in data],
-        "data_fingerprints": fingerprints,
-        "total_steps": steps or cfg.steps,
-        "train": asdict(cfg),
-        "backbone": str(backbone) if backbone else None,
-        "vit_weights": str(vit_weights) if vit_weights else None,
-    }
+    fresh = _run_settings(preset, cfg, variant, views, seed, data, fingerprints, steps, backbone, vit_weights)
     matching = ("data_fingerprints", "views", "preset", "variant")
     config = start_or_resume(run_dir, resume, fresh, matching, "data, --views, --preset or --variant")
     total, seed = config["total_steps"], config["seed"]
@@ -125,10 +112,9 @@ def train_grasp_run(
     run = TrainingRun(run_dir, _loop_config(cfg, total, per_epoch, variant), optimizer, checkpoints)
     if resume:
         run.resume()
-
-    def step_fn(batch: dict, step: int) -> dict[str, float]:
-        return training_step(model, optimizer, batch, cfg, step_generator(seed, step, device), device)
-
+    step_fn = lambda batch, step: training_step(  # noqa: E731
+        model, optimizer, batch, cfg, step_generator(seed, step, device), device
+    )
     step = run.run(
         lambda epoch, start: epoch_loader(
             dataset, cfg.batch_size, cfg.workers, seed, epoch, start_batch=start, drop_last=True
@@ -136,6 +122,32 @@ def train_grasp_run(
         step_fn,
     )
     return checkpoints.save(run_dir / "model", step)
+
+
+def _run_settings(
+    preset: Preset,
+    cfg: GraspTrainConfig,
+    variant: str,
+    views: int,
+    seed: int,
+    data: list[Path],
+    fingerprints: list[dict],
+    steps: int | None,
+    backbone: Path | None,
+    vit_weights: Path | None,
+) -> dict:
+    return {
+        "preset": preset.name,
+        "variant": variant,
+        "views": views,
+        "seed": seed,
+        "data": [str(p) for p in data],
+        "data_fingerprints": fingerprints,
+        "total_steps": steps or cfg.steps,
+        "train": asdict(cfg),
+        "backbone": str(backbone) if backbone else None,
+        "vit_weights": str(vit_weights) if vit_weights else None,
+    }
 
 
 def _loop_config(cfg: GraspTrainConfig, total: int, per_epoch: int, variant: str) -> LoopConfig:

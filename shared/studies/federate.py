@@ -12,39 +12,41 @@ from pathlib import Path
 
 from shared.errors import UserError
 from shared.federation import Federation, save_federation
+from shared.studies.stages import Setup
 from shared.transport import spare_loopback_port
 
 
 def run_federation(
-    name: str,
-    sites: list[str],
-    preset: str,
-    rounds: int,
-    data_dir: Path,
-    run_dir: Path,
-    ycb_root: str | None,
-    round_timeout: float,
-    log_path: Path,
+    setup: Setup, name: str, sites: list[str], views: int, data_dir: Path, run_dir: Path, log_path: Path
 ) -> Path:
-    """Run (or resume) the federation; returns the final round's checkpoint."""
+    """Run (or resume) the federation for the preset's rounds; returns the final round's checkpoint.
+    Site k is started with `--site-index k`, so its sampling seed is fixed by the federation, not
+    by the order in which the sites happen to connect."""
     bindir = Path(sys.executable).parent
-    final = run_dir / "rounds" / f"round-{rounds:04d}.safetensors"
+    cc = setup.preset.compare
+    final = run_dir / "rounds" / f"round-{cc.rounds:04d}.safetensors"
     if final.exists() and final.with_suffix(".json").exists():
         return final
     fed = save_federation(
-        Federation(name, preset, rounds, len(sites), len(sites), round_timeout, 0, tuple(sites)),
+        Federation(name, setup.preset.name, cc.rounds, len(sites), len(sites), cc.round_timeout, 0, tuple(sites)),
         run_dir.parent / f"{name}.toml",
     )
     port = spare_loopback_port()
     resume = (run_dir / "rounds").is_dir() and any((run_dir / "rounds").glob("round-*.json"))
     server_cmd = [str(bindir / "server"), "--port", str(port)]
-    server_cmd += ["--resume", str(run_dir)] if resume else ["--federation", str(fed), "--run-dir", str(run_dir)]
-    extra = ["--ycb-root", ycb_root] if ycb_root else []
+    if resume:
+        server_cmd += ["--resume", str(run_dir)]
+    else:
+        server_cmd += ["--federation", str(fed), "--run-dir", str(run_dir), "--views", str(views)]
+        server_cmd += ["--vit-weights", str(setup.vit_weights)] if setup.vit_weights else []
+    extra = ["--ycb-root", setup.ycb_root] if setup.ycb_root else []
     with open(log_path, "ab") as log:
         server = subprocess.Popen(server_cmd, stdout=log, stderr=subprocess.STDOUT)
         clients = [
-            subprocess.Popen(_client_command(bindir, site, port, data_dir, extra), stdout=log, stderr=subprocess.STDOUT)
-            for site in sites
+            subprocess.Popen(
+                _client_command(bindir, site, k, port, data_dir, extra), stdout=log, stderr=subprocess.STDOUT
+            )
+            for k, site in enumerate(sites)
         ]
         try:
             code = server.wait()
@@ -55,9 +57,10 @@ def run_federation(
     return final
 
 
-def _client_command(bindir: Path, site: str, port: int, data_dir: Path, extra: list[str]) -> list[str]:
-    return [str(bindir / "client"), "--scenario", site, "--seed", "0", "--superlink", f"127.0.0.1:{port}",
-            "--data-dir", str(data_dir), "--port", str(spare_loopback_port()), *extra]  # fmt: skip
+def _client_command(bindir: Path, site: str, index: int, port: int, data_dir: Path, extra: list[str]) -> list[str]:
+    return [str(bindir / "client"), "--scenario", site, "--seed", "0", "--site-index", str(index),
+            "--superlink", f"127.0.0.1:{port}", "--data-dir", str(data_dir), "--port", str(spare_loopback_port()),
+            *extra]  # fmt: skip
 
 
 def _stop_all(procs: list[subprocess.Popen]) -> None:

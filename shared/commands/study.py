@@ -1,0 +1,119 @@
+"""`fedgrasp study NAME`: one of the thesis's experiments end to end, resumable, with a report.md
+that prints the thesis's numbers beside ours (`compare` is `study federated`)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+STUDIES = {
+    "views": "1-view vs 3-view mVNeRF trained on prism-simple: novel views in the four scenarios (table 3.3)",
+    "variants": "base grasp, mVNeRF grasp, mVNeRF dGrasp, 1 and 3 views: simulated grasping (tables 3.5/3.6, 4.3/4.4)",
+    "federated": "pool / pool-fed / fed backbones: novel views and dGrasp grasping (tables 5.1-5.5)",
+}
+
+
+def backbone_list(text: str) -> tuple[str, ...]:
+    from shared.studies.reference import BACKBONES
+
+    names = tuple(s.strip() for s in text.split(",") if s.strip())
+    bad = [n for n in names if n not in BACKBONES]
+    if bad or not names:
+        raise argparse.ArgumentTypeError(
+            f"unknown backbone {', '.join(bad) or repr(text)}; valid: {', '.join(BACKBONES)}"
+        )
+    return tuple(b for b in BACKBONES if b in names)
+
+
+def add_options(p: argparse.ArgumentParser) -> None:
+    """The options of every study, and those of the federated one (None when not given)."""
+    p.add_argument("--preset", default="tiny", help="tiny, small or paper (default: tiny)")
+    p.add_argument("--run-dir", required=True, type=Path, help="everything the study writes")
+    p.add_argument("--resume", action="store_true", help="continue the study in --run-dir (finished stages are kept)")
+    p.add_argument("--ycb-root", help="YCB objects (default: $FEDGRASP_YCB_ROOT, else the per-user cache)")
+    p.add_argument(
+        "--vit-weights",
+        type=Path,
+        metavar="VIT.safetensors",
+        help="pretrained ViT (timm key names) for every backbone and base grasp model; default: random init",
+    )
+    fed = p.add_argument_group("federated study")
+    fed.add_argument("--views", type=int, choices=(1, 3), help="source views of backbones and readouts (default: 1)")
+    fed.add_argument("--only", type=backbone_list, help="e.g. pool,fed (default: all three)")
+    fed.add_argument(
+        "--policy-config",
+        metavar="NAME|FILE",
+        help="grasp stage's policy: a table 4.2 row or a TOML file (default: mvnerf-dgrasp-<views>v)",
+    )
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser(
+        "study",
+        help="rerun one of the thesis's experiments (views, variants, federated); write report.md",
+        description="Render the data, train and evaluate what the experiment compares, and write report.md "
+        "with the thesis's numbers beside ours. " + " ".join(f"{k}: {v}." for k, v in STUDIES.items()),
+    )
+    p.add_argument("name", choices=tuple(STUDIES), help="which experiment")
+    add_options(p)
+    p.set_defaults(run=run)
+
+
+def study_args(argv: list[str]) -> argparse.Namespace:
+    """`study`'s arguments parsed as its command line would be (for `demo`)."""
+    p = argparse.ArgumentParser(prog="fedgrasp study")
+    p.add_argument("name", choices=tuple(STUDIES))
+    add_options(p)
+    return p.parse_args(argv)
+
+
+def run(args) -> int:
+    from scenarios.ycb import resolve_ycb_root
+    from shared.errors import UserError
+    from shared.presets import get_preset
+    from shared.studies.report import tables_text
+    from shared.studies.stages import Setup
+
+    preset = get_preset(args.preset)
+    given = [f"--{k.replace('_', '-')}" for k in ("views", "only", "policy_config") if getattr(args, k) is not None]
+    if args.name != "federated" and given:
+        raise UserError(f"{', '.join(given)}: an option of the federated study only")
+    if args.vit_weights is not None:
+        check_vit_weights(preset, args.vit_weights)
+    if args.policy_config is not None:
+        from shared.config.policy import load_policy_config
+
+        load_policy_config(args.policy_config, preset.policy)  # a bad file fails now, not after training
+    setup = Setup(
+        preset, str(resolve_ycb_root(args.ycb_root)), args.vit_weights.resolve() if args.vit_weights else None
+    )
+    report = run_study(args, setup)
+    print(tables_text(args.run_dir))
+    print(f"study {args.name}: report written to {report}", file=sys.stderr)
+    return 0
+
+
+def run_study(args, setup) -> Path:
+    if args.name == "views":
+        from shared.studies.views import run_views_study
+
+        return run_views_study(args.run_dir, setup, args.resume)
+    if args.name == "variants":
+        from shared.studies.variants import run_variants_study
+
+        return run_variants_study(args.run_dir, setup, args.resume)
+    from shared.studies.federated import run_comparison
+    from shared.studies.reference import BACKBONES
+
+    return run_comparison(args.run_dir, setup, args.only or BACKBONES, args.resume, args.views or 1, args.policy_config)
+
+
+def check_vit_weights(preset, path: Path) -> None:
+    """Fail now, with one line, if `path` cannot initialise the preset's ViT."""
+    from shared.errors import UserError
+    from shared.nerf.run import build_model
+
+    if not path.is_file():
+        raise UserError(f"--vit-weights: file not found: {path}")
+    build_model(preset, path)

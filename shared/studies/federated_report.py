@@ -1,0 +1,128 @@
+"""`report.md` of the federated comparison: thesis tables 5.1-5.5 for our backbones with the
+thesis's numbers beside ours, table 5.6 as reference only, the scale, pictures, wall times."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from shared.presets import Preset
+from shared.studies import report
+from shared.studies.reference import REAL_WORLD, TABLES, THESIS
+
+
+def write_report(run_dir: Path, preset: Preset, backbones: tuple[str, ...], views: int, policy: str) -> Path:
+    settings = report.load(run_dir / "compare.json") or {}
+    lines = [
+        "# pool / pool-fed / fed comparison",
+        "",
+        "Three mVNeRF backbones trained on the same scenes: `pool` (one site, all data), `pool-fed` (two sites, "
+        "each all data, each its own sampling seed) and `fed` (four sites, one scenario each), then a "
+        f"{views}-view dGrasp readout on each frozen backbone (same prism-simple demonstrations) and the same "
+        "policy in the four simulated scenarios (thesis 5.1.2; the thesis compares 1-view backbones).",
+        "",
+        "## Scale",
+        "",
+        report.data_scale(preset),
+        report.backbone_scale(preset, f"{views}-view; federations: one local epoch per round"),
+        report.readout_scale(preset, f"dGrasp {views}v"),
+        report.grasping_scale(preset, str(preset.compare.grasp_repeats), f"`{policy}`"),
+        report.vit_line(settings.get("vit_weights")),
+        "",
+        *report.caveat(preset),
+    ]
+    if backbones:
+        lines += report.lpips_note(report.load(run_dir / "nvs" / f"{backbones[0]}.json"))
+    lines += [f"Policy: `{policy}` (its file is named in every `grasp/*-eval.json`).", "", "## Results", ""]
+    for number, metric, title in TABLES:
+        source = "nvs/{}.json" if metric in report.NVS else "grasp/{}-eval.json"
+        rows = [(b, Path(source.format(b)), THESIS[metric][b]) for b in backbones]
+        lines += report.table(run_dir, f"Table {number}: {title}", rows, metric, column="backbone")
+    lines += real_world(backbones)
+    return report.save_report(run_dir, [*lines, *_pictures(run_dir, backbones)])
+
+
+def real_world(backbones: tuple[str, ...]) -> list[str]:
+    return [
+        "### Table 5.6: real-world grasp success (reference only)",
+        "",
+        "The thesis's robot grasped 14 real objects 10 times each per policy. **Not reproducible in simulation**: "
+        "no number of ours belongs here.",
+        "",
+        "| backbone | thesis, real world |",
+        "|---|---:|",
+        *[f"| {b} | {REAL_WORLD[b]} % |" for b in backbones],
+        "",
+    ]
+
+
+def curves(run_dir: Path, backbones: tuple[str, ...]) -> Path | None:
+    """Training loss per epoch (pool) and per round (federations) in one PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from shared.plots import save_figure
+
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    drawn = False
+    for b in backbones:
+        path = run_dir / "runs" / b / "metrics.jsonl"
+        if not path.exists():
+            continue
+        lines = [json.loads(s) for s in path.read_text().splitlines() if s.strip()]
+        xs, ys = _pool_curve(lines) if b == "pool" else _round_curve(lines)
+        ax.plot(xs, ys, "o-", label=b)
+        drawn = True
+    if not drawn:
+        plt.close(fig)
+        return None
+    ax.set_xlabel("epoch (pool) / round (federations)")
+    ax.set_ylabel("training loss (coarse + fine MSE)")
+    ax.legend()
+    fig.tight_layout()
+    return save_figure(fig, run_dir / "training-curves.png")
+
+
+def _pool_curve(lines: list[dict]) -> tuple[list[int], list[float]]:
+    by_epoch: dict[int, list[float]] = {}
+    for ln in lines:
+        by_epoch.setdefault(int(ln["epoch"]), []).append(ln["loss"])
+    return [e + 1 for e in sorted(by_epoch)], [sum(by_epoch[e]) / len(by_epoch[e]) for e in sorted(by_epoch)]
+
+
+def _round_curve(lines: list[dict]) -> tuple[list[int], list[float]]:
+    xs, ys = [], []
+    for ln in lines:
+        accepted = [c for c in ln["clients"] if c["status"] == "accepted"]
+        if ln["round"] > 0:
+            xs.append(ln["round"])
+            ys.append(
+                sum(c["loss"] * c["num-examples"] for c in accepted) / max(1, sum(c["num-examples"] for c in accepted))
+            )
+    return xs, ys
+
+
+def _pictures(run_dir: Path, backbones: tuple[str, ...]) -> list[str]:
+    lines = ["## Pictures", ""]
+    plot = curves(run_dir, backbones)
+    if plot is not None:
+        lines += ["Training curves:", "", f"![training curves]({plot.name})", ""]
+    for b in backbones:
+        for png in sorted((run_dir / "nvs" / f"{b}-renders").glob("*.png"))[:2]:
+            lines += [
+                f"{b}: rendering | depth | ground truth ({png.stem})",
+                "",
+                f"![{b}]({png.relative_to(run_dir)})",
+                "",
+            ]
+        land = run_dir / "grasp" / f"{b}-landscape" / "landscapes.png"
+        if land.exists():
+            lines += [
+                f"{b}: grasp-value landscape around a demonstrated grasp",
+                "",
+                f"![{b} landscape]({land.relative_to(run_dir)})",
+                "",
+            ]
+    return lines

@@ -1,0 +1,195 @@
+"""The stages the thesis's studies share: their data, a locally trained backbone, novel-view
+scores, a grasp model, simulated grasping with a named policy, a value landscape.
+
+Each writes its result file (atomically) and returns what the next stage needs; a study
+(federated.py, views.py, variants.py) orders them as `Study.stage`s, so a resume skips the
+ones whose result exists.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from shared.files import atomic_write_json
+from shared.presets import Preset
+from shared.scenario_names import SCENARIOS
+
+TEST_SEED, DEMO_SEED = 1, 2  # training data uses seed 0; test scenes and demonstrations are other scenes
+
+
+@dataclass(frozen=True)
+class Setup:
+    """What every stage of a study shares: the scale, the YCB objects, the ViT's initial weights."""
+
+    preset: Preset
+    ycb_root: str | None = None
+    vit_weights: Path | None = None  # timm-format ViT (shared.nerf.vit); None: random initialisation
+
+    def settings(self) -> dict:
+        """What a resumed study must match (kept in its marker file)."""
+        return {"preset": self.preset.name, "vit_weights": str(self.vit_weights) if self.vit_weights else None}
+
+
+def render_test_sets(setup: Setup, data: Path) -> dict[str, str]:
+    """Per scenario, the novel-view test scenes (thesis table 3.2's 3 source and 6 target views)."""
+    from scenarios.render import RenderJob, render_dataset
+
+    p, tests = setup.preset, {}
+    data.mkdir(parents=True, exist_ok=True)
+    for s in SCENARIOS:
+        path = data / f"test-{s}.mcap"
+        if not path.exists():
+            scenes = p.render.test_scenes
+            render_dataset(
+                RenderJob(
+                    s, path, p, seed=TEST_SEED, scenes=scenes, test_views=True, demos=False, ycb_root=setup.ycb_root
+                )
+            )
+        tests[s] = str(path)
+    return tests
+
+
+def render_demonstrations(setup: Setup, path: Path, seed: int) -> str:
+    """prism-simple training scenes with grasp demonstrations (what the grasp models learn from)."""
+    from scenarios.render import RenderJob, render_dataset
+
+    if not path.exists():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        render_dataset(RenderJob("prism-simple", path, setup.preset, seed=seed, ycb_root=setup.ycb_root))
+    return str(path)
+
+
+def train_local_backbone(setup: Setup, data: list[Path], views: int, run: Path, out: Path, kind: str) -> dict:
+    """An mVNeRF backbone trained on one machine for the preset's epochs (`compare.rounds`, the
+    federations' rounds: the thesis matches global epochs); its description goes to `out`."""
+    from shared.nerf.run import train_run
+
+    epochs = setup.preset.compare.rounds
+    run.mkdir(parents=True, exist_ok=True)
+    final = train_run(
+        data,
+        views,
+        setup.preset,
+        run,
+        epochs=epochs,
+        resume=(run / "config.json").exists(),
+        vit_weights=setup.vit_weights,
+    )
+    result = {"checkpoint": str(final), "kind": kind, "views": views, "sites": 1, "epochs": epochs}
+    atomic_write_json(out, result)
+    return result
+
+
+def evaluate_nvs(backbone: dict, tests: dict[str, str], views: int, out: Path, renders: Path) -> dict:
+    """PSNR / SSIM / LPIPS of `backbone` on every scenario's test views (1 view: the nearest source)."""
+    import torch
+
+    from shared.metrics.lpips import LpipsUnavailable, load_lpips
+    from shared.nerf.checkpoints import load_backbone
+    from shared.nerf.evaluate import evaluate_dataset, summarise
+    from shared.nerf.run import default_device
+
+    device = default_device()
+    model, _ = load_backbone(Path(backbone["checkpoint"]), device)
+    try:
+        lpips_model, reason = load_lpips(None, device=device), None
+    except LpipsUnavailable as e:
+        lpips_model, reason = None, str(e)
+    renders.mkdir(parents=True, exist_ok=True)
+    per, scores = {}, []
+    with torch.no_grad():
+        for s in SCENARIOS:
+            got = evaluate_dataset(model, Path(tests[s]), views, device, renders, lpips_model)
+            per[s] = summarise(got, reason)["mean"]
+            scores += got
+    result = {
+        "backbone": backbone["checkpoint"],
+        "views": views,
+        "scenarios": per,
+        "mean": summarise(scores, reason)["mean"],
+        "lpips_unavailable": reason,
+    }
+    atomic_write_json(out, result)
+    return result
+
+
+def train_grasp_model(setup: Setup, data: Path, variant: str, views: int, backbone: dict | None, run: Path) -> Path:
+    """A grasp value model (shared.config.grasp.VARIANTS) on the demonstrations in `data`; the base
+    variant trains its own backbone from the setup's ViT weights, the others freeze `backbone`."""
+    from shared.grasp.run import train_grasp_run
+
+    run.mkdir(parents=True, exist_ok=True)
+    return train_grasp_run(
+        [data],
+        variant,
+        views,
+        setup.preset,
+        run,
+        backbone=Path(backbone["checkpoint"]) if backbone else None,
+        vit_weights=setup.vit_weights if variant == "base" else None,
+        resume=(run / "config.json").exists(),
+    )
+
+
+def evaluate_grasping(setup: Setup, grasp_model: Path, policy: str, repeats: int, out: Path) -> dict:
+    """Strict success and lifted-with-recovery in the four scenarios (the preset's scene count),
+    with `policy` (a thesis table 4.2 name or a file) over the preset's candidate count."""
+    from shared.config.policy import load_policy_config, policy_path
+    from shared.evaluation.episode import evaluate_scenarios
+    from shared.evaluation.planner import model_planner_factory
+    from shared.grasp.model import load_grasp_model
+    from shared.nerf.run import default_device
+
+    model, _ = load_grasp_model(grasp_model, default_device())
+    p = setup.preset
+    cfg = load_policy_config(policy, p.policy)
+    result = evaluate_scenarios(
+        list(SCENARIOS),
+        p.compare.grasp_scenes,
+        repeats,
+        model_planner_factory(model, cfg),
+        seed=0,
+        width=p.render.width,
+        height=p.render.height,
+        ycb_root=setup.ycb_root,
+    )
+    result["settings"] = {
+        "grasp_model": str(grasp_model),
+        "views": model.views,
+        "policy_file": str(policy_path(policy)),
+        "policy_name": policy,
+        "policy": cfg.to_dict(),
+        "scenes": p.compare.grasp_scenes,
+        "repeats": repeats,
+    }
+    atomic_write_json(out, result)
+    return result
+
+
+def draw_landscape(grasp_model: Path, demos: Path, out: Path, title: str) -> Path:
+    """Grasp values around the first demonstrated grasp of `demos`, seen from its first three views
+    (thesis figure 3.14); returns the PNG."""
+    import torch
+
+    from shared.dataset import DatasetReader
+    from shared.grasp.landscape import landscapes, save_landscapes
+    from shared.grasp.model import load_grasp_model, observation_value_fn
+    from shared.nerf.data import view_tensors
+
+    model, _ = load_grasp_model(grasp_model)
+    reader = DatasetReader(demos)
+    scene = next(sc for sc in (reader.scene(i, views=[0, 1, 2]) for i in range(len(reader))) if sc.demos)
+    t = view_tensors(scene.views)
+    fn = observation_value_fn(model, t["images"], t["K"], t["camera_from_world"])
+    g = scene.demos[0].grasp
+    pairs = (("t_x", "t_y"), ("t_x", "t_z"), ("t_y", "t_z"), ("r_x", "r_y"), ("t_z", "r_z"))
+    result = landscapes(
+        fn,
+        torch.tensor(g.position, dtype=torch.float32),
+        torch.tensor(g.quaternion, dtype=torch.float32),
+        pairs=pairs,
+        resolution=15,
+    )
+    save_landscapes(result, out, title)
+    return out / "landscapes.png"
