@@ -39,7 +39,7 @@ services:
 
   prism-simple:
     <<: *site
-    command: [client, --scenario, prism-simple, --superlink, "server:9092", --data-dir, /data,
+    command: [client, --scenario, prism-simple, --site-index, "0", --superlink, "server:9092", --data-dir, /data,
               --tls-ca, /tls/ca.crt, --site-key, /tls/sites/prism-simple.key]
     volumes:
       - ./tls/ca.crt:/tls/ca.crt:ro
@@ -48,7 +48,7 @@ services:
 
   ycb-simple:
     <<: *site
-    command: [client, --scenario, ycb-simple, --superlink, "server:9092", --data-dir, /data, --ycb-root, /ycb,
+    command: [client, --scenario, ycb-simple, --site-index, "1", --superlink, "server:9092", --data-dir, /data, --ycb-root, /ycb,
               --tls-ca, /tls/ca.crt, --site-key, /tls/sites/ycb-simple.key]
     volumes:
       - ./tls/ca.crt:/tls/ca.crt:ro
@@ -58,7 +58,7 @@ services:
 
   prism-clutter:
     <<: *site
-    command: [client, --scenario, prism-clutter, --superlink, "server:9092", --data-dir, /data,
+    command: [client, --scenario, prism-clutter, --site-index, "2", --superlink, "server:9092", --data-dir, /data,
               --tls-ca, /tls/ca.crt, --site-key, /tls/sites/prism-clutter.key]
     volumes:
       - ./tls/ca.crt:/tls/ca.crt:ro
@@ -67,7 +67,7 @@ services:
 
   ycb-clutter:
     <<: *site
-    command: [client, --scenario, ycb-clutter, --superlink, "server:9092", --data-dir, /data, --ycb-root, /ycb,
+    command: [client, --scenario, ycb-clutter, --site-index, "3", --superlink, "server:9092", --data-dir, /data, --ycb-root, /ycb,
               --tls-ca, /tls/ca.crt, --site-key, /tls/sites/ycb-clutter.key]
     volumes:
       - ./tls/ca.crt:/tls/ca.crt:ro

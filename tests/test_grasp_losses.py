@@ -133,14 +133,14 @@ def test_trajectory_loss_is_minimal_and_flat_when_aligned():
     step_p, step_q = torch.randn(10, 3, dtype=DT, generator=gen), torch.randn(10, 4, dtype=DT, generator=gen)
     gp = (3.0 * step_p).requires_grad_(True)
     gq = (0.5 * step_q).requires_grad_(True)
-    loss = trajectory_loss(gp, gq, step_p, step_q, "mean")
-    assert loss.item() == pytest.approx(-2.0)
+    loss = trajectory_loss(gp, gq, step_p, step_q)  # 10 samples of one pose pair, summed
+    assert loss.item() == pytest.approx(-20.0)
     dp, dq = torch.autograd.grad(loss, (gp, gq))
     assert dp.abs().max() < 1e-12 and dq.abs().max() < 1e-12
-    assert trajectory_loss(-step_p, -step_q, step_p, step_q, "mean").item() == pytest.approx(2.0)
+    assert trajectory_loss(-step_p, -step_q, step_p, step_q).item() == pytest.approx(20.0)
     other_p = torch.randn(10, 3, dtype=DT, generator=gen).requires_grad_(True)
-    loss = trajectory_loss(other_p, gq, step_p, step_q, "mean")
-    assert loss.item() > -2.0 + 1e-3
+    loss = trajectory_loss(other_p, gq, step_p, step_q)
+    assert loss.item() > -20.0 + 1e-3
     assert torch.autograd.grad(loss, other_p)[0].abs().max() > 1e-3
 
 
@@ -160,8 +160,7 @@ def test_trajectory_loss_sums_over_a_pairs_perturbed_poses_as_eq_4_3():
         for b in range(B)
         for t in range(pairs)
     ) / (B * pairs)
-    assert trajectory_loss(grad_p, grad_q, step_p, step_q).item() == pytest.approx(by_hand)  # "sum" is the default
-    assert trajectory_loss(grad_p, grad_q, step_p, step_q, "mean").item() == pytest.approx(by_hand / n)
+    assert trajectory_loss(grad_p, grad_q, step_p, step_q).item() == pytest.approx(by_hand)
     aligned = trajectory_loss(step_p, step_q, step_p, step_q)
     assert aligned.item() == pytest.approx(-2.0 * n)
     # more perturbed poses per pair weigh more; more pairs or batch elements do not
@@ -171,8 +170,6 @@ def test_trajectory_loss_sums_over_a_pairs_perturbed_poses_as_eq_4_3():
     assert trajectory_loss(*(x.repeat(2, 3, 1, 1) for x in (step_p, step_q, step_p, step_q))).item() == pytest.approx(
         -2.0 * n
     )
-    with pytest.raises(ValueError, match="reduction"):
-        trajectory_loss(grad_p, grad_q, step_p, step_q, "max")
 
 
 # ---------------------------------------------------------------- grad_a Q: J, fast vs naive, weight gradients
@@ -244,7 +241,7 @@ def readout_for(width, seed=0):
 
 def fast_trajectory_loss(readout, E, J, step_p, step_q):
     _, gp, gq = value_and_pose_gradient(readout, E, J, create_graph=True)
-    return trajectory_loss(gp, gq, step_p, step_q, "mean")
+    return trajectory_loss(gp, gq, step_p, step_q)
 
 
 def check_weight_gradient_by_finite_differences(readout, embed, p, q, step_p, step_q):

@@ -6,7 +6,6 @@ import sys
 from pathlib import Path
 
 from shared.cli import positive_int
-from shared.config.grasp import TRAJECTORY_REDUCTIONS
 
 
 def add_parser(sub) -> None:
@@ -34,13 +33,6 @@ def add_parser(sub) -> None:
     p.add_argument("--resume", action="store_true", help="continue the run in --run-dir from its last checkpoint")
     p.add_argument("--seed", type=int, default=0, help="seed of sample, negative and perturbation draws (default: 0)")
     p.add_argument("--vit-weights", type=Path, help="base variant: pretrained ViT (timm key names, safetensors)")
-    p.add_argument(
-        "--trajectory-loss",
-        choices=TRAJECTORY_REDUCTIONS,
-        default="sum",
-        help="dgrasp: sum the trajectory loss over each pose pair's perturbed poses (thesis eq. 4.3, default) "
-        "or average it (the term divided by the number of perturbations)",
-    )
     p.set_defaults(run=run)
 
 
@@ -73,7 +65,6 @@ def run(args) -> int:
         resume=args.resume,
         seed=args.seed,
         vit_weights=args.vit_weights,
-        trajectory_reduction=args.trajectory_loss,
     )
     print(f"train-grasp: grasp model written to {final}", file=sys.stderr)
     return 0

@@ -9,8 +9,6 @@ VARIANTS = ("base", "grasp", "dgrasp")
 grasp: frozen pretrained backbone, readout only, pose loss ("mVNeRF grasp").
 dgrasp: frozen pretrained backbone, readout only, pose + trajectory loss ("mVNeRF dGrasp")."""
 
-TRAJECTORY_REDUCTIONS = ("sum", "mean")  # over a pose pair's perturbed poses: eq. 4.3's sum, or a mean
-
 
 @dataclass(frozen=True)
 class GraspTrainConfig:
@@ -23,8 +21,6 @@ class GraspTrainConfig:
     near_negatives: int = 24  # of `negatives`, drawn near the demonstration
     perturbations: int = 32  # trajectory loss: poses drawn near each of the window's poses
     trajectory_weight: float = 1.0  # pose loss and trajectory loss weighted equally (thesis eq. 4.4)
-    trajectory_reduction: str = "sum"  # over each pose pair's perturbed poses: "sum" (thesis eq. 4.3) or "mean"
-    # (the term divided by `perturbations`; a measured option, see shared/grasp/losses.py)
     pose_gradient: str = "naive"  # how ∇ₐQ is formed inside the trajectory loss: "naive" (create_graph through the
     # frozen backbone) or "jacobian" (J = ∂E/∂a once by forward mode, then only the readout twice). Both give the same
     # numbers (tests/test_grasp_losses.py); on CPU the naive path measured about 2x faster (tests/bench/bench_grasp.py).

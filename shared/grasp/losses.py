@@ -19,8 +19,8 @@ difference and the naive linear quaternion difference (a_{t+1}'s quaternion firs
 a_r's hemisphere, so that q and -q, the same rotation, give the same target). Per pose pair
 (a_t, a_{t+1}) the loss is the thesis's eq. 4.3: the sum over the perturbed poses a_r of
 -(cos_t + cos_r), in [-2n, 2n] for n perturbations; pairs and batch elements are averaged, as
-the pose loss averages its batch. `reduction="mean"` (a measured option, GraspTrainConfig.
-trajectory_reduction) averages over the perturbations too, which divides the term by n.
+the pose loss averages its batch. (A mean over the perturbations instead, which divides the term
+by n, was measured and did not train better: issue 13's closing note.)
 """
 
 from __future__ import annotations
@@ -31,7 +31,6 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from shared.config.grasp import TRAJECTORY_REDUCTIONS
 from shared.geometry.workspace import Workspace
 from shared.grasp.poses import clamp_to_box, perturbed_poses, uniform_poses
 
@@ -102,15 +101,11 @@ def trajectory_loss(
     grad_quaternion: torch.Tensor,
     step_position: torch.Tensor,
     step_quaternion: torch.Tensor,
-    reduction: str = "sum",
     eps: float = 1e-12,
 ) -> torch.Tensor:
-    """-(cos(grad_t, step_t) + cos(grad_r, step_r)) per sample; inputs (..., n, 3) and (..., n, 4), the
-    n perturbed poses of a pose pair on the second-last axis. "sum" (eq. 4.3): summed over the n
-    samples, averaged over everything before them; "mean": averaged over all."""
-    if reduction not in TRAJECTORY_REDUCTIONS:
-        raise ValueError(f"unknown trajectory-loss reduction {reduction!r}; valid: {', '.join(TRAJECTORY_REDUCTIONS)}")
+    """-(cos(grad_t, step_t) + cos(grad_r, step_r)) per sample, inputs (..., n, 3) and (..., n, 4) with
+    the n perturbed poses of a pose pair on the second-last axis: summed over the n (eq. 4.3),
+    averaged over everything before them."""
     cos_t = F.cosine_similarity(grad_position, step_position, dim=-1, eps=eps)
     cos_r = F.cosine_similarity(grad_quaternion, step_quaternion, dim=-1, eps=eps)
-    per_sample = -(cos_t + cos_r)
-    return per_sample.sum(-1).mean() if reduction == "sum" else per_sample.mean()
+    return -(cos_t + cos_r).sum(-1).mean()

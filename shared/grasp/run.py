@@ -8,7 +8,7 @@ logging step), `checkpoints/step-NNNNNNN.{safetensors,json}` plus `.optimizer.sa
 from __future__ import annotations
 
 import logging
-from dataclasses import asdict, replace
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -82,24 +82,19 @@ def train_grasp_run(
     resume: bool = False,
     seed: int = 0,
     vit_weights: Path | None = None,
-    trajectory_reduction: str | None = None,
     device: torch.device | None = None,
 ) -> Path:
-    """Train (or resume) a grasp value model; returns the final model file. `trajectory_reduction`
-    overrides the preset's (GraspTrainConfig.trajectory_reduction); a resumed run keeps its own."""
+    """Train (or resume) a grasp value model; returns the final model file."""
     if variant not in VARIANTS:
         raise UserError(f"unknown variant {variant!r}; valid: {', '.join(VARIANTS)}")
     device = device or default_device()
     cfg = preset.grasp
-    if trajectory_reduction is not None:
-        cfg = replace(cfg, trajectory_reduction=trajectory_reduction)
     dataset = GraspSampleDataset(data, views, seed)
     fingerprints = [fingerprint(p) for p in data]
     fresh = _run_settings(preset, cfg, variant, views, seed, data, fingerprints, steps, backbone, vit_weights)
     matching = ("data_fingerprints", "views", "preset", "variant")
     config = start_or_resume(run_dir, resume, fresh, matching, "data, --views, --preset or --variant")
     total, seed = config["total_steps"], config["seed"]
-    cfg = replace(cfg, trajectory_reduction=config["train"].get("trajectory_reduction", "sum"))
     dataset.seed = seed
     stored = {k: Path(config[k]) if config[k] else None for k in ("backbone", "vit_weights")}
     model, info = _initial_model(variant, views, preset, stored["backbone"], stored["vit_weights"], seed)

@@ -73,7 +73,6 @@ def grasp_losses(
             grad_quat.reshape(near.step_quaternion.shape),
             near.step_position,
             near.step_quaternion,
-            cfg.trajectory_reduction,
         )
         loss = loss + cfg.trajectory_weight * out["trajectory_loss"]
     out["loss"] = loss

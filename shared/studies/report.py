@@ -75,9 +75,8 @@ def readout_scale(preset: Preset, what: str) -> str:
     g = preset.grasp
     return (
         f"- grasp readouts ({what}): {g.steps} steps of batch {g.batch_size}, {g.negatives} negatives, "
-        f"trajectory loss {'summed' if g.trajectory_reduction == 'sum' else 'averaged'} over "
-        f"{g.perturbations} perturbed poses per pose pair "
-        f"(thesis: 3200 epochs of 512 scenes, batch 16, 191 negatives, eq. 4.3's sum over 32)"
+        f"trajectory loss summed over {g.perturbations} perturbed poses per pose pair "
+        f"(thesis: 3200 epochs of 512 scenes, batch 16, 191 negatives, eq. 4.3 over 32)"
     )
 
 
