@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from shared.config.policy import policy_path
 from shared.presets import Preset
 from shared.studies import report
 from shared.studies.reference import REAL_WORLD, TABLES, THESIS
@@ -33,7 +34,7 @@ def write_report(run_dir: Path, preset: Preset, backbones: tuple[str, ...], view
     ]
     if backbones:
         lines += report.lpips_note(report.load(run_dir / "nvs" / f"{backbones[0]}.json"))
-    lines += [f"Policy: `{policy}` (its file is named in every `grasp/*-eval.json`).", "", "## Results", ""]
+    lines += [f"Policy: `{policy}`, from `{policy_path(policy)}`.", "", "## Results", ""]
     for number, metric, title in TABLES:
         source = "nvs/{}.json" if metric in report.NVS else "grasp/{}-eval.json"
         rows = [(b, Path(source.format(b)), THESIS[metric][b]) for b in backbones]
@@ -110,19 +111,7 @@ def _pictures(run_dir: Path, backbones: tuple[str, ...]) -> list[str]:
     if plot is not None:
         lines += ["Training curves:", "", f"![training curves]({plot.name})", ""]
     for b in backbones:
-        for png in sorted((run_dir / "nvs" / f"{b}-renders").glob("*.png"))[:2]:
-            lines += [
-                f"{b}: rendering | depth | ground truth ({png.stem})",
-                "",
-                f"![{b}]({png.relative_to(run_dir)})",
-                "",
-            ]
+        lines += report.renders(run_dir, run_dir / "nvs" / f"{b}-renders", b)
         land = run_dir / "grasp" / f"{b}-landscape" / "landscapes.png"
-        if land.exists():
-            lines += [
-                f"{b}: grasp-value landscape around a demonstrated grasp",
-                "",
-                f"![{b} landscape]({land.relative_to(run_dir)})",
-                "",
-            ]
+        lines += report.picture(run_dir, land, f"{b}: grasp-value landscape around a demonstrated grasp")
     return lines

@@ -113,6 +113,19 @@ def lpips_note(data: dict | None) -> list[str]:
     return []
 
 
+def picture(run_dir: Path, png: Path, caption: str) -> list[str]:
+    """A PNG of the run directory with its caption (the path relative, so the report can move with it)."""
+    return [caption, "", f"![{caption}]({png.relative_to(run_dir)})", ""] if png.exists() else []
+
+
+def renders(run_dir: Path, folder: Path, label: str, count: int = 2) -> list[str]:
+    """The first `count` novel-view renders (rendering | depth | ground truth) of a folder."""
+    lines = []
+    for png in sorted(folder.glob("*.png"))[:count]:
+        lines += picture(run_dir, png, f"{label}: rendering | depth | ground truth ({png.stem})")
+    return lines
+
+
 def wall_time(timings: dict[str, float]) -> list[str]:
     return [
         "## Wall time",

@@ -101,6 +101,8 @@ def render_data(s: Study, setup: Setup) -> dict:
 
 
 def write_report(run_dir: Path, setup: Setup) -> Path:
+    from shared.config.policy import POLICY_DIR
+
     p = setup.preset
     lines = [
         "# Grasp model variants (thesis tables 3.5, 3.6, 4.3, 4.4)",
@@ -119,7 +121,8 @@ def write_report(run_dir: Path, setup: Setup) -> Path:
         report.grasping_scale(
             p,
             f"{p.compare.default_policy_repeats} (default policy; thesis 4) / {p.compare.grasp_repeats} (tuned; thesis 6)",
-            "`default` or the model's table 4.2 row (`base-grasp-1v`, ..., names in each JSON)",
+            f"`default` or the model's table 4.2 row (`base-grasp-1v`, ...: the files in `{POLICY_DIR}`; "
+            "each JSON names its own)",
         ),
         report.vit_line(str(setup.vit_weights) if setup.vit_weights else None),
         "",
@@ -135,7 +138,5 @@ def write_report(run_dir: Path, setup: Setup) -> Path:
         lines += report.table(run_dir, f"Table {number}: {title}", rows, metric)
     pictures = ["## Pictures", "", "Grasp-value landscapes around a demonstrated grasp (thesis figure 3.14):", ""]
     for m, name in MODEL_NAMES.items():
-        land = run_dir / "grasp" / f"{key(*m)}-landscape" / "landscapes.png"
-        if land.exists():
-            pictures += [f"{name}:", "", f"![{name}]({land.relative_to(run_dir)})", ""]
+        pictures += report.picture(run_dir, run_dir / "grasp" / f"{key(*m)}-landscape" / "landscapes.png", name)
     return report.save_report(run_dir, [*lines, *pictures])

@@ -95,11 +95,5 @@ def write_report(run_dir: Path, setup: Setup) -> Path:
         lines += report.table(run_dir, title, rows, metric)
     pictures = ["## Pictures", ""]
     for v in (1, 3):
-        for png in sorted((run_dir / "nvs" / f"{v}v-renders").glob("*.png"))[:2]:
-            pictures += [
-                f"{v}-view: rendering | depth | ground truth ({png.stem})",
-                "",
-                f"![{v}v]({png.relative_to(run_dir)})",
-                "",
-            ]
+        pictures += report.renders(run_dir, run_dir / "nvs" / f"{v}v-renders", f"{v}-view")
     return report.save_report(run_dir, [*lines, *pictures])
