@@ -4,7 +4,9 @@ thesis's experiments as studies, and the end-to-end demo."""
 
 from __future__ import annotations
 
+import signal
 import sys
+import threading
 
 from shared.cli import ArgumentParser, run_command
 from shared.commands import (
@@ -33,6 +35,9 @@ def build_parser() -> ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if threading.current_thread() is threading.main_thread():
+        # so that `finally` blocks run on SIGTERM too: a study stops the server and clients it started
+        signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     return run_command("fedgrasp", lambda: args.run(args))
 
 

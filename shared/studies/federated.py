@@ -66,7 +66,13 @@ def run_comparison(
         if name == "pool":
             sites = [Path(manifest["sites"][s]) for s in SCENARIOS]
             train = lambda: train_local_backbone(  # noqa: E731
-                setup, sites, views, c.path("runs", "pool"), c.path("backbones", "pool.json"), "pool"
+                setup,
+                sites,
+                views,
+                c.path("runs", "pool"),
+                c.path("backbones", "pool.json"),
+                "pool",
+                setup.preset.compare.rounds,
             )
         else:
             train = lambda: train_federated(c, name)  # noqa: E731

@@ -25,7 +25,7 @@ def write_report(run_dir: Path, preset: Preset, backbones: tuple[str, ...], view
         "## Scale",
         "",
         report.data_scale(preset),
-        report.backbone_scale(preset, f"{views}-view; federations: one local epoch per round"),
+        report.backbone_scale(preset, f"{views}-view; federations: one local epoch per round", epochs=True),
         report.readout_scale(preset, f"dGrasp {views}v"),
         report.grasping_scale(preset, str(preset.compare.grasp_repeats), f"`{policy}`"),
         report.vit_line(settings.get("vit_weights")),

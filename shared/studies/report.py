@@ -63,10 +63,17 @@ def data_scale(preset: Preset) -> str:
     )
 
 
-def backbone_scale(preset: Preset, views: str) -> str:
+def backbone_scale(preset: Preset, views: str, epochs: bool) -> str:
+    """The backbones' size and training length: epochs (= federated rounds; thesis 1600) or, for
+    chapter 3's backbones, the preset's steps (thesis 500k)."""
     e = preset.nerf.encoder
+    length = (
+        f"{preset.compare.rounds} epochs (thesis: 1600)"
+        if epochs
+        else f"{preset.nerf_train.steps} steps of batch {preset.nerf_train.batch_size} (thesis: 500k of batch 8)"
+    )
     return (
-        f"- backbones ({views}): {preset.compare.rounds} epochs (thesis: 1600); field width {preset.nerf.field.width}, "
+        f"- backbones ({views}): {length}; field width {preset.nerf.field.width}, "
         f"ViT {e.vit.depth} blocks of width {e.vit.dim} (thesis: ViT-B/16, ImageNet weights)"
     )
 

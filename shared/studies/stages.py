@@ -60,12 +60,14 @@ def render_demonstrations(setup: Setup, path: Path, seed: int) -> str:
     return str(path)
 
 
-def train_local_backbone(setup: Setup, data: list[Path], views: int, run: Path, out: Path, kind: str) -> dict:
-    """An mVNeRF backbone trained on one machine for the preset's epochs (`compare.rounds`, the
-    federations' rounds: the thesis matches global epochs); its description goes to `out`."""
+def train_local_backbone(
+    setup: Setup, data: list[Path], views: int, run: Path, out: Path, kind: str, epochs: int | None = None
+) -> dict:
+    """An mVNeRF backbone trained on one machine, for `epochs` passes over `data` (the comparison's
+    pool: as many as the federations have rounds, the thesis matches global epochs) or else for the
+    preset's steps (`train-nerf`'s default; thesis 3.3.1: 500k steps); its description goes to `out`."""
     from shared.nerf.run import train_run
 
-    epochs = setup.preset.compare.rounds
     run.mkdir(parents=True, exist_ok=True)
     final = train_run(
         data,
@@ -76,7 +78,8 @@ def train_local_backbone(setup: Setup, data: list[Path], views: int, run: Path, 
         resume=(run / "config.json").exists(),
         vit_weights=setup.vit_weights,
     )
-    result = {"checkpoint": str(final), "kind": kind, "views": views, "sites": 1, "epochs": epochs}
+    length = {"epochs": epochs} if epochs is not None else {"steps": setup.preset.nerf_train.steps}
+    result = {"checkpoint": str(final), "kind": kind, "views": views, "sites": 1, **length}
     atomic_write_json(out, result)
     return result
 

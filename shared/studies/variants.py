@@ -116,7 +116,7 @@ def write_report(run_dir: Path, setup: Setup) -> Path:
         "## Scale",
         "",
         report.data_scale(p) + "; trained on prism-simple only",
-        report.backbone_scale(p, "1-view and 3-view, prism-simple"),
+        report.backbone_scale(p, "1-view and 3-view, prism-simple", epochs=False),
         report.readout_scale(p, "six models; base grasp trains its backbone too"),
         report.grasping_scale(
             p,

@@ -1,5 +1,5 @@
-"""`fedgrasp study views`: 1-view vs 3-view mVNeRF trained on prism-simple, novel views scored in
-the four scenarios (thesis table 3.3).
+"""`fedgrasp study views`: 1-view vs 3-view mVNeRF trained on prism-simple (for the preset's
+`train-nerf` steps, as thesis 3.3.1), novel views scored in the four scenarios (table 3.3).
 
 Run directory:
     data/           sites/ (prism-simple training scenes), test-*.mcap, manifest.json
@@ -82,7 +82,7 @@ def write_report(run_dir: Path, setup: Setup) -> Path:
         "## Scale",
         "",
         report.data_scale(p) + "; trained on prism-simple only",
-        report.backbone_scale(p, "1-view and 3-view"),
+        report.backbone_scale(p, "1-view and 3-view", epochs=False),
         report.vit_line(str(setup.vit_weights) if setup.vit_weights else None),
         "",
         *report.caveat(p),
