@@ -20,6 +20,9 @@ app = ClientApp()
 
 @app.train()
 def train(msg: Message, context: Context) -> Message:
+    import torch
+
+    from client.threads import site_threads
     from scenarios.site_data import site_datasets
     from shared.federation import site_sampling_seed
     from shared.nerf.site_round import train_site_round
@@ -31,6 +34,8 @@ def train(msg: Message, context: Context) -> Message:
     fault = str(node.get("fault", ""))  # test-only: "hang" never answers, "nan" sends non-finite weights
     if fault == "hang":
         time.sleep(10**6)
+    threads = site_threads(int(cast(int, node.get("threads", 0))))
+    torch.set_num_threads(threads)
     preset = get_preset(str(config["preset"]))
     data_seed = int(node.get("seed", 0))
     paths = site_datasets(
@@ -40,6 +45,7 @@ def train(msg: Message, context: Context) -> Message:
     site_index = int(cast(int, node["site-index"])) if "site-index" in node else config_int(config, "site-index")
     sampling_seed = site_sampling_seed(config_int(config, "seed"), site_index)
     global_round = config_int(config, "server-round") + config_int(config, "round-offset")  # 1-based
+    training = time.perf_counter()
     update = train_site_round(
         {k: v.numpy() for k, v in cast(ArrayRecord, msg.content["arrays"]).items()},
         preset,
@@ -50,6 +56,7 @@ def train(msg: Message, context: Context) -> Message:
         rounds=config_int(config, "rounds"),
     )
     trained, state, result = time.time(), update.state, update.result
+    train_seconds, step_seconds = time.perf_counter() - training, result.data_seconds + result.compute_seconds
     if fault == "nan":
         state = {k: v.clone().fill_(float("nan")) if v.is_floating_point() else v for k, v in state.items()}
     if str(node.get("record-updates", "")):  # tests compare the server's average with what the sites sent
@@ -64,9 +71,11 @@ def train(msg: Message, context: Context) -> Message:
             "num-examples": result.examples,
             "loss": result.loss,
             "steps": result.steps,
-            "train-seconds": result.data_seconds + result.compute_seconds,
+            "train-seconds": train_seconds,  # the round's training: set-up (model, data, weights) and steps
+            "step-seconds": step_seconds,  # the steps alone (data wait + compute)
+            "threads": threads,
             "client-seconds": time.perf_counter() - start,
-            "data-share": result.data_seconds / max(1e-9, result.data_seconds + result.compute_seconds),
+            "data-share": result.data_seconds / max(1e-9, step_seconds),
             "site-index": site_index,
             "sampling-seed": sampling_seed,
             # wall-clock stamps for the round-overhead breakdown (tests/bench/bench_federation.py)

@@ -27,6 +27,12 @@ def build_parser() -> ArgumentParser:
         help="this site's index in the federation: its training draws use a seed derived from the server's --seed "
         "and N (default: the server numbers the sites in the order of their node ids; give all sites one or none)",
     )
+    p.add_argument(
+        "--threads",
+        type=positive_int,
+        help="torch threads for this site's training (default: this machine's cores divided by the number of "
+        "sites running on it, counted as flower-supernode processes at each round)",
+    )
     p.add_argument("--preset", help="render the site's data for this preset now, before joining")
     p.add_argument("--port", type=positive_int, default=9094, help="local port of this SuperNode (default: 9094)")
     p.add_argument(
@@ -74,6 +80,8 @@ def serve(args) -> int:
 
         site_datasets(args.scenario, get_preset(args.preset), args.seed, data_dir, ycb_root or None)
     node_config = f"scenario='{args.scenario}' data-dir='{data_dir}' seed={args.seed} ycb-root='{ycb_root}'"
+    if args.threads is not None:
+        node_config += f" threads={args.threads}"
     if args.site_index is not None:
         node_config += f" site-index={args.site_index}"
     if args.record_updates:

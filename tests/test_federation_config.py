@@ -80,3 +80,21 @@ def test_a_saved_federation_reads_back_equal(tmp_path):
     path = save_federation(fed, tmp_path / "fed.toml")
     assert load_federation(path) == fed
     assert not list(tmp_path.glob(".*.tmp"))  # written under a temporary name, then renamed
+
+
+def test_site_threads_share_the_cores_among_co_located_sites(tmp_path):
+    from client.threads import co_located_sites, site_threads
+
+    assert site_threads(3, cores=2, sites=4) == 3  # --threads wins
+    assert site_threads(0, cores=16, sites=4) == 4 and site_threads(0, cores=2, sites=4) == 1
+    assert site_threads(0, cores=2, sites=1) == 2
+    # a fake /proc: two SuperNodes (by path or bare name), one other process, one unreadable entry
+    proc = tmp_path / "proc"
+    for pid, argv in {"11": [b"/venv/bin/python", b"/venv/bin/flower-supernode", b"--insecure"],
+                      "12": [b"flower-supernode", b"--port"], "13": [b"python", b"server"]}.items():  # fmt: skip
+        (proc / pid).mkdir(parents=True)
+        (proc / pid / "cmdline").write_bytes(b"\0".join(argv) + b"\0")
+    (proc / "14").mkdir()
+    (proc / "self").mkdir()
+    assert co_located_sites(proc) == 2
+    assert co_located_sites(tmp_path / "nowhere") == 1

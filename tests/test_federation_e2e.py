@@ -12,6 +12,7 @@ import pytest
 from safetensors.numpy import load_file
 from timm_checkpoint import write_timm_checkpoint
 
+from client.threads import machine_cores
 from shared.federation import site_sampling_seed
 from shared.transport import spare_loopback_port
 
@@ -124,6 +125,10 @@ def test_two_sites_two_rounds(tmp_path):
     seeds = {c["sampling-seed"] for c in first}
     assert len(seeds) == 2 and all(c["sampling-seed"] == site_sampling_seed(0, c["site-index"]) for c in first)
     assert first[0]["loss"] != first[1]["loss"]
+    # the two co-located sites share the cores; a round's training splits into set-up and steps
+    for c in first:
+        assert c["threads"] == max(1, machine_cores() // 2)
+        assert 0 < c["step-seconds"] <= c["train-seconds"] <= c["client-seconds"]
     round1 = [load_file(p) for p in sorted(record.glob("round-0001-*.safetensors"))]
     averaged = load_file(run_dir / "rounds" / "round-0001.safetensors")
     floats = [k for k, v in averaged.items() if np.issubdtype(v.dtype, np.floating)]

@@ -94,7 +94,7 @@ def test_round_overhead(tmp_path, preset, rounds):
     lines = federate(tmp_path, preset, rounds)
     rows = []
     for ln in lines:
-        train = max(c["train-seconds"] for c in ln["clients"])
+        train = max(c["step-seconds"] for c in ln["clients"])  # training steps only: set-up counts as overhead
         client = max(c["client-seconds"] for c in ln["clients"])
         wall = ln["round_seconds"]
         model_bytes = ln["bytes_received"] / len(ln["clients"])
@@ -107,7 +107,7 @@ def test_round_overhead(tmp_path, preset, rounds):
     table = "\n".join(
         [
             f"\n## {preset}: 2 sites, {rounds} rounds, loopback, {os.cpu_count()} cores",
-            "| preset | round | round s | slowest local training s | slowest ClientApp s | overhead | overhead outside the ClientApp | MB moved | 2 x model x clients MB | ratio |",
+            "| preset | round | round s | slowest local training steps s | slowest ClientApp s | overhead | overhead outside the ClientApp | MB moved | 2 x model x clients MB | ratio |",
             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
             *rows,
         ]
@@ -128,8 +128,8 @@ def breakdown(preset: str, lines: list[dict]) -> str:
         parts = [
             c["process-started-at"] - t0,  # SuperNode pull (idle poll every 3 s) + ClientApp process spawn
             c["entered-at"] - c["process-started-at"],  # interpreter, flwr, torch, app import
-            c["client-seconds"] - c["train-seconds"] - (c["left-at"] - c["trained-at"]),  # data and model set-up
-            c["train-seconds"],
+            c["client-seconds"] - c["step-seconds"] - (c["left-at"] - c["trained-at"]),  # data, model, weights set-up
+            c["step-seconds"],
             c["left-at"] - c["trained-at"],  # weights out of the model into the reply
             ln["replies_at"] - c["left-at"],  # reply pushed (SuperNode loop, up to 3 s) and pulled by the ServerApp
             t0 + wall - ln["replies_at"],
@@ -138,7 +138,7 @@ def breakdown(preset: str, lines: list[dict]) -> str:
     return "\n".join(
         [
             f"\n### {preset}: where a round goes (seconds, last site to reply)",
-            "| preset | round | round s | to ClientApp process | process start to app | set-up | training | reply built "
+            "| preset | round | round s | to ClientApp process | process start to app | set-up | training steps | reply built "
             "| reply to server | aggregate + checkpoint |",
             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
             *rows,
