@@ -113,6 +113,7 @@ def test_round_overhead(tmp_path, preset, rounds):
         ]
     )
     table += "\n" + breakdown(preset, lines)
+    table += "\n" + step_rate(tmp_path, preset, lines)
     print(table)
     OUT.mkdir(parents=True, exist_ok=True)
     with open(OUT / "federation.md", "a") as f:
@@ -142,5 +143,35 @@ def breakdown(preset: str, lines: list[dict]) -> str:
             "| reply to server | aggregate + checkpoint |",
             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
             *rows,
+        ]
+    )
+
+
+def step_rate(tmp: Path, preset: str, lines: list[dict], steps: int = 24) -> str:
+    """A site's seconds per training step inside a round (rounds after the first) beside what the
+    machine allows: as many `train-nerf` runs at once as there are sites, on the same data with
+    the same thread count, their own per-step time (log lines after the first). Target: <= 1.3x."""
+    later = [c for ln in lines[1:] for c in ln["clients"]] or [c for ln in lines for c in ln["clients"]]
+    in_round = sum(c["step-seconds"] for c in later) / sum(c["steps"] for c in later)
+    threads, sites = later[0]["threads"], len(lines[0]["clients"])
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
+    runs = []
+    for k in range(sites):
+        data = next((tmp / f"{preset}-site{k}").glob("*.mcap"))
+        cmd = [str(BIN / "fedgrasp"), "train-nerf", "--data", str(data), "--views", "1", "--preset", preset]
+        cmd += ["--steps", str(steps), "--run-dir", str(tmp / f"{preset}-local{k}")]
+        runs.append(subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+    assert all(r.wait(timeout=3000) == 0 for r in runs)
+    local = []
+    for k in range(sites):
+        logged = [json.loads(s) for s in (tmp / f"{preset}-local{k}" / "metrics.jsonl").read_text().splitlines()][1:]
+        local += [x["data_seconds"] + x["compute_seconds"] for x in logged]
+    alone = sum(local) / len(local)
+    return "\n".join(
+        [
+            f"\n### {preset}: seconds per training step, {sites} sites x {threads} thread(s) on {os.cpu_count()} cores",
+            "| preset | in a round | train-nerf, as many at once | ratio (target <= 1.3) |",
+            "|---|---:|---:|---:|",
+            f"| {preset} | {in_round:.3f} | {alone:.3f} | {in_round / alone:.2f} |",
         ]
     )
