@@ -35,8 +35,9 @@ def build_parser() -> ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if threading.current_thread() is threading.main_thread():
-        # so that `finally` blocks run on SIGTERM too: a study stops the server and clients it started
+    if argv is None and threading.current_thread() is threading.main_thread():
+        # run as the program: `finally` blocks run on SIGTERM too, so a study stops the server and
+        # clients it started (not when called with arguments, e.g. by the tests' own process)
         signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     return run_command("fedgrasp", lambda: args.run(args))
 
