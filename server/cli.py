@@ -216,16 +216,6 @@ def resumed_settings(args) -> tuple[Path, dict]:
     return args.resume, json.loads(saved.read_text())
 
 
-def check_vit_weights(preset: str, path: Path) -> None:
-    """Fail here, with one line, if `path` cannot initialise the preset's ViT (not later in the ServerApp)."""
-    from shared.nerf.run import build_model
-    from shared.presets import get_preset
-
-    if not path.is_file():
-        raise UserError(f"--vit-weights: file not found: {path}")
-    build_model(get_preset(preset), path)
-
-
 def new_settings(args) -> tuple[Path, dict]:
     """The run directory and settings of a new run from `--federation` and the options."""
     from shared.federation import load_federation
@@ -235,8 +225,11 @@ def new_settings(args) -> tuple[Path, dict]:
     fed = load_federation(args.federation, preset=args.preset, rounds=args.rounds)
     if (args.run_dir / "federation.json").exists():
         raise UserError(f"{args.run_dir} already holds a federated run; use --resume {args.run_dir} or a new --run-dir")
-    if args.vit_weights is not None:
-        check_vit_weights(fed.preset, args.vit_weights)
+    if args.vit_weights is not None:  # fail here, not later inside the ServerApp
+        from shared.nerf.run import check_vit_weights
+        from shared.presets import get_preset
+
+        check_vit_weights(get_preset(fed.preset), args.vit_weights)
     return args.run_dir, {
         "name": fed.name,
         "preset": fed.preset,

@@ -19,10 +19,12 @@ from shared.transport import spare_loopback_port
 BIN = Path(sys.executable).parent
 
 
-def start_clients(tmp_path, port, n=2, record=None, data_seeds=None, site_index=None):
+def start_clients(tmp_path, port, n=2, record=None, data_seeds=None, site_index=None, site_args=None):
     """n prism-simple sites (data seeds 0..n-1 unless given) as real `client` processes; `record` keeps
-    copies of their replies; `site_index` (one per site, None: the server's) goes to --site-index."""
+    copies of their replies; `site_index` (one per site, None: the server's) goes to --site-index;
+    `site_args` (one list per site) are further options, e.g. a test-only --fault."""
     extra = ["--record-updates", str(record)] if record else []
+    site_args = site_args or [[]] * n
     data_seeds = data_seeds or list(range(n))
     site_index = site_index or [None] * n
     return [
@@ -41,6 +43,7 @@ def start_clients(tmp_path, port, n=2, record=None, data_seeds=None, site_index=
                 "--port",
                 str(spare_loopback_port()),
                 *extra,
+                *site_args[k],
             ],
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
@@ -219,28 +222,8 @@ def test_nan_update_rejected_and_silent_site_dropped_at_the_round_timeout(tmp_pa
     port = spare_loopback_port()
     fed = tmp_path / "three.toml"
     fed.write_text('preset = "tiny"\nrounds = 1\nclients = 3\nmin_clients = 1\nround_timeout = 45\neval_every = 0\n')
-    faults = ([], ["--fault", "nan"], ["--fault", "hang"])
-    clients = [
-        subprocess.Popen(
-            [
-                str(BIN / "client"),
-                "--scenario",
-                "prism-simple",
-                "--seed",
-                "0",
-                "--superlink",
-                f"127.0.0.1:{port}",
-                "--data-dir",
-                str(tmp_path / f"site{k}"),
-                "--port",
-                str(spare_loopback_port()),
-                *extra,
-            ],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-        )
-        for k, extra in enumerate(faults)
-    ]
+    faults = [[], ["--fault", "nan"], ["--fault", "hang"]]
+    clients = start_clients(tmp_path, port, n=3, data_seeds=[0, 0, 0], site_args=faults)
     try:
         start = time.monotonic()
         server = subprocess.run(

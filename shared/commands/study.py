@@ -80,6 +80,8 @@ def run(args) -> int:
     if args.name != "federated" and given:
         raise UserError(f"{', '.join(given)}: an option of the federated study only")
     if args.vit_weights is not None:
+        from shared.nerf.run import check_vit_weights
+
         check_vit_weights(preset, args.vit_weights)
     if args.policy_config is not None:
         from shared.config.policy import load_policy_config
@@ -107,13 +109,3 @@ def run_study(args, setup) -> Path:
     from shared.studies.reference import BACKBONES
 
     return run_comparison(args.run_dir, setup, args.only or BACKBONES, args.resume, args.views or 1, args.policy_config)
-
-
-def check_vit_weights(preset, path: Path) -> None:
-    """Fail now, with one line, if `path` cannot initialise the preset's ViT."""
-    from shared.errors import UserError
-    from shared.nerf.run import build_model
-
-    if not path.is_file():
-        raise UserError(f"--vit-weights: file not found: {path}")
-    build_model(preset, path)

@@ -15,6 +15,7 @@ import torch
 
 from shared.config.nerf import TrainConfig
 from shared.dataset.reader import fingerprint
+from shared.errors import UserError
 from shared.nerf.checkpoints import load_backbone, save_backbone
 from shared.nerf.data import ViewSampleDataset
 from shared.nerf.model import MVNeRF
@@ -40,6 +41,13 @@ def build_model(preset: Preset, vit_weights: Path | None, seed: int = 0) -> tupl
         log.warning("ViT: no pretrained weights given (--vit-weights); the ViT starts from random initialisation")
         return model, None
     return model, load_timm_weights(model.encoder.vit, vit_weights)
+
+
+def check_vit_weights(preset: Preset, path: Path) -> None:
+    """Fail now, with one line, if `path` cannot initialise the preset's ViT (before a run starts)."""
+    if not path.is_file():
+        raise UserError(f"--vit-weights: file not found: {path}")
+    build_model(preset, path)
 
 
 class _BackboneCheckpoints:
