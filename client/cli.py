@@ -9,9 +9,10 @@ import sys
 from pathlib import Path
 
 from client.supernode import join
+from client.worker import site_worker
 from shared.cli import ArgumentParser, positive_int, run_command
 from shared.scenario_names import SITE_SCENARIOS
-from shared.transport import ClientTLS, require_secure, split_host_port
+from shared.transport import FLOWER_POLLING, ClientTLS, require_secure, split_host_port
 
 
 def build_parser() -> ArgumentParser:
@@ -89,7 +90,7 @@ def serve(args) -> int:
     if args.fault:
         node_config += f" fault='{args.fault}'"
     bindir = Path(sys.executable).parent
-    env = {**os.environ, "PATH": f"{bindir}{os.pathsep}{os.environ.get('PATH', '')}"}
+    env = {**os.environ, **FLOWER_POLLING, "PATH": f"{bindir}{os.pathsep}{os.environ.get('PATH', '')}"}
     security = tls.supernode_args() if tls else ["--insecure"]
     argv = [
         str(bindir / "flower-supernode"),
@@ -101,7 +102,9 @@ def serve(args) -> int:
         "--port",
         str(args.port),
     ]
-    return join(argv, env, args.superlink, args.rejoin_wait)
+    with site_worker() as worker:  # trains the rounds here, in this process (client/worker.py)
+        argv[argv.index("--node-config") + 1] += f" worker='{worker}'"
+        return join(argv, env, args.superlink, args.rejoin_wait)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -18,6 +18,7 @@ from flwr.app import ArrayRecord, ConfigRecord, Context, Message, MetricRecord, 
 from flwr.serverapp import Grid, ServerApp
 from flwr.serverapp.strategy import FedAvg
 
+from server.grid import PollingGrid
 from server.validation import update_problem, weighted_average
 from shared.weights import Layout, array_record
 
@@ -163,7 +164,7 @@ def main(grid: Grid, context: Context) -> None:
         provenance=provenance,
     )
     strategy.start(
-        grid=grid,
+        grid=PollingGrid(grid),
         initial_arrays=initial,
         num_rounds=rounds - offset,
         timeout=float(cfg["round-timeout"]),

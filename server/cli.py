@@ -18,6 +18,7 @@ from shared.errors import UserError
 from shared.files import atomic_write_text
 from shared.processes import stop_group
 from shared.transport import (
+    FLOWER_POLLING,
     ServerTLS,
     dial_host,
     load_certificate,
@@ -109,7 +110,7 @@ def flwr_env(run_dir: Path, dial: str, port: int, tls: ServerTLS | None) -> dict
     )
     # Flower's processes start helpers (flower-superexec) by name: put this environment's scripts first
     path = f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}"
-    return {**os.environ, "FLWR_HOME": str(home), "PATH": path}
+    return {**os.environ, **FLOWER_POLLING, "FLWR_HOME": str(home), "PATH": path}
 
 
 def list_runs(env: dict[str, str]) -> dict[str, str]:

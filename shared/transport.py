@@ -21,6 +21,10 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from shared.errors import UserError
 
 ALL_INTERFACES = ("0.0.0.0", "::", "")
+# Flower's SuperExec (started by the SuperLink for the ServerApp, by each SuperNode for its
+# ClientApp) looks for a new task every second by default; a tenth of that takes a few local
+# requests a second and starts each round's apps up to 0.9 s sooner.
+FLOWER_POLLING = {"FLWR_SUPEREXEC_TASK_POLL_INTERVAL": "0.1"}
 
 
 def is_loopback(host: str) -> bool:
