@@ -114,7 +114,7 @@ def wait_for_sites(grid: Grid, expected: int, timeout: float) -> list[int]:
     while len(nodes := list(grid.get_node_ids())) < expected:
         if time.monotonic() > deadline:
             raise RuntimeError(f"only {len(nodes)} of {expected} sites connected within {timeout:.0f} s")
-        time.sleep(1.0)
+        time.sleep(0.2)
     log.info("%d sites connected", len(nodes))
     return nodes
 

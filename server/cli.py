@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -30,6 +31,7 @@ from shared.transport import (
 if TYPE_CHECKING:
     from server.site_keys import SiteKey
 
+STARTED = re.compile(r"Successfully started run (\d+)")  # what `flwr run` prints
 APP_DIR = Path(__file__).resolve().parents[1]  # the repository: pyproject.toml names the apps
 
 
@@ -246,22 +248,47 @@ def new_settings(args) -> tuple[Path, dict]:
     }
 
 
-def submit_and_wait(env: dict[str, str], run_config: dict) -> tuple[str | None, int]:
-    """Submit the run to the SuperLink (`flwr run`) and wait for its final status."""
+def app_dir(run_dir: Path) -> Path:
+    """What `flwr run` packs into the FAB: the project's pyproject.toml alone (it names the apps and
+    their config). The apps' code is the fedgrasp installed beside each process, so the sites run
+    their own ClientApp, not a copy the server sent; and packing takes milliseconds, where walking the
+    checkout (its .venv included) took 3.4 s."""
+    folder = run_dir / "flwr-app"
+    folder.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(folder / "pyproject.toml", (APP_DIR / "pyproject.toml").read_text())
+    return folder
+
+
+def submit_and_wait(env: dict[str, str], run_config: dict, run_dir: Path) -> tuple[str | None, int]:
+    """Submit the run to the SuperLink (`flwr run`, its log relayed) and wait for it to end: its final
+    status ("finished:completed" once the ServerApp wrote finished.json; else as the SuperLink has it)."""
+    (run_dir / "finished.json").unlink(missing_ok=True)
     overrides = " ".join(f"{k}={json.dumps(v)}" for k, v in run_config.items())
-    before = set(list_runs(env))
     flwr = Path(sys.executable).parent / "flwr"
-    submitted = subprocess.run(
-        [str(flwr), "run", str(APP_DIR), "local", "--stream", "--run-config", overrides], env=env
-    )
+    command = [str(flwr), "run", str(app_dir(run_dir)), "local", "--stream", "--run-config", overrides]
+    run_id, code = relay_run(command, env)
+    if code == 0 and (run_dir / "finished.json").is_file():
+        return "finished:completed", code
     status, deadline = None, time.monotonic() + 60
-    while time.monotonic() < deadline:
-        found = [st for rid, st in list_runs(env).items() if rid not in before]
-        status = found[0] if found else None
+    while run_id is not None and time.monotonic() < deadline:
+        status = list_runs(env).get(run_id)
         if status is not None and status.startswith("finished"):
             break
         time.sleep(1)
-    return status, submitted.returncode
+    return status, code
+
+
+def relay_run(command: list[str], env: dict[str, str]) -> tuple[str | None, int]:
+    """Run `flwr run`, copying its output to ours: (the run id it started, its exit code)."""
+    run_id = None
+    with subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) as proc:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            sys.stdout.write(line)
+            sys.stdout.flush()
+            found = STARTED.search(line)
+            run_id = run_id or (found.group(1) if found else None)
+    return run_id, proc.returncode
 
 
 def serve(args) -> int:
@@ -287,7 +314,7 @@ def serve(args) -> int:
     env = flwr_env(run_dir, dial_host(args.host), args.port, tls)
     superlink = start_superlink(run_dir, args.host, args.port, tls, env)
     try:
-        status, code = submit_and_wait(env, run_config)
+        status, code = submit_and_wait(env, run_config, run_dir)
         if status != "finished:completed":
             print(f"server: the run ended as {status!r} (flwr run exited {code})", file=sys.stderr)
             return 1
