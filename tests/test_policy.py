@@ -42,6 +42,9 @@ def test_defaults_are_the_thesis_values():
         "lr_r": 0.98,
         "decay_r": 0.95,
         "batch": 2048,
+        "prune_every": 0,  # no pruning: beyond the thesis, off by default
+        "prune_keep": 0.5,
+        "prune_min": 16,
     }
 
 

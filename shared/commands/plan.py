@@ -6,7 +6,7 @@ import sys
 from pathlib import Path
 
 from shared.cli import output_file, positive_int
-from shared.config.policy import THESIS_POLICIES
+from shared.config.policy import EXTRA_POLICIES, THESIS_POLICIES
 
 
 def add_parser(sub) -> None:
@@ -33,7 +33,8 @@ def add_parser(sub) -> None:
     p.add_argument(
         "--policy-config",
         metavar="NAME|FILE",
-        help=f"policy: a thesis table 4.2 row ({', '.join(THESIS_POLICIES)}) or a TOML file (from `fedgrasp tune`); "
+        help=f"policy: a thesis table 4.2 row ({', '.join(THESIS_POLICIES)}), one beyond the thesis "
+        f"({', '.join(EXTRA_POLICIES)}: candidate pruning) or a TOML file (from `fedgrasp tune`); "
         "its keys override the preset's policy (default: the preset's)",
     )
     p.add_argument(

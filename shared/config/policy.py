@@ -28,6 +28,12 @@ class PolicyConfig:
     lr_r: float = 0.98  # initial learning rate of the rotation (quaternion) optimiser
     decay_r: float = 0.95  # its per-step exponential decay
     batch: int = 2048  # candidates optimised together (memory bound only; no effect on results)
+    # Candidate pruning (successive halving; beyond the thesis, off by default): after every
+    # `prune_every`-th step keep the best `prune_keep` of the candidates still running, never
+    # fewer than `prune_min`. 0 = never (the thesis's policy).
+    prune_every: int = 0
+    prune_keep: float = 0.5
+    prune_min: int = 16
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -47,12 +53,17 @@ class PolicyConfig:
             "lr_r": (0.0, None),
             "decay_t": (0.0, 1.0),
             "decay_r": (0.0, 1.0),
+            "prune_every": (0, None),
+            "prune_keep": (0.0, 1.0),
+            "prune_min": (1, None),
         }
         for name, (lo, hi) in limits.items():
             value = getattr(self, name)
             if value < lo or (hi is not None and value > hi):
                 bound = f">= {lo}" if hi is None else f"in [{lo}, {hi}]"
                 raise UserError(f"policy config: {name} must be {bound}, got {value!r}")
+        if self.prune_keep <= 0.0:
+            raise UserError(f"policy config: prune_keep must be in (0, 1], got {self.prune_keep!r}")
 
     @staticmethod
     def field_names() -> tuple[str, ...]:
@@ -81,6 +92,9 @@ THESIS_POLICIES = (
     "mvnerf-grasp-3v",
     "mvnerf-dgrasp-3v",
 )  # thesis table 4.2, in its order
+# Shipped beyond the thesis (named options, never the thesis tables' default)
+EXTRA_POLICIES = ("mvnerf-dgrasp-1v-pruned",)  # table 4.2's 1v dGrasp row with candidate pruning
+SHIPPED_POLICIES = THESIS_POLICIES + EXTRA_POLICIES
 VARIANT_POLICY = {"base": "base-grasp", "grasp": "mvnerf-grasp", "dgrasp": "mvnerf-dgrasp"}
 
 
@@ -90,13 +104,13 @@ def tuned_policy_name(variant: str, views: int) -> str:
 
 
 def policy_path(name_or_path: str | Path) -> Path:
-    """A shipped policy's file by name (THESIS_POLICIES), else the path as given."""
+    """A shipped policy's file by name (SHIPPED_POLICIES), else the path as given."""
     text = str(name_or_path)
-    return POLICY_DIR / f"{text}.toml" if text in THESIS_POLICIES else Path(text)
+    return POLICY_DIR / f"{text}.toml" if text in SHIPPED_POLICIES else Path(text)
 
 
 def load_policy_config(name_or_path: str | Path, base: PolicyConfig | None = None) -> PolicyConfig:
-    """Read a policy file (a THESIS_POLICIES name or a path): top-level `key = value` lines whose
+    """Read a policy file (a SHIPPED_POLICIES name or a path): top-level `key = value` lines whose
     keys are PolicyConfig fields, overriding `base` (default: PolicyConfig())."""
     path = policy_path(name_or_path)
     text = read_user_file(path, "policy config")

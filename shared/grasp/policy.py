@@ -14,10 +14,17 @@ lr_r 0.98 decaying by 0.95. Candidates are processed in memory-bounded batches; 
 schedule act element-wise, so the batch size does not change the result.
 
 1-view models are run on three views by summing the per-view values (eq. 3.28): `fuse_views`.
+
+Candidate pruning (beyond the thesis; `PolicyConfig.prune_every`, off by default): the steps run
+in segments of `prune_every`; between segments only the best `prune_keep` of the candidates go on
+(at least `prune_min`), ranked by the value each had at its last gradient evaluation (free: the
+step computed it). Survivors keep their Adam moments and the schedule continues, so without
+pruning the segments are one and the result is the thesis's, bit for bit.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -65,33 +72,74 @@ class PolicyStep:
     lr_r: float
 
 
-def _pose_gradients(value_fn: ValueFn, pos: torch.Tensor, quat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def _pose_gradients(value_fn: ValueFn, pos: torch.Tensor, quat: torch.Tensor):
+    """(d value / d position, d value / d quaternion, value) at the candidates."""
     value = value_fn(pos, quat)
     if value.shape != pos.shape[:1]:
         raise ValueError(f"value_fn must return shape ({pos.shape[0]},), got {tuple(value.shape)}")
     if not value.requires_grad:
         raise ValueError("value_fn's output does not depend differentiably on the pose")
     g_pos, g_quat = torch.autograd.grad(value.sum(), [pos, quat], allow_unused=True)
-    return (torch.zeros_like(pos) if g_pos is None else g_pos), (torch.zeros_like(quat) if g_quat is None else g_quat)
+    g_pos = torch.zeros_like(pos) if g_pos is None else g_pos
+    return g_pos, (torch.zeros_like(quat) if g_quat is None else g_quat), value.detach()
+
+
+@dataclass
+class _Ascent:
+    """Candidates between segments of steps: poses, their Adam moments (None before the first
+    step), the learning rates the next step uses, the values at the last gradient evaluation."""
+
+    positions: torch.Tensor
+    quaternions: torch.Tensor
+    lr_t: float
+    lr_r: float
+    moments: tuple[dict, dict] | None = None  # Adam state of (translation, rotation)
+    values: torch.Tensor | None = None
+
+    def select(self, index) -> _Ascent:
+        moments = None
+        if self.moments is not None:
+            moments = tuple({k: v if k == "step" else v[index] for k, v in m.items()} for m in self.moments)
+        values = None if self.values is None else self.values[index]
+        return _Ascent(self.positions[index], self.quaternions[index], self.lr_t, self.lr_r, moments, values)  # type: ignore[arg-type]
+
+    @staticmethod
+    def join(parts: list[_Ascent]) -> _Ascent:
+        first = parts[0]
+        moments = None
+        if first.moments is not None:
+            moments = tuple(
+                {k: first.moments[i][k] if k == "step" else torch.cat([p.moments[i][k] for p in parts]) for k in m}  # type: ignore[index]
+                for i, m in enumerate(first.moments)
+            )
+        values = None if first.values is None else torch.cat([p.values for p in parts])  # type: ignore[misc]
+        pos, quat = torch.cat([p.positions for p in parts]), torch.cat([p.quaternions for p in parts])
+        return _Ascent(pos, quat, first.lr_t, first.lr_r, moments, values)  # type: ignore[arg-type]
 
 
 def _ascend(
     value_fn: ValueFn,
-    pos0: torch.Tensor,
-    quat0: torch.Tensor,
+    start: _Ascent,
+    steps: int,
+    done: int,
     box: Workspace,
     cfg: PolicyConfig,
     batch: int,
     on_step: Callable[[PolicyStep], None] | None,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    pos = pos0.clone().requires_grad_(True)
-    quat = quat0.clone().requires_grad_(True)
-    opt_t = torch.optim.Adam([pos], lr=cfg.lr_t, maximize=True)
-    opt_r = torch.optim.Adam([quat], lr=cfg.lr_r, maximize=True)
+) -> _Ascent:
+    """`steps` more steps (after `done`) of one batch of candidates."""
+    pos = start.positions.clone().requires_grad_(True)
+    quat = start.quaternions.clone().requires_grad_(True)
+    opt_t = torch.optim.Adam([pos], lr=start.lr_t, maximize=True)
+    opt_r = torch.optim.Adam([quat], lr=start.lr_r, maximize=True)
+    if start.moments is not None:  # go on from the previous segment
+        for opt, param, saved in ((opt_t, pos, start.moments[0]), (opt_r, quat, start.moments[1])):
+            opt.state[param] = {k: v.clone() for k, v in saved.items()}
     sched_t = torch.optim.lr_scheduler.ExponentialLR(opt_t, gamma=cfg.decay_t)
     sched_r = torch.optim.lr_scheduler.ExponentialLR(opt_r, gamma=cfg.decay_r)
-    for k in range(cfg.steps):
-        pos.grad, quat.grad = _pose_gradients(value_fn, pos, quat)
+    value = start.values
+    for k in range(done, done + steps):
+        pos.grad, quat.grad, value = _pose_gradients(value_fn, pos, quat)
         opt_t.step()
         opt_r.step()
         sched_t.step()
@@ -105,7 +153,26 @@ def _ascend(
                     batch, k + 1, pos.detach(), quat.detach(), opt_t.param_groups[0]["lr"], opt_r.param_groups[0]["lr"]
                 )
             )
-    return pos.detach(), quat.detach()
+    moments = (dict(opt_t.state[pos]), dict(opt_r.state[quat])) if steps else start.moments
+    return _Ascent(
+        pos.detach(), quat.detach(), opt_t.param_groups[0]["lr"], opt_r.param_groups[0]["lr"], moments, value
+    )
+
+
+def segments(cfg: PolicyConfig) -> list[int]:
+    """The steps of each segment: one segment of all steps unless the policy prunes."""
+    every = cfg.prune_every
+    if every <= 0 or every >= cfg.steps:
+        return [cfg.steps]
+    full, rest = divmod(cfg.steps, every)
+    return [every] * full + ([rest] if rest else [])
+
+
+def survivors(values: torch.Tensor, cfg: PolicyConfig) -> torch.Tensor:
+    """Indices of the candidates that go on after a segment: the best prune_keep (at least prune_min)."""
+    n = values.shape[0]
+    keep = min(n, max(cfg.prune_min, math.ceil(cfg.prune_keep * n)))
+    return torch.sort(values, descending=True, stable=True).indices[:keep]
 
 
 def optimise(
@@ -116,7 +183,8 @@ def optimise(
     device: torch.device | str | None = None,
     on_step: Callable[[PolicyStep], None] | None = None,
 ) -> RankedGrasps:
-    """Run the implicit policy on `value_fn` and return all candidates ranked by final value.
+    """Run the implicit policy on `value_fn` and return the candidates ranked by final value (all of
+    them; with pruning, the survivors of the last segment).
 
     Candidates are drawn with `generator` (torch's global RNG when None) on the generator's
     device and then moved to `device` (default: CPU), so a seed gives the same result for any
@@ -125,18 +193,24 @@ def optimise(
     device = torch.device("cpu") if device is None else torch.device(device)
     sample_device = generator.device if generator is not None else "cpu"
     pos0, quat0 = uniform_poses(cfg.candidates, box, generator, device=sample_device)
-    pos0, quat0 = pos0.to(device), quat0.to(device)
-    positions, quaternions, values = [], [], []
-    for b, start in enumerate(range(0, cfg.candidates, cfg.batch)):
-        with torch.enable_grad():
-            pos, quat = _ascend(
-                value_fn, pos0[start : start + cfg.batch], quat0[start : start + cfg.batch], box, cfg, b, on_step
-            )
-        with torch.no_grad():
-            values.append(value_fn(pos, quat).detach())
-        positions.append(pos)
-        quaternions.append(quat)
-    pos, quat, value = torch.cat(positions), torch.cat(quaternions), torch.cat(values)
+    state, done = _Ascent(pos0.to(device), quat0.to(device), cfg.lr_t, cfg.lr_r), 0
+    plan = segments(cfg)
+    for i, steps in enumerate(plan):
+        if i > 0:
+            assert state.values is not None
+            state = state.select(survivors(state.values, cfg))
+        parts = []
+        for b, start in enumerate(range(0, state.positions.shape[0], cfg.batch)):
+            with torch.enable_grad():
+                parts.append(
+                    _ascend(value_fn, state.select(slice(start, start + cfg.batch)), steps, done, box, cfg, b, on_step)
+                )
+        state, done = _Ascent.join(parts), done + steps
+    pos, quat = state.positions, state.quaternions
+    with torch.no_grad():
+        value = torch.cat(
+            [value_fn(pos[s : s + cfg.batch], quat[s : s + cfg.batch]).detach() for s in range(0, len(pos), cfg.batch)]
+        )
     quat = torch.where(quat[:, 3:] < 0, -quat, quat)
     order = torch.sort(value, descending=True, stable=True).indices
     return RankedGrasps(pos[order], quat[order], value[order])
