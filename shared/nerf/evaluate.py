@@ -24,12 +24,32 @@ from shared.nerf.rays import pixel_grid, pixel_rays
 log = logging.getLogger(__name__)
 
 
-@torch.no_grad()
+# Field rows (rays x samples x views) per call when rendering a full image. Each call's activations
+# then stay near the cache (49k rows x 64 floats = 12.6 MB); measured at small, 1 view: 4096 rays
+# a call (393k rows) took 8.2 s an image, 512 rays 4.5 s (tests/bench/bench_nvs.py).
+FIELD_ROWS = 49_152
+
+
+def ray_chunk(model: MVNeRF, views: int) -> int:
+    """Rays per call of the field so that a call holds about FIELD_ROWS rows."""
+    s = model.cfg.sampling
+    return max(64, FIELD_ROWS // max(1, (s.coarse + s.fine) * views))
+
+
+@torch.inference_mode()
 def render_view(
-    model: MVNeRF, sources, K: torch.Tensor, world_from_camera: torch.Tensor, height: int, width: int, chunk: int = 4096
+    model: MVNeRF,
+    sources,
+    K: torch.Tensor,
+    world_from_camera: torch.Tensor,
+    height: int,
+    width: int,
+    chunk: int | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Fine rendering of a full image: RGB (H, W, 3) in [0, 1] and depth (H, W) in metres."""
+    """Fine rendering of a full image: RGB (H, W, 3) in [0, 1] and depth (H, W) in metres, in
+    chunks of `chunk` rays (default: `ray_chunk`)."""
     model.eval()
+    chunk = chunk or ray_chunk(model, sources.num_views)
     uv = pixel_grid(height, width, device=K.device)
     rgb, depth = [], []
     for start in range(0, len(uv), chunk):

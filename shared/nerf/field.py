@@ -54,7 +54,9 @@ class ResBlock(nn.Module):
         self.fc0, self.fc1 = nn.Linear(width, width), nn.Linear(width, width)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return x + self.fc1(F.relu(self.fc0(F.relu(x))))
+        # x + fc1(relu(fc0(relu(x)))); the inner ReLU and the residual add act in place on fresh
+        # Linear outputs (autograd needs neither), so each costs one pass over the rows, not two
+        return self.fc1(F.relu(self.fc0(F.relu(x)), inplace=True)).add_(x)
 
 
 def sample_views(sources: SourceViews, points: torch.Tensor, dirs: torch.Tensor):
@@ -77,6 +79,20 @@ def sample_views(sources: SourceViews, points: torch.Tensor, dirs: torch.Tensor)
     return x, d, sampled * in_front
 
 
+def split_linear(layer: nn.Linear, parts: list[torch.Tensor]) -> torch.Tensor:
+    """`layer` on the concatenation of `parts` along the last axis, without building it: one matmul
+    per part, each accumulated onto the previous result (equal to the concatenated form up to
+    rounding). Rows flattened: (prod(leading dims), out_features)."""
+    out, start = None, 0
+    for part in parts:
+        k = part.shape[-1]
+        flat, weight = part.reshape(-1, k), layer.weight[:, start : start + k]
+        out = F.linear(flat, weight, layer.bias) if out is None else torch.addmm(out, flat, weight.t())
+        start += k
+    assert out is not None and start == layer.in_features
+    return out
+
+
 class MultiViewField(nn.Module):
     def __init__(self, cfg: FieldConfig, feature_channels: int):
         super().__init__()
@@ -93,30 +109,35 @@ class MultiViewField(nn.Module):
         self.density_head = nn.Linear(cfg.width, 1)
         self.colour_head = nn.Sequential(nn.Linear(cfg.width, cfg.width // 2), nn.ReLU(), nn.Linear(cfg.width // 2, 3))
 
+    def embed(self, x: torch.Tensor, d: torch.Tensor, sampled: torch.Tensor) -> torch.Tensor:
+        """The input layer on [PE(x), PE(d), sampled features and colour], per view (B * V * N, width):
+        the encodings and the samples each meet their own columns of the weight (`split_linear`),
+        so the per-view input of the full width is never materialised."""
+        encoded = torch.cat(
+            [
+                positional_encoding(x, self.cfg.position_frequencies),
+                positional_encoding(d, self.cfg.direction_frequencies),
+            ],
+            -1,
+        )
+        return split_linear(self.input, [encoded, sampled])
+
     def forward(self, points: torch.Tensor, dirs: torch.Tensor, sources: SourceViews) -> FieldOutput:
         """points, dirs: (B, N, 3) in the world frame."""
         x, d, sampled = sample_views(sources, points, dirs)
         d = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-8)
-        h = self.input(
-            torch.cat(
-                [
-                    positional_encoding(x, self.cfg.position_frequencies),
-                    positional_encoding(d, self.cfg.direction_frequencies),
-                    sampled,
-                ],
-                -1,
-            )
-        )
+        B, V, N = sampled.shape[:3]
+        h = self.embed(x, d, sampled)  # (B * V * N, width): the per-view blocks run on flat rows
         for block in self.f1:
             h = block(h)
-        h = h.mean(dim=1)  # over source views
+        h = h.view(B, V, N, -1).mean(dim=1).view(B * N, -1)  # over source views
         f1_mean, f2_out = h, []
         for block in self.f2:
             h = block(h)
-            f2_out.append(h)
+            f2_out.append(h.view(B, N, -1))
         h = F.relu(h)
         return FieldOutput(
-            density=F.softplus(self.density_head(h).squeeze(-1)),
-            rgb=torch.sigmoid(self.colour_head(h)),
-            activations=FieldActivations(f1_mean, tuple(f2_out)),
+            density=F.softplus(self.density_head(h)).view(B, N),
+            rgb=torch.sigmoid(self.colour_head(h)).view(B, N, 3),
+            activations=FieldActivations(f1_mean.view(B, N, -1), tuple(f2_out)),
         )
