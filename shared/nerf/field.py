@@ -109,25 +109,28 @@ class MultiViewField(nn.Module):
         self.density_head = nn.Linear(cfg.width, 1)
         self.colour_head = nn.Sequential(nn.Linear(cfg.width, cfg.width // 2), nn.ReLU(), nn.Linear(cfg.width // 2, 3))
 
-    def embed(self, x: torch.Tensor, d: torch.Tensor, sampled: torch.Tensor) -> torch.Tensor:
-        """The input layer on [PE(x), PE(d), sampled features and colour], per view (B * V * N, width):
-        the encodings and the samples each meet their own columns of the weight (`split_linear`),
-        so the per-view input of the full width is never materialised."""
-        encoded = torch.cat(
+    def encodings(self, x: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
+        """[PE(x), PE(d / |d|)] per view and query: camera-frame points and directions (B, V, N, 3)."""
+        d = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-8)
+        return torch.cat(
             [
                 positional_encoding(x, self.cfg.position_frequencies),
                 positional_encoding(d, self.cfg.direction_frequencies),
             ],
             -1,
         )
-        return split_linear(self.input, [encoded, sampled])
 
     def forward(self, points: torch.Tensor, dirs: torch.Tensor, sources: SourceViews) -> FieldOutput:
         """points, dirs: (B, N, 3) in the world frame."""
         x, d, sampled = sample_views(sources, points, dirs)
-        d = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-8)
+        return self.mlp(self.encodings(x, d), sampled)
+
+    def mlp(self, encoded: torch.Tensor, sampled: torch.Tensor) -> FieldOutput:
+        """The layers on the per-view encodings and samples (B, V, N, .): the input layer meets each
+        part with its own columns of the weight (`split_linear`: the per-view input of the full width
+        is never materialised), f1 per view on flat rows, the mean over views, f2 and the heads."""
         B, V, N = sampled.shape[:3]
-        h = self.embed(x, d, sampled)  # (B * V * N, width): the per-view blocks run on flat rows
+        h = split_linear(self.input, [encoded, sampled])  # (B * V * N, width)
         for block in self.f1:
             h = block(h)
         h = h.view(B, V, N, -1).mean(dim=1).view(B * N, -1)  # over source views

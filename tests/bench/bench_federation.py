@@ -101,14 +101,14 @@ def test_round_overhead(tmp_path, preset, rounds):
         ideal = 2 * model_bytes * len(ln["clients"])
         moved = ln["bytes_sent"] + ln["bytes_received"]
         rows.append(
-            f"| {preset} | {ln['round']} | {wall:.1f} | {train:.1f} | {client:.1f} | {(wall - train) / wall:.0%} "
+            f"| {preset} | {ln['round']} | {wall:.1f} | {train:.1f} | **{wall - train:.1f}** | {client:.1f} | {(wall - train) / wall:.1%} "
             f"| {(wall - client) / wall:.0%} | {moved / 1e6:.2f} | {ideal / 1e6:.2f} | {moved / ideal:.2f} |"
         )
     table = "\n".join(
         [
             f"\n## {preset}: 2 sites, {rounds} rounds, loopback, {os.cpu_count()} cores",
-            "| preset | round | round s | slowest local training steps s | slowest ClientApp s | overhead | overhead outside the ClientApp | MB moved | 2 x model x clients MB | ratio |",
-            "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+            "| preset | round | round s | slowest local training steps s | fixed cost s | slowest ClientApp s | overhead | overhead outside the ClientApp | MB moved | 2 x model x clients MB | ratio |",
+            "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
             *rows,
         ]
     )
@@ -127,9 +127,11 @@ def breakdown(preset: str, lines: list[dict]) -> str:
         c = max(ln["clients"], key=lambda c: c.get("left-at", 0.0))
         t0, wall = ln["started_at"], ln["round_seconds"]
         parts = [
-            c["process-started-at"] - t0,  # SuperNode pull (idle poll every 3 s) + ClientApp process spawn
-            c["entered-at"] - c["process-started-at"],  # interpreter, flwr, torch, app import
-            c["client-seconds"] - c["step-seconds"] - (c["left-at"] - c["trained-at"]),  # data, model, weights set-up
+            c["process-started-at"] - t0,  # SuperNode pull (Flower sleeps 3 s when idle) + SuperExec poll + spawn
+            c["entered-at"] - c["process-started-at"],  # flwr-clientapp: interpreter, flwr, the app (no torch)
+            c["client-seconds"]
+            - c["step-seconds"]
+            - (c["left-at"] - c["trained-at"]),  # hand-over to the worker, set-up
             c["step-seconds"],
             c["left-at"] - c["trained-at"],  # weights out of the model into the reply
             ln["replies_at"] - c["left-at"],  # reply pushed (SuperNode loop, up to 3 s) and pulled by the ServerApp

@@ -21,11 +21,11 @@ Linear layers (2 * rows * in * out; rows = B*V*R*S for the input layer and the f
 the mean over views; backward = 2x forward). A `torch.matmul` of shape (B*V*R*S, width) @ (width, width),
 repeated to the same FLOPs, is timed in the same run as the reference. Goal: field / matmul >= 0.6.
 The field is also timed in pieces: `sample_views` (projection + two grid_samples), the input encoding
-(direction normalisation, positional encodings, concatenation), the MLP stack (input layer, f1, mean,
-f2, heads) on a ready input and the Linear layers alone (bare F.linear calls of the same shapes). Three
-what-ifs, measured the same way and marked as such: the Linear layers without bias, the input layer split
-by input part (positional encodings / sampled features, same weights, no concatenation), and fields of
-twice the preset's width on the same inputs (how the ratio moves with width).
+(direction normalisation, positional encodings), the MLP stack (the input layer split by input part,
+f1 on flat rows, mean, f2, heads) on ready inputs and the Linear layers alone (bare F.linear calls of
+the same shapes). What-ifs, measured the same way and marked as such: the Linear layers without bias,
+the input layer on the concatenated input (the form before issue 14), and fields of the paper preset's
+width (128) on the same inputs. Goals (issue 14): >= 0.45 at small's width, >= 0.55 at paper's width.
 
 Threads (`benchkit.threads_fixture`): torch gets `$FEDGRASP_BENCH_THREADS` threads if set, else one per usable
 core, unless a probe finds the cores busy with other processes (then OpenMP's fork/join waits for a descheduled
@@ -60,8 +60,7 @@ from torch.utils.data import default_collate
 
 from scenarios.cli import main as scenarios_main
 from shared.nerf.data import ViewSampleDataset
-from shared.nerf.encoding import positional_encoding
-from shared.nerf.field import MultiViewField, SourceViews, sample_views
+from shared.nerf.field import MultiViewField, SourceViews, sample_views, split_linear
 from shared.nerf.model import MVNeRF
 from shared.nerf.sampler import stratified_samples
 from shared.nerf.train import (
@@ -75,7 +74,7 @@ from shared.training import step_generator
 SEED = 0
 SOURCE_VIEWS = 3
 VIEWS_PER_SCENE = 6
-FLOP_GOAL = 0.6
+FLOP_GOALS = {64: 0.45, 128: 0.55}  # field width -> goal of field / matmul, forward + backward (issue 14)
 DATA_GOAL = 0.05
 # Per preset: (warm-up steps, timed steps) of the run with the preset's workers, and of the comparison
 # run with the other workers setting.
@@ -321,29 +320,9 @@ def step_calls(model: MVNeRF, name: str, batch: dict) -> list[FieldCall]:
     return calls
 
 
-def encode_inputs(field: MultiViewField, x, d, sampled):
-    """The field's input assembly (as in `MultiViewField.forward`): normalised directions, encodings, concat."""
-    d = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-8)
-    return torch.cat(
-        [
-            positional_encoding(x, field.cfg.position_frequencies),
-            positional_encoding(d, field.cfg.direction_frequencies),
-            sampled,
-        ],
-        -1,
-    )
-
-
-def mlp_stack(field: MultiViewField, h):
-    """The field's layers after the input assembly (as in `MultiViewField.forward`)."""
-    h = field.input(h)
-    for block in field.f1:
-        h = block(h)
-    h = h.mean(dim=1)
-    for block in field.f2:
-        h = block(h)
-    h = F.relu(h)
-    return [F.softplus(field.density_head(h).squeeze(-1)), torch.sigmoid(field.colour_head(h))]
+def concat_input(field: MultiViewField, encoded, sampled):
+    """What-if (the form before issue 14): the input layer on the concatenated per-view input."""
+    return field.input(torch.cat([encoded, sampled], -1))
 
 
 class Piece:
@@ -375,12 +354,12 @@ class Piece:
 PIECES = {
     "field": "field (whole call)",
     "sample": "sample_views (projection + 2 grid_sample)",
-    "encoding": "input encoding (dir norm, PE, concat)",
-    "mlp": "MLP stack (Linears + ReLU, residuals, mean, heads)",
+    "encoding": "input encoding (dir norm, PE of x and d; backward to x, as on the policy's path)",
+    "mlp": "MLP stack (split input layer, Linears + ReLU, residuals, mean, heads)",
     "linear": "Linear layers alone (bare F.linear, same shapes)",
     "linear_nobias": "what-if: Linear layers alone without bias",
-    "input": "encoding + input layer, as in the field",
-    "input_split": "what-if: encoding + input layer split by input part (no concat, no gradient for the PE columns)",
+    "input": "encoding + input layer, as in the field (split by input part, no concatenation)",
+    "input_concat": "what-if: encoding + input layer on the concatenated input (the form before)",
 }
 PARTITION = ("sample", "encoding", "mlp")
 
@@ -389,9 +368,8 @@ def call_pieces(call: FieldCall) -> dict[str, Piece]:
     field, params = call.field, list(call.field.parameters())
     with torch.no_grad():
         x, d, sampled = sample_views(call.sources, call.points, call.dirs)
-        h_in = encode_inputs(field, x, d, sampled)
+        encoded = field.encodings(x, d)
     sampled = sampled.requires_grad_(True)
-    h_in = h_in.requires_grad_(True)
     features = call.sources.features
     input_params = list(field.input.parameters())
 
@@ -399,20 +377,9 @@ def call_pieces(call: FieldCall) -> dict[str, Piece]:
         out = field(call.points, call.dirs, call.sources)
         return [out.density, out.rgb]
 
-    def input_split():
-        # The same weights, used in two parts: the positional encodings (which need no gradient) and the
-        # sampled features and colours (which do); nothing of the input's full width is materialised.
-        d_unit = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-8)
-        encoded = torch.cat(
-            [
-                positional_encoding(x, field.cfg.position_frequencies),
-                positional_encoding(d_unit, field.cfg.direction_frequencies),
-            ],
-            -1,
-        )
-        k = encoded.shape[-1]
-        weight = field.input.weight
-        return [F.linear(encoded, weight[:, :k], field.input.bias) + F.linear(sampled, weight[:, k:])]
+    def mlp():
+        out = field.mlp(encoded, sampled)
+        return [out.density, out.rgb]
 
     # Bare F.linear of every layer's shape; every input needs its gradient, as in the field (the input
     # layer's reaches the feature grid, the others' are activations). One input per layer, so no
@@ -423,8 +390,8 @@ def call_pieces(call: FieldCall) -> dict[str, Piece]:
     return {
         "field": Piece(full, [features], params),
         "sample": Piece(lambda: [sample_views(call.sources, call.points, call.dirs)[2]], [features], []),
-        "encoding": Piece(lambda: [encode_inputs(field, x, d, sampled)], [sampled], []),
-        "mlp": Piece(lambda: mlp_stack(field, h_in), [h_in], params),
+        "encoding": Piece(lambda: [field.encodings(x.requires_grad_(True), d)], [x], []),
+        "mlp": Piece(mlp, [sampled], params),
         "linear": Piece(
             lambda: [F.linear(inp, layer.weight, layer.bias) for inp, layer in layers], layer_inputs, params
         ),
@@ -433,8 +400,8 @@ def call_pieces(call: FieldCall) -> dict[str, Piece]:
             layer_inputs,
             [layer.weight for _, layer in layers],
         ),
-        "input": Piece(lambda: [field.input(encode_inputs(field, x, d, sampled))], [sampled], input_params),
-        "input_split": Piece(input_split, [sampled], input_params),
+        "input": Piece(lambda: [split_linear(field.input, [field.encodings(x, d), sampled])], [sampled], input_params),
+        "input_concat": Piece(lambda: [concat_input(field, field.encodings(x, d), sampled)], [sampled], input_params),
     }
 
 
@@ -469,13 +436,18 @@ class FlopTotals:
         self.ref_flops += ref_flops
 
 
+def meets(width: int | str, ratio: float) -> str:
+    goal = FLOP_GOALS.get(int(width)) if str(width).isdigit() else None
+    return "no goal at this width" if goal is None else f"{'yes' if ratio >= goal else 'no'} (>= {goal})"
+
+
 def flop_row(name: str, label: str, width: int | str, rows: str, t: FlopTotals) -> str:
     ref_rate = t.ref_flops / t.ref
     fwd_rate, fb_rate = t.flops / t.fwd, 3 * t.flops / t.fwdbwd
     return (
         f"| {name} | {label} | {rows} | {width} | {t.flops / 1e9:.2f} | {1e3 * t.fwd:.0f} / {1e3 * t.fwdbwd:.0f} | "
         f"{fwd_rate / 1e9:.1f} | {fb_rate / 1e9:.1f} | {ref_rate / 1e9:.1f} | {fwd_rate / ref_rate:.2f} | "
-        f"**{fb_rate / ref_rate:.2f}** | {'yes' if fb_rate / ref_rate >= FLOP_GOAL else 'no'} |"
+        f"**{fb_rate / ref_rate:.2f}** | {meets(width, fb_rate / ref_rate)} |"
     )
 
 
@@ -516,8 +488,8 @@ def test_field_flops(report, threads, datasets):
         share = f" ({100 * total.fwdbwd / step:.0f}% of a step's compute)" if step else ""
         flop_rows.append(flop_row(name, f"**both calls**{share}", preset.nerf.field.width, "", total))
 
-        # What-if: the same inputs through fields of twice the width (the whole field and the reference only).
-        wide_cfg = dataclasses.replace(preset.nerf.field, width=2 * preset.nerf.field.width)
+        # What-if: the same inputs through fields of the paper preset's width (the whole field and the reference only).
+        wide_cfg = dataclasses.replace(preset.nerf.field, width=get_preset("paper").nerf.field.width)
         wide = FlopTotals()
         for call in calls:
             with torch.random.fork_rng(devices=[]):
@@ -527,7 +499,9 @@ def test_field_flops(report, threads, datasets):
             log(f"field: {name} {call.label} at width {wide_cfg.width} (what-if)")
             timed, ref_s, ref_flops = time_call(wide_call, ("field",))
             wide.add(forward_flops(wide_call), *timed["field"], ref_s, ref_flops)
-        flop_rows.append(flop_row(name, "what-if: both calls, field width x2", wide_cfg.width, "", wide))
+        flop_rows.append(
+            flop_row(name, f"what-if: both calls at the paper width {wide_cfg.width}", wide_cfg.width, "", wide)
+        )
 
         whole_f, whole_fb = piece_times["field"]
         for key, (pf, pfb) in piece_times.items():
@@ -561,8 +535,10 @@ def test_field_flops(report, threads, datasets):
         "(2 * rows * in * out per layer; rows = B*V*R*S for the input layer and f1, B*R*S for f2 and the heads).",
         "Forward is timed with autograd recording (as in training); forward + backward counts 3x the forward FLOPs.",
         "Reference: `torch.matmul` of (B*V*R*S, width) @ (width, width) repeated to the same FLOPs. "
-        f"Best of {REPEATS} after a warm-up. Goal: field / matmul >= {FLOP_GOAL} (bold: forward + backward).",
-        "*What-if* rows: freshly initialised fields of twice the preset's width on the same inputs (not a preset).",
+        f"Best of {REPEATS} after a warm-up. Goals: field / matmul (bold: forward + backward) >= "
+        + ", ".join(f"{g} at width {w}" for w, g in FLOP_GOALS.items())
+        + ".",
+        "*What-if* rows: freshly initialised fields of the paper preset's width on the same inputs (not a preset).",
         "",
         "| preset | call | rows per view / after mean | width | fwd GFLOP | ms fwd / fwd+bwd | field GFLOP/s fwd | field GFLOP/s fwd+bwd "
         "| matmul GFLOP/s | ratio fwd | ratio fwd+bwd | meets goal |",

@@ -55,12 +55,13 @@ from benchkit import (
     threads_row_note,
 )
 
+from shared.config.policy import load_policy_config
 from shared.evaluation.episode import EpisodeConfig, PlannedGrasp, run_episode
 from shared.evaluation.planner import model_planner_factory
 from shared.geometry import Pose
 from shared.geometry.workspace import Workspace
 from shared.grasp.model import GraspValueModel, observation_value_fn
-from shared.grasp.policy import optimise
+from shared.grasp.policy import PolicyStep, optimise
 from shared.grasp.poses import uniform_poses
 from shared.nerf.model import MVNeRF
 from shared.presets import get_preset
@@ -90,7 +91,7 @@ matmul_rate = benchkit.MatmulReference(SEED).rate
 report = benchkit.report_fixture(
     "policy.md",
     "# Implicit grasp policy and simulated attempts (`tests/bench/bench_policy.py`)",
-    ("machine", "policy", "split", "episodes", "notes"),
+    ("machine", "policy", "split", "pruning", "episodes", "notes"),
 )
 threads = benchkit.threads_fixture()
 
@@ -237,6 +238,77 @@ def test_policy_throughput(report, threads):
         "| encoder share (plan) | plan s is | threads |",
         "|---|---|---:|---|---|---:|---|---:|---:|---|---:|",
         *split_rows,
+        "",
+    ]
+
+
+# --- part 1b: candidate pruning ---------------------------------------------------------------------
+# Per preset: candidates (None: the preset's) for the thesis's 1v dGrasp policy (table 4.2) and the same
+# with pruning (mvnerf-dgrasp-1v-pruned), timed on a 1-view model, 3 views summed. paper: counted only.
+PRUNE_PLAN = {"tiny": None, "small": 500, "paper": None}
+PRUNE_TIMED = ("tiny", "small")
+
+
+def counted_plan(value_fn, cfg) -> tuple[int, float, float]:
+    """(candidate-steps, seconds, best value) of one `optimise` call."""
+    steps: list[int] = []
+
+    def count(s: PolicyStep) -> None:
+        steps.append(s.positions.shape[0])
+
+    start = time.perf_counter()
+    ranked = optimise(value_fn, Workspace(), cfg, generator=torch.Generator().manual_seed(SEED), on_step=count)
+    return sum(steps), time.perf_counter() - start, float(ranked.values[0])
+
+
+def cheap_value(p: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+    """A smooth analytic value: the candidate counts of a plan do not depend on the value function."""
+    return -(p**2).sum(-1) + q[:, 3] ** 2
+
+
+def test_candidate_pruning(report, threads):
+    rows = []
+    for name, candidates in PRUNE_PLAN.items():
+        preset = get_preset(name)
+        base = dataclasses.replace(preset.policy, candidates=candidates or preset.policy.candidates)
+        base = dataclasses.replace(base, batch=min(base.batch, base.candidates))
+        if name in PRUNE_TIMED:
+            recheck_threads(report)
+            obs = observe(name, SCENE, SEED)
+            model = grasp_model(fresh_backbone(name, SEED), 1)
+            with torch.no_grad():
+                value_fn = observation_value_fn(model, obs["images"], obs["K"], obs["camera_from_world"])
+        else:
+            value_fn = cheap_value
+        results = {}
+        for policy in ("mvnerf-dgrasp-1v", "mvnerf-dgrasp-1v-pruned"):
+            cfg = load_policy_config(policy, base)
+            log(f"pruning: {name}, {policy}, {cfg.candidates} candidates x {cfg.steps} steps")
+            results[policy] = (cfg, *counted_plan(value_fn, cfg))
+        (cfg, full_steps, full_s, full_best), (_, pruned_steps, pruned_s, pruned_best) = results.values()
+        timed = name in PRUNE_TIMED
+        assert 0 < pruned_steps < full_steps
+        rows.append(
+            f"| {name} | {cfg.candidates} x {cfg.steps} | {full_steps:,} | {pruned_steps:,} | "
+            f"**{pruned_steps / full_steps:.2f}** | "
+            + (f"{full_s:.2f} | {pruned_s:.2f} | **{pruned_s / full_s:.2f}** | {full_best:.3f} / {pruned_best:.3f} |"
+               if timed else "counted only (analytic value) | | | |")
+            + f" {torch.get_num_threads()} |"
+        )  # fmt: skip
+    report["pruning"] = [
+        "## Candidate pruning (successive halving, beyond the thesis)",
+        "",
+        "The thesis's 1v dGrasp policy (table 4.2 row `mvnerf-dgrasp-1v`) against the same with pruning",
+        "(`mvnerf-dgrasp-1v-pruned`: after every 4th step the best half go on, at least 16), same seed and candidates,",
+        "on a randomly initialised 1-view model with the three views summed (timing does not depend on the weights; the",
+        "success of the two on trained models is in the issue's closing note). *candidate-steps*: the candidates each step",
+        "ran, summed (from `optimise`'s on_step). paper: counted on an analytic value only (a paper plan on these cores is",
+        "minutes per run); the counts do not depend on the value function.",
+        "",
+        "| preset | candidates x steps | candidate-steps (thesis) | candidate-steps (pruned) | ratio | plan s (thesis) "
+        "| plan s (pruned) | time ratio | best value thesis / pruned | threads |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---|---:|",
+        *rows,
         "",
     ]
 
