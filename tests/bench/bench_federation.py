@@ -149,10 +149,13 @@ def breakdown(preset: str, lines: list[dict]) -> str:
     )
 
 
-def step_rate(tmp: Path, preset: str, lines: list[dict], steps: int = 24) -> str:
+def step_rate(tmp: Path, preset: str, lines: list[dict]) -> str:
     """A site's seconds per training step inside a round (rounds after the first) beside what the
     machine allows: as many `train-nerf` runs at once as there are sites, on the same data with
     the same thread count, their own per-step time (log lines after the first). Target: <= 1.3x."""
+    from shared.presets import get_preset
+
+    steps = max(24, 3 * get_preset(preset).nerf_train.log_every)  # a few logged windows after the first
     later = [c for ln in lines[1:] for c in ln["clients"]] or [c for ln in lines for c in ln["clients"]]
     in_round = sum(c["step-seconds"] for c in later) / sum(c["steps"] for c in later)
     threads, sites = later[0]["threads"], len(lines[0]["clients"])
