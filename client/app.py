@@ -10,14 +10,14 @@ never leave the site.
 from __future__ import annotations
 
 import time
-from collections import OrderedDict
 from typing import cast
 
-from flwr.app import Array, ArrayRecord, ConfigRecord, Context, Message, MetricRecord, RecordDict
+from flwr.app import ArrayRecord, ConfigRecord, Context, Message, MetricRecord, RecordDict
 from flwr.clientapp import ClientApp
 
 from client.round import RoundRequest, Site
 from client.timing import process_started_at
+from shared.weights import packed_record
 
 app = ClientApp()
 
@@ -52,5 +52,4 @@ def train(msg: Message, context: Context) -> Message:
             "left-at": time.time(),
         }
     )
-    arrays = ArrayRecord(OrderedDict((k, Array(v)) for k, v in reply.packed.items()))
-    return Message(content=RecordDict({"arrays": arrays, "metrics": metrics}), reply_to=msg)
+    return Message(content=RecordDict({"arrays": packed_record(reply.packed), "metrics": metrics}), reply_to=msg)

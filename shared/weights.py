@@ -80,8 +80,13 @@ def _numpy(value) -> np.ndarray:
 
 def array_record(layout: Layout, state: Mapping[str, object]):
     """`state` packed by `layout` as the Flower `ArrayRecord` both apps send."""
+    return packed_record(layout.pack(state))
+
+
+def packed_record(packed: Mapping[str, np.ndarray]):
+    """Already packed arrays (`Layout.pack`) as a Flower `ArrayRecord`."""
     from collections import OrderedDict
 
     from flwr.app import Array, ArrayRecord
 
-    return ArrayRecord(OrderedDict((k, Array(v)) for k, v in layout.pack(state).items()))
+    return ArrayRecord(OrderedDict((k, Array(v)) for k, v in packed.items()))
