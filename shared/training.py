@@ -59,21 +59,51 @@ class EpochDataset(Protocol):
     def __len__(self) -> int: ...
 
 
-def epoch_loader(
-    dataset: EpochDataset,
-    batch_size: int,
-    workers: int,
-    seed: int,
-    epoch: int,
-    *,
-    start_batch: int = 0,
-    drop_last: bool = False,
-) -> DataLoader:
-    """The epoch's batches from batch `start_batch` on (the dataset told which epoch it is)."""
-    dataset.epoch = epoch
-    batches = epoch_batches(len(dataset), batch_size, seed, epoch, drop_last)[start_batch:]
-    ds: Dataset = dataset  # type: ignore[assignment]
-    return DataLoader(ds, batch_sampler=batches, num_workers=workers, persistent_workers=False)
+class _EpochItem(Dataset):
+    """`dataset` indexed by (epoch, k): a worker's copy learns the epoch from each index it gets."""
+
+    def __init__(self, dataset: EpochDataset):
+        self.dataset = dataset
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, key: tuple[int, int]) -> Any:
+        self.dataset.epoch = key[0]
+        return self.dataset[key[1]]  # type: ignore[index]
+
+
+class _Batches:
+    """The batch sampler of an `EpochLoader`: whatever epoch it was last set to."""
+
+    def __init__(self) -> None:
+        self.batches: list[list[tuple[int, int]]] = []
+
+    def __iter__(self):
+        return iter(self.batches)
+
+    def __len__(self) -> int:
+        return len(self.batches)
+
+
+class EpochLoader:
+    """One DataLoader for every epoch of `dataset`: its worker processes start once and stay
+    (`persistent_workers`), each epoch only sets which batches the next pass draws. The items are
+    those of a fresh DataLoader per epoch: the epoch travels with each index to the workers."""
+
+    def __init__(self, dataset: EpochDataset, batch_size: int, workers: int, seed: int, *, drop_last: bool = False):
+        self.dataset, self.batch_size, self.seed, self.drop_last = dataset, batch_size, seed, drop_last
+        self._batches = _Batches()
+        self._loader = DataLoader(
+            _EpochItem(dataset), batch_sampler=self._batches, num_workers=workers, persistent_workers=workers > 0
+        )
+
+    def epoch(self, epoch: int, start_batch: int = 0) -> DataLoader:
+        """The epoch's batches from batch `start_batch` on (the dataset is told which epoch it is)."""
+        self.dataset.epoch = epoch
+        order = epoch_batches(len(self.dataset), self.batch_size, self.seed, epoch, self.drop_last)[start_batch:]
+        self._batches.batches = [[(epoch, k) for k in batch] for batch in order]
+        return self._loader
 
 
 # --- optimiser state ---------------------------------------------------------------------------

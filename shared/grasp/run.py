@@ -25,7 +25,7 @@ from shared.nerf.run import build_model, default_device
 from shared.nerf.vit import PROVENANCE_KEYS, weights_provenance
 from shared.presets import Preset
 from shared.rundir import start_or_resume
-from shared.training import LoopConfig, TrainingRun, epoch_loader, step_generator, steps_per_epoch
+from shared.training import EpochLoader, LoopConfig, TrainingRun, step_generator, steps_per_epoch
 
 log = logging.getLogger(__name__)
 
@@ -110,12 +110,7 @@ def train_grasp_run(
     step_fn = lambda batch, step: training_step(  # noqa: E731
         model, optimizer, batch, cfg, step_generator(seed, step, device), device
     )
-    step = run.run(
-        lambda epoch, start: epoch_loader(
-            dataset, cfg.batch_size, cfg.workers, seed, epoch, start_batch=start, drop_last=True
-        ),
-        step_fn,
-    )
+    step = run.run(EpochLoader(dataset, cfg.batch_size, cfg.workers, seed, drop_last=True).epoch, step_fn)
     return checkpoints.save(run_dir / "model", step)
 
 

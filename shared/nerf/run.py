@@ -19,11 +19,11 @@ from shared.errors import UserError
 from shared.nerf.checkpoints import load_backbone, save_backbone
 from shared.nerf.data import ViewSampleDataset
 from shared.nerf.model import MVNeRF
-from shared.nerf.train import epoch_steps, make_optimizer, step_function
+from shared.nerf.train import epoch_loader, epoch_steps, make_optimizer, step_function
 from shared.nerf.vit import load_timm_weights, weights_provenance
 from shared.presets import Preset
 from shared.rundir import start_or_resume
-from shared.training import LoopConfig, TrainingRun, epoch_loader
+from shared.training import LoopConfig, TrainingRun
 
 log = logging.getLogger(__name__)
 
@@ -109,9 +109,7 @@ def train_run(
     if resume:
         run.resume()
     step_fn = step_function(model, optimizer, cfg, seed=seed, total_steps=total, device=device)
-    step = run.run(
-        lambda epoch, start: epoch_loader(dataset, cfg.batch_size, cfg.workers, seed, epoch, start_batch=start), step_fn
-    )
+    step = run.run(epoch_loader(dataset, cfg, seed).epoch, step_fn)
     return checkpoints.save(run_dir / "model", step)
 
 

@@ -3,7 +3,8 @@
 The weights travel packed as one flat array per dtype (`shared.weights.Layout`); the images
 never leave the site. A `SiteRounds` keeps the site's model and dataset between the rounds it
 runs (the site worker runs every round of a federation in one process; see client/worker.py),
-so a round costs its training steps and a weight copy, not a model build and a data open. A
+so a round costs its training steps and a weight copy, not a model build, a data open and
+the start of DataLoader worker processes. A
 round's result depends only on its inputs: the same weights, data, seed and round give the same
 update whether the model is new or reused (tests/test_site_worker.py). No Flower here.
 """
@@ -16,12 +17,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from shared.config.nerf import TrainConfig
 from shared.nerf.data import ViewSampleDataset
 from shared.nerf.model import MVNeRF
 from shared.nerf.run import default_device
-from shared.nerf.train import epoch_steps, make_optimizer, train_epoch
+from shared.nerf.train import epoch_loader, epoch_steps, make_optimizer, train_epoch
 from shared.presets import Preset
-from shared.training import EpochResult
+from shared.training import EpochLoader, EpochResult
 from shared.weights import Layout
 
 
@@ -38,7 +40,7 @@ class SiteRounds:
 
     device: torch.device = field(default_factory=default_device)
     _model: tuple[str, MVNeRF, Layout] | None = None  # (preset name, model, its layout)
-    _dataset: tuple[tuple, ViewSampleDataset] | None = None  # ((paths, views, seed), dataset)
+    _data: tuple[tuple, ViewSampleDataset, EpochLoader] | None = None  # (key, dataset, its loader)
 
     def model(self, preset: Preset) -> tuple[MVNeRF, Layout]:
         if self._model is None or self._model[0] != preset.name:
@@ -47,11 +49,14 @@ class SiteRounds:
             self._model = (preset.name, model.to(self.device), Layout.of(model.state_dict()))
         return self._model[1], self._model[2]
 
-    def dataset(self, paths: list[Path], views: int, seed: int) -> ViewSampleDataset:
-        key = (tuple(str(p) for p in paths), views, seed)
-        if self._dataset is None or self._dataset[0] != key:
-            self._dataset = (key, ViewSampleDataset(paths, num_sources=views, seed=seed))
-        return self._dataset[1]
+    def data(self, paths: list[Path], views: int, seed: int, cfg: TrainConfig) -> tuple[ViewSampleDataset, EpochLoader]:
+        """The site's dataset and its loader, whose worker processes stay between rounds."""
+        key = (tuple(str(p) for p in paths), views, seed, cfg.batch_size, cfg.workers)
+        if self._data is None or self._data[0] != key:
+            self._data = None  # the old loader's workers end before new ones start
+            dataset = ViewSampleDataset(paths, num_sources=views, seed=seed)
+            self._data = (key, dataset, epoch_loader(dataset, cfg, seed))
+        return self._data[1], self._data[2]
 
     def train(
         self,
@@ -67,7 +72,7 @@ class SiteRounds:
         """Load the packed global weights, train one local epoch (round `global_round`, 1-based, of
         `rounds`: the learning-rate schedule runs over the whole federation), return the result.
         The optimiser starts afresh each round (FedAvg averages weights only)."""
-        dataset = self.dataset(datasets, views, seed)
+        dataset, loader = self.data(datasets, views, seed, preset.nerf_train)
         model, layout = self.model(preset)
         problem = layout.problem(packed)
         if problem is not None:
@@ -78,7 +83,7 @@ class SiteRounds:
         result = train_epoch(
             model,
             optimizer,
-            dataset,
+            loader,
             preset.nerf_train,
             epoch=global_round - 1,
             global_step=(global_round - 1) * per_epoch,

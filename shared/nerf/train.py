@@ -14,7 +14,7 @@ from shared.nerf.data import ViewSampleDataset
 from shared.nerf.model import MVNeRF
 from shared.nerf.rays import pixel_rays
 from shared.nerf.schedule import lr_factor
-from shared.training import EpochResult, StepFn, epoch_loader, run_epoch, step_generator, steps_per_epoch
+from shared.training import EpochLoader, EpochResult, StepFn, run_epoch, step_generator, steps_per_epoch
 
 
 def make_optimizer(model: MVNeRF, cfg: TrainConfig) -> torch.optim.Adam:
@@ -96,10 +96,15 @@ def epoch_steps(dataset: ViewSampleDataset, cfg: TrainConfig) -> int:
     return steps_per_epoch(len(dataset), cfg.batch_size, drop_last=False)
 
 
+def epoch_loader(dataset: ViewSampleDataset, cfg: TrainConfig, seed: int) -> EpochLoader:
+    """The loader of every epoch of `dataset` (keep it: its worker processes outlive an epoch)."""
+    return EpochLoader(dataset, cfg.batch_size, cfg.workers, seed)
+
+
 def train_epoch(
     model: MVNeRF,
     optimizer: torch.optim.Optimizer,
-    dataset: ViewSampleDataset,
+    loader: EpochLoader,
     cfg: TrainConfig,
     *,
     epoch: int,
@@ -110,8 +115,7 @@ def train_epoch(
     max_steps: int | None = None,
     on_step: Callable[[int, dict[str, float]], None] | None = None,
 ) -> EpochResult:
-    """One epoch of `dataset` (what a federated site trains per round), or its first `max_steps`;
-    learning rates follow the run's schedule at `global_step` of `total_steps`."""
-    loader = epoch_loader(dataset, cfg.batch_size, cfg.workers, seed, epoch)
+    """One epoch of `loader`'s dataset (what a federated site trains per round), or its first
+    `max_steps`; learning rates follow the run's schedule at `global_step` of `total_steps`."""
     step = step_function(model, optimizer, cfg, seed=seed, total_steps=total_steps, device=device)
-    return run_epoch(loader, step, global_step, max_steps, on_step)
+    return run_epoch(loader.epoch(epoch), step, global_step, max_steps, on_step)

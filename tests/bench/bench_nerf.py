@@ -64,6 +64,7 @@ from shared.nerf.field import MultiViewField, SourceViews, sample_views, split_l
 from shared.nerf.model import MVNeRF
 from shared.nerf.sampler import stratified_samples
 from shared.nerf.train import (
+    epoch_loader,
     make_optimizer,
     sample_target_rays,
     train_epoch,
@@ -175,7 +176,7 @@ def run_steps(
     result = train_epoch(
         model,
         optimizer,
-        dataset,
+        epoch_loader(dataset, cfg, SEED),
         cfg,
         epoch=epoch,
         global_step=1000 * epoch,
