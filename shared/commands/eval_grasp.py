@@ -7,6 +7,7 @@ from pathlib import Path
 
 from shared.cli import output_file, positive_int
 from shared.config.policy import EXTRA_POLICIES, THESIS_POLICIES
+from shared.evaluation.baselines import BASELINES
 from shared.scenario_names import SCENARIOS as SCENARIO_NAMES
 
 
@@ -31,7 +32,15 @@ def add_parser(sub) -> None:
         "source views, re-rendered after every attempt; the policy's best pose is executed "
         "and a lifted object removed.",
     )
-    p.add_argument("--grasp-model", required=True, type=Path, help="grasp model (.safetensors from train-grasp)")
+    p.add_argument(
+        "--grasp-model", type=Path, help="grasp model (.safetensors from train-grasp); the policy plans on it"
+    )
+    p.add_argument(
+        "--baseline",
+        choices=BASELINES,
+        help="plan without a model instead: random (a uniformly random pose per attempt) or scripted "
+        "(the demonstration planner on the scene's ground truth: an upper bound)",
+    )
     p.add_argument("--scenarios", default="all", type=scenario_list, help="all, or e.g. prism-simple,ycb-clutter")
     p.add_argument("--scenes", type=positive_int, default=20, help="test scenes per scenario (default: 20)")
     p.add_argument("--repeats", type=positive_int, default=1, help="policy repeats with seeds K, K+1, ... (default: 1)")
@@ -54,22 +63,18 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    from shared.config.policy import load_policy_config, policy_path
+    from shared.errors import UserError
     from shared.evaluation.episode import evaluate_scenarios
-    from shared.evaluation.planner import model_planner_factory
     from shared.files import atomic_write_json
-    from shared.grasp.model import load_grasp_model
-    from shared.nerf.run import default_device
-    from shared.presets import get_preset
 
-    model, sidecar = load_grasp_model(args.grasp_model, default_device())
-    preset = get_preset(args.preset or sidecar.get("preset", "tiny"))
-    cfg = load_policy_config(args.policy_config, preset.policy) if args.policy_config else preset.policy
+    if (args.grasp_model is None) == (args.baseline is None):
+        raise UserError("give either --grasp-model or --baseline")
+    factory, preset, settings = _model_planner(args) if args.baseline is None else _baseline_planner(args)
     result = evaluate_scenarios(
         args.scenarios,
         args.scenes,
         args.repeats,
-        model_planner_factory(model, cfg),
+        factory,
         args.seed,
         width=preset.render.width,
         height=preset.render.height,
@@ -78,12 +83,8 @@ def run(args) -> int:
         record_dir=args.record,
     )
     result["settings"] = {
-        "grasp_model": str(args.grasp_model),
-        "variant": sidecar.get("variant"),
-        "views": model.views,
+        **settings,
         "preset": preset.name,
-        "policy": cfg.to_dict(),
-        "policy_file": str(policy_path(args.policy_config)) if args.policy_config else None,
         "scenes": args.scenes,
         "repeats": args.repeats,
         "seed": args.seed,
@@ -97,3 +98,33 @@ def run(args) -> int:
         file=sys.stderr,
     )
     return 0
+
+
+def _model_planner(args):
+    from shared.config.policy import load_policy_config, policy_path
+    from shared.evaluation.planner import model_planner_factory
+    from shared.grasp.model import load_grasp_model
+    from shared.nerf.run import default_device
+    from shared.presets import get_preset
+
+    model, sidecar = load_grasp_model(args.grasp_model, default_device())
+    preset = get_preset(args.preset or sidecar.get("preset", "tiny"))
+    cfg = load_policy_config(args.policy_config, preset.policy) if args.policy_config else preset.policy
+    settings = {
+        "grasp_model": str(args.grasp_model),
+        "variant": sidecar.get("variant"),
+        "views": model.views,
+        "policy": cfg.to_dict(),
+        "policy_file": str(policy_path(args.policy_config)) if args.policy_config else None,
+    }
+    return model_planner_factory(model, cfg), preset, settings
+
+
+def _baseline_planner(args):
+    from shared.errors import UserError
+    from shared.evaluation.baselines import baseline_factory
+    from shared.presets import get_preset
+
+    if args.policy_config:
+        raise UserError("--policy-config is for the policy on a grasp model; a baseline has none")
+    return baseline_factory(args.baseline), get_preset(args.preset or "tiny"), {"baseline": args.baseline}

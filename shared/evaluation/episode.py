@@ -39,6 +39,7 @@ from shared.evaluation.episode_types import (
     PlannedGrasp,
     Planner,
     PlannerFactory,
+    ScenePlanner,
 )
 from shared.evaluation.scoring import (
     METRICS,
@@ -97,6 +98,7 @@ class EpisodeScene:
     intrinsics: CameraIntrinsics
     views: list[ViewSpec] = field(default_factory=lambda: test_views()[:SOURCE_VIEWS])
     renderer_kind: str = "tiny"
+    ycb: YcbLibrary | None = None  # the objects' library (ground-truth planners read their meshes)
 
     def __post_init__(self) -> None:
         self.initial_objects = len(self.objects)
@@ -154,6 +156,7 @@ def open_scene(cfg: EpisodeConfig, ycb: YcbLibrary | None = None) -> EpisodeScen
         light,
         CameraIntrinsics.d415(cfg.width, cfg.height),
         renderer_kind=cfg.renderer,
+        ycb=ycb,
     )
 
 
@@ -175,6 +178,8 @@ def play_episode(
         if recorder is not None:
             recorder.observation(k, scene.record(k), views)
         t1 = time.perf_counter()
+        if isinstance(planner, ScenePlanner):
+            planner.see(scene)
         planned = planner(views)
         if not isinstance(planned, PlannedGrasp):
             raise TypeError(f"the planner must return a PlannedGrasp, got {type(planned).__name__}")

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -45,6 +45,17 @@ class PlannedGrasp:
 
 Planner = Callable[[list[CameraView]], PlannedGrasp]
 """planner(views) -> the grasp to execute, from the current source views."""
+
+
+@runtime_checkable
+class ScenePlanner(Protocol):
+    """A planner that reads ground truth (a baseline): the episode shows it the live scene
+    (`shared.evaluation.episode.EpisodeScene`) before each attempt. Model planners never are."""
+
+    def see(self, scene: Any) -> None: ...
+
+    def __call__(self, views: list[CameraView]) -> PlannedGrasp: ...
+
 
 PlannerFactory = Callable[[int], Planner]
 """planner_factory(seed) -> a planner whose randomness is seeded by `seed` (one per episode)."""
