@@ -83,7 +83,15 @@ PRESETS: dict[str, Preset] = {
             checkpoint_every=20,
         ),
         PolicyConfig(candidates=64, steps=8, batch=64),
-        CompareConfig(rounds=2, grasp_scenes=1, grasp_repeats=1, default_policy_repeats=1, round_timeout=900.0),
+        CompareConfig(
+            rounds=2,
+            grasp_scenes=1,
+            grasp_repeats=1,
+            default_policy_repeats=1,
+            round_timeout=900.0,
+            diagnosis_data_scenes=2,
+            diagnosis_episodes=1,
+        ),
     ),
     "small": Preset(
         "small",

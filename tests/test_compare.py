@@ -9,6 +9,7 @@ from timm_checkpoint import write_timm_checkpoint
 
 from shared.commands import main as fedgrasp
 from shared.scenario_names import SCENARIOS
+from shared.studies.federated_report import BASELINE_LABELS
 from shared.studies.reference import BACKBONES, TABLES
 
 
@@ -64,6 +65,23 @@ def test_tiny_comparison_end_to_end(tmp_path, ycb_root, capsys):
                 assert float(cells[0]) == pytest.approx(data["scenarios"][SCENARIOS[0]][metric], abs=0.01)
             elif metric != "lpips":
                 assert float(cells[-1]) == pytest.approx(data["mean"][metric]["mean"], abs=0.01)
+        if metric in ("strict_success", "lifted_with_recovery"):  # the rows without a pretrained backbone
+            for name, label in BASELINE_LABELS.items():
+                row = next(ln for ln in section.splitlines() if ln.startswith(f"| {label} | ours |"))
+                cells = [c.strip() for c in row.strip("|").split("|")[2:]]
+                data = json.loads((run / "grasp" / f"{name}-eval.json").read_text())
+                assert f"grasp/{name}-eval.json" in section and data["settings"]["repeats"] == 1
+                assert float(cells[-1]) == pytest.approx(data["mean"][metric]["mean"], abs=0.01)
+                assert float(cells[0]) == pytest.approx(data["scenarios"][SCENARIOS[0]][metric]["mean"], abs=0.01)
+    scripted = json.loads((run / "grasp" / "scripted-eval.json").read_text())
+    assert scripted["mean"]["lifted_with_recovery"]["mean"] > 0  # ground truth lifts something, even at tiny
+    diagnosis = report.split("### Diagnosis")[1].split("### ")[0]
+    for b in BACKBONES:
+        d = json.loads((run / "grasp" / f"{b}-diagnosis.json").read_text())
+        row = next(ln for ln in diagnosis.splitlines() if ln.startswith(f"| {b} |"))
+        cells = [c.strip() for c in row.strip("|").split("|")[1:]]
+        assert cells[0] == str(d["value"]["demonstrations"]) and d["value"]["demonstrations"] >= 1
+        assert float(cells[-1]) == pytest.approx(d["policy"]["demonstration_start"]["mean"]["strict_success"]["mean"])
     assert "not meaningful science" in report and "`mvnerf-dgrasp-1v`" in report
     real = report.split("### Table 5.6")[1].split("## ")[0]
     assert "Not reproducible in simulation" in real and "| pool | 71 % |" in real and "| fed | 44 % |" in real

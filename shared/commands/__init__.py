@@ -12,6 +12,7 @@ from shared.cli import ArgumentParser, run_command
 from shared.commands import (
     compare,
     demo,
+    diagnose,
     eval_grasp,
     eval_nerf,
     landscape,
@@ -22,7 +23,7 @@ from shared.commands import (
     tune,
 )
 
-COMMANDS = (train_nerf, eval_nerf, train_grasp, landscape, eval_grasp, tune, plan, study, compare, demo)
+COMMANDS = (train_nerf, eval_nerf, train_grasp, landscape, eval_grasp, diagnose, tune, plan, study, compare, demo)
 
 
 def build_parser() -> ArgumentParser:

@@ -8,7 +8,17 @@ from dataclasses import dataclass
 @dataclass(frozen=True)
 class CompareConfig:
     rounds: int = 1600  # backbone epochs: federated rounds = local epochs of pool and of chapter 3's backbones
-    grasp_scenes: int = 20  # simulated test scenes per scenario
+    grasp_scenes: int = 20  # simulated test scenes per scenario (prism-simple's, when the next is set)
+    other_grasp_scenes: int | None = None  # the other three scenarios' (None: as grasp_scenes)
     grasp_repeats: int = 6  # policy runs with the tuned policies (thesis 4.2.3 and 5.1.3: six)
     default_policy_repeats: int = 4  # policy runs with the default policy (thesis 3.3.3: four)
     round_timeout: float = 7200.0  # seconds a round may take before its late sites are dropped
+    baselines: tuple[str, ...] = ("random", "scripted", "base")  # rows beside the backbones' (see study federated)
+    diagnosis_data_scenes: int = 20  # held-out prism-simple scenes with demonstrations (`fedgrasp diagnose`)
+    diagnosis_episodes: int = 10  # prism-simple episodes per diagnostic planner (0: value diagnosis only)
+
+    def scenes(self, scenario: str) -> int:
+        """Test scenes of `scenario` in a grasping table."""
+        if scenario == "prism-simple" or self.other_grasp_scenes is None:
+            return self.grasp_scenes
+        return self.other_grasp_scenes

@@ -19,7 +19,7 @@ model (and its randomness); this module knows nothing about them.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -253,7 +253,7 @@ def recording_path(record_dir: Path, scenario: str, scene_index: int, repeat: in
 
 def evaluate_scenarios(
     scenarios: Sequence[str],
-    scenes: int,
+    scenes: int | Mapping[str, int],
     repeats: int,
     planner_factory: PlannerFactory,
     seed: int,
@@ -268,7 +268,7 @@ def evaluate_scenarios(
     progress: bool = True,
     on_episode: Callable[[int, EpisodeResult], None] | None = None,
 ) -> dict[str, Any]:
-    """Evaluate a planner on `scenes` test scenes per scenario, `repeats` times.
+    """Evaluate a planner on `scenes` test scenes per scenario (or `scenes[scenario]`), `repeats` times.
 
     Repeat r plans with `planner_factory(seed + r)` (a fresh planner per episode); the scenes are
     the same in every repeat (scene seed `scene_seed`, default `seed`). Returns
@@ -279,20 +279,17 @@ def evaluate_scenarios(
     `scoring.mean_over_scenarios`. `on_episode(repeat, result)` sees every episode."""
     from tqdm import tqdm
 
-    names = _checked(scenarios, scenes, repeats)
-    configs = {
-        s: [
-            EpisodeConfig(s, i, seed if scene_seed is None else scene_seed, width, height, renderer, ycb_root)
-            for i in range(scenes)
-        ]
-        for s in names
-    }
+    names = list(dict.fromkeys(scenarios))
+    count = {s: scenes if isinstance(scenes, int) else scenes[s] for s in names}
+    _checked(names, min(count.values(), default=0), repeats)
+    shared = (seed if scene_seed is None else scene_seed, width, height, renderer, ycb_root)
+    configs = {s: [EpisodeConfig(s, i, *shared) for i in range(count[s])] for s in names}
     ycb = _shared_ycb(names, ycb_root)
     if record_dir is not None:
         Path(record_dir).mkdir(parents=True, exist_ok=True)
     per_scenario: dict[str, Any] = {}
     bar = tqdm(
-        total=len(names) * scenes * repeats, desc="grasp episodes", unit="episode", disable=None if progress else True
+        total=sum(count.values()) * repeats, desc="grasp episodes", unit="episode", disable=None if progress else True
     )
     try:
         for s in names:

@@ -23,14 +23,16 @@ def plan_grasps(
     seed: int,
     box: Workspace = Workspace(),
     chunk: int | None = None,
+    initial: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> RankedGrasps:
     """All candidates ranked by value, best first, for V views (V, 3, H, W) with K (V, 3, 3) and
-    camera_from_world (V, 4, 4). Deterministic for a given seed."""
+    camera_from_world (V, 4, 4). Deterministic for a given seed. `initial`: the candidates to ascend
+    from instead of uniform ones (`policy.optimise`)."""
     device = next(model.parameters()).device
     with torch.no_grad():
         value_fn = observation_value_fn(model, images.to(device), K.to(device), camera_from_world.to(device), chunk)
     generator = torch.Generator().manual_seed(seed)
-    return optimise(value_fn, box, cfg, generator=generator, device=device)
+    return optimise(value_fn, box, cfg, generator=generator, device=device, initial=initial)
 
 
 def grasps_json(ranked: RankedGrasps) -> list[dict]:

@@ -182,9 +182,13 @@ def optimise(
     generator: torch.Generator | None = None,
     device: torch.device | str | None = None,
     on_step: Callable[[PolicyStep], None] | None = None,
+    initial: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> RankedGrasps:
     """Run the implicit policy on `value_fn` and return the candidates ranked by final value (all of
     them; with pruning, the survivors of the last segment).
+
+    `initial` (positions (L, 3), quaternions (L, 4)) replaces the uniform draw of the candidates (a
+    diagnostic: the ascent from known good grasps); `cfg.candidates` is then not used.
 
     Candidates are drawn with `generator` (torch's global RNG when None) on the generator's
     device and then moved to `device` (default: CPU), so a seed gives the same result for any
@@ -192,7 +196,10 @@ def optimise(
     `value_fn` are left alone."""
     device = torch.device("cpu") if device is None else torch.device(device)
     sample_device = generator.device if generator is not None else "cpu"
-    pos0, quat0 = uniform_poses(cfg.candidates, box, generator, device=sample_device)
+    if initial is None:
+        pos0, quat0 = uniform_poses(cfg.candidates, box, generator, device=sample_device)
+    else:
+        pos0, quat0 = initial[0].float(), initial[1].float() / initial[1].float().norm(dim=-1, keepdim=True)
     state, done = _Ascent(pos0.to(device), quat0.to(device), cfg.lr_t, cfg.lr_r), 0
     plan = segments(cfg)
     for i, steps in enumerate(plan):

@@ -37,10 +37,27 @@ def ours(run_dir: Path, source: Path, metric: str) -> Values:
     return [cell(data["scenarios"].get(s)) for s in SCENARIOS] + [cell(data["mean"])]
 
 
+def spread_cells(run_dir: Path, source: Path, metric: str) -> list[str]:
+    """A grasp metric's cells as "mean ± std over the repeats" (just the mean for one repeat)."""
+    data = load(run_dir / source)
+    if data is None:
+        return ["n/a"] * (len(SCENARIOS) + 1)
+    entries = [data["scenarios"].get(s) for s in SCENARIOS] + [data["mean"]]
+    repeats = int(data.get("settings", {}).get("repeats", 1))
+    cell = lambda e: f"{e[metric]['mean']:.2f} ± {e[metric]['std']:.2f}" if repeats > 1 else f"{e[metric]['mean']:.2f}"  # noqa: E731
+    return [cell(e) if e is not None else "n/a" for e in entries]
+
+
 def table(
-    run_dir: Path, title: str, rows: Sequence[tuple[str, Path, tuple | None]], metric: str, column: str = "model"
+    run_dir: Path,
+    title: str,
+    rows: Sequence[tuple[str, Path, tuple | None]],
+    metric: str,
+    column: str = "model",
+    spread: bool = False,
 ) -> list[str]:
-    """A markdown table: per (label, our JSON file, thesis values or None) an "ours" and a "thesis" row."""
+    """A markdown table: per (label, our JSON file, thesis values or None) an "ours" and a "thesis"
+    row; with `spread`, grasp cells show the standard deviation over the policy's repeats."""
     lines = [
         f"### {title}",
         "",
@@ -48,7 +65,11 @@ def table(
         "|---|---|" + "---:|" * (len(SCENARIOS) + 1),
     ]
     for label, source, thesis in rows:
-        lines.append(f"| {label} | ours | " + " | ".join(fmt(v, metric) for v in ours(run_dir, source, metric)) + " |")
+        if spread and metric in GRASP:
+            cells = spread_cells(run_dir, source, metric)
+        else:
+            cells = [fmt(v, metric) for v in ours(run_dir, source, metric)]
+        lines.append(f"| {label} | ours | " + " | ".join(cells) + " |")
         if thesis is not None:
             lines.append(f"| {label} | thesis | " + " | ".join(fmt(v, metric) for v in thesis) + " |")
     return [*lines, "", "Ours from: " + ", ".join(f"`{source}`" for _, source, _ in rows), ""]
@@ -89,8 +110,13 @@ def readout_scale(preset: Preset, what: str) -> str:
 
 def grasping_scale(preset: Preset, repeats: str, policy: str) -> str:
     c = preset.compare
+    scenes = (
+        f"{c.grasp_scenes} scene(s) per scenario"
+        if c.other_grasp_scenes is None
+        else f"{c.grasp_scenes} prism-simple scene(s), {c.other_grasp_scenes} in each other scenario"
+    )
     return (
-        f"- simulated grasping: {c.grasp_scenes} scene(s) per scenario x {repeats} policy run(s), "
+        f"- simulated grasping: {scenes} x {repeats} policy run(s), "
         f"{preset.policy.candidates} candidates, policy {policy} (thesis: 20 scenes, 8000 candidates)"
     )
 

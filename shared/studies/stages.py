@@ -136,36 +136,49 @@ def train_grasp_model(setup: Setup, data: Path, variant: str, views: int, backbo
 
 
 def evaluate_grasping(setup: Setup, grasp_model: Path, policy: str, repeats: int, out: Path) -> dict:
-    """Strict success and lifted-with-recovery in the four scenarios (the preset's scene count),
+    """Strict success and lifted-with-recovery in the four scenarios (the preset's scene counts),
     with `policy` (a thesis table 4.2 name or a file) over the preset's candidate count."""
     from shared.config.policy import load_policy_config, policy_path
-    from shared.evaluation.episode import evaluate_scenarios
     from shared.evaluation.planner import model_planner_factory
     from shared.grasp.model import load_grasp_model
     from shared.nerf.run import default_device
 
     model, _ = load_grasp_model(grasp_model, default_device())
-    p = setup.preset
-    cfg = load_policy_config(policy, p.policy)
-    result = evaluate_scenarios(
-        list(SCENARIOS),
-        p.compare.grasp_scenes,
-        repeats,
-        model_planner_factory(model, cfg),
-        seed=0,
-        width=p.render.width,
-        height=p.render.height,
-        ycb_root=setup.ycb_root,
-    )
-    result["settings"] = {
+    cfg = load_policy_config(policy, setup.preset.policy)
+    settings = {
         "grasp_model": str(grasp_model),
         "views": model.views,
         "policy_file": str(policy_path(policy)),
         "policy_name": policy,
         "policy": cfg.to_dict(),
-        "scenes": p.compare.grasp_scenes,
-        "repeats": repeats,
     }
+    return _evaluate(setup, model_planner_factory(model, cfg), repeats, out, settings)
+
+
+def evaluate_baseline(setup: Setup, baseline: str, repeats: int, out: Path) -> dict:
+    """The same scenes and repeats as `evaluate_grasping`, planned without a model
+    (`shared.evaluation.baselines`: random poses, or the scripted planner on ground truth)."""
+    from shared.evaluation.baselines import baseline_factory
+
+    return _evaluate(setup, baseline_factory(baseline), repeats, out, {"baseline": baseline})
+
+
+def _evaluate(setup: Setup, factory, repeats: int, out: Path, settings: dict) -> dict:
+    from shared.evaluation.episode import evaluate_scenarios
+
+    p = setup.preset
+    scenes = {s: p.compare.scenes(s) for s in SCENARIOS}
+    result = evaluate_scenarios(
+        list(SCENARIOS),
+        scenes,
+        repeats,
+        factory,
+        seed=0,
+        width=p.render.width,
+        height=p.render.height,
+        ycb_root=setup.ycb_root,
+    )
+    result["settings"] = {**settings, "scenes": scenes, "repeats": repeats}
     atomic_write_json(out, result)
     return result
 
