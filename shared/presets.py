@@ -44,17 +44,6 @@ TINY_NERF = NerfConfig(
     FieldConfig(width=32, position_frequencies=6, direction_frequencies=2),
     SamplingConfig(coarse=16, fine=16),
 )
-SMALL_NERF = NerfConfig(
-    EncoderConfig(
-        cnn_channels=32,
-        vit=ViTConfig(image_size=64, patch_size=8, dim=96, depth=4, heads=3),
-        vit_channels=(16, 32, 32, 64),
-        feature_channels=64,
-    ),
-    FieldConfig(width=64, position_frequencies=8, direction_frequencies=4),
-    SamplingConfig(coarse=32, fine=32),
-)
-
 PRESETS: dict[str, Preset] = {
     "tiny": Preset(
         "tiny",
@@ -91,25 +80,49 @@ PRESETS: dict[str, Preset] = {
             round_timeout=900.0,
             diagnosis_data_scenes=2,
             diagnosis_episodes=1,
+            readout_curve=(0.5,),
         ),
     ),
+    # small: the largest scale at which the whole comparison runs on 2 CPU cores in about 3 hours and
+    # grasping works (issue 15): tiny's networks, which already grasp (DESIGN "Presets"), at 160x120
+    # on 160 scenes per scenario, 10 rounds (= pool epochs, ~3,200 steps), 3,000 readout steps.
     "small": Preset(
         "small",
-        RenderPreset(width=160, height=120, views_per_scene=20, train_scenes=64, test_scenes=8),
-        SMALL_NERF,
+        RenderPreset(width=160, height=120, views_per_scene=6, train_scenes=160, test_scenes=4),
+        TINY_NERF,
         TrainConfig(
-            batch_size=4,
+            batch_size=2,
             rays_per_sample=128,
-            steps=8_000,
-            lr_field=5e-4,
-            lr_encoder=5e-5,
+            steps=3_000,
+            lr_field=1e-3,
+            lr_encoder=1e-4,
             log_every=50,
-            checkpoint_every=500,
-            workers=1,
+            checkpoint_every=250,
+            workers=0,
         ),
-        GraspTrainConfig(batch_size=8, steps=1500, log_every=25, checkpoint_every=250, workers=1),
-        PolicyConfig(candidates=2000, steps=32, batch=1000),
-        CompareConfig(rounds=20, grasp_scenes=5, grasp_repeats=2, default_policy_repeats=2, round_timeout=3600.0),
+        GraspTrainConfig(
+            batch_size=2,
+            steps=3_000,
+            lr_readout=1e-3,
+            lr_field=1e-3,
+            lr_encoder=1e-4,
+            negatives=63,
+            near_negatives=8,
+            perturbations=8,
+            log_every=50,
+            checkpoint_every=250,
+        ),
+        PolicyConfig(candidates=1024, steps=32, batch=1024),
+        CompareConfig(
+            rounds=10,
+            grasp_scenes=20,
+            other_grasp_scenes=3,
+            grasp_repeats=2,
+            default_policy_repeats=2,
+            round_timeout=3600.0,
+            diagnosis_data_scenes=20,
+            diagnosis_episodes=4,
+        ),
     ),
     "paper": Preset(
         "paper",

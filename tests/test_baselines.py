@@ -70,3 +70,11 @@ def test_eval_grasp_needs_one_planner(tmp_path, capsys, args, words):
     assert fedgrasp(["eval-grasp", *args, "--scenes", "1", "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and all(w in err[0] for w in words) and not out.exists()
+
+
+def test_scene_counts_per_scenario_give_each_scenario_its_own_scenes():
+    factory = baseline_factory("random")
+    both = evaluate_scenarios(["prism-simple", "prism-clutter"], {"prism-simple": 2, "prism-clutter": 1}, 1, factory, 4)
+    for name, count in (("prism-simple", 2), ("prism-clutter", 1)):
+        alone = evaluate_scenarios([name], count, 1, factory, 4)
+        assert both["scenarios"][name] == alone["scenarios"][name]

@@ -5,6 +5,7 @@ import json
 import re
 
 import pytest
+from report_check import check_report
 from timm_checkpoint import write_timm_checkpoint
 
 from shared.commands import main as fedgrasp
@@ -73,6 +74,9 @@ def test_tiny_comparison_end_to_end(tmp_path, ycb_root, capsys):
                 assert f"grasp/{name}-eval.json" in section and data["settings"]["repeats"] == 1
                 assert float(cells[-1]) == pytest.approx(data["mean"][metric]["mean"], abs=0.01)
                 assert float(cells[0]) == pytest.approx(data["scenarios"][SCENARIOS[0]][metric]["mean"], abs=0.01)
+    # the same, by the report's own source lists: PSNR and SSIM of 3 backbones, both grasp tables of 6 rows
+    # (LPIPS has no weights here), 5 cells each
+    assert check_report(run, report) == 5 * (2 * len(BACKBONES) + 2 * (len(BACKBONES) + len(BASELINE_LABELS)))
     scripted = json.loads((run / "grasp" / "scripted-eval.json").read_text())
     assert scripted["mean"]["lifted_with_recovery"]["mean"] > 0  # ground truth lifts something, even at tiny
     diagnosis = report.split("### Diagnosis")[1].split("### ")[0]
@@ -82,6 +86,13 @@ def test_tiny_comparison_end_to_end(tmp_path, ycb_root, capsys):
         cells = [c.strip() for c in row.strip("|").split("|")[1:]]
         assert cells[0] == str(d["value"]["demonstrations"]) and d["value"]["demonstrations"] >= 1
         assert float(cells[-1]) == pytest.approx(d["policy"]["demonstration_start"]["mean"]["strict_success"]["mean"])
+    curves = json.loads((run / "grasp" / "pool-curves.json").read_text())
+    section = report.split("### Learning curves")[1].split("### ")[0]
+    for kind, label in (("readout", "readout at step"), ("backbone", "backbone at step")):
+        assert len(curves[kind]) == 1, kind  # tiny: one earlier point of each
+        point = curves[kind][0]
+        row = next(ln for ln in section.splitlines() if ln.startswith(f"| {label} {point['step']} "))
+        assert float(row.strip("|").split("|")[-1]) == pytest.approx(point["strict_success"], abs=0.01)
     assert "not meaningful science" in report and "`mvnerf-dgrasp-1v`" in report
     real = report.split("### Table 5.6")[1].split("## ")[0]
     assert "Not reproducible in simulation" in real and "| pool | 71 % |" in real and "| fed | 44 % |" in real

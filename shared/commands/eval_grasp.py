@@ -48,7 +48,7 @@ def add_parser(sub) -> None:
         "--policy-config",
         metavar="NAME|FILE",
         help=f"policy: a thesis table 4.2 row ({', '.join(THESIS_POLICIES)}), one beyond the thesis "
-        f"({', '.join(EXTRA_POLICIES)}: candidate pruning) or a TOML file (from `fedgrasp tune`); "
+        f"({', '.join(EXTRA_POLICIES)}: pruned; see their files) or a TOML file (from `fedgrasp tune`); "
         "its keys override the preset's policy (default: the preset's)",
     )
     p.add_argument("--preset", help="image size and default policy (default: the grasp model's preset)")

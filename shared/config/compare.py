@@ -16,6 +16,8 @@ class CompareConfig:
     baselines: tuple[str, ...] = ("random", "scripted", "base")  # rows beside the backbones' (see study federated)
     diagnosis_data_scenes: int = 20  # held-out prism-simple scenes with demonstrations (`fedgrasp diagnose`)
     diagnosis_episodes: int = 10  # prism-simple episodes per diagnostic planner (0: value diagnosis only)
+    readout_curve: tuple[float, ...] = (0.25, 0.5)  # pool readout checkpoints diagnosed (fractions of its steps)
+    backbone_curve: tuple[float, ...] = (0.5,)  # pool backbone checkpoints a readout is trained on and diagnosed
 
     def scenes(self, scenario: str) -> int:
         """Test scenes of `scenario` in a grasping table."""

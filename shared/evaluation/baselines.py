@@ -71,9 +71,9 @@ class ScriptedPlanner:
             demo, _ = demonstrate(world, obj, scene.objects[obj.index], scene.ycb, self.rng)  # type: ignore[attr-defined]
             if demo is not None:
                 return PlannedGrasp(demo.grasp)
-        # no candidate lifts anything: grasp the top object where the script would first try
-        top = objects[0]
-        return PlannedGrasp(world.pose(top.body))
+        # no candidate of any object lifts it: an attempt at the top object's own pose (it fails,
+        # and the episode goes on to its 2n attempts as it would for any planner that cannot grasp)
+        return PlannedGrasp(world.pose(objects[0].body))
 
 
 def scripted_planner_factory() -> PlannerFactory:

@@ -118,9 +118,10 @@ def policy_diagnostics(
     height: int,
     scene_seed: int,
     ycb_root: str | None = None,
+    starts: tuple[str, ...] = ("uniform_start", "demonstration_start"),
 ) -> dict[str, Any]:
-    """The policy from uniform candidates and from verified grasps on the same episodes: each
-    one's evaluation result (`evaluate_scenarios`) with `per_attempt` means of its log."""
+    """The policy from uniform candidates and from verified grasps (`starts`) on the same
+    episodes: each one's evaluation result (`evaluate_scenarios`) with `per_attempt` means of its log."""
     from shared.evaluation.episode import evaluate_scenarios
 
     out = {}
@@ -128,7 +129,7 @@ def policy_diagnostics(
         "uniform_start": InspectingPlanner,
         "demonstration_start": DemonstrationStartPlanner,
     }
-    for name, kind in kinds.items():
+    for name, kind in ((n, kinds[n]) for n in starts):
         log: list[dict[str, float]] = []
 
         def factory(s: int, kind: type[InspectingPlanner] = kind, log: list = log) -> InspectingPlanner:

@@ -6,7 +6,8 @@ frozen backbone, trained on the same prism-simple demonstrations, and the policy
 (table 4.2's mVNeRF dGrasp row) with the preset's candidate count and repeats. Beside them, on
 the same scenes and repeats (`CompareConfig.baselines`): a planner at uniformly random poses, the
 scripted demonstration planner on ground truth (an upper bound), and the `base` grasp model
-(no pretrained backbone). Each dGrasp model is diagnosed on held-out scenes (`diagnosis.py`).
+(no pretrained backbone). Each dGrasp model is diagnosed on held-out scenes (`diagnosis.py`), and
+the pool model at earlier checkpoints of its readout and backbone (`curves.py`).
 
 Run directory:
     data/           sites/ (the sites' training data, shared cache), test-*.mcap, grasp-prism-simple.mcap,
@@ -14,7 +15,8 @@ Run directory:
     runs/           pool/ (train-nerf run), pool-fed/ and fed/ (server run dirs), *.toml, *.log
     backbones/      NAME.json: the backbone checkpoint of each of pool, pool-fed, fed
     nvs/            NAME.json per backbone (per scenario and mean), NAME-renders/
-    grasp/          NAME/ (train-grasp run), NAME-eval.json, NAME-diagnosis.json, NAME-landscape/;
+    grasp/          NAME/ (train-grasp run), NAME-eval.json, NAME-diagnosis.json, NAME-landscape/,
+                    pool-curves.json (+ pool-backbone-STEP/ readouts);
                     random-eval.json, scripted-eval.json (planners without a model), base/ and
                     base-eval.json (the base variant: its own backbone trained with the readout)
     timings.json    wall seconds per stage
@@ -29,6 +31,7 @@ from typing import ClassVar
 
 from shared.files import atomic_write_json
 from shared.scenario_names import SCENARIOS
+from shared.studies.curves import learning_curves
 from shared.studies.diagnosis import diagnose, render_diagnosis_data
 from shared.studies.federated_report import write_report
 from shared.studies.reference import BACKBONES
@@ -77,6 +80,15 @@ def run_comparison(
     repeats, demos = setup.preset.compare.grasp_repeats, Path(manifest["grasp"])
     for name, backbone in backbones.items():
         readout_stages(c, name, backbone, manifest, held_out)
+    if "pool" in backbones and (setup.preset.compare.readout_curve or setup.preset.compare.backbone_curve):
+        out = c.path("grasp", "pool-curves.json")
+        c.stage(
+            "pool: learning curves",
+            out,
+            lambda: learning_curves(
+                setup, views, c.path("grasp", "pool"), c.path("runs", "pool"), demos, policy, held_out, out
+            ),
+        )
     run_baselines(c, demos, repeats)
     return write_report(run_dir, setup.preset, only, views, policy)
 

@@ -9,6 +9,7 @@ from pathlib import Path
 from shared.config.policy import policy_path
 from shared.presets import Preset
 from shared.studies import report
+from shared.studies.diagnosis_report import diagnosis, learning_curves
 from shared.studies.reference import REAL_WORLD, TABLES, THESIS
 
 
@@ -41,7 +42,7 @@ def write_report(run_dir: Path, preset: Preset, backbones: tuple[str, ...], view
         if metric in report.GRASP:
             rows += [(BASELINE_LABELS[n], Path(source.format(n)), None) for n in preset.compare.baselines]
         lines += report.table(run_dir, f"Table {number}: {title}", rows, metric, column="backbone", spread=True)
-    lines += [*BASELINE_NOTE, *diagnosis(run_dir, backbones), *real_world(backbones)]
+    lines += [*BASELINE_NOTE, *diagnosis(run_dir, backbones), *learning_curves(run_dir), *real_world(backbones)]
     return report.save_report(run_dir, [*lines, *_pictures(run_dir, backbones)])
 
 
@@ -59,46 +60,6 @@ BASELINE_NOTE = [
     "(its own table 4.2 policy unless a policy was given). Cells: mean ± std over the policy's repeats.",
     "",
 ]
-
-DIAGNOSIS_COLUMNS = (
-    ("demonstrations", lambda d: str(d["value"]["demonstrations"])),
-    ("beaten by near neg.", lambda d: f"{d['value']['beaten_by_near']['mean']:.3f}"),
-    ("beaten by uniform neg.", lambda d: f"{d['value']['beaten_by_uniform']['mean']:.3f}"),
-    ("best of all", lambda d: f"{d['value']['best_of_all']['mean']:.2f}"),
-    (
-        "ascent drift, cm / deg (median)",
-        lambda d: f"{d['value']['drift_m']['median'] * 100:.1f} / {d['value']['drift_deg']['median']:.0f}",
-    ),
-    ("strict, uniform start", lambda d: _policy_cell(d, "uniform_start")),
-    ("strict, from verified grasps", lambda d: _policy_cell(d, "demonstration_start")),
-)
-
-
-def _policy_cell(d: dict, key: str) -> str:
-    return "n/a" if not d.get("policy") else f"{d['policy'][key]['mean']['strict_success']['mean']:.2f}"
-
-
-def diagnosis(run_dir: Path, backbones: tuple[str, ...]) -> list[str]:
-    """Is the value right, is the policy right (`shared.studies.diagnosis`), per dGrasp model."""
-    found = [(b, report.load(run_dir / "grasp" / f"{b}-diagnosis.json")) for b in backbones]
-    found = [(b, d) for b, d in found if d is not None]
-    if not found:
-        return []
-    return [
-        "### Diagnosis (held-out scenes; `fedgrasp diagnose`)",
-        "",
-        "Value: each held-out demonstration's value against 191 training-style negatives (24 near it); the fraction "
-        "of negatives valued at least as high (0 is best) and how often it beats them all; how far the policy's "
-        "ascent started at it drifts. Policy: strict success on held-out prism-simple episodes from uniform "
-        "candidates (as evaluated) and from the scripted planner's verified grasps (perturbed copies).",
-        "",
-        "| backbone | " + " | ".join(name for name, _ in DIAGNOSIS_COLUMNS) + " |",
-        "|---|" + "---:|" * len(DIAGNOSIS_COLUMNS),
-        *[f"| {b} | " + " | ".join(cell(d) for _, cell in DIAGNOSIS_COLUMNS) + " |" for b, d in found],
-        "",
-        "From: " + ", ".join(f"`grasp/{b}-diagnosis.json`" for b, _ in found),
-        "",
-    ]
 
 
 def real_world(backbones: tuple[str, ...]) -> list[str]:

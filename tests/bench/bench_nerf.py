@@ -24,8 +24,9 @@ The field is also timed in pieces: `sample_views` (projection + two grid_samples
 (direction normalisation, positional encodings), the MLP stack (the input layer split by input part,
 f1 on flat rows, mean, f2, heads) on ready inputs and the Linear layers alone (bare F.linear calls of
 the same shapes). What-ifs, measured the same way and marked as such: the Linear layers without bias,
-the input layer on the concatenated input (the form before issue 14), and fields of the paper preset's
-width (128) on the same inputs. Goals (issue 14): >= 0.45 at small's width, >= 0.55 at paper's width.
+the input layer on the concatenated input (the form before issue 14), and fields of the goals' widths
+(64: the width `small` had when the goals were set; 128: paper's) on the same inputs. Goals (issue 14):
+>= 0.45 at width 64, >= 0.55 at width 128.
 
 Threads (`benchkit.threads_fixture`): torch gets `$FEDGRASP_BENCH_THREADS` threads if set, else one per usable
 core, unless a probe finds the cores busy with other processes (then OpenMP's fork/join waits for a descheduled
@@ -489,20 +490,19 @@ def test_field_flops(report, threads, datasets):
         share = f" ({100 * total.fwdbwd / step:.0f}% of a step's compute)" if step else ""
         flop_rows.append(flop_row(name, f"**both calls**{share}", preset.nerf.field.width, "", total))
 
-        # What-if: the same inputs through fields of the paper preset's width (the whole field and the reference only).
-        wide_cfg = dataclasses.replace(preset.nerf.field, width=get_preset("paper").nerf.field.width)
-        wide = FlopTotals()
-        for call in calls:
-            with torch.random.fork_rng(devices=[]):
-                torch.manual_seed(SEED)
-                field = MultiViewField(wide_cfg, preset.nerf.encoder.feature_channels)
-            wide_call = dataclasses.replace(call, field=field)
-            log(f"field: {name} {call.label} at width {wide_cfg.width} (what-if)")
-            timed, ref_s, ref_flops = time_call(wide_call, ("field",))
-            wide.add(forward_flops(wide_call), *timed["field"], ref_s, ref_flops)
-        flop_rows.append(
-            flop_row(name, f"what-if: both calls at the paper width {wide_cfg.width}", wide_cfg.width, "", wide)
-        )
+        # What-if: the same inputs through fields of each goal's width (the whole field and the reference only).
+        for width in (w for w in FLOP_GOALS if w != preset.nerf.field.width):
+            wide_cfg = dataclasses.replace(preset.nerf.field, width=width)
+            wide = FlopTotals()
+            for call in calls:
+                with torch.random.fork_rng(devices=[]):
+                    torch.manual_seed(SEED)
+                    field = MultiViewField(wide_cfg, preset.nerf.encoder.feature_channels)
+                wide_call = dataclasses.replace(call, field=field)
+                log(f"field: {name} {call.label} at width {width} (what-if)")
+                timed, ref_s, ref_flops = time_call(wide_call, ("field",))
+                wide.add(forward_flops(wide_call), *timed["field"], ref_s, ref_flops)
+            flop_rows.append(flop_row(name, f"what-if: both calls at width {width}", width, "", wide))
 
         whole_f, whole_fb = piece_times["field"]
         for key, (pf, pfb) in piece_times.items():
@@ -539,7 +539,7 @@ def test_field_flops(report, threads, datasets):
         f"Best of {REPEATS} after a warm-up. Goals: field / matmul (bold: forward + backward) >= "
         + ", ".join(f"{g} at width {w}" for w, g in FLOP_GOALS.items())
         + ".",
-        "*What-if* rows: freshly initialised fields of the paper preset's width on the same inputs (not a preset).",
+        "*What-if* rows: freshly initialised fields of each goal's width on the same inputs (not a preset's field).",
         "",
         "| preset | call | rows per view / after mean | width | fwd GFLOP | ms fwd / fwd+bwd | field GFLOP/s fwd | field GFLOP/s fwd+bwd "
         "| matmul GFLOP/s | ratio fwd | ratio fwd+bwd | meets goal |",
