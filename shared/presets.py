@@ -6,7 +6,7 @@ their own sections here (NeRF, grasp, policy) next to the rendering one.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from shared.config.compare import CompareConfig
 from shared.config.grasp import GraspTrainConfig
@@ -44,33 +44,35 @@ TINY_NERF = NerfConfig(
     FieldConfig(width=32, position_frequencies=6, direction_frequencies=2),
     SamplingConfig(coarse=16, fine=16),
 )
+TINY_TRAIN = TrainConfig(
+    batch_size=2,
+    rays_per_sample=128,
+    steps=200,
+    lr_field=1e-3,
+    lr_encoder=1e-4,
+    log_every=10,
+    checkpoint_every=100,
+    workers=0,
+)
+TINY_GRASP = GraspTrainConfig(
+    batch_size=2,
+    steps=40,
+    lr_readout=1e-3,
+    lr_field=1e-3,
+    lr_encoder=1e-4,
+    negatives=63,
+    near_negatives=8,
+    perturbations=8,
+    log_every=5,
+    checkpoint_every=20,
+)
 PRESETS: dict[str, Preset] = {
     "tiny": Preset(
         "tiny",
         RenderPreset(width=80, height=60, views_per_scene=6, train_scenes=4, test_scenes=1),
         TINY_NERF,
-        TrainConfig(
-            batch_size=2,
-            rays_per_sample=128,
-            steps=200,
-            lr_field=1e-3,
-            lr_encoder=1e-4,
-            log_every=10,
-            checkpoint_every=100,
-            workers=0,
-        ),
-        GraspTrainConfig(
-            batch_size=2,
-            steps=40,
-            lr_readout=1e-3,
-            lr_field=1e-3,
-            lr_encoder=1e-4,
-            negatives=63,
-            near_negatives=8,
-            perturbations=8,
-            log_every=5,
-            checkpoint_every=20,
-        ),
+        TINY_TRAIN,
+        TINY_GRASP,
         PolicyConfig(candidates=64, steps=8, batch=64),
         CompareConfig(
             rounds=2,
@@ -85,33 +87,14 @@ PRESETS: dict[str, Preset] = {
     ),
     # small: the largest scale at which the whole comparison runs on 2 CPU cores in about 3 hours and
     # grasping works (issue 15): tiny's networks, which already grasp (DESIGN "Presets"), at 160x120
-    # on 160 scenes per scenario, 10 rounds (= pool epochs, ~3,200 steps), 3,000 readout steps.
+    # on 160 scenes per scenario, 10 rounds (= pool epochs, ~3,200 steps), tiny's readout settings for
+    # 3,000 steps (6,000 steps or 24 near negatives did not grasp better on held-out scenes).
     "small": Preset(
         "small",
         RenderPreset(width=160, height=120, views_per_scene=6, train_scenes=160, test_scenes=4),
         TINY_NERF,
-        TrainConfig(
-            batch_size=2,
-            rays_per_sample=128,
-            steps=3_000,
-            lr_field=1e-3,
-            lr_encoder=1e-4,
-            log_every=50,
-            checkpoint_every=250,
-            workers=0,
-        ),
-        GraspTrainConfig(
-            batch_size=2,
-            steps=3_000,
-            lr_readout=1e-3,
-            lr_field=1e-3,
-            lr_encoder=1e-4,
-            negatives=63,
-            near_negatives=8,
-            perturbations=8,
-            log_every=50,
-            checkpoint_every=250,
-        ),
+        replace(TINY_TRAIN, steps=3_000, log_every=50, checkpoint_every=250),
+        replace(TINY_GRASP, steps=3_000, log_every=50, checkpoint_every=250),
         PolicyConfig(candidates=1024, steps=32, batch=1024),
         CompareConfig(
             rounds=10,
