@@ -35,32 +35,12 @@ def checkpoint_at(run: Path, fraction: float) -> tuple[Path, int]:
 
 def point_diagnosis(setup: Setup, grasp_model: Path, policy: str, held_out: Path) -> dict:
     """What a curve point keeps: the value's ranks and the policy's success from uniform starts."""
-    from shared.config.policy import load_policy_config
-    from shared.evaluation.diagnostics import policy_diagnostics
-    from shared.grasp.diagnostics import demonstration_diagnostics
-    from shared.grasp.model import load_grasp_model
-    from shared.nerf.run import default_device
-    from shared.studies.diagnosis import DIAGNOSIS_SCENE_SEED
+    from shared.studies.diagnosis import diagnose_model
 
-    p = setup.preset
-    model, _ = load_grasp_model(grasp_model, default_device())
-    cfg = load_policy_config(policy, p.policy)
-    value = demonstration_diagnostics(model, [held_out], cfg)
-    out = {k: value[k]["mean"] for k in ("beaten_by_near", "beaten_by_uniform", "best_of_all")}
-    if p.compare.diagnosis_episodes:
-        episodes = policy_diagnostics(
-            model,
-            cfg,
-            ["prism-simple"],
-            p.compare.diagnosis_episodes,
-            0,
-            width=p.render.width,
-            height=p.render.height,
-            scene_seed=DIAGNOSIS_SCENE_SEED,
-            ycb_root=setup.ycb_root,
-            starts=("uniform_start",),
-        )
-        out["strict_success"] = episodes["uniform_start"]["mean"]["strict_success"]["mean"]
+    d = diagnose_model(setup, grasp_model, policy, held_out, starts=("uniform_start",))
+    out = {k: d["value"][k]["mean"] for k in ("beaten_by_near", "beaten_by_uniform", "best_of_all")}
+    if d["policy"]:
+        out["strict_success"] = d["policy"]["uniform_start"]["mean"]["strict_success"]["mean"]
     return out
 
 

@@ -10,6 +10,7 @@ from shared.files import atomic_write_json
 from shared.studies.stages import Setup
 
 DIAGNOSIS_SEED = 3  # held-out demonstration scenes: not training's (0), the tests' (1), the demonstrations' (2)
+POLICY_STARTS = ("uniform_start", "demonstration_start")
 DIAGNOSIS_SCENE_SEED = 1000  # the episodes' scenes: the evaluation stream at another seed than the tests' (0)
 
 
@@ -26,7 +27,10 @@ def render_diagnosis_data(setup: Setup, path: Path) -> str:
     return str(path)
 
 
-def diagnose(setup: Setup, grasp_model: Path, policy: str, data: Path, out: Path) -> dict:
+def diagnose_model(
+    setup: Setup, grasp_model: Path, policy: str, data: Path, starts: tuple[str, ...] = POLICY_STARTS
+) -> dict:
+    """The value's diagnosis on `data` and, with the preset's diagnosis episodes, the policy's from `starts`."""
     from shared.config.policy import load_policy_config
     from shared.evaluation.diagnostics import policy_diagnostics
     from shared.grasp.diagnostics import demonstration_diagnostics
@@ -37,7 +41,7 @@ def diagnose(setup: Setup, grasp_model: Path, policy: str, data: Path, out: Path
     model, _ = load_grasp_model(grasp_model, default_device())
     cfg = load_policy_config(policy, p.policy)
     episodes = p.compare.diagnosis_episodes
-    result = {
+    return {
         "value": demonstration_diagnostics(model, [data], cfg),
         "policy": policy_diagnostics(
             model,
@@ -49,10 +53,15 @@ def diagnose(setup: Setup, grasp_model: Path, policy: str, data: Path, out: Path
             height=p.render.height,
             scene_seed=DIAGNOSIS_SCENE_SEED,
             ycb_root=setup.ycb_root,
+            starts=starts,
         )
         if episodes
         else None,
         "settings": {"grasp_model": str(grasp_model), "data": str(data), "policy": cfg.to_dict()},
     }
+
+
+def diagnose(setup: Setup, grasp_model: Path, policy: str, data: Path, out: Path) -> dict:
+    result = diagnose_model(setup, grasp_model, policy, data)
     atomic_write_json(out, result)
     return result
