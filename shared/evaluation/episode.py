@@ -52,6 +52,7 @@ from shared.evaluation.scoring import (
 from shared.geometry import CameraIntrinsics
 
 if TYPE_CHECKING:
+    from shared.evaluation.journal import EpisodeJournal
     from shared.evaluation.recording import EpisodeRecorder
 
 SOURCE_VIEWS = 3  # the first three of test_views(): thesis table 3.2's fixed source views
@@ -267,6 +268,7 @@ def evaluate_scenarios(
     record_top: int = 32,
     progress: bool = True,
     on_episode: Callable[[int, EpisodeResult], None] | None = None,
+    journal: EpisodeJournal | None = None,
 ) -> dict[str, Any]:
     """Evaluate a planner on `scenes` test scenes per scenario (or `scenes[scenario]`), `repeats` times.
 
@@ -276,7 +278,8 @@ def evaluate_scenarios(
     "percent_cleared": {...}, "objects": n, "attempts": n}}, "mean": {...}}`: rates pooled over a
     repeat's scenes, mean and population std over repeats (`scoring.aggregate`); "objects" and
     "attempts" are totals over all scenes and repeats; "mean" combines the scenarios with
-    `scoring.mean_over_scenarios`. `on_episode(repeat, result)` sees every episode."""
+    `scoring.mean_over_scenarios`. `on_episode(repeat, result)` sees every episode played; a
+    `journal`'s episodes are not played again, and those played are added to it."""
     from tqdm import tqdm
 
     names = list(dict.fromkeys(scenarios))
@@ -291,15 +294,16 @@ def evaluate_scenarios(
     bar = tqdm(
         total=sum(count.values()) * repeats, desc="grasp episodes", unit="episode", disable=None if progress else True
     )
+
+    def episode(cfg: EpisodeConfig, r: int) -> EpisodeResult:
+        return _one_episode(cfg, planner_factory(seed + r), ycb, record_dir, r, seed + r, record_top)
+
     try:
         for s in names:
             scores: list[list[EpisodeScore]] = [[] for _ in range(repeats)]
             for cfg in configs[s]:
                 for r in range(repeats):
-                    result = _one_episode(cfg, planner_factory(seed + r), ycb, record_dir, r, seed + r, record_top)
-                    scores[r].append(result.score)
-                    if on_episode is not None:
-                        on_episode(r, result)
+                    scores[r].append(_score(cfg, r, episode, journal, on_episode))
                     bar.update(1)
             per_scenario[s] = aggregate(scores)
     finally:
@@ -308,6 +312,25 @@ def evaluate_scenarios(
         "scenarios": {s: _public(v) for s, v in per_scenario.items()},
         "mean": _public(mean_over_scenarios(list(per_scenario.values()))),
     }
+
+
+def _score(
+    cfg: EpisodeConfig,
+    repeat: int,
+    play: Callable[[EpisodeConfig, int], EpisodeResult],
+    journal: EpisodeJournal | None,
+    on_episode: Callable[[int, EpisodeResult], None] | None,
+) -> EpisodeScore:
+    """The score of one episode: from the journal, else played (and journalled)."""
+    key = (cfg.scenario, cfg.scene_index, repeat)
+    if journal is not None and key in journal:
+        return journal.scores[key]
+    result = play(cfg, repeat)
+    if journal is not None:
+        journal.add(key, result.score)
+    if on_episode is not None:
+        on_episode(repeat, result)
+    return result.score
 
 
 def _checked(scenarios: Sequence[str], scenes: int, repeats: int) -> list[str]:

@@ -165,21 +165,29 @@ def evaluate_baseline(setup: Setup, baseline: str, repeats: int, out: Path) -> d
 
 def _evaluate(setup: Setup, factory, repeats: int, out: Path, settings: dict) -> dict:
     from shared.evaluation.episode import evaluate_scenarios
+    from shared.evaluation.journal import EpisodeJournal
 
     p = setup.preset
     scenes = {s: p.compare.scenes(s) for s in SCENARIOS}
+    settings = {**settings, "scenes": scenes, "repeats": repeats}
+    width, height = p.render.width, p.render.height
+    # episodes finished before a kill are kept beside `out` and not played again
+    played = {**settings, "width": width, "height": height, "seed": 0}
+    journal = EpisodeJournal(out.with_name(out.name + ".episodes.jsonl"), played)
     result = evaluate_scenarios(
         list(SCENARIOS),
         scenes,
         repeats,
         factory,
-        seed=0,
-        width=p.render.width,
-        height=p.render.height,
+        0,
+        width=width,
+        height=height,
         ycb_root=setup.ycb_root,
+        journal=journal,
     )
-    result["settings"] = {**settings, "scenes": scenes, "repeats": repeats}
+    result["settings"] = settings
     atomic_write_json(out, result)
+    journal.remove()
     return result
 
 
