@@ -10,7 +10,7 @@ from pathlib import Path
 
 from client.supernode import join
 from client.worker import site_worker
-from shared.cli import ArgumentParser, positive_int, run_command
+from shared.cli import ArgumentParser, add_offline, positive_int, run_command
 from shared.scenario_names import SITE_SCENARIOS
 from shared.transport import FLOWER_POLLING, ClientTLS, require_secure, split_host_port
 
@@ -62,6 +62,7 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--ycb-root", help="YCB objects (default: $FEDGRASP_YCB_ROOT, else the per-user cache)")
     p.add_argument("--record-updates", type=Path, help=argparse.SUPPRESS)  # tests: keep a copy of every reply's weights
     p.add_argument("--fault", choices=("nan", "hang"), help=argparse.SUPPRESS)  # tests: a site that misbehaves
+    add_offline(p)
     return p
 
 

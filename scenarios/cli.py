@@ -8,9 +8,10 @@ from pathlib import Path
 
 from scenarios.render import RenderJob, render_dataset
 from scenarios.ycb import default_ycb_root
-from shared.cli import ArgumentParser, positive_int, run_command
+from shared.cli import ArgumentParser, add_offline, positive_int, run_command
 from shared.dataset import DatasetReader
 from shared.errors import UserError
+from shared.network import offline
 from shared.presets import PRESETS, get_preset
 from shared.scenario_names import SCENARIOS
 
@@ -56,9 +57,14 @@ def build_parser() -> ArgumentParser:
         description="Download and unpack the YCB objects for PyBullet (resumable, atomic).",
     )
     f.add_argument("--root", type=Path, default=None, help=f"install folder (default: {default_ycb_root()})")
-    f.add_argument("--url", default=None, help="archive URL (default: the pybullet-object-models repository)")
-    f.add_argument("--sha256", default=None, help="expected SHA-256 of the archive")
+    f.add_argument(
+        "--url",
+        default=None,
+        help="archive URL (default: $FEDGRASP_YCB_URL, else the pinned pybullet-object-models commit)",
+    )
+    f.add_argument("--sha256", default=None, help="expected SHA-256 of the archive (default: $FEDGRASP_YCB_SHA256)")
     f.add_argument("--force", action="store_true", help="replace objects that are already installed")
+    add_offline(parser, *sub.choices.values())
     return parser
 
 
@@ -103,15 +109,20 @@ def cmd_info(args) -> int:
 
 
 def cmd_fetch(args) -> int:
-    from scenarios.fetch import DEFAULT_YCB_URL, FetchError, fetch_ycb
+    from scenarios.fetch import FetchError, fetch_ycb, ycb_source
+    from scenarios.ycb import missing_note
 
     root = (args.root or default_ycb_root()).expanduser()
+    url, sha256 = ycb_source(args.url, args.sha256)
+    if offline():
+        raise UserError(f"offline: not downloading {url}")
     try:
-        installed = fetch_ycb(root, args.url or DEFAULT_YCB_URL, sha256=args.sha256, force=args.force)
+        installed = fetch_ycb(root, url, sha256=sha256, force=args.force)
     except FetchError as e:
         raise UserError(str(e)) from None
     total = len(list(root.glob("Ycb*/model.urdf")))
-    print(f"{root}: {len(installed)} objects installed, {total} present", file=sys.stderr)
+    note = missing_note(installed.missing)
+    print(f"{root}: {len(installed.names)} objects installed, {total} present{note}", file=sys.stderr)
     return 0
 
 

@@ -1,8 +1,10 @@
 """Download and install the YCB object set for PyBullet.
 
-``fetch_ycb(root)`` downloads an archive (by default the master-branch tarball of
-eleramp/pybullet-object-models), verifies it, and installs every ``Ycb*`` folder that
-holds a ``model.urdf`` as ``root/<name>/``. Downloads go to a hidden ``.part`` file
+``fetch_ycb(root)`` downloads an archive (by default the tarball of eleramp/pybullet-object-models
+at the commit `scenarios/ycb-manifest.json` pins; `$FEDGRASP_YCB_URL` and `$FEDGRASP_YCB_SHA256`
+override the source and the archive's checksum), checks every unpacked file against the manifest
+(`scenarios.manifest`), and installs every ``Ycb*`` folder that holds a ``model.urdf`` as
+``root/<name>/``. Downloads go to a hidden ``.part`` file
 beside ``root`` and resume with an HTTP Range request; unpacking happens in a
 temporary directory beside ``root`` and objects are moved into place by rename, so
 ``root`` never holds a half-extracted object. User and network problems raise
@@ -23,13 +25,30 @@ import urllib.error
 import urllib.request
 import zipfile
 import zlib
+from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 from typing import Any
 
 from tqdm import tqdm
 
-DEFAULT_YCB_URL = "https://github.com/eleramp/pybullet-object-models/archive/refs/heads/master.tar.gz"
+from scenarios.manifest import Manifest, ManifestError, load_manifest, verify_objects
+
+PINNED = load_manifest()
+DEFAULT_YCB_URL = PINNED.archive_url
+URL_ENV, SHA256_ENV = "FEDGRASP_YCB_URL", "FEDGRASP_YCB_SHA256"
 _CHUNK = 1 << 16
+
+
+def ycb_source(url: str | None = None, sha256: str | None = None) -> tuple[str, str | None]:
+    """(archive URL, its expected SHA-256 or None): the arguments, else the environment, else the pin."""
+    url = url or os.environ.get(URL_ENV) or DEFAULT_YCB_URL
+    return url, sha256 or os.environ.get(SHA256_ENV) or None
+
+
+@dataclass(frozen=True)
+class Installed:
+    names: list[str]  # objects placed in root by this call
+    missing: list[str]  # files the manifest lists that the archive lacked (of those objects)
 
 
 class FetchError(Exception):
@@ -51,10 +70,12 @@ def fetch_ycb(
     progress: bool | None = None,
     timeout: float = 60.0,
     force: bool = False,
-) -> list[str]:
-    """Download url, verify, install the Ycb* object folders under root; return the sorted object names installed.
+    manifest: Manifest | None = PINNED,
+) -> Installed:
+    """Download url, verify, install the Ycb* object folders under root (sorted names in the result).
 
-    Object folders already in root are kept (and left out of the result) unless force=True.
+    Object folders already in root are kept (and left out of the result) unless force=True. Every
+    unpacked file must be the manifest's (manifest=None skips that check: a set of one's own).
     """
     root = Path(root).expanduser().resolve()
     _check_writable(root)
@@ -63,12 +84,12 @@ def fetch_ycb(
     try:
         if sha256:
             _verify_sha256(part, sha256)
-        names = _unpack_and_install(part, root, force=force)
+        installed = _unpack_and_install(part, root, force=force, manifest=manifest)
     except _ArchiveError:
         part.unlink(missing_ok=True)
         raise
     part.unlink(missing_ok=True)
-    return names
+    return installed
 
 
 def _check_writable(root: Path) -> None:
@@ -163,14 +184,21 @@ def _verify_sha256(path: Path, expected: str) -> None:
         raise _ArchiveError(f"checksum mismatch: expected sha256 {expected}, got {actual}")
 
 
-def _unpack_and_install(archive: Path, root: Path, *, force: bool) -> list[str]:
+def _unpack_and_install(archive: Path, root: Path, *, force: bool, manifest: Manifest | None) -> Installed:
     work: Path | None = None
     try:
+        root.parent.mkdir(parents=True, exist_ok=True)
         work = Path(tempfile.mkdtemp(prefix=f".{root.name}.", suffix=".tmp", dir=root.parent))
         unpacked = work / "unpacked"
         unpacked.mkdir()
         _extract(archive, unpacked)
-        return _install(_find_objects(unpacked), work, root, force=force)
+        objects = _find_objects(unpacked)
+        try:
+            missing = verify_objects(objects, manifest) if manifest is not None else []
+        except ManifestError as e:
+            raise _ArchiveError(str(e)) from None
+        names = _install(objects, work, root, force=force)
+        return Installed(names, [f for f in missing if f.split("/")[0] in names])
     except OSError as e:
         raise FetchError(f"cannot install into {root}: {e.strerror or e}") from None
     finally:

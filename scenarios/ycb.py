@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
+import sys
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,6 +22,7 @@ import numpy as np
 from scenarios.prisms import PALETTE
 from shared.errors import UserError
 from shared.files import atomic_write_bytes
+from shared.network import offline
 
 log = logging.getLogger(__name__)
 
@@ -56,14 +58,55 @@ def default_ycb_root() -> Path:
     return cache_dir() / "ycb"
 
 
-def resolve_ycb_root(arg: str | os.PathLike | None = None) -> Path:
-    """`--ycb-root` if given, else $FEDGRASP_YCB_ROOT, else the per-user cache; must hold objects."""
+def resolve_ycb_root(arg: str | os.PathLike | None = None, *, fetch: bool = True) -> Path:
+    """`--ycb-root` if given, else $FEDGRASP_YCB_ROOT, else the per-user cache; must hold objects.
+
+    Where it holds none, and fetch is set and the machine is not offline (`shared.network`), the
+    pinned object set is downloaded into it first (`scenarios.fetch`, with a progress bar)."""
     root = Path(arg or os.environ.get(YCB_ROOT_ENV) or default_ycb_root()).expanduser()
-    if not root.is_dir() or not any(root.glob("Ycb*/model.urdf")):
-        raise UserError(
-            f"no YCB objects under {root}; run 'scenarios fetch-ycb --root {root}' or point --ycb-root / ${YCB_ROOT_ENV} at them"
-        )
+    if _has_objects(root):
+        return root
+    where = (
+        f"run 'scenarios fetch-ycb --root {root}' online, or download {{url}} and unpack its Ycb* folders "
+        f"into {root}, or point --ycb-root / ${YCB_ROOT_ENV} at them"
+    )
+    if not fetch or offline():
+        from scenarios.fetch import ycb_source
+
+        raise UserError(f"no YCB objects under {root} (offline); " + where.format(url=ycb_source()[0]))
+    _fetch_into(root, where)
     return root
+
+
+def _has_objects(root: Path) -> bool:
+    return root.is_dir() and any(root.glob("Ycb*/model.urdf"))
+
+
+def _fetch_into(root: Path, where: str) -> None:
+    from scenarios.fetch import FetchError, fetch_ycb, ycb_source
+
+    url, sha256 = ycb_source()
+    print(f"fedgrasp: no YCB objects under {root}: fetching them from {url}", file=sys.stderr)
+    try:
+        installed = fetch_ycb(root, url, sha256=sha256)
+    except FetchError as e:
+        raise UserError(
+            f"no YCB objects under {root} and the download failed ({e}); " + where.format(url=url)
+        ) from None
+    print(
+        f"fedgrasp: {len(installed.names)} YCB objects installed in {root}{missing_note(installed.missing)}",
+        file=sys.stderr,
+    )
+
+
+def missing_note(missing: list[str]) -> str:
+    """What an incomplete download lacks, for the install message ("" when complete)."""
+    if not missing:
+        return ""
+    kinds = sorted(
+        {"textures" if f.endswith(".png") else "visual meshes" if "textured" in f else "files" for f in missing}
+    )
+    return f" ({len(missing)} files of the pinned set not in the archive: {', '.join(kinds)}; rendering falls back)"
 
 
 @dataclass(frozen=True)

@@ -9,6 +9,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from shared.errors import UserError
+from shared.network import go_offline
 
 
 class ArgumentParser(argparse.ArgumentParser):
@@ -16,6 +17,24 @@ class ArgumentParser(argparse.ArgumentParser):
 
     def error(self, message: str):  # noqa: D102 - argparse API
         self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
+class _Offline(argparse.Action):
+    def __init__(self, option_strings, dest, **kwargs):
+        super().__init__(option_strings, dest, nargs=0, default=False, **kwargs)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        go_offline()
+        setattr(namespace, self.dest, True)
+
+
+def add_offline(*parsers: argparse.ArgumentParser) -> None:
+    """`--offline` on each parser (a program's and its subcommands'): never touch the network;
+    set as soon as it is parsed, for this process and the ones it starts (`shared.network`)."""
+    for p in parsers:
+        p.add_argument(
+            "--offline", action=_Offline, help="never use the network (also $FEDGRASP_OFFLINE=1 or $HF_HUB_OFFLINE=1)"
+        )
 
 
 def positive_int(text: str) -> int:

@@ -20,10 +20,28 @@ def ycb_root() -> Path:
 
 @pytest.fixture(scope="session", autouse=True)
 def isolated_cache(tmp_path_factory) -> Path:
-    """Keep the render cache (decimated meshes, gripper URDF) out of the user's home."""
+    """Keep the render cache (decimated meshes, gripper URDF) out of the user's home, and the
+    tests off the network: a test that downloads serves its files on 127.0.0.1 and says so."""
     cache = tmp_path_factory.mktemp("fedgrasp-cache")
     os.environ["FEDGRASP_CACHE"] = str(cache)
+    os.environ["FEDGRASP_OFFLINE"] = "1"
+    for name in ("FEDGRASP_YCB_ROOT", "FEDGRASP_YCB_URL", "FEDGRASP_YCB_SHA256"):
+        os.environ.pop(name, None)
     return cache
+
+
+@pytest.fixture
+def ycb_server(tmp_path, ycb_root, monkeypatch):
+    """The YCB test objects served as the pinned tarball on 127.0.0.1: $FEDGRASP_YCB_URL and
+    $FEDGRASP_YCB_SHA256 name it, and the process is online (for that server only)."""
+    from ycb_archive import serve, sha256, ycb_tarball
+
+    archive = ycb_tarball(ycb_root)
+    with serve({"ycb.tar.gz": archive}, tmp_path / "served") as base:
+        monkeypatch.setenv("FEDGRASP_YCB_URL", f"{base}/ycb.tar.gz")
+        monkeypatch.setenv("FEDGRASP_YCB_SHA256", sha256(archive))
+        monkeypatch.delenv("FEDGRASP_OFFLINE", raising=False)
+        yield base
 
 
 @pytest.fixture(scope="session")

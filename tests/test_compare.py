@@ -16,21 +16,15 @@ from shared.studies.reference import BACKBONES, TABLES
 
 @pytest.mark.slow
 @pytest.mark.timeout(1500)
-def test_tiny_comparison_end_to_end(tmp_path, ycb_root, capsys):
+def test_tiny_comparison_end_to_end(tmp_path, ycb_server, capsys, monkeypatch):
+    """On a machine without the YCB objects: the comparison fetches them (from the local server
+    that `ycb_server` names in $FEDGRASP_YCB_URL) before its data stage, then runs on them."""
     run, vit = tmp_path / "cmp", write_timm_checkpoint(tmp_path / "vit.safetensors")
-    args = [
-        "compare",
-        "--preset",
-        "tiny",
-        "--run-dir",
-        str(run),
-        "--ycb-root",
-        str(ycb_root),
-        "--vit-weights",
-        str(vit),
-    ]
+    monkeypatch.setenv("FEDGRASP_YCB_ROOT", str(tmp_path / "no-ycb-yet"))
+    args = ["compare", "--preset", "tiny", "--run-dir", str(run), "--vit-weights", str(vit)]
     assert fedgrasp(args) == 0
-    printed = capsys.readouterr().out
+    printed, err = capsys.readouterr()
+    assert "fetching them from http://127.0.0.1" in err and len(list((tmp_path / "no-ycb-yet").glob("Ycb*"))) == 16
     sha = hashlib.sha256(vit.read_bytes()).hexdigest()
     for b in BACKBONES:
         backbone = json.loads((run / "backbones" / f"{b}.json").read_text())

@@ -128,15 +128,19 @@ def _one_line(err: pytest.ExceptionInfo) -> str:
 
 
 # --------------------------------------------------------------------------- tests
-def test_default_url_is_upstream_tarball():
-    assert DEFAULT_YCB_URL == "https://github.com/eleramp/pybullet-object-models/archive/refs/heads/master.tar.gz"
+def test_default_url_is_the_pinned_commits_tarball():
+    commit = "57cc4007607f6bcbb0a5364ccab7636faf7a91e4"  # eleramp/pybullet-object-models, 2020-06-05
+    assert f"https://github.com/eleramp/pybullet-object-models/archive/{commit}.tar.gz" == DEFAULT_YCB_URL
 
 
 def test_fetch_upstream_layout_tar_gz(server, out, tar_gz):
     server.files["/master.tar.gz"] = tar_gz
     root = out / "ycb"
-    names = fetch_ycb(root, server.url("/master.tar.gz"), progress=False)
-    assert names == sorted(SUBSET)
+    installed = fetch_ycb(root, server.url("/master.tar.gz"), progress=False)
+    assert installed.names == sorted(SUBSET)
+    # the test copies lack their textures (and some visual meshes): installed, and reported
+    assert installed.missing and all(f.split("/")[0] in SUBSET for f in installed.missing)
+    assert "YcbFoamBrick/texture_map.png" in installed.missing
     _assert_same_tree(root)
     assert sorted(os.listdir(out)) == ["ycb"]  # no .part, no temp dirs left
 
@@ -153,7 +157,7 @@ def test_interrupted_download_resumes(server, out, tar_gz):
     part = out / ".ycb.download.part"
     assert part.stat().st_size == cut
 
-    assert fetch_ycb(root, server.url("/a.tgz"), progress=False) == sorted(SUBSET)
+    assert fetch_ycb(root, server.url("/a.tgz"), progress=False).names == sorted(SUBSET)
     assert server.seen[-1] == ("/a.tgz", f"bytes={cut}-")
     _assert_same_tree(root)
     assert not part.exists()
@@ -163,7 +167,7 @@ def test_server_ignoring_range_restarts_from_scratch(server, out, tar_gz):
     server.files["/a.tgz"] = tar_gz
     server.ignore_range = True
     (out / ".ycb.download.part").write_bytes(b"stale bytes from another download")
-    assert fetch_ycb(out / "ycb", server.url("/a.tgz"), progress=False) == sorted(SUBSET)
+    assert fetch_ycb(out / "ycb", server.url("/a.tgz"), progress=False).names == sorted(SUBSET)
     assert server.seen[-1][1] is not None  # a Range was asked for, answered with 200
     _assert_same_tree(out / "ycb")
 
@@ -171,7 +175,7 @@ def test_server_ignoring_range_restarts_from_scratch(server, out, tar_gz):
 def test_complete_part_from_earlier_run_is_used(server, out, tar_gz):
     server.files["/a.tgz"] = tar_gz
     (out / ".ycb.download.part").write_bytes(tar_gz)
-    assert fetch_ycb(out / "ycb", server.url("/a.tgz"), progress=False) == sorted(SUBSET)
+    assert fetch_ycb(out / "ycb", server.url("/a.tgz"), progress=False).names == sorted(SUBSET)
     assert server.seen == [("/a.tgz", f"bytes={len(tar_gz)}-")]
 
 
@@ -186,7 +190,7 @@ def test_sha256_mismatch_and_match(server, out, tar_gz):
     assert wrong in msg and actual in msg
     assert os.listdir(out) == []  # root absent, no .part
 
-    assert fetch_ycb(root, server.url("/a.tgz"), sha256=actual.upper(), progress=False) == sorted(SUBSET)
+    assert fetch_ycb(root, server.url("/a.tgz"), sha256=actual.upper(), progress=False).names == sorted(SUBSET)
     _assert_same_tree(root)
 
 
@@ -247,7 +251,7 @@ def test_archive_without_objects(server, out):
 def test_zip_archive_detected_by_content(server, out):
     server.files["/download?format=tar.gz"] = _zip_bytes()  # the URL's name lies
     root = out / "ycb"
-    assert fetch_ycb(root, server.url("/download?format=tar.gz"), progress=False) == sorted(SUBSET)
+    assert fetch_ycb(root, server.url("/download?format=tar.gz"), progress=False).names == sorted(SUBSET)
     _assert_same_tree(root)
 
 
@@ -282,11 +286,11 @@ def test_existing_root_keeps_objects_unless_forced(server, out, tar_gz):
     (root / "YcbHammer" / "model.urdf").write_text("<robot name='mine'/>")
     (root / "YcbOther").mkdir()
 
-    assert fetch_ycb(root, server.url("/a.tgz"), progress=False) == ["YcbFoamBrick", "YcbStrawberry"]
+    assert fetch_ycb(root, server.url("/a.tgz"), progress=False).names == ["YcbFoamBrick", "YcbStrawberry"]
     assert (root / "YcbHammer" / "model.urdf").read_text() == "<robot name='mine'/>"
     assert sorted(os.listdir(root)) == ["YcbFoamBrick", "YcbHammer", "YcbOther", "YcbStrawberry"]
 
-    assert fetch_ycb(root, server.url("/a.tgz"), progress=False, force=True) == sorted(SUBSET)
+    assert fetch_ycb(root, server.url("/a.tgz"), progress=False, force=True).names == sorted(SUBSET)
     (root / "YcbOther").rmdir()
     _assert_same_tree(root)
     assert sorted(os.listdir(out)) == ["ycb"]
@@ -339,7 +343,7 @@ def test_install_failure_leaves_root_untouched_and_keeps_download(server, out, t
     assert sorted(os.listdir(out)) == [".ycb.download.part", "ycb"]  # temp dir gone, download kept
 
     monkeypatch.setattr(fetch.os, "replace", real_replace)
-    assert fetch_ycb(root, server.url("/a.tgz"), progress=False) == ["YcbFoamBrick", "YcbStrawberry"]
+    assert fetch_ycb(root, server.url("/a.tgz"), progress=False).names == ["YcbFoamBrick", "YcbStrawberry"]
     assert server.seen[-1] == ("/a.tgz", f"bytes={len(tar_gz)}-")  # nothing downloaded twice
     assert sorted(os.listdir(out)) == ["ycb"]
 

@@ -8,7 +8,7 @@ import signal
 import sys
 import threading
 
-from shared.cli import ArgumentParser, run_command
+from shared.cli import ArgumentParser, add_offline, run_command
 from shared.commands import (
     compare,
     demo,
@@ -31,6 +31,7 @@ def build_parser() -> ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, parser_class=ArgumentParser)
     for module in COMMANDS:
         module.add_parser(sub)
+    add_offline(parser, *sub.choices.values())
     return parser
 
 
