@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from shared.cli import ArgumentParser, positive_int, run_command
+from shared.cli import ArgumentParser, positive_int, run_command, vit_weights_arg
 from shared.errors import UserError
 from shared.files import atomic_write_text
 from shared.processes import stop_group
@@ -82,9 +82,10 @@ def build_parser() -> ArgumentParser:
     )
     p.add_argument(
         "--vit-weights",
-        type=Path,
-        metavar="VIT.safetensors",
-        help="pretrained ViT for the initial weights (timm key names); default: random initialisation",
+        type=vit_weights_arg,
+        metavar="FILE|HUB_ID",
+        help="pretrained ViT for the initial weights (timm key names): a safetensors file or a hub id; "
+        "default: random initialisation",
     )
     p.add_argument("--resume", type=Path, metavar="DIR", help="continue the run in DIR from its last complete round")
     return p

@@ -25,6 +25,8 @@ def isolated_cache(tmp_path_factory) -> Path:
     cache = tmp_path_factory.mktemp("fedgrasp-cache")
     os.environ["FEDGRASP_CACHE"] = str(cache)
     os.environ["FEDGRASP_OFFLINE"] = "1"
+    os.environ["HF_HOME"] = str(cache / "huggingface")  # no weights a developer fetched change a test
+    os.environ["TORCH_HOME"] = str(cache / "torch")
     for name in ("FEDGRASP_YCB_ROOT", "FEDGRASP_YCB_URL", "FEDGRASP_YCB_SHA256"):
         os.environ.pop(name, None)
     return cache

@@ -43,6 +43,8 @@ def test_tiny_comparison_end_to_end(tmp_path, ycb_server, capsys, monkeypatch):
     clients = round1["clients"]
     assert sorted(c["site-index"] for c in clients) == [0, 1] and clients[0]["loss"] != clients[1]["loss"]
     report = (run / "report.md").read_text()
+    started = f"`vit.safetensors` (sha256 {sha[:12]})"
+    assert all(f"{m}: {started}" in report for m in (*BACKBONES, "base"))  # read from each model's sidecar
     for number, metric, _ in TABLES:
         assert f"Table {number}" in report and f"Table {number}" in printed
     # every "ours" cell is filled, and equals the JSON file named under its table

@@ -21,9 +21,23 @@ from shared.commands import (
     train_grasp,
     train_nerf,
     tune,
+    weights,
 )
 
-COMMANDS = (train_nerf, eval_nerf, train_grasp, landscape, eval_grasp, diagnose, tune, plan, study, compare, demo)
+COMMANDS = (
+    train_nerf,
+    eval_nerf,
+    train_grasp,
+    landscape,
+    eval_grasp,
+    diagnose,
+    tune,
+    plan,
+    study,
+    compare,
+    demo,
+    weights,
+)
 
 
 def build_parser() -> ArgumentParser:

@@ -7,6 +7,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from shared.cli import vit_weights_arg
+
 STUDIES = {
     "views": "1-view vs 3-view mVNeRF trained on prism-simple: novel views in the four scenarios (table 3.3)",
     "variants": "base grasp, mVNeRF grasp, mVNeRF dGrasp, 1 and 3 views: simulated grasping (tables 3.5/3.6, 4.3/4.4)",
@@ -34,9 +36,11 @@ def add_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ycb-root", help="YCB objects (default: $FEDGRASP_YCB_ROOT, else the per-user cache)")
     p.add_argument(
         "--vit-weights",
-        type=Path,
-        metavar="VIT.safetensors",
-        help="pretrained ViT (timm key names) for every backbone and base grasp model; default: random init",
+        type=vit_weights_arg,
+        default="default",
+        metavar="FILE|HUB_ID|none",
+        help="pretrained ViT (timm key names) for every backbone and base grasp model: a safetensors file or a "
+        "hub id; default: the thesis's ImageNet ViT when 'fedgrasp weights' has fetched it, else random init",
     )
     fed = p.add_argument_group("federated study")
     fed.add_argument("--views", type=int, choices=(1, 3), help="source views of backbones and readouts (default: 1)")
@@ -83,6 +87,7 @@ def run(args) -> int:
         from shared.nerf.run import check_vit_weights
 
         check_vit_weights(preset, args.vit_weights)
+        print(f"study: every backbone starts from the ViT weights {args.vit_weights}", file=sys.stderr)
     if args.policy_config is not None:
         from shared.config.policy import load_policy_config
 

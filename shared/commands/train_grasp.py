@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from shared.cli import positive_int
+from shared.cli import positive_int, vit_weights_arg
 
 
 def add_parser(sub) -> None:
@@ -32,7 +32,12 @@ def add_parser(sub) -> None:
     p.add_argument("--run-dir", required=True, type=Path, help="run directory (config, metrics.jsonl, checkpoints)")
     p.add_argument("--resume", action="store_true", help="continue the run in --run-dir from its last checkpoint")
     p.add_argument("--seed", type=int, default=0, help="seed of sample, negative and perturbation draws (default: 0)")
-    p.add_argument("--vit-weights", type=Path, help="base variant: pretrained ViT (timm key names, safetensors)")
+    p.add_argument(
+        "--vit-weights",
+        type=vit_weights_arg,
+        metavar="FILE|HUB_ID",
+        help="base variant: pretrained ViT (timm key names), a safetensors file or a hub id",
+    )
     p.set_defaults(run=run)
 
 

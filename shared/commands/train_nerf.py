@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from shared.cli import positive_int
+from shared.cli import positive_int, vit_weights_arg
 
 
 def add_parser(sub) -> None:
@@ -26,7 +26,10 @@ def add_parser(sub) -> None:
     p.add_argument("--resume", action="store_true", help="continue the run in --run-dir from its last checkpoint")
     p.add_argument("--seed", type=int, default=0, help="seed of view, ray and sample draws (default: 0)")
     p.add_argument(
-        "--vit-weights", type=Path, help="pretrained ViT (timm key names, safetensors); default: random init"
+        "--vit-weights",
+        type=vit_weights_arg,
+        metavar="FILE|HUB_ID",
+        help="pretrained ViT (timm key names): a safetensors file or a hub id; default: random init",
     )
     p.set_defaults(run=run)
 

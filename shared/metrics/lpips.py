@@ -19,7 +19,6 @@ among images of the same size.
 from __future__ import annotations
 
 import importlib.util
-import os
 from collections.abc import Mapping
 from pathlib import Path
 from typing import cast
@@ -27,6 +26,8 @@ from typing import cast
 import torch
 from torch import nn
 from torch.nn import functional as F
+
+from shared.pretrained import torch_hub_path
 
 ALEXNET_FILE = "alexnet-owt-7be5be79.pth"
 MIN_SIDE = 32
@@ -43,10 +44,8 @@ class LpipsUnavailable(Exception):
 
 
 def default_alexnet_path() -> Path:
-    """Where torch hub caches the torchvision AlexNet checkpoint."""
-    cache = os.environ.get("XDG_CACHE_HOME", os.path.join("~", ".cache"))
-    home = os.environ.get("TORCH_HOME", os.path.join(cache, "torch"))
-    return Path(home).expanduser() / "hub" / "checkpoints" / ALEXNET_FILE
+    """Where torch hub caches the torchvision AlexNet checkpoint (`fedgrasp weights` fetches it)."""
+    return torch_hub_path(ALEXNET_FILE)
 
 
 def linear_weights_path() -> Path:

@@ -30,6 +30,7 @@ def write_report(run_dir: Path, preset: Preset, backbones: tuple[str, ...], view
         report.readout_scale(preset, f"dGrasp {views}v"),
         report.grasping_scale(preset, str(preset.compare.grasp_repeats), f"`{policy}`"),
         report.vit_line(settings.get("vit_weights")),
+        report.initial_weights(run_dir, backbones),
         "",
         *report.caveat(preset),
     ]

@@ -129,6 +129,25 @@ def vit_line(vit_weights: str | None) -> str:
     )
 
 
+def initial_weights(run_dir: Path, backbones: tuple[str, ...]) -> str:
+    """Which ViT weights each backbone (and the base grasp model) started from, read from their own
+    sidecars (`vit_weights`, `vit_sha256`): what was run, not what was asked for."""
+    found = []
+    for name in backbones:
+        backbone = load(run_dir / "backbones" / f"{name}.json")
+        if backbone:
+            found.append((name, load(Path(backbone["checkpoint"]).with_suffix(".json"))))
+    found.append(("base", load(run_dir / "grasp" / "base" / "model.json")))
+    cells = [f"{name}: {_weights_cell(sidecar)}" for name, sidecar in found if sidecar]
+    return f"- each model's ViT started from: {'; '.join(cells)}" if cells else ""
+
+
+def _weights_cell(sidecar: dict) -> str:
+    if not sidecar.get("vit_sha256"):
+        return "random initialisation"
+    return f"`{Path(sidecar.get('vit_weights') or '?').name}` (sha256 {sidecar['vit_sha256'][:12]})"
+
+
 def caveat(preset: Preset) -> list[str]:
     if preset.name == "paper":
         return []
