@@ -29,7 +29,10 @@ test: install
 	$(PY) -m pytest -q
 
 # The tiny pool / pool-fed / fed comparison into runs/demo (resumes an interrupted one); prints the report's tables.
+# Online, LPIPS's AlexNet is fetched first (the tiny ViT is not the thesis's ViT-B/16, so none is needed)
+# and the YCB objects when missing; offline, the demo runs without LPIPS and says so.
 demo: install
+	$(VENV)/bin/fedgrasp weights lpips-alexnet || echo "demo: going on without LPIPS's AlexNet"
 	$(VENV)/bin/fedgrasp demo --run-dir runs/demo $(if $(YCB_ROOT),--ycb-root $(YCB_ROOT))
 
 bench: install

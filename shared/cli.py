@@ -39,14 +39,11 @@ def add_offline(*parsers: argparse.ArgumentParser) -> None:
 
 def vit_weights_arg(text: str) -> Path | None:
     """`--vit-weights`: a timm ViT safetensors file, or a Hugging Face hub id (fetched into the hub
-    cache unless offline); "none": random initialisation; "default": the thesis's ImageNet ViT
-    when it is in the hub cache, else random initialisation (`shared.pretrained`)."""
-    from shared.pretrained import cached_vit_weights, resolve_vit_weights
+    cache unless offline; `shared.pretrained`); "none": random initialisation."""
+    from shared.pretrained import resolve_vit_weights
 
     if text.strip().lower() == "none":
         return None
-    if text == "default":
-        return cached_vit_weights()
     try:
         return resolve_vit_weights(text)
     except UserError as e:

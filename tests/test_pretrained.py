@@ -63,11 +63,13 @@ def test_weights_command_lists_fetches_then_works_offline(hub, tmp_path):
     assert offline.returncode == 0 and len(hub.requests) == asked  # offline: not one request
     lines = {line.split()[0]: line.split()[1] for line in offline.stdout.splitlines() if not line.startswith(" ")}
     assert lines == {"vit": "present", "lpips-alexnet": "present", "clip": "missing"}
-    # the study's default start is now the thesis's ViT, found in the cache without the network
+    # a study's default start is now the thesis's ViT where it fits (paper), found without the network
     study = (
-        "from shared.commands.study import study_args; print(study_args(['federated', '--run-dir', 'r']).vit_weights)"
+        "from shared.commands.study import default_vit_weights as d; from shared.presets import get_preset as p; "
+        "print(d(p('paper'))); print(d(p('tiny')))"
     )
-    assert _run(study, {**hub.env, "HF_HUB_OFFLINE": "1"}).stdout.strip() == str(vit)
+    out = _run(study, {**hub.env, "HF_HUB_OFFLINE": "1"})
+    assert out.stdout.split() == [str(vit), "None"] and "smaller than ViT-B/16" in out.stderr
 
 
 def test_vit_weights_takes_a_hub_id_and_the_file_loads(hub):

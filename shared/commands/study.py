@@ -37,7 +37,7 @@ def add_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--vit-weights",
         type=vit_weights_arg,
-        default="default",
+        default=argparse.SUPPRESS,  # not given: `default_vit_weights`
         metavar="FILE|HUB_ID|none",
         help="pretrained ViT (timm key names) for every backbone and base grasp model: a safetensors file or a "
         "hub id; default: the thesis's ImageNet ViT when 'fedgrasp weights' has fetched it, else random init",
@@ -83,6 +83,8 @@ def run(args) -> int:
     given = [f"--{k.replace('_', '-')}" for k in ("views", "only", "policy_config") if getattr(args, k) is not None]
     if args.name != "federated" and given:
         raise UserError(f"{', '.join(given)}: an option of the federated study only")
+    if not hasattr(args, "vit_weights"):
+        args.vit_weights = default_vit_weights(preset)
     if args.vit_weights is not None:
         from shared.nerf.run import check_vit_weights
 
@@ -99,6 +101,30 @@ def run(args) -> int:
     print(tables_text(args.run_dir))
     print(f"study {args.name}: report written to {report}", file=sys.stderr)
     return 0
+
+
+def default_vit_weights(preset) -> Path | None:
+    """The thesis's ImageNet ViT-B/16 when it is in the hub cache and the preset's ViT is a ViT-B/16
+    (paper); else None (random initialisation), said on stderr."""
+    from shared.config.nerf import ViTConfig
+    from shared.pretrained import cached_vit_weights
+
+    cached, vit, base = cached_vit_weights(), preset.nerf.encoder.vit, ViTConfig()
+    fits = (vit.patch_size, vit.dim, vit.depth, vit.heads, vit.mlp_ratio) == (
+        base.patch_size,
+        base.dim,
+        base.depth,
+        base.heads,
+        base.mlp_ratio,
+    )
+    if cached is None:
+        print("study: ViT from random initialisation ('fedgrasp weights vit' fetches the thesis's)", file=sys.stderr)
+    elif not fits:
+        print(
+            f"study: ViT from random initialisation (the {preset.name} preset's ViT is smaller than ViT-B/16)",
+            file=sys.stderr,
+        )
+    return cached if fits else None
 
 
 def run_study(args, setup) -> Path:
