@@ -46,6 +46,16 @@ def ycb_source(url: str | None = None, sha256: str | None = None) -> tuple[str, 
 
 
 @dataclass(frozen=True)
+class Limits:
+    """What a download may be: the pinned archive is 34 MB in 212 files; a mirror or an attacker's
+    archive beyond these is refused before it fills the disk (a gzip or zip bomb included)."""
+
+    download_bytes: int = 1 << 30
+    members: int = 10_000
+    unpacked_bytes: int = 2 << 30
+
+
+@dataclass(frozen=True)
 class Installed:
     names: list[str]  # objects placed in root by this call
     missing: list[str]  # files the manifest lists that the archive lacked (of those objects)
@@ -71,6 +81,7 @@ def fetch_ycb(
     timeout: float = 60.0,
     force: bool = False,
     manifest: Manifest | None = PINNED,
+    limits: Limits = Limits(),
 ) -> Installed:
     """Download url, verify, install the Ycb* object folders under root (sorted names in the result).
 
@@ -80,11 +91,11 @@ def fetch_ycb(
     root = Path(root).expanduser().resolve()
     _check_writable(root)
     part = root.parent / f".{root.name}.download.part"
-    _download(url, part, timeout=timeout, progress=progress)
     try:
+        _download(url, part, timeout=timeout, progress=progress, limit=limits.download_bytes)
         if sha256:
             _verify_sha256(part, sha256)
-        installed = _unpack_and_install(part, root, force=force, manifest=manifest)
+        installed = _unpack_and_install(part, root, force=force, manifest=manifest, limits=limits)
     except _ArchiveError:
         part.unlink(missing_ok=True)
         raise
@@ -101,21 +112,23 @@ def _check_writable(root: Path) -> None:
         raise FetchError(f"cannot write to {existing}: permission denied")
 
 
-def _download(url: str, part: Path, *, timeout: float, progress: bool | None) -> None:
+def _download(url: str, part: Path, *, timeout: float, progress: bool | None, limit: int) -> None:
     """Fetch url into part, resuming a previous partial download when the server allows it."""
     offset = part.stat().st_size if part.is_file() else 0
     headers = {"User-Agent": "fedgrasp-fetch", **({"Range": f"bytes={offset}-"} if offset else {})}
     try:
         with urllib.request.urlopen(urllib.request.Request(url, headers=headers), timeout=timeout) as response:
             offset, expected = _resume_point(response, offset, part)
-            _stream(response, part, offset, expected, progress)
+            if expected is not None and expected > limit:
+                raise _ArchiveError(f"{url} is {expected} bytes, more than the {limit} a YCB archive may be")
+            _stream(response, part, offset, expected, progress, limit)
     except urllib.error.HTTPError as e:
         e.close()  # release the error response's socket
         if e.code == 416 and offset:  # nothing left to send: the .part may already be complete
             if _content_range_total(e.headers.get("Content-Range")) == offset:
                 return
             part.unlink(missing_ok=True)
-            return _download(url, part, timeout=timeout, progress=progress)
+            return _download(url, part, timeout=timeout, progress=progress, limit=limit)
         raise FetchError(f"download failed: HTTP {e.code} {e.reason} for {url}") from None
     except urllib.error.URLError as e:
         if isinstance(e.reason, TimeoutError):
@@ -153,7 +166,12 @@ def _content_range_total(header: str | None) -> int | None:
 
 
 def _stream(
-    response: http.client.HTTPResponse, part: Path, offset: int, expected: int | None, progress: bool | None
+    response: http.client.HTTPResponse,
+    part: Path,
+    offset: int,
+    expected: int | None,
+    progress: bool | None,
+    limit: int,
 ) -> None:
     part.parent.mkdir(parents=True, exist_ok=True)
     disable = None if progress is None else not progress
@@ -169,7 +187,11 @@ def _stream(
             disable=disable,
         ) as bar,
     ):
+        size = offset
         while chunk := response.read(_CHUNK):
+            size += len(chunk)
+            if size > limit:  # a server that sends more than it announced, or announced nothing
+                raise _ArchiveError(f"download passed {limit} bytes, more than a YCB archive may be")
             out.write(chunk)
             bar.update(len(chunk))
 
@@ -184,14 +206,16 @@ def _verify_sha256(path: Path, expected: str) -> None:
         raise _ArchiveError(f"checksum mismatch: expected sha256 {expected}, got {actual}")
 
 
-def _unpack_and_install(archive: Path, root: Path, *, force: bool, manifest: Manifest | None) -> Installed:
+def _unpack_and_install(
+    archive: Path, root: Path, *, force: bool, manifest: Manifest | None, limits: Limits
+) -> Installed:
     work: Path | None = None
     try:
         root.parent.mkdir(parents=True, exist_ok=True)
         work = Path(tempfile.mkdtemp(prefix=f".{root.name}.", suffix=".tmp", dir=root.parent))
         unpacked = work / "unpacked"
         unpacked.mkdir()
-        _extract(archive, unpacked)
+        _extract(archive, unpacked, limits)
         objects = _find_objects(unpacked)
         try:
             missing = verify_objects(objects, manifest) if manifest is not None else []
@@ -206,26 +230,25 @@ def _unpack_and_install(archive: Path, root: Path, *, force: bool, manifest: Man
             _rmtree(work)
 
 
-def _extract(archive: Path, dest: Path) -> None:
-    """Unpack a tar (any compression) or zip archive after checking every member is safe."""
+def _extract(archive: Path, dest: Path, limits: Limits) -> None:
+    """Unpack a tar (any compression) or zip archive after checking every member is safe and the
+    whole within `limits` (counted from the headers, before anything is written)."""
     try:
         if tarfile.is_tarfile(archive):
             with tarfile.open(archive) as tar:
-                members = tar.getmembers()
-                for member in members:
-                    _check_name(member.name)
-                    if not (member.isfile() or member.isdir()):
-                        raise _ArchiveError(f"refusing link or special file in archive: {member.name!r}")
-                # filter="data" exists from Python 3.11.4; members were checked above anyway
+                members = _tar_members(tar, limits)
+                # filter="data" exists from Python 3.11.4; members were checked anyway
                 extra: dict[str, Any] = {"filter": "data"} if hasattr(tarfile, "data_filter") else {}
                 tar.extractall(dest, members, **extra)
         elif zipfile.is_zipfile(archive):
             with zipfile.ZipFile(archive) as zf:
-                for info in zf.infolist():
+                infos = zf.infolist()
+                _within(limits, len(infos), sum(i.file_size for i in infos))
+                for info in infos:
                     _check_name(info.filename)
                     if (info.external_attr >> 16) & 0o170000 not in (0, 0o100000, 0o040000):
                         raise _ArchiveError(f"refusing link or special file in archive: {info.filename!r}")
-                zf.extractall(dest)
+                zf.extractall(dest)  # zipfile stops each member at its declared size (and checks its CRC)
         else:
             raise _ArchiveError(f"{archive.name} is not a tar or zip archive (corrupt download?)")
     except (tarfile.TarError, zipfile.BadZipFile, EOFError, zlib.error, gzip.BadGzipFile) as e:
@@ -234,6 +257,27 @@ def _extract(archive: Path, dest: Path) -> None:
         os.chmod(folder, 0o755)
         for name in files:
             os.chmod(os.path.join(folder, name), 0o644)
+
+
+def _tar_members(tar: tarfile.TarFile, limits: Limits) -> list[tarfile.TarInfo]:
+    """The members, read one header at a time so that a bomb stops at the limit, not at its end."""
+    members: list[tarfile.TarInfo] = []
+    total = 0
+    while (member := tar.next()) is not None:
+        members.append(member)
+        total += member.size
+        _within(limits, len(members), total)
+        _check_name(member.name)
+        if not (member.isfile() or member.isdir()):
+            raise _ArchiveError(f"refusing link or special file in archive: {member.name!r}")
+    return members
+
+
+def _within(limits: Limits, members: int, unpacked: int) -> None:
+    if members > limits.members:
+        raise _ArchiveError(f"archive has more than {limits.members} members: not a YCB object set")
+    if unpacked > limits.unpacked_bytes:
+        raise _ArchiveError(f"archive unpacks to more than {limits.unpacked_bytes} bytes: not a YCB object set")
 
 
 def _check_name(name: str) -> None:

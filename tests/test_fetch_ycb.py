@@ -17,7 +17,7 @@ from types import SimpleNamespace
 
 import pytest
 
-from scenarios.fetch import DEFAULT_YCB_URL, FetchError, fetch_ycb
+from scenarios.fetch import DEFAULT_YCB_URL, FetchError, Limits, fetch_ycb
 
 YCB_SRC = Path(__file__).resolve().parents[2] / "shared" / "assets" / "ycb"
 SUBSET = ("YcbFoamBrick", "YcbHammer", "YcbStrawberry")
@@ -82,7 +82,8 @@ class _Handler(BaseHTTPRequestHandler):
             self.send_header("Content-Range", f"bytes {start}-{len(body) - 1}/{len(body)}")
         else:
             self.send_response(200)
-        self.send_header("Content-Length", str(len(body) - start))
+        if not state.no_length:
+            self.send_header("Content-Length", str(len(body) - start))
         self.end_headers()
         payload = body[start:]
         if state.cut_after is not None:
@@ -95,7 +96,7 @@ class _Handler(BaseHTTPRequestHandler):
 def server():
     httpd = ThreadingHTTPServer(("127.0.0.1", 0), _Handler)
     httpd.daemon_threads = True
-    state = SimpleNamespace(files={}, seen=[], cut_after=None, ignore_range=False, stall=0.0)
+    state = SimpleNamespace(files={}, seen=[], cut_after=None, ignore_range=False, stall=0.0, no_length=False)
     httpd.state = state
     state.url = lambda path: f"http://127.0.0.1:{httpd.server_address[1]}{path}"
     thread = threading.Thread(target=httpd.serve_forever, args=(0.02,), daemon=True)
@@ -348,9 +349,10 @@ def test_install_failure_leaves_root_untouched_and_keeps_download(server, out, t
     assert sorted(os.listdir(out)) == ["ycb"]
 
 
-def test_fetch_ycb_command(server, out, tar_gz, capsys):
+def test_fetch_ycb_command(server, out, tar_gz, capsys, monkeypatch):
     from scenarios.cli import main
 
+    monkeypatch.delenv("FEDGRASP_OFFLINE")  # the tests' default; this server is on 127.0.0.1
     server.files["/a.tgz"] = tar_gz
     assert main(["fetch-ycb", "--root", str(out / "ycb"), "--url", server.url("/a.tgz")]) == 0
     assert sorted(p.name for p in (out / "ycb").iterdir()) == sorted(SUBSET)
@@ -358,3 +360,38 @@ def test_fetch_ycb_command(server, out, tar_gz, capsys):
     assert main(["fetch-ycb", "--root", str(out / "other"), "--url", server.url("/missing.tgz")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("scenarios: error:") and not (out / "other").exists()
+
+
+# --------------------------------------------------------------------------- limits (hostile archives)
+@pytest.mark.parametrize(
+    "limits, words",
+    [
+        (Limits(download_bytes=1000), "more than"),  # announced size over the cap
+        (Limits(members=2), "more than 2 members"),
+        (Limits(unpacked_bytes=10_000), "unpacks to more than 10000 bytes"),
+    ],
+)
+def test_archives_beyond_the_limits_install_nothing(server, out, tar_gz, limits, words):
+    server.files["/a.tgz"] = tar_gz
+    with pytest.raises(FetchError, match=words):
+        fetch_ycb(out / "ycb", server.url("/a.tgz"), progress=False, limits=limits)
+    assert os.listdir(out) == []  # no object, no .part kept for a resume, no temp dirs
+
+
+def test_unannounced_oversize_download_stops_at_the_limit(server, out, tar_gz, monkeypatch):
+    """A server that sends no Content-Length: the download is cut at the cap, not at the end."""
+    server.files["/a.tgz"] = tar_gz
+    server.no_length = True
+    with pytest.raises(FetchError, match="download passed 5000 bytes"):
+        fetch_ycb(out / "ycb", server.url("/a.tgz"), progress=False, limits=Limits(download_bytes=5000))
+    assert os.listdir(out) == []
+
+
+def test_zip_bomb_is_refused_before_unpacking(server, out):
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:
+        zf.writestr("YcbBomb/model.urdf", b"\0" * 5_000_000)  # 5 MB of zeros: a few kB compressed
+    server.files["/b.zip"] = buf.getvalue()
+    with pytest.raises(FetchError, match="unpacks to more than"):
+        fetch_ycb(out / "ycb", server.url("/b.zip"), progress=False, limits=Limits(unpacked_bytes=1_000_000))
+    assert os.listdir(out) == []
