@@ -120,7 +120,9 @@ def test_the_dockerfile_has_both_targets_and_copies_what_exists(compose):
     for source in re.findall(r"^COPY (\S+(?: \S+)*) \S+$", text, flags=re.M):
         for part in source.split():
             assert (REPO / part).exists(), part
-    assert "pip install -e ." in text  # `server` submits /app (it holds pyproject.toml) as the Flower app
+    for allowed in re.findall(r"^!(\S+)$", (DEPLOY / "Dockerfile.dockerignore").read_text(), flags=re.M):
+        assert (REPO / allowed.removesuffix("/**")).exists(), allowed  # what `COPY . ./` lets in
+    assert "pip install --no-deps -e ." in text  # `server` submits /app (it holds pyproject.toml) as the Flower app
     assert all((REPO / s["build"]["context"].replace("..", ".")).is_dir() for s in compose["services"].values())
 
 
