@@ -19,7 +19,7 @@ from flwr.serverapp import Grid, ServerApp
 from flwr.serverapp.strategy import FedAvg
 
 from server.grid import PollingGrid
-from server.validation import update_problem, weighted_average
+from server.validation import reply_problem, weighted_average
 from shared.weights import Layout, array_record
 
 log = logging.getLogger("fedgrasp.server")
@@ -76,15 +76,12 @@ class CheckedFedAvg(FedAvg):
                 log.warning("round %d: node %s failed: %s", server_round, node, msg.error.reason)
                 clients.append({"node": node, "status": "failed"})
                 continue
-            arrays = msg.content["arrays"]
-            received += record_bytes(arrays)
-            packed = {k: v.numpy() for k, v in arrays.items()}
-            problem = self.layout.problem(packed)
-            update = self.layout.unpack(packed) if problem is None else {}
-            problem = problem or update_problem(reference, update)
-            metrics = dict(msg.content["metrics"])
-            if problem is None and int(metrics.get("num-examples", 0)) <= 0:
-                problem = "reports no training examples"
+            packed = metrics = None
+            if "arrays" in msg.content.array_records and "metrics" in msg.content.metric_records:
+                arrays = msg.content["arrays"]
+                received += record_bytes(arrays)
+                packed, metrics = {k: v.numpy() for k, v in arrays.items()}, dict(msg.content["metrics"])
+            update, problem = reply_problem(self.layout, reference, packed, metrics)
             if problem is not None:
                 log.warning("round %d: rejected the update of node %s: %s", server_round, node, problem)
                 clients.append({"node": node, "status": "rejected", "reason": problem})

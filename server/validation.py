@@ -2,7 +2,50 @@
 
 from __future__ import annotations
 
+import math
+from typing import TYPE_CHECKING
+
 import numpy as np
+
+if TYPE_CHECKING:
+    from shared.weights import Layout
+
+REQUIRED_METRICS = ("num-examples", "loss")
+
+
+def metrics_problem(metrics: dict) -> str | None:
+    """Why a site's reply metrics cannot be used (None if they can): `num-examples` must be a
+    positive integer, `loss` a finite number, and every other number finite."""
+    for key in REQUIRED_METRICS:
+        if key not in metrics:
+            return f"metrics lack {key!r}"
+    n = metrics["num-examples"]
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        return f"num-examples must be a positive integer, got {n!r}"
+    for key, value in metrics.items():
+        values = value if isinstance(value, list) else [value]
+        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
+            return f"metric {key!r} is not a number: {value!r}"
+        if not all(math.isfinite(v) for v in values):
+            return f"metric {key!r} is not finite: {value!r}"
+    if isinstance(metrics["loss"], list):
+        return f"loss must be one number, got {metrics['loss']!r}"
+    return None
+
+
+def reply_problem(
+    layout: Layout, reference: dict[str, np.ndarray], packed: dict | None, metrics: dict | None
+) -> tuple[dict[str, np.ndarray], str | None]:
+    """A site's reply (its packed arrays and metrics; None where the record is missing) checked
+    field by field: (the unpacked update, None) when it can be averaged, else ({}, why not)."""
+    if packed is None or metrics is None:
+        return {}, "reply lacks its arrays or metrics record"
+    problem = layout.problem(packed) or metrics_problem(metrics)
+    if problem is not None:
+        return {}, problem
+    update = layout.unpack(packed)
+    problem = update_problem(reference, update)
+    return (update, None) if problem is None else ({}, problem)
 
 
 def update_problem(reference: dict[str, np.ndarray], update: dict[str, np.ndarray]) -> str | None:
