@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING
 from shared.cli import ArgumentParser, positive_int, run_command, vit_weights_arg
 from shared.errors import UserError
 from shared.files import atomic_write_text
-from shared.processes import stop_group
+from shared.processes import owns_listener, stop_group
 from shared.transport import (
     FLOWER_POLLING,
     ServerTLS,
@@ -97,9 +97,25 @@ def wait_for_port(host: str, port: int, timeout: float, proc: subprocess.Popen) 
         if proc.poll() is not None:
             raise UserError(f"flower-superlink exited with code {proc.returncode} (see its log in the run directory)")
         with contextlib.suppress(OSError), socket.create_connection((dial_host(host), port), timeout=0.5):
+            if owns_listener(proc.pid, port) is False:  # someone else answered: not our SuperLink
+                raise UserError(f"another process listens on port {port}: not the SuperLink this server started")
             return
         time.sleep(0.3)
     raise UserError(f"flower-superlink did not listen on {host}:{port} within {timeout:.0f} s")
+
+
+def check_port_free(host: str, port: int) -> None:
+    """Fail before anything is written when host:port is taken (a stale flower-superlink would
+    otherwise receive the run)."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # past connections (TIME_WAIT) do not count
+        try:
+            s.bind((host, port))
+        except OSError as e:
+            raise UserError(
+                f"port {port} on {host} is in use ({e.strerror}): a SuperLink left running? stop it or choose --port"
+            ) from None
 
 
 def flwr_env(run_dir: Path, dial: str, port: int, tls: ServerTLS | None) -> dict[str, str]:
@@ -295,6 +311,7 @@ def relay_run(command: list[str], env: dict[str, str]) -> tuple[str | None, int]
 def serve(args) -> int:
     run_dir, settings = resumed_settings(args) if args.resume is not None else new_settings(args)
     tls, keys = transport(args, run_dir, int(settings["clients"]))  # checked before anything is written
+    check_port_free(args.host, args.port)
     if args.resume is None:
         run_dir.mkdir(parents=True, exist_ok=True)
         atomic_write_text(run_dir / "federation.json", json.dumps(settings, indent=2))

@@ -39,3 +39,30 @@ def stop_group(proc: subprocess.Popen, grace: float = 20.0) -> None:
             proc.wait()
         except ProcessLookupError:  # already gone
             return
+
+
+def listening_inodes(port: int) -> set[int]:
+    """Socket inodes listening on TCP `port` (any address, IPv4 and IPv6), from /proc/net (Linux)."""
+    inodes = set()
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        with contextlib.suppress(OSError):
+            for line in Path(table).read_text().splitlines()[1:]:
+                fields = line.split()
+                local, state, inode = fields[1], fields[3], int(fields[9])
+                if state == "0A" and int(local.rsplit(":", 1)[1], 16) == port:  # 0A: LISTEN
+                    inodes.add(inode)
+    return inodes
+
+
+def owns_listener(pid: int, port: int) -> bool | None:
+    """Whether process `pid` holds the socket listening on `port` (None: cannot tell on this system)."""
+    if not Path("/proc/net/tcp").exists():
+        return None
+    inodes = listening_inodes(port)
+    with contextlib.suppress(OSError):
+        for fd in Path(f"/proc/{pid}/fd").iterdir():
+            with contextlib.suppress(OSError):
+                target = os.readlink(fd)
+                if target.startswith("socket:[") and int(target[8:-1]) in inodes:
+                    return True
+    return False
