@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import argparse
 import os
-import signal
 import sys
 from pathlib import Path
 
 from client.supernode import join
 from client.worker import site_worker
 from shared.cli import ArgumentParser, add_offline, positive_int, run_command
+from shared.processes import exit_on_hangup
 from shared.scenario_names import SITE_SCENARIOS
 from shared.transport import FLOWER_POLLING, ClientTLS, require_secure, split_host_port
 
@@ -110,7 +110,7 @@ def serve(args) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # so the cleanup in `finally` runs
+    exit_on_hangup()  # SIGTERM, SIGHUP: the cleanup in `finally` runs (SIGKILL: the children die with us)
     return run_command("client", lambda: serve(args))
 
 

@@ -9,7 +9,7 @@ import time
 from typing import IO
 
 from shared.errors import UserError
-from shared.processes import stop_group
+from shared.processes import stop_group, tied_to_parent
 
 REJOIN_PAUSE = 5.0  # seconds between tries while the server refuses to activate this site
 NOT_ACTIVATED = (
@@ -46,7 +46,9 @@ def relay(stream: IO[bytes], sink: IO[str], seen: list[str]) -> None:
 
 def run_supernode(argv: list[str], env: dict[str, str]) -> tuple[int, str | None]:
     """Run flower-supernode until it exits (stopping what it started): (exit code, the refusal it reported)."""
-    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True, env=env)
+    proc = subprocess.Popen(
+        argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True, env=env, **tied_to_parent()
+    )
     refused: list[str] = []
     reader = threading.Thread(target=relay, args=(proc.stdout, sys.stderr, refused), daemon=True)
     reader.start()

@@ -6,7 +6,6 @@ import contextlib
 import json
 import os
 import re
-import signal
 import socket
 import subprocess
 import sys
@@ -17,7 +16,7 @@ from typing import TYPE_CHECKING
 from shared.cli import ArgumentParser, positive_int, run_command, vit_weights_arg
 from shared.errors import UserError
 from shared.files import atomic_write_text
-from shared.processes import owns_listener, stop_group
+from shared.processes import exit_on_hangup, owns_listener, stop_group, tied_to_parent
 from shared.transport import (
     FLOWER_POLLING,
     ServerTLS,
@@ -175,6 +174,7 @@ def start_superlink(
         stderr=subprocess.STDOUT,
         env=env,
         start_new_session=True,
+        **tied_to_parent(),
     )
     try:
         wait_for_port(host, port, 60, proc)
@@ -298,7 +298,9 @@ def submit_and_wait(env: dict[str, str], run_config: dict, run_dir: Path) -> tup
 def relay_run(command: list[str], env: dict[str, str]) -> tuple[str | None, int]:
     """Run `flwr run`, copying its output to ours: (the run id it started, its exit code)."""
     run_id = None
-    with subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) as proc:
+    with subprocess.Popen(
+        command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, **tied_to_parent()
+    ) as proc:
         assert proc.stdout is not None
         for line in proc.stdout:
             sys.stdout.write(line)
@@ -344,7 +346,7 @@ def serve(args) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # so the cleanup in `finally` runs
+    exit_on_hangup()  # SIGTERM, SIGHUP: the cleanup in `finally` runs (SIGKILL: the children die with us)
     return run_command("server", lambda: serve(args))
 
 

@@ -7,7 +7,11 @@ import contextlib
 import os
 import signal
 import subprocess
+import sys
 from pathlib import Path
+from typing import Any
+
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
 
 def detached_helpers(pid: int) -> list[int]:
@@ -66,3 +70,24 @@ def owns_listener(pid: int, port: int) -> bool | None:
                 if target.startswith("socket:[") and int(target[8:-1]) in inodes:
                     return True
     return False
+
+
+def _die_with_parent() -> None:
+    """In the child, before exec: SIGTERM it when the thread that started it dies, however it dies
+    (SIGKILL, the OOM killer included)."""
+    import ctypes
+
+    ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
+def tied_to_parent() -> dict[str, Any]:
+    """Popen keywords for a child that must not outlive this process (Linux; elsewhere none).
+    Start such children from the main thread: the signal follows the starting thread."""
+    return {"preexec_fn": _die_with_parent} if sys.platform.startswith("linux") else {}
+
+
+def exit_on_hangup() -> None:
+    """SIGTERM and SIGHUP (a closed terminal or ssh session) raise SystemExit, so `finally` blocks
+    stop the children this process started."""
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
+    signal.signal(signal.SIGHUP, lambda *_: sys.exit(129))
