@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import time
 from pathlib import Path
 
@@ -55,7 +56,6 @@ class RoundLog:
             "examples": sum(int(c.get("num-examples", 0)) for c in clients if c["status"] == "accepted"),
             **self.provenance,
         }
-        save_checkpoint(self.run_dir / "rounds" / f"round-{global_round:04d}", state, sidecar)
         line = {
             "round": global_round,
             "clients": clients,
@@ -67,8 +67,12 @@ class RoundLog:
         }
         if self.eval_data and self.eval_every and server_round > 0 and global_round % self.eval_every == 0:
             line["nvs"] = self._evaluate(state)
+        # the line first, then the checkpoint (its sidecar last): a round whose sidecar exists has its line
         with open(self.run_dir / "metrics.jsonl", "a") as f:
             f.write(json.dumps(line) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        save_checkpoint(self.run_dir / "rounds" / f"round-{global_round:04d}", state, sidecar)
         log.info("round %d: checkpoint and metrics written", global_round)
         return MetricRecord({"round": global_round})
 

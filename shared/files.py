@@ -1,8 +1,9 @@
 """Writing files so that nobody ever sees half of one: every file fedgrasp writes goes through here.
 
 The content goes to a temporary name in the destination's folder (`.NAME.XXXX.tmp`), is synced,
-and is renamed over the destination in one step; on any failure the temporary file is removed
-and the destination is left as it was.
+and is renamed over the destination in one step, and the folder is synced so that the rename
+survives a crash; on any failure the temporary file is removed and the destination is left as it
+was.
 """
 
 from __future__ import annotations
@@ -47,16 +48,34 @@ def atomic_path(path: Path, mode: int | None = None) -> Iterator[Path]:
         yield tmp
         if mode is not None:
             os.chmod(tmp, mode)
+        _fsync_file(tmp)  # the writer may not have synced (safetensors, matplotlib do not)
         os.replace(tmp, path)
+        fsync_folder(path.parent)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def _fsync_file(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def fsync_folder(folder: Path) -> None:
+    """Make a rename in `folder` durable (a crash right after it cannot bring back the old name)."""
+    with contextlib.suppress(OSError):  # some file systems cannot open or sync a folder
+        fd = os.open(folder, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
 
 
 def atomic_write_bytes(path: Path, data: bytes, mode: int | None = None) -> None:
     with atomic_path(Path(path), mode) as tmp, open(tmp, "wb") as f:
         f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
 
 
 def atomic_write_text(path: Path, text: str, mode: int | None = None) -> None:
@@ -84,6 +103,7 @@ def close_atomically(file: IO[bytes] | None, tmp: Path | None, path: Path, finis
             os.fsync(file.fileno())
             file.close()
             os.replace(tmp, path)
+            fsync_folder(Path(path).parent)
     finally:
         if file is not None and not file.closed:
             file.close()
