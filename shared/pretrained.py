@@ -116,7 +116,7 @@ def resolve_vit_weights(spec: str | os.PathLike) -> Path:
     if Path(text).expanduser().is_file():
         return Path(text).expanduser().resolve()
     if not is_hub_id(text):
-        raise UserError(f"--vit-weights: no such file, and not a hub id (owner/name): {text}")
+        raise UserError(f"--vit-weights: file not found, and not a hub id (owner/name): {text}")
     return hub_files(HubWeights(text, ("model.safetensors",)), fetch=True)[0]
 
 

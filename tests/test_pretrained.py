@@ -39,11 +39,11 @@ def hub(tmp_path):
         yield h
 
 
-def test_hub_ids_and_paths(tmp_path):
+def test_hub_ids_and_paths(tmp_path, monkeypatch):
     assert is_hub_id("timm/vit_base_patch16_224.augreg2_in21k_ft_in1k") and not is_hub_id("vit.safetensors")
     (tmp_path / "owner").mkdir()
     (tmp_path / "owner" / "name").write_text("x")
-    os.chdir(tmp_path)
+    monkeypatch.chdir(tmp_path)
     assert not is_hub_id("owner/name")  # a path that exists here is a path
 
 

@@ -110,7 +110,11 @@ def test_variants_study_end_to_end(tmp_path, ycb_root, capsys):
 )
 def test_bad_study_input_is_one_line(tmp_path, capsys, extra, words):
     run = tmp_path / "never"
-    assert fedgrasp(["study", extra[0], "--run-dir", str(run), *extra[1:]]) == 2
+    try:
+        code = fedgrasp(["study", extra[0], "--run-dir", str(run), *extra[1:]])
+    except SystemExit as e:  # an argument its type rejects (--vit-weights): argparse's one-line exit
+        code = e.code
+    assert code == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "Traceback" not in err
     for word in words:

@@ -83,6 +83,10 @@ def run(args) -> int:
     given = [f"--{k.replace('_', '-')}" for k in ("views", "only", "policy_config") if getattr(args, k) is not None]
     if args.name != "federated" and given:
         raise UserError(f"{', '.join(given)}: an option of the federated study only")
+    if args.policy_config is not None:
+        from shared.config.policy import load_policy_config
+
+        load_policy_config(args.policy_config, preset.policy)  # a bad file fails now, not after training
     if not hasattr(args, "vit_weights"):
         args.vit_weights = default_vit_weights(preset)
     if args.vit_weights is not None:
@@ -90,10 +94,6 @@ def run(args) -> int:
 
         check_vit_weights(preset, args.vit_weights)
         print(f"study: every backbone starts from the ViT weights {args.vit_weights}", file=sys.stderr)
-    if args.policy_config is not None:
-        from shared.config.policy import load_policy_config
-
-        load_policy_config(args.policy_config, preset.policy)  # a bad file fails now, not after training
     setup = Setup(
         preset, str(resolve_ycb_root(args.ycb_root)), args.vit_weights.resolve() if args.vit_weights else None
     )
