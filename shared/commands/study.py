@@ -106,17 +106,13 @@ def run(args) -> int:
 def default_vit_weights(preset) -> Path | None:
     """The thesis's ImageNet ViT-B/16 when it is in the hub cache and the preset's ViT is a ViT-B/16
     (paper); else None (random initialisation), said on stderr."""
+    from dataclasses import replace
+
     from shared.config.nerf import ViTConfig
     from shared.pretrained import cached_vit_weights
 
-    cached, vit, base = cached_vit_weights(), preset.nerf.encoder.vit, ViTConfig()
-    fits = (vit.patch_size, vit.dim, vit.depth, vit.heads, vit.mlp_ratio) == (
-        base.patch_size,
-        base.dim,
-        base.depth,
-        base.heads,
-        base.mlp_ratio,
-    )
+    cached, vit = cached_vit_weights(), preset.nerf.encoder.vit
+    fits = replace(vit, image_size=ViTConfig().image_size) == ViTConfig()  # a ViT-B/16 at any input size
     if cached is None:
         print("study: ViT from random initialisation ('fedgrasp weights vit' fetches the thesis's)", file=sys.stderr)
     elif not fits:
