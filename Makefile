@@ -7,9 +7,13 @@ TORCH_VERSION := 2.13.0
 # Developer checkouts have the YCB test objects beside them; users fetch theirs (scenarios fetch-ycb).
 YCB_ROOT ?= $(firstword $(FEDGRASP_YCB_ROOT) $(wildcard ../shared/assets/ycb))
 
-.PHONY: install lint test demo bench clean
+.PHONY: install nginx lint test demo bench clean
 
-install: $(STAMP)
+install: $(STAMP) nginx
+
+# the server's public port is an nginx proxy (server/proxy.py): Debian's binary, unpacked, when none is installed
+nginx: $(STAMP)
+	sh deploy/nginx.sh $(VENV)/bin
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)

@@ -33,7 +33,12 @@ RUN pip install --no-deps -e . \
 USER fedgrasp
 
 FROM base AS server
-# one HTTP port carries Flower's Fleet, Control and runtime APIs: publish it on a private network only
+# the sites' port is nginx passing Flower's Fleet API alone (server/proxy.py); the SuperLink, with its
+# unauthenticated Control API, listens on the container's loopback
+USER root
+RUN apt-get update && apt-get install -y --no-install-recommends nginx && rm -rf /var/lib/apt/lists/* \
+ && nginx -v
+USER fedgrasp
 EXPOSE 9092
 VOLUME ["/runs"]
 CMD ["server", "--help"]

@@ -6,8 +6,8 @@
 #
 # The YCB sites need the YCB objects in the `ycb` volume first (deploy/README.md). The containers run
 # as uid 1000: the files in deploy/tls must be readable by it. The sites reach the server as `server`
-# on the internal network `federation`; nothing is published on the host (see deploy/README.md before
-# publishing port 9092: it carries Flower's Control API too).
+# on the internal network `federation`; nothing is published on the host. Port 9092 is nginx in the
+# server container, passing Flower's Fleet API only (the SuperLink listens on the container's loopback).
 
 x-site: &site
   build: {context: .., dockerfile: deploy/Dockerfile, target: client}

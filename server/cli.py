@@ -1,37 +1,30 @@
-"""`server`: start Flower's SuperLink, submit the federated mVNeRF run, wait for it to finish."""
+"""`server`: start Flower's SuperLink (loopback only) and the proxy the sites dial (server/proxy.py),
+submit the federated mVNeRF run, wait for it to finish."""
 
 from __future__ import annotations
 
-import contextlib
 import json
-import os
 import re
-import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from server.proxy import check_proxy, start_proxy
+from server.superlink import check_port_free, flwr_env, list_runs, register_sites, start_superlink
 from shared.cli import ArgumentParser, positive_int, run_command, vit_weights_arg
 from shared.errors import UserError
 from shared.files import atomic_write_text
-from shared.processes import exit_on_hangup, owns_listener, stop_group, tied_to_parent
-from shared.transport import (
-    FLOWER_POLLING,
-    ServerTLS,
-    dial_host,
-    load_certificate,
-    names_host,
-    require_secure,
-    spare_loopback_port,
-)
+from shared.processes import exit_on_hangup, stop_group, tied_to_parent
+from shared.transport import ServerTLS, dial_host, require_secure, spare_loopback_port
 
 if TYPE_CHECKING:
     from server.site_keys import SiteKey
 
 STARTED = re.compile(r"Successfully started run (\d+)")  # what `flwr run` prints
 APP_DIR = Path(__file__).resolve().parents[1]  # the repository: pyproject.toml names the apps
+LOOPBACK = "127.0.0.1"  # where the SuperLink listens, for the proxy and the server's own tools
 
 
 def build_parser() -> ArgumentParser:
@@ -45,10 +38,10 @@ def build_parser() -> ArgumentParser:
     p.add_argument(
         "--host",
         default="127.0.0.1",
-        help="address the SuperLink listens on (default: 127.0.0.1); anything else needs TLS or --insecure",
+        help="address the sites dial (the proxy in front of the SuperLink; default: 127.0.0.1); anything else needs TLS or --insecure",
     )
     p.add_argument(
-        "--port", type=positive_int, default=9092, help="SuperLink port for sites and control (default: 9092)"
+        "--port", type=positive_int, default=9092, help="the sites' port: the Fleet API only (default: 9092)"
     )
     p.add_argument(
         "--tls-ca", type=Path, metavar="CA.crt", help="the federation's CA certificate (python -m deploy.certs)"
@@ -90,62 +83,6 @@ def build_parser() -> ArgumentParser:
     return p
 
 
-def wait_for_port(host: str, port: int, timeout: float, proc: subprocess.Popen) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise UserError(f"flower-superlink exited with code {proc.returncode} (see its log in the run directory)")
-        with contextlib.suppress(OSError), socket.create_connection((dial_host(host), port), timeout=0.5):
-            if owns_listener(proc.pid, port) is False:  # someone else answered: not our SuperLink
-                raise UserError(f"another process listens on port {port}: not the SuperLink this server started")
-            return
-        time.sleep(0.3)
-    raise UserError(f"flower-superlink did not listen on {host}:{port} within {timeout:.0f} s")
-
-
-def check_port_free(host: str, port: int) -> None:
-    """Fail before anything is written when host:port is taken (a stale flower-superlink would
-    otherwise receive the run)."""
-    family = socket.AF_INET6 if ":" in host else socket.AF_INET
-    with socket.socket(family, socket.SOCK_STREAM) as s:
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # past connections (TIME_WAIT) do not count
-        try:
-            s.bind((host, port))
-        except OSError as e:
-            raise UserError(
-                f"port {port} on {host} is in use ({e.strerror}): a SuperLink left running? stop it or choose --port"
-            ) from None
-
-
-def flwr_env(run_dir: Path, dial: str, port: int, tls: ServerTLS | None) -> dict[str, str]:
-    """Environment for Flower's tools, with a `local` connection to the SuperLink at dial:port."""
-    home = run_dir / "flwr-home"
-    home.mkdir(parents=True, exist_ok=True)
-    address = f"[{dial}]:{port}" if ":" in dial else f"{dial}:{port}"
-    security = f'root-certificates = "{tls.ca}"\n' if tls else "insecure = true\n"
-    (home / "config.toml").write_text(
-        f'[superlink]\ndefault = "local"\n\n[superlink.local]\naddress = "{address}"\n{security}'
-    )
-    # Flower's processes start helpers (flower-superexec) by name: put this environment's scripts first
-    path = f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}"
-    return {**os.environ, **FLOWER_POLLING, "FLWR_HOME": str(home), "PATH": path}
-
-
-def list_runs(env: dict[str, str]) -> dict[str, str]:
-    """Run id -> status of every run the SuperLink knows (its database outlives restarts)."""
-    out = subprocess.run(
-        [str(Path(sys.executable).with_name("flwr")), "ls", "local", "--format", "json"],
-        capture_output=True,
-        text=True,
-        env=env,
-    )
-    try:
-        runs = json.loads(out.stdout).get("runs", [])
-    except json.JSONDecodeError:
-        return {}
-    return {str(r.get("run-id", r.get("run_id"))): str(r.get("status")) for r in runs}
-
-
 def last_round(run_dir: Path) -> tuple[int, Path | None]:
     sidecars = sorted((run_dir / "rounds").glob("round-*.json"))
     if not sidecars:
@@ -153,64 +90,11 @@ def last_round(run_dir: Path) -> tuple[int, Path | None]:
     return int(json.loads(sidecars[-1].read_text())["round"]), sidecars[-1].with_suffix(".safetensors")
 
 
-def start_superlink(
-    run_dir: Path, host: str, port: int, tls: ServerTLS | None, env: dict[str, str]
-) -> subprocess.Popen:
-    """flower-superlink with its state in RUN_DIR/superlink.db, listening (checked) on host:port."""
-    security = tls.superlink_args() if tls else ["--insecure"]
-    proc = subprocess.Popen(
-        [
-            str(Path(sys.executable).with_name("flower-superlink")),
-            *security,
-            "--database",
-            str(run_dir / "superlink.db"),
-            "--disable-runtime-dependency-installation",
-            "--host",
-            host,
-            "--port",
-            str(port),
-        ],
-        stdout=open(run_dir / "superlink.log", "ab"),
-        stderr=subprocess.STDOUT,
-        env=env,
-        start_new_session=True,
-        **tied_to_parent(),
-    )
-    try:
-        wait_for_port(host, port, 60, proc)
-    except BaseException:
-        stop_group(proc)
-        raise
-    return proc
-
-
-def register_sites(run_dir: Path, tls: ServerTLS, keys: list[SiteKey]) -> None:
-    """Register the sites' keys before any site can reach the SuperLink: on a first SuperLink that only
-    listens on a spare loopback port; the database keeps them for the real start."""
-    from server.site_keys import missing, register
-
-    todo = missing(run_dir, keys)
-    if not todo:
-        return
-    if not names_host(load_certificate(tls.cert, "--tls-cert"), "127.0.0.1"):
-        raise UserError(
-            f"--tls-cert {tls.cert} must also name 127.0.0.1 to register site keys (python -m deploy.certs adds it)"
-        )
-    port = spare_loopback_port()
-    env = flwr_env(run_dir, "127.0.0.1", port, tls)
-    link = start_superlink(run_dir, "127.0.0.1", port, tls, env)
-    try:
-        register(todo, env, run_dir)
-    finally:
-        stop_group(link)
-    print(f"server: registered site keys: {', '.join(k.name for k in todo)}", file=sys.stderr)
-
-
 def transport(args, run_dir: Path, clients: int) -> tuple[ServerTLS | None, list[SiteKey]]:
     """Check the TLS and key options before anything is written: (TLS files, site keys)."""
     from server.site_keys import load_site_keys, registered
 
-    tls = ServerTLS.from_args(args.tls_ca, args.tls_cert, args.tls_key, dial_host(args.host))
+    tls = ServerTLS.from_args(args.tls_ca, args.tls_cert, args.tls_key, LOOPBACK)  # what the proxy and tools dial
     require_secure("server", args.host, tls, args.insecure, f"the SuperLink on {args.host}:{args.port}")
     if tls is None:
         if args.site_key:
@@ -329,11 +213,15 @@ def serve(args) -> int:
             "resume-from": str(checkpoint.resolve()) if checkpoint else "",
         }
     )
-    if tls is not None:
-        register_sites(run_dir, tls, keys)
-    env = flwr_env(run_dir, dial_host(args.host), args.port, tls)
-    superlink = start_superlink(run_dir, args.host, args.port, tls, env)
+    # the SuperLink on a loopback port; the sites' port is the proxy's, opened once the keys are in
+    link_port = spare_loopback_port()
+    env = flwr_env(run_dir, LOOPBACK, link_port, tls)
+    children = [start_superlink(run_dir, LOOPBACK, link_port, tls, env)]
     try:
+        if tls is not None:
+            register_sites(run_dir, keys, env)
+        children.append(start_proxy(run_dir, args.host, args.port, link_port, tls))
+        check_proxy(dial_host(args.host), args.port, tls)
         status, code = submit_and_wait(env, run_config, run_dir)
         if status != "finished:completed":
             print(f"server: the run ended as {status!r} (flwr run exited {code})", file=sys.stderr)
@@ -341,7 +229,8 @@ def serve(args) -> int:
         print(f"server: {settings['rounds']} rounds completed; checkpoints in {run_dir / 'rounds'}", file=sys.stderr)
         return 0
     finally:
-        stop_group(superlink)
+        for child in reversed(children):
+            stop_group(child)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -255,6 +255,67 @@ def test_a_site_without_the_federations_ca_cannot_connect(federation):
     assert "CERTIFICATE_VERIFY_FAILED" in (f.tmp / "supernode-stranger.log").read_text()
 
 
+PROBE = """
+import json, ssl, sys, httpx
+ca, base = sys.argv[1], sys.argv[2]
+out = {}
+with httpx.Client(verify=ssl.create_default_context(cafile=ca), timeout=10) as c:
+    for path in ("/v1/control/list-runs", "/v1/control/start-run", "/v1/fleet/../control/list-runs"):
+        r = c.post(base + path, content=b"")
+        out[path] = [r.status_code, "x-fedgrasp-proxy" in r.headers]
+print(json.dumps(out))
+"""
+
+
+def wait_for(path: Path, seconds: float) -> None:
+    deadline = time.monotonic() + seconds
+    while not path.exists():
+        if time.monotonic() > deadline:
+            pytest.fail(f"{path} did not appear within {seconds:.0f} s")
+        time.sleep(0.5)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_control_api_refused_from_another_host(federation):
+    """From another namespace: the Control API through the sites' port gets the proxy's 403, Flower's
+    own CLI aimed there lists no runs, and the SuperLink's own port is not reachable at all."""
+    f = federation
+    wait_for(f.tmp / "run" / "proxy" / "nginx.pid", 300)
+    probe = f.lan.run(
+        "stranger",
+        [sys.executable, "-c", PROBE, str(f.tls / "ca.crt"), f"https://{SERVER_IP}:{PORT}"],
+        f.tmp / "probe.log",
+    )
+    assert probe.wait(timeout=120) == 0, (f.tmp / "probe.log").read_text()
+    answers = json.loads((f.tmp / "probe.log").read_text().splitlines()[-1])
+    assert all(a == [403, True] for a in answers.values()), answers
+    home = f.tmp / "flwr-stranger"
+    home.mkdir()
+    (home / "config.toml").write_text(
+        f'[superlink]\ndefault = "s"\n\n[superlink.s]\naddress = "{SERVER_IP}:{PORT}"\n'
+        f'root-certificates = "{f.tls / "ca.crt"}"\n'
+    )
+    link_port = int(
+        (f.tmp / "run" / "flwr-home" / "config.toml").read_text().split('address = "127.0.0.1:')[1].split('"')[0]
+    )
+    listing = subprocess.run(
+        ["ip", "netns", "exec", f.lan.hosts["stranger"], str(BIN / "flwr"), "ls", "s", "--format", "json"],
+        env={**os.environ, "FLWR_HOME": str(home)},
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    answer = json.loads(listing.stdout)
+    assert answer["success"] is False and "403" in answer["error-message"], answer
+    reach = subprocess.run(
+        ["ip", "netns", "exec", f.lan.hosts["stranger"], sys.executable, "-c",
+         f"import socket; socket.create_connection(('{SERVER_IP}', {link_port}), timeout=5)"],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert reach.returncode != 0 and "Connection refused" in reach.stderr, reach.stderr
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_tls_federation_across_hosts_completes_without_the_silent_site(federation):
@@ -266,7 +327,7 @@ def test_tls_federation_across_hosts_completes_without_the_silent_site(federatio
     finished = time.time()
     assert code == 0, (f.tmp / "server.log").read_text()[-3000:]
     run = f.tmp / "run"
-    assert f"Uvicorn running on https://{SERVER_IP}:{PORT}" in (run / "superlink.log").read_text()
+    assert "Uvicorn running on https://127.0.0.1:" in (run / "superlink.log").read_text()  # loopback only
     assert sorted(json.loads((run / "sites.json").read_text()).values()) == ["a", "b", "c"]
     lines = [json.loads(s) for s in (run / "metrics.jsonl").read_text().splitlines()]
     assert [ln["round"] for ln in lines] == [0, 1, 2]

@@ -1,0 +1,139 @@
+"""The sites' port serves the Fleet API only (issue 17, item 1): a real SuperLink on a loopback port,
+the real nginx proxy in front of it, and Control API requests that must be refused through the
+proxy from loopback, however their path is spelled, while the same requests sent to the SuperLink
+itself are answered (so they are real Control API requests). The netns test refuses them from
+another host (tests/test_deploy_netns.py)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from server.proxy import DENIED, check_proxy, fleet_routes, nginx_conf, post, start_proxy
+from server.superlink import flwr_env, start_superlink
+from shared.errors import UserError
+from shared.processes import listening_inodes, owns_listener, stop_group
+from shared.transport import ServerTLS, spare_loopback_port
+
+REPO = Path(__file__).resolve().parents[1]
+CONTROL = ["/v1/control/list-runs", "/v1/control/start-run"]
+SPELLINGS = [
+    "/v1/fleet/../control/list-runs",
+    "/v1/fleet/%2e%2e/control/list-runs",
+    "/v1/fleet/pull-messages/../../control/list-runs",
+    "/v1/fleet/..%2fcontrol/list-runs",
+    "//v1/control/list-runs",
+    "/v1/control/list-runs?x=/v1/fleet/pull-messages",
+    "/v1/runtime/get-run",
+    "/docs",
+]
+
+
+def nginx_or_skip():
+    from server.proxy import find_nginx
+
+    try:
+        return find_nginx()
+    except UserError as e:
+        pytest.skip(str(e))
+
+
+@pytest.fixture(scope="module")
+def link_and_proxy(tmp_path_factory):
+    """A SuperLink with TLS on a loopback port and the proxy on another: (proxy port, SuperLink port, tls, env)."""
+    nginx_or_skip()
+    tmp = tmp_path_factory.mktemp("proxy")
+    subprocess.run(
+        [sys.executable, "-m", "deploy.certs", "--out", str(tmp / "tls"), "--san", "localhost", "--site", "a"],
+        cwd=REPO,
+        check=True,
+        capture_output=True,
+    )
+    tls = ServerTLS.from_args(tmp / "tls/ca.crt", tmp / "tls/server.pem", tmp / "tls/server.key", "127.0.0.1")
+    assert tls is not None
+    link_port, proxy_port = spare_loopback_port(), spare_loopback_port()
+    env = flwr_env(tmp, "127.0.0.1", link_port, tls)
+    link = start_superlink(tmp, "127.0.0.1", link_port, tls, env)
+    try:
+        proxy = start_proxy(tmp, "127.0.0.1", proxy_port, link_port, tls)
+        try:
+            yield proxy_port, link_port, tls, env, proxy
+        finally:
+            stop_group(proxy)
+    finally:
+        stop_group(link)
+
+
+def test_control_api_refused_through_the_proxy_on_loopback(link_and_proxy):
+    proxy_port, link_port, tls, _, _ = link_and_proxy
+    for path in CONTROL + SPELLINGS:
+        status, headers = post(f"https://127.0.0.1:{proxy_port}{path}", tls)
+        assert status == 403 and DENIED.lower() in headers, (path, status)
+    # the same request straight to the SuperLink is a real Control API call, and it is answered
+    assert post(f"https://127.0.0.1:{link_port}/v1/control/list-runs", tls)[0] == 200
+
+
+def test_control_api_refused_to_flowers_own_cli_through_the_proxy(link_and_proxy, tmp_path):
+    proxy_port, link_port, tls, env, _ = link_and_proxy
+    flwr = str(Path(sys.executable).with_name("flwr"))
+    direct = subprocess.run([flwr, "ls", "local", "--format", "json"], env=env, capture_output=True, text=True)
+    assert json.loads(direct.stdout)["success"] is True, direct.stdout + direct.stderr
+    home = tmp_path / "home"
+    home.mkdir()
+    (home / "config.toml").write_text(
+        f'[superlink]\ndefault = "p"\n\n[superlink.p]\naddress = "127.0.0.1:{proxy_port}"\n'
+        f'root-certificates = "{tls.ca}"\n'
+    )
+    refused = subprocess.run(
+        [flwr, "ls", "p", "--format", "json"], env={**env, "FLWR_HOME": str(home)}, capture_output=True, text=True
+    )
+    answer = json.loads(refused.stdout)  # `flwr ls --format json` reports the failure in its JSON
+    assert answer["success"] is False and "403" in answer["error-message"] and "runs" not in answer, answer
+
+
+def test_control_api_proxy_passes_the_fleet_routes_and_only_posts(link_and_proxy):
+    proxy_port, _, tls, _, proxy = link_and_proxy
+    check_proxy("127.0.0.1", proxy_port, tls)  # what `server` runs before the federation opens
+    for route in fleet_routes():
+        status, headers = post(f"https://127.0.0.1:{proxy_port}{route}", tls)
+        assert DENIED.lower() not in headers and status not in (403, 502), (route, status)
+    import httpx
+
+    with httpx.Client(verify=str(tls.ca)) as client:
+        assert client.get(f"https://127.0.0.1:{proxy_port}{fleet_routes()[0]}").status_code == 403
+    assert owns_listener(proxy.pid, proxy_port) is True
+
+
+def test_control_api_superlink_listens_on_loopback_only(link_and_proxy):
+    _, link_port, _, _, _ = link_and_proxy
+    addresses = set()
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        if not Path(table).exists():
+            continue
+        for row in Path(table).read_text().splitlines()[1:]:
+            local, state = row.split()[1], row.split()[3]
+            if state == "0A" and int(local.split(":")[1], 16) == link_port:
+                addresses.add(local.split(":")[0])
+    assert addresses == {"0100007F"}, addresses  # 127.0.0.1, and nothing else
+    assert listening_inodes(link_port)
+
+
+def test_control_api_nginx_conf_names_every_fleet_route_and_no_other():
+    conf = nginx_conf(Path("/srv/run/proxy"), "0.0.0.0", 9092, 40000, None)  # writes nothing
+    routes = fleet_routes()
+    assert routes and all(r.startswith("/v1/fleet/") for r in routes)
+    assert all(r.rsplit("/", 1)[1] in conf for r in routes)
+    assert "control" not in conf and "runtime" not in conf
+    assert "listen 0.0.0.0:9092;" in conf and "proxy_pass http://127.0.0.1:40000/v1/fleet/$1;" in conf
+
+
+def test_control_api_missing_nginx_is_one_line(monkeypatch, tmp_path):
+    from server.proxy import find_nginx
+
+    monkeypatch.setenv("FEDGRASP_NGINX", str(tmp_path / "nope"))
+    with pytest.raises(UserError, match="FEDGRASP_NGINX=.* is not an executable file"):
+        find_nginx()
