@@ -9,7 +9,7 @@ from pathlib import Path
 
 from client.supernode import join
 from client.worker import site_worker
-from shared.cli import ArgumentParser, add_offline, positive_int, run_command
+from shared.cli import ArgumentParser, add_offline, port_number, positive_int, run_command
 from shared.processes import exit_on_hangup
 from shared.scenario_names import SITE_SCENARIOS
 from shared.transport import FLOWER_POLLING, ClientTLS, require_secure, split_host_port
@@ -35,7 +35,7 @@ def build_parser() -> ArgumentParser:
         "sites running on it, counted as flower-supernode processes at each round)",
     )
     p.add_argument("--preset", help="render the site's data for this preset now, before joining")
-    p.add_argument("--port", type=positive_int, default=9094, help="local port of this SuperNode (default: 9094)")
+    p.add_argument("--port", type=port_number, default=9094, help="local port of this SuperNode (default: 9094)")
     p.add_argument(
         "--tls-ca",
         type=Path,

@@ -18,8 +18,10 @@ from flwr.app import ArrayRecord, ConfigRecord, Context, Message, MetricRecord, 
 from flwr.serverapp import Grid, ServerApp
 from flwr.serverapp.strategy import FedAvg
 
+from server.aggregation import Aggregator
 from server.grid import PollingGrid
-from server.validation import reply_problem, weighted_average
+from server.validation import reply_problem, site_metrics
+from shared.federation import Aggregation
 from shared.weights import Layout, array_record
 
 log = logging.getLogger("fedgrasp.server")
@@ -38,9 +40,10 @@ class CheckedFedAvg(FedAvg):
     (shared.federation.site_sampling_seed): two sites holding the same data train independently.
     """
 
-    def __init__(self, layout: Layout, **kwargs):
+    def __init__(self, layout: Layout, aggregation: Aggregator, **kwargs):
         super().__init__(**kwargs)
         self.layout = layout  # the model travels packed (shared.weights)
+        self.aggregation = aggregation
         self.global_arrays: ArrayRecord | None = None
         self.rounds: dict[int, dict] = {}
         self.site_indices: dict[int, int] = {}
@@ -68,41 +71,79 @@ class CheckedFedAvg(FedAvg):
 
     def aggregate_train(self, server_round, replies):
         replies_at = time.time()  # every reply is in (or the round timed out)
+        replies = list(replies)
         reference = self.layout.unpack({k: v.numpy() for k, v in self.global_arrays.items()})
-        accepted, clients, received = [], [], 0
-        for msg in replies:
-            node = msg.metadata.src_node_id
-            if msg.has_error():
-                log.warning("round %d: node %s failed: %s", server_round, node, msg.error.reason)
-                clients.append({"node": node, "status": "failed"})
-                continue
-            packed = metrics = None
-            if "arrays" in msg.content.array_records and "metrics" in msg.content.metric_records:
-                arrays = msg.content["arrays"]
-                received += record_bytes(arrays)
-                packed, metrics = {k: v.numpy() for k, v in arrays.items()}, dict(msg.content["metrics"])
-            update, problem = reply_problem(self.layout, reference, packed, metrics)
-            if problem is not None:
-                log.warning("round %d: rejected the update of node %s: %s", server_round, node, problem)
-                clients.append({"node": node, "status": "rejected", "reason": problem})
-                continue
-            accepted.append((update, int(metrics["num-examples"])))
-            clients.append({"node": node, "status": "accepted", **metrics})
+        checked = [self._checked(server_round, reference, msg) for msg in replies]
+        clients = [entry for entry, _ in checked]
+        good = [(msg, entry, update) for msg, (entry, update) in zip(replies, checked, strict=True) if update]
+        ratios = self.aggregation.far_updates(reference, [update for _, _, update in good])
+        for (_, entry, _), ratio in zip(good, ratios, strict=True):
+            if self.aggregation.settings.screen_distance and ratio > self.aggregation.settings.screen_distance:
+                entry.update(
+                    status="rejected", reason=f"update {ratio:.3g}x the round's median distance from the global model"
+                )
+                log.warning(
+                    "round %d: rejected the update of node %s: %s", server_round, entry["node"], entry["reason"]
+                )
+        good = [g for g in good if g[1]["status"] == "accepted"]
+        weights = self.aggregation.weights([int(entry["metrics"]["num-examples"]) for _, entry, _ in good])
+        for (_, entry, _), weight in zip(good, weights, strict=True):
+            entry["weight"] = weight  # the examples it counted for (shared/aggregation.py's caps)
         info = self.rounds.setdefault(server_round, {"started": time.time(), "sent_bytes": 0})
         answered = {c["node"] for c in clients}
         # a site that never answered within the round timeout (an error reply may carry another node id,
         # so its site can show up here as well as under "failed")
         clients += [{"node": n, "status": "no reply"} for n in info.get("sent_to", []) if n not in answered]
+        received = sum(
+            record_bytes(m.content["arrays"])
+            for m in replies
+            if not m.has_error() and "arrays" in m.content.array_records
+        )
         info.update(clients=clients, received_bytes=received, replies_at=replies_at)
-        if len(accepted) < self.min_train_nodes:
+        if len(good) < self.min_train_nodes:
             raise RuntimeError(
-                f"round {server_round}: {len(accepted)} good updates, fewer than min-clients "
+                f"round {server_round}: {len(good)} good updates, fewer than min-clients "
                 f"{self.min_train_nodes}: {clients}"
             )
-        averaged = weighted_average(accepted)
-        total = sum(n for _, n in accepted)
-        loss = sum(c["loss"] * c["num-examples"] for c in clients if c["status"] == "accepted") / total
-        return (array_record(self.layout, averaged), MetricRecord({"loss": loss, "num-examples": total}))
+        losses = [entry["metrics"]["loss"] for _, entry, _ in good]
+        loss = sum(x * w for x, w in zip(losses, weights, strict=True)) / sum(weights)
+        combined = self.aggregation.combine([u for _, _, u in good], weights, [m for m, _, _ in good])
+        return (array_record(self.layout, combined), MetricRecord({"loss": loss, "num-examples": sum(weights)}))
+
+    def _checked(self, server_round: int, reference: dict, msg: Message) -> tuple[dict, dict]:
+        """(the round log's entry for this reply, its unpacked update: empty unless it passed every check)."""
+        node = msg.metadata.src_node_id
+        if msg.has_error():
+            log.warning("round %d: node %s failed: %s", server_round, node, msg.error.reason)
+            return {"node": node, "status": "failed"}, {}
+        packed = metrics = None
+        if "arrays" in msg.content.array_records and "metrics" in msg.content.metric_records:
+            arrays = msg.content.array_records["arrays"]
+            packed, metrics = {k: v.numpy() for k, v in arrays.items()}, dict(msg.content.metric_records["metrics"])
+        update, problem = reply_problem(self.layout, reference, packed, metrics)
+        if problem is not None:
+            log.warning("round %d: rejected the update of node %s: %s", server_round, node, problem)
+            return {"node": node, "status": "rejected", "reason": problem}, {}
+        assert metrics is not None  # checked by reply_problem
+        kept, ignored = site_metrics(metrics)
+        return {
+            "node": node,
+            "status": "accepted",
+            "metrics": kept,
+            **({"ignored": ignored} if ignored else {}),
+        }, update
+
+
+def aggregation_settings(cfg) -> Aggregation:
+    """The federation file's aggregation settings, as `server` put them in the run config."""
+    return Aggregation(
+        method=str(cfg["aggregation"]),
+        weight_cap=float(cfg["weight-cap"]),
+        expected_examples=int(cfg["expected-examples"]),
+        screen_distance=float(cfg["screen-distance"]),
+        malicious_sites=int(cfg["malicious-sites"]),
+        trim_fraction=float(cfg["trim-fraction"]),
+    )
 
 
 def wait_for_sites(grid: Grid, expected: int, timeout: float) -> list[int]:
@@ -116,13 +157,26 @@ def wait_for_sites(grid: Grid, expected: int, timeout: float) -> list[int]:
     return nodes
 
 
+def initial_state(cfg, preset) -> tuple[dict, dict]:
+    """(the weights round 1 starts from, where their ViT came from): the checkpoint a resumed run
+    continues from, else a new model (with the pretrained ViT when one was given)."""
+    from shared.checkpoint import load_checkpoint
+    from shared.nerf.run import build_model
+    from shared.nerf.vit import PROVENANCE_KEYS, weights_provenance
+
+    resume_from = str(cfg["resume-from"])
+    if resume_from:
+        state, sidecar = load_checkpoint(Path(resume_from))
+        return state, {k: sidecar.get(k) for k in PROVENANCE_KEYS}
+    vit_weights = str(cfg.get("vit-weights", ""))
+    model, report = build_model(preset, Path(vit_weights) if vit_weights else None, int(cfg["seed"]))
+    return model.state_dict(), weights_provenance(report)
+
+
 @app.main()
 def main(grid: Grid, context: Context) -> None:
     from server.round_log import RoundLog
-    from shared.checkpoint import load_checkpoint
     from shared.files import atomic_write_json
-    from shared.nerf.run import build_model
-    from shared.nerf.vit import PROVENANCE_KEYS, weights_provenance
     from shared.presets import get_preset
 
     cfg = context.run_config
@@ -130,20 +184,14 @@ def main(grid: Grid, context: Context) -> None:
     preset = get_preset(str(cfg["preset"]))
     offset = int(cfg["round-offset"])
     rounds = int(cfg["rounds"])
-    resume_from = str(cfg["resume-from"])
-    if resume_from:
-        state, sidecar = load_checkpoint(Path(resume_from))
-        provenance = {k: sidecar.get(k) for k in PROVENANCE_KEYS}
-    else:
-        vit_weights = str(cfg.get("vit-weights", ""))
-        model, report = build_model(preset, Path(vit_weights) if vit_weights else None, int(cfg["seed"]))
-        state, provenance = model.state_dict(), weights_provenance(report)
+    state, provenance = initial_state(cfg, preset)
     layout = Layout.of(state)
     initial = array_record(layout, state)
     nodes = wait_for_sites(grid, int(cfg["clients"]), float(cfg["round-timeout"]))
     # after the start, a round needs only min-clients sites: a site that drops out does not stall the run
     strategy = CheckedFedAvg(
         layout,
+        Aggregator(aggregation_settings(cfg)),
         fraction_train=1.0,
         fraction_evaluate=0.0,
         min_train_nodes=int(cfg["min-clients"]),

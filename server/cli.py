@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING
 
 from server.proxy import check_proxy, start_proxy
 from server.superlink import check_port_free, flwr_env, list_runs, register_sites, start_superlink
-from shared.cli import ArgumentParser, positive_int, run_command, vit_weights_arg
+from shared.cli import ArgumentParser, port_number, positive_int, run_command, vit_weights_arg
 from shared.errors import UserError
 from shared.files import atomic_write_text
 from shared.processes import exit_on_hangup, stop_group, tied_to_parent
@@ -40,9 +40,7 @@ def build_parser() -> ArgumentParser:
         default="127.0.0.1",
         help="address the sites dial (the proxy in front of the SuperLink; default: 127.0.0.1); anything else needs TLS or --insecure",
     )
-    p.add_argument(
-        "--port", type=positive_int, default=9092, help="the sites' port: the Fleet API only (default: 9092)"
-    )
+    p.add_argument("--port", type=port_number, default=9092, help="the sites' port: the Fleet API only (default: 9092)")
     p.add_argument(
         "--tls-ca", type=Path, metavar="CA.crt", help="the federation's CA certificate (python -m deploy.certs)"
     )
@@ -83,13 +81,6 @@ def build_parser() -> ArgumentParser:
     return p
 
 
-def last_round(run_dir: Path) -> tuple[int, Path | None]:
-    sidecars = sorted((run_dir / "rounds").glob("round-*.json"))
-    if not sidecars:
-        return 0, None
-    return int(json.loads(sidecars[-1].read_text())["round"]), sidecars[-1].with_suffix(".safetensors")
-
-
 def transport(args, run_dir: Path, clients: int) -> tuple[ServerTLS | None, list[SiteKey]]:
     """Check the TLS and key options before anything is written: (TLS files, site keys)."""
     from server.site_keys import load_site_keys, registered
@@ -110,6 +101,22 @@ def transport(args, run_dir: Path, clients: int) -> tuple[ServerTLS | None, list
             f"only {len(known)} have a registered key: give --site-key NAME.pub for every site"
         )
     return tls, keys
+
+
+def resumed_at(run_dir: Path) -> tuple[int, Path | None]:
+    """(rounds done, the checkpoint to go on from) of a run to resume, its folder tidied (server/resume.py)."""
+    from server.resume import resume_point
+
+    point = resume_point(run_dir)
+    for problem in point.skipped:
+        print(f"server: not resuming from a broken checkpoint: {problem}", file=sys.stderr)
+    if point.removed or point.dropped_lines:
+        print(
+            f"server: removed {len(point.removed)} unfinished file(s) and {point.dropped_lines} metrics line(s) "
+            f"of rounds after {point.round}",
+            file=sys.stderr,
+        )
+    return point.round, point.checkpoint
 
 
 def resumed_settings(args) -> tuple[Path, dict]:
@@ -146,6 +153,12 @@ def new_settings(args) -> tuple[Path, dict]:
         "views": args.views,
         "seed": args.seed,
         "vit-weights": str(args.vit_weights.resolve()) if args.vit_weights else "",
+        "aggregation": fed.aggregation.method,
+        "weight-cap": float(fed.aggregation.weight_cap),
+        "expected-examples": fed.aggregation.expected_examples,
+        "screen-distance": float(fed.aggregation.screen_distance),
+        "malicious-sites": fed.aggregation.malicious_sites,
+        "trim-fraction": float(fed.aggregation.trim_fraction),
     }
 
 
@@ -201,7 +214,7 @@ def serve(args) -> int:
     if args.resume is None:
         run_dir.mkdir(parents=True, exist_ok=True)
         atomic_write_text(run_dir / "federation.json", json.dumps(settings, indent=2))
-    offset, checkpoint = last_round(run_dir) if args.resume is not None else (0, None)
+    offset, checkpoint = resumed_at(run_dir) if args.resume is not None else (0, None)
     if offset >= settings["rounds"]:
         print(f"server: {run_dir} already finished {offset} rounds", file=sys.stderr)
         return 0

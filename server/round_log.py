@@ -53,7 +53,7 @@ class RoundLog:
             "views": self.views,
             "round": global_round,
             "clients": [c["node"] for c in clients if c["status"] == "accepted"],
-            "examples": sum(int(c.get("num-examples", 0)) for c in clients if c["status"] == "accepted"),
+            "examples": sum(int(c["weight"]) for c in clients if c["status"] == "accepted"),
             **self.provenance,
         }
         line = {

@@ -1,4 +1,4 @@
-"""Checking client updates before they are averaged, and the example-weighted average itself."""
+"""Checking a site's reply field by field before it is aggregated (server/aggregation.py)."""
 
 from __future__ import annotations
 
@@ -11,6 +11,32 @@ if TYPE_CHECKING:
     from shared.weights import Layout
 
 REQUIRED_METRICS = ("num-examples", "loss")
+# what a site's reply may report (client/round.py, client/app.py); the round log keeps these alone,
+# under each site's "metrics", so a site cannot overwrite the log's own fields (node, status, ...)
+SITE_METRICS = frozenset(
+    {
+        *REQUIRED_METRICS,
+        "steps",
+        "train-seconds",
+        "step-seconds",
+        "threads",
+        "data-share",
+        "site-index",
+        "sampling-seed",
+        "trained-at",
+        "worker",
+        "client-seconds",
+        "process-started-at",
+        "entered-at",
+        "left-at",
+    }
+)
+
+
+def site_metrics(metrics: dict) -> tuple[dict, list[str]]:
+    """(the metrics the round log keeps, the names it ignores: at most 8, each cut to 40 characters)."""
+    kept = {k: v for k, v in metrics.items() if k in SITE_METRICS}
+    return kept, sorted(str(k)[:40] for k in metrics if k not in SITE_METRICS)[:8]
 
 
 def metrics_problem(metrics: dict) -> str | None:
@@ -63,20 +89,3 @@ def update_problem(reference: dict[str, np.ndarray], update: dict[str, np.ndarra
         if np.issubdtype(arr.dtype, np.floating) and not np.all(np.isfinite(arr)):
             return f"{key}: not finite (NaN or inf)"
     return None
-
-
-def weighted_average(updates: list[tuple[dict[str, np.ndarray], int]]) -> dict[str, np.ndarray]:
-    """FedAvg: every array averaged with weights proportional to the clients' example counts.
-
-    Integer arrays (e.g. BatchNorm's batch counters) are averaged in float64 and rounded back.
-    """
-    if not updates:
-        raise ValueError("no updates to average")
-    total = float(sum(n for _, n in updates))
-    if total <= 0:
-        raise ValueError("updates carry no examples")
-    out = {}
-    for key, ref in updates[0][0].items():
-        acc = np.asarray(sum(arrays[key].astype(np.float64) * (n / total) for arrays, n in updates))
-        out[key] = np.asarray(acc if np.issubdtype(ref.dtype, np.floating) else np.rint(acc), dtype=ref.dtype)
-    return out

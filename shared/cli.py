@@ -60,6 +60,14 @@ def positive_int(text: str) -> int:
     return value
 
 
+def port_number(text: str) -> int:
+    """A TCP port: 1 to 65535."""
+    value = positive_int(text)
+    if value > 65535:
+        raise argparse.ArgumentTypeError(f"a TCP port is 1 to 65535, got {value}")
+    return value
+
+
 def output_file(text: str) -> Path:
     """An output path whose folder exists (the file itself is written atomically later)."""
     path = Path(text)

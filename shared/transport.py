@@ -7,6 +7,7 @@ machine, tests). Files are checked here so that a mistake is one line, not a Flo
 
 from __future__ import annotations
 
+import datetime
 import ipaddress
 import socket
 import sys
@@ -64,17 +65,38 @@ def require_file(path: Path, option: str) -> Path:
     return Path(path)
 
 
-def load_certificate(path: Path, option: str) -> x509.Certificate:
+def load_certificate(path: Path, option: str, now: datetime.datetime | None = None) -> x509.Certificate:
+    """A PEM certificate that is valid now (an expired or not yet valid one is a one-line error)."""
     try:
-        return x509.load_pem_x509_certificate(require_file(path, option).read_bytes())
+        cert = x509.load_pem_x509_certificate(require_file(path, option).read_bytes())
     except ValueError:
         raise UserError(f"{option}: {path} is not a PEM certificate") from None
+    now = now or datetime.datetime.now(datetime.UTC)
+    if cert.not_valid_after_utc < now:
+        raise UserError(
+            f"{option}: {path} expired on {cert.not_valid_after_utc:%Y-%m-%d %H:%M} UTC "
+            "(re-issue it: python -m deploy.certs keeps the CA and site keys)"
+        )
+    if cert.not_valid_before_utc > now:
+        raise UserError(f"{option}: {path} is not valid before {cert.not_valid_before_utc:%Y-%m-%d %H:%M} UTC")
+    return cert
+
+
+def private_file(path: Path, option: str) -> Path:
+    """`path`, with a warning when others than its owner may read it (a private key must not be)."""
+    mode = require_file(path, option).stat().st_mode & 0o777
+    if mode & 0o077:
+        print(
+            f"fedgrasp: WARNING: {option} {path} is readable by other users (mode {mode:o}): chmod 600 it",
+            file=sys.stderr,
+        )
+    return Path(path)
 
 
 def load_site_private_key(path: Path, option: str = "--site-key") -> ec.EllipticCurvePrivateKey:
     """A SuperNode key as Flower reads it: OpenSSH-format ECDSA, unencrypted."""
     try:
-        key = serialization.load_ssh_private_key(require_file(path, option).read_bytes(), password=None)
+        key = serialization.load_ssh_private_key(private_file(path, option).read_bytes(), password=None)
     except (ValueError, TypeError, UnsupportedAlgorithm):
         raise UserError(
             f"{option}: {path} is not an unencrypted OpenSSH private key "
@@ -134,7 +156,7 @@ class ServerTLS:
         assert ca is not None and cert is not None and key is not None  # all three given (checked above)
         ca_cert, server_cert = load_certificate(ca, "--tls-ca"), load_certificate(cert, "--tls-cert")
         try:
-            key_obj = serialization.load_pem_private_key(require_file(key, "--tls-key").read_bytes(), password=None)
+            key_obj = serialization.load_pem_private_key(private_file(key, "--tls-key").read_bytes(), password=None)
         except (ValueError, TypeError, UnsupportedAlgorithm):
             raise UserError(f"--tls-key: {key} is not an unencrypted PEM private key") from None
         if key_obj.public_key().public_bytes(

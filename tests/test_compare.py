@@ -41,7 +41,8 @@ def test_tiny_comparison_end_to_end(tmp_path, ycb_server, capsys, monkeypatch):
     # pool-fed: two sites with the same data, each its own sampling seed, so their round-1 updates differ
     round1 = [json.loads(s) for s in (run / "runs" / "pool-fed" / "metrics.jsonl").read_text().splitlines()][1]
     clients = round1["clients"]
-    assert sorted(c["site-index"] for c in clients) == [0, 1] and clients[0]["loss"] != clients[1]["loss"]
+    sites = [c["metrics"] for c in clients]
+    assert sorted(m["site-index"] for m in sites) == [0, 1] and sites[0]["loss"] != sites[1]["loss"]
     report = (run / "report.md").read_text()
     started = f"`vit.safetensors` (sha256 {sha[:12]})"
     assert all(f"{m}: {started}" in report for m in (*BACKBONES, "base"))  # read from each model's sidecar

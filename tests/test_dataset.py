@@ -133,3 +133,67 @@ def test_bad_files_are_user_errors(tmp_path, scenes, content):
         DatasetReader(path)
     with pytest.raises(UserError):
         DatasetReader(tmp_path / "missing.mcap")
+
+
+def tampered(tmp_path, scenes, scene: int, change) -> DatasetReader:
+    """The scenes written with `change(messages, record)` applied to scene number `scene`."""
+    path = tmp_path / "tampered.mcap"
+    with DatasetWriter(path, {}) as w:
+        for s in scenes:
+            messages, record = encode_scene(s), json.loads(json.dumps(s.record))
+            if s.index == scene:
+                messages, record = change(messages, record)
+            w.write(messages, record)
+    return DatasetReader(path)
+
+
+def replace_first(topic, data):
+    def change(messages, record):
+        k = next(i for i, m in enumerate(messages) if m.topic == topic)
+        messages[k] = type(messages[k])(topic, messages[k].log_time, data)
+        return messages, record
+
+    return change
+
+
+@pytest.mark.parametrize(
+    "change, words",
+    [
+        (replace_first(fmt.TOPIC_GRASP, b"\xff\xff\xff\xff garbage"), "DecodeError"),
+        (replace_first(fmt.TOPIC_RGB, b""), "image"),
+        (replace_first(fmt.TOPIC_SCENE, b'{"demos": []}'), "IndexError"),  # demonstrations the record does not list
+        (lambda m, r: ([x for x in m if x.topic != fmt.TOPIC_DEPTH], r), "KeyError"),
+    ],
+)
+def test_a_corrupt_message_inside_a_scene_names_the_file_and_scene(tmp_path, scenes, change, words):
+    reader = tampered(tmp_path, scenes, 1, change)
+    reader.scene(0)  # the other scenes still read
+    with pytest.raises(UserError) as err:
+        reader.scene(1)
+    assert str(err.value).startswith(f"{reader.path}: scene 1 is corrupt") and words in str(err.value)
+    assert "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize("where", ["records", "crc"])
+def test_a_flipped_byte_in_a_chunk_is_caught_by_its_crc(tmp_path, where):
+    """One byte of the last scene's chunk flipped on disk: in its compressed records, or in the CRC it
+    stores (then the data decompresses fine and only CRC validation notices): reading that scene
+    fails, naming it; scene 0's chunk still reads."""
+    rng = np.random.default_rng(1)
+    scenes = [synthetic_scene(i, rng) for i in range(10)]  # several chunks (64 KiB each, at least)
+    path = tmp_path / "d.mcap"
+    write(path, scenes)
+    with open(path, "rb") as f:
+        chunks = make_reader(f).get_summary().chunk_indexes
+    last = len(scenes) - 1
+    chunk = next(c for c in chunks if c.message_start_time <= fmt.scene_start(last) <= c.message_end_time)
+    assert chunk.message_start_time > fmt.scene_start(0)  # scene 0 lives in another chunk
+    # a Chunk record: opcode (1), length (8), start and end time (8 + 8), uncompressed size (8), CRC (4), ...
+    offset = chunk.chunk_start_offset + (33 if where == "crc" else chunk.chunk_length - 20)
+    data = bytearray(path.read_bytes())
+    data[offset] ^= 0x01
+    path.write_bytes(bytes(data))
+    reader = DatasetReader(path)
+    reader.scene(0)
+    with pytest.raises(UserError, match=rf"{path.name}: scene {last} is corrupt"):
+        reader.scene(last)

@@ -246,3 +246,43 @@ def test_an_untrusted_certificate_is_not_retried(tmp_path):
             rejoin_wait=60,
         )
     assert starts(tmp_path) == 1
+
+
+def test_a_private_key_readable_by_others_warns(tls, tmp_path, capsys):
+    import shutil
+
+    from shared.transport import load_site_private_key
+
+    key = tmp_path / "lab-a.key"
+    shutil.copy(tls / "sites" / "lab-a.key", key)
+    key.chmod(0o600)
+    load_site_private_key(key)
+    assert "readable by other users" not in capsys.readouterr().err
+    key.chmod(0o644)
+    load_site_private_key(key)
+    assert f"--site-key {key} is readable by other users (mode 644): chmod 600 it" in capsys.readouterr().err
+
+
+def test_an_expired_or_future_certificate_is_named_as_such(tls):
+    import datetime
+
+    from shared.transport import load_certificate
+
+    cert = load_certificate(tls / "server.pem", "--tls-cert")
+    later = cert.not_valid_after_utc + datetime.timedelta(days=1)
+    with pytest.raises(UserError, match=r"--tls-cert: .*server.pem expired on \d{4}-\d\d-\d\d"):
+        load_certificate(tls / "server.pem", "--tls-cert", now=later)
+    earlier = cert.not_valid_before_utc - datetime.timedelta(days=1)
+    with pytest.raises(UserError, match="is not valid before"):
+        load_certificate(tls / "server.pem", "--tls-cert", now=earlier)
+
+
+@pytest.mark.parametrize("prog", ["server", "client"])
+def test_ports_out_of_range_are_one_line(prog):
+    argv = [str(Path(sys.executable).with_name(prog)), "--port", "70000"]
+    if prog == "client":
+        argv += ["--scenario", "prism-simple"]
+    done = subprocess.run(argv, capture_output=True, text=True)
+    assert done.returncode == 2 and done.stderr.strip().splitlines() == [
+        f"{prog}: error: argument --port: a TCP port is 1 to 65535, got 70000 (see --help)"
+    ]

@@ -5,9 +5,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from server.validation import update_problem, weighted_average
+from server.aggregation import weighted_average
+from server.validation import update_problem
 from shared.errors import UserError
-from shared.federation import FIELDS, Federation, load_federation, save_federation
+from shared.federation import FIELDS, Aggregation, Federation, load_federation, save_federation
 
 FEDERATIONS = Path(__file__).resolve().parents[1] / "deploy" / "federations"
 
@@ -18,6 +19,9 @@ def test_shipped_federations():
     fed = load_federation(FEDERATIONS / "fed.toml", rounds=5, preset="small")
     assert fed.clients == 4 and fed.rounds == 5 and fed.preset == "small"
     assert set(fed.sites) == {"prism-simple", "ycb-simple", "prism-clutter", "ycb-clutter"}
+
+
+BASE = 'preset="tiny"\nrounds=2\nclients=2\nmin_clients=2\nround_timeout=10\neval_every=1\n'
 
 
 @pytest.mark.parametrize(
@@ -35,6 +39,18 @@ def test_shipped_federations():
             ["kitchen"],
         ),
         ("rounds = [", ["TOML"]),
+        (BASE.replace('"tiny"', '"huge"'), ["unknown preset 'huge'", "paper"]),
+        (BASE.replace("round_timeout=10", "round_timeout=inf"), ["round_timeout must be a finite number"]),
+        (BASE.replace("round_timeout=10", "round_timeout=nan"), ["round_timeout must be a finite number"]),
+        (BASE + 'aggregation="mean"\n', ["aggregation must be one of", "trimmed-mean"]),
+        (
+            BASE + 'aggregation="krum"\nmalicious_sites=1\n',
+            ["krum with malicious_sites = 1 needs rounds of at least 5"],
+        ),
+        (BASE + "weight_cap=0.5\n", ["weight_cap must be 0 (off) or a finite number >= 1"]),
+        (BASE + "screen_distance=inf\n", ["screen_distance must be 0 (off) or a finite number >= 1"]),
+        (BASE + "trim_fraction=0.5\n", ["trim_fraction must be in [0, 0.5)"]),
+        (BASE + 'expected_examples="many"\n', ["expected_examples must be int"]),
     ],
 )
 def test_bad_federation_files(tmp_path, text, words):
@@ -79,6 +95,9 @@ def test_a_saved_federation_reads_back_equal(tmp_path):
     fed = Federation("fed", "tiny", 3, 4, 3, 900.0, 1, ("prism-simple", "ycb-simple", "prism-clutter", "ycb-clutter"))
     path = save_federation(fed, tmp_path / "fed.toml")
     assert load_federation(path) == fed
+    robust = Aggregation("bulyan", weight_cap=2.0, expected_examples=5000, malicious_sites=1)
+    fed = Federation("big", "small", 3, 8, 7, 900.0, 0, aggregation=robust)
+    assert load_federation(save_federation(fed, tmp_path / "big.toml")) == fed
     assert not list(tmp_path.glob(".*.tmp"))  # written under a temporary name, then renamed
 
 

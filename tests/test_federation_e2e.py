@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from process_table import alive, port_free, servers_children
 from safetensors.numpy import load_file
 from timm_checkpoint import write_timm_checkpoint
 
@@ -117,13 +118,13 @@ def test_two_sites_two_rounds(tmp_path):
     assert [ln["round"] for ln in lines] == [0, 1, 2]
     for ln in lines[1:]:
         assert len(ln["clients"]) == 2 and all(
-            c["status"] == "accepted" and c["num-examples"] > 0 for c in ln["clients"]
+            c["status"] == "accepted" and c["metrics"]["num-examples"] > 0 for c in ln["clients"]
         )
         assert ln["bytes_received"] > 0 and ln["bytes_sent"] > 0
     # same data, but each site's own sampling seed (site 7 by --site-index, the other numbered by the server)
     data = [sorted((tmp_path / f"site{k}").rglob("*.mcap")) for k in (0, 1)]
     assert data[0] and [p.read_bytes() for p in data[0]] == [p.read_bytes() for p in data[1]]
-    first = lines[1]["clients"]
+    first = [c["metrics"] for c in lines[1]["clients"]]  # each site's own report, nested under the log's fields
     assert sorted(c["site-index"] for c in first) in ([0, 7], [1, 7])
     seeds = {c["sampling-seed"] for c in first}
     assert len(seeds) == 2 and all(c["sampling-seed"] == site_sampling_seed(0, c["site-index"]) for c in first)
@@ -158,7 +159,10 @@ def test_two_sites_two_rounds(tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.timeout(900)
-def test_server_killed_after_round_1_resumes_at_round_2(tmp_path):
+def test_hard_kill_after_round_1_then_resume_completes(tmp_path):
+    """SIGKILL the server once round 1 is checkpointed: nothing it started survives, its port is
+    free; with a stale temporary and a torn metrics line added (a kill mid-write), `--resume`
+    completes round 2 with the same sites and leaves a clean run directory."""
     port = spare_loopback_port()
     run_dir = tmp_path / "run"
     clients = start_clients(tmp_path, port)
@@ -168,21 +172,33 @@ def test_server_killed_after_round_1_resumes_at_round_2(tmp_path):
         while not (run_dir / "rounds" / "round-0001.json").exists() and time.monotonic() < deadline:
             time.sleep(0.5)
         assert (run_dir / "rounds" / "round-0001.json").exists()
-        server.send_signal(2)  # Ctrl-C: the server stops its SuperLink and exits
-        assert server.wait(timeout=60) != 0
+        children = servers_children(run_dir)
+        killed_at = time.monotonic()
+        server.kill()
+        assert server.wait(timeout=60) == -9
+        while any(alive(pid) for pid in children) and time.monotonic() < killed_at + 30:
+            time.sleep(0.2)
+        assert not [pid for pid in children if alive(pid)] and port_free(port)
+        orphans_gone = time.monotonic() - killed_at
         assert not (run_dir / "rounds" / "round-0002.json").exists()
+        (run_dir / "rounds" / ".round-0002.safetensors.k1ll.tmp").write_bytes(b"\0" * 64)
+        with open(run_dir / "metrics.jsonl", "a") as f:
+            f.write('{"round": 2, "clients": [{"no')
         resumed = subprocess.run(
             [str(BIN / "server"), "--resume", str(run_dir), "--port", str(port)],
             capture_output=True,
             text=True,
             timeout=700,
         )
+        recovered = time.monotonic() - killed_at
     finally:
         stop(clients)
     assert resumed.returncode == 0, resumed.stdout[-2000:] + resumed.stderr[-2000:]
+    assert "removed 1 unfinished file(s) and 1 metrics line(s)" in resumed.stderr
     rounds = [json.loads(s)["round"] for s in (run_dir / "metrics.jsonl").read_text().splitlines()]
-    assert rounds[-1] == 2 and rounds.count(1) == 1 and 2 in rounds
+    assert rounds == [0, 1, 2]
     assert json.loads((run_dir / "rounds" / "round-0002.json").read_text())["round"] == 2
+    print(f"\nhard kill: children gone {orphans_gone:.1f} s after SIGKILL; round 2 done {recovered:.0f} s after it")
     assert not list(run_dir.rglob(".*.tmp"))  # no torn checkpoint left behind
 
 

@@ -11,8 +11,10 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
+from google.protobuf.message import DecodeError
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
+from zstandard import ZstdError
 
 from shared.dataset import codec
 from shared.dataset import format as fmt
@@ -33,7 +35,7 @@ class DatasetReader:
     def _open(self):
         if self._reader is None:
             self._file = open(self.path, "rb")
-            self._reader = make_reader(self._file)
+            self._reader = make_reader(self._file, validate_crcs=True)  # a flipped byte is an error, not data
         return self._reader
 
     def _read_info(self) -> dict[str, Any]:
@@ -41,7 +43,7 @@ class DatasetReader:
             reader = self._open()
             summary = reader.get_summary()
             meta = [m for m in reader.iter_metadata() if m.name == fmt.METADATA_NAME]
-        except (McapError, ValueError, EOFError, OSError, KeyError) as e:
+        except (McapError, ZstdError, ValueError, EOFError, OSError, KeyError) as e:
             raise UserError(
                 f"{self.path} is not a readable MCAP file ({type(e).__name__}: {e})".splitlines()[0]
             ) from None
@@ -78,23 +80,25 @@ class DatasetReader:
         if not 0 <= index < len(self):
             raise IndexError(f"scene {index} out of range (dataset has {len(self)})")
         start = fmt.scene_start(index)
+        try:
+            return self._scene(index, start, views)
+        except (McapError, ZstdError, ValueError, EOFError, DecodeError, KeyError, IndexError, TypeError) as e:
+            what = f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
+            raise UserError(f"{self.path}: scene {index} is corrupt ({what})".splitlines()[0]) from None
+
+    def _scene(self, index: int, start: int, views: list[int] | None) -> SceneData:
         by_time: dict[int, dict[str, Any]] = defaultdict(dict)
         record = None
-        try:
-            for _, channel, msg in self._open().iter_messages(
-                starting_at=start, ending_before=start + fmt.NS_PER_SCENE
-            ):
-                if channel.topic == fmt.TOPIC_SCENE:
-                    record = json.loads(msg.data)
+        for _, channel, msg in self._open().iter_messages(starting_at=start, ending_before=start + fmt.NS_PER_SCENE):
+            if channel.topic == fmt.TOPIC_SCENE:
+                record = json.loads(msg.data)
+                continue
+            if views is not None and msg.log_time < start + fmt.DEMO_OFFSET_NS:
+                if (msg.log_time - start) // fmt.NS_PER_VIEW - 1 not in views:
                     continue
-                if views is not None and msg.log_time < start + fmt.DEMO_OFFSET_NS:
-                    if (msg.log_time - start) // fmt.NS_PER_VIEW - 1 not in views:
-                        continue
-                parsed = PROTO_TOPICS[channel.topic]()
-                parsed.ParseFromString(msg.data)
-                by_time[msg.log_time][channel.topic] = parsed
-        except (McapError, ValueError, EOFError) as e:
-            raise UserError(f"{self.path}: scene {index} is corrupt ({e})".splitlines()[0]) from None
+            parsed = PROTO_TOPICS[channel.topic]()
+            parsed.ParseFromString(msg.data)
+            by_time[msg.log_time][channel.topic] = parsed
         if record is None:
             raise UserError(f"{self.path}: scene {index} has no scene record")
         scene = SceneData(index=index, record=record)

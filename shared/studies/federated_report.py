@@ -116,7 +116,7 @@ def _pool_curve(lines: list[dict]) -> tuple[list[int], list[float]]:
 def _round_curve(lines: list[dict]) -> tuple[list[int], list[float]]:
     xs, ys = [], []
     for ln in lines:
-        accepted = [c for c in ln["clients"] if c["status"] == "accepted"]
+        accepted = [c["metrics"] for c in ln["clients"] if c["status"] == "accepted"]
         if ln["round"] > 0:
             xs.append(ln["round"])
             ys.append(

@@ -94,8 +94,10 @@ def test_round_overhead(tmp_path, preset, rounds):
     lines = federate(tmp_path, preset, rounds)
     rows = []
     for ln in lines:
-        train = max(c["step-seconds"] for c in ln["clients"])  # training steps only: set-up counts as overhead
-        client = max(c["client-seconds"] for c in ln["clients"])
+        train = max(
+            c["metrics"]["step-seconds"] for c in ln["clients"]
+        )  # training steps only: set-up counts as overhead
+        client = max(c["metrics"]["client-seconds"] for c in ln["clients"])
         wall = ln["round_seconds"]
         model_bytes = ln["bytes_received"] / len(ln["clients"])
         ideal = 2 * model_bytes * len(ln["clients"])
@@ -124,7 +126,7 @@ def breakdown(preset: str, lines: list[dict]) -> str:
     """Where a round's wall time goes, along the site whose reply came last."""
     rows = []
     for ln in lines:
-        c = max(ln["clients"], key=lambda c: c.get("left-at", 0.0))
+        c = max((c["metrics"] for c in ln["clients"]), key=lambda m: m.get("left-at", 0.0))
         t0, wall = ln["started_at"], ln["round_seconds"]
         parts = [
             c["process-started-at"] - t0,  # SuperNode pull (Flower sleeps 3 s when idle) + SuperExec poll + spawn
@@ -156,7 +158,9 @@ def step_rate(tmp: Path, preset: str, lines: list[dict]) -> str:
     from shared.presets import get_preset
 
     steps = max(24, 3 * get_preset(preset).nerf_train.log_every)  # a few logged windows after the first
-    later = [c for ln in lines[1:] for c in ln["clients"]] or [c for ln in lines for c in ln["clients"]]
+    later = [c["metrics"] for ln in lines[1:] for c in ln["clients"]] or [
+        c["metrics"] for ln in lines for c in ln["clients"]
+    ]
     in_round = sum(c["step-seconds"] for c in later) / sum(c["steps"] for c in later)
     threads, sites = later[0]["threads"], len(lines[0]["clients"])
     env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
