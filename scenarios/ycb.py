@@ -128,37 +128,50 @@ def _floats(text: str | None, default: tuple[float, ...]) -> tuple[float, ...]:
     return tuple(float(v) for v in text.split()) if text else default
 
 
+def inside(folder: Path, name: str | None, default: str) -> Path:
+    """The file a URDF names, which must lie inside the object's own folder (no `..`, no absolute path)."""
+    path = (folder / (name or default)).resolve()
+    if not path.is_relative_to(folder.resolve()):
+        raise UserError(f"{folder / 'model.urdf'} names a file outside its folder: {name!r}")
+    return path
+
+
 def read_model(folder: Path) -> YcbModel:
+    """The object in `folder` as its model.urdf describes it; a broken URDF is a one-line error."""
+    urdf = folder / "model.urdf"
     try:
-        link = ET.parse(folder / "model.urdf").getroot().find("link")
-        inertial = link.find("inertial")
-        contact = link.find("contact")
+        link = ET.parse(urdf).getroot().find("link")
         coll = link.find("collision/geometry/mesh")
         vis = link.find("visual/geometry/mesh")
-    except (ET.ParseError, OSError, AttributeError) as e:
-        raise UserError(f"cannot read {folder / 'model.urdf'}: {e}") from None
+        collision = inside(folder, coll.get("filename") if coll is not None else None, "collision_vhacd.obj")
+        visual = inside(folder, vis.get("filename"), "") if vis is not None else None
+        inertial, contact = link.find("inertial"), link.find("contact")
 
-    def contact_value(tag: str, default: float) -> float:
-        node = contact.find(tag) if contact is not None else None
-        return float(node.get("value")) if node is not None else default
+        def contact_value(tag: str, default: float) -> float:
+            node = contact.find(tag) if contact is not None else None
+            return float(node.get("value")) if node is not None else default
 
-    collision = folder / (coll.get("filename") if coll is not None else "collision_vhacd.obj")
+        origin = inertial.find("origin")
+        values = {
+            "mass": float(inertial.find("mass").get("value")),
+            "inertial_position": _floats(origin.get("xyz") if origin is not None else None, (0.0, 0.0, 0.0)),
+            "lateral_friction": contact_value("lateral_friction", 1.0),
+            "rolling_friction": contact_value("rolling_friction", 0.0),
+            "scale": _floats(coll.get("scale") if coll is not None else None, (1.0, 1.0, 1.0)),
+        }
+    except (ET.ParseError, OSError) as e:
+        raise UserError(f"cannot read {urdf}: {e}".splitlines()[0]) from None
+    except (AttributeError, TypeError, ValueError) as e:
+        raise UserError(f"{urdf} is not a usable YCB object URDF (a link with inertial mass and meshes): {e}") from None
     if not collision.is_file():
         raise UserError(f"YCB object {folder.name} has no collision mesh ({collision.name})")
-    visual = folder / vis.get("filename") if vis is not None else None
     texture = folder / "texture_map.png"
     return YcbModel(
         name=folder.name,
-        mass=float(inertial.find("mass").get("value")),
-        inertial_position=_floats(
-            inertial.find("origin").get("xyz") if inertial.find("origin") is not None else None, (0.0, 0.0, 0.0)
-        ),
-        lateral_friction=contact_value("lateral_friction", 1.0),
-        rolling_friction=contact_value("rolling_friction", 0.0),
         collision_mesh=collision,
         visual_mesh=visual if visual is not None and visual.is_file() else None,
         texture=texture if texture.is_file() else None,
-        scale=_floats(coll.get("scale") if coll is not None else None, (1.0, 1.0, 1.0)),
+        **values,
     )
 
 
@@ -201,11 +214,17 @@ def _textured_mesh(src: Path, out: Path) -> None:
     atomic_write_bytes(out, ("\n".join(keep) + "\n").encode())
 
 
+def read_texture(path: Path) -> np.ndarray:
+    """A texture image (BGR); one that cannot be decoded is a one-line error naming it."""
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None or image.size == 0:
+        raise UserError(f"YCB texture {path} cannot be read as an image")
+    return image
+
+
 def _fallback_rgb(name: str, texture: Path | None) -> tuple[float, float, float]:
     if texture is not None:  # a texture without a mesh to map it: use its mean colour
-        small = cv2.resize(cv2.imread(str(texture), cv2.IMREAD_COLOR), (64, 64), interpolation=cv2.INTER_AREA).reshape(
-            -1, 3
-        )
+        small = cv2.resize(read_texture(texture), (64, 64), interpolation=cv2.INTER_AREA).reshape(-1, 3)
         lit = small[small.max(axis=1) > 40]  # texture atlases have black unused regions
         b, g, r = (lit if len(lit) else small).mean(0) / 255.0
         return (float(r), float(g), float(b))
@@ -237,7 +256,7 @@ def render_asset(model: YcbModel, cache: Path | None = None) -> RenderAsset:
     if textured:
         texture = folder / "texture.png"
         if not texture.exists():
-            img = cv2.imread(str(model.texture), cv2.IMREAD_COLOR)
+            img = read_texture(model.texture)
             ok, buf = cv2.imencode(".png", cv2.resize(img, (TEXTURE_SIZE, TEXTURE_SIZE), interpolation=cv2.INTER_AREA))
             atomic_write_bytes(texture, buf.tobytes())
         rgba = (1.0, 1.0, 1.0, 1.0)
