@@ -16,24 +16,37 @@ from flwr.app import ArrayRecord, ConfigRecord, Context, Message, MetricRecord, 
 from flwr.clientapp import ClientApp
 
 from client.round import RoundRequest, Site
+from client.secure import is_secure, secure_aggregation_mod, secure_train
 from client.timing import process_started_at
 from shared.weights import packed_record
 
-app = ClientApp()
+app = ClientApp(mods=[secure_aggregation_mod])
 
 
 @app.train()
 def train(msg: Message, context: Context) -> Message:
-    entered, start = time.time(), time.perf_counter()
-    node = dict(context.node_config)
-    if str(node.get("fault", "")) == "hang":  # test-only: a site that never answers
-        time.sleep(10**6)
+    """One round. Under secure aggregation (client/secure.py) the message is in the legacy FitIns
+    form SecAgg+ uses, and the reply in its FitRes form, of which only the masked sum is seen."""
+    if is_secure(msg):
+        return secure_train(msg, context, run_round)
     request = RoundRequest(
-        node=node,
+        node=dict(context.node_config),
         config=dict(cast(ConfigRecord, msg.content["config"])),
         packed={k: v.numpy() for k, v in cast(ArrayRecord, msg.content["arrays"]).items()},
         node_id=context.node_id,
     )
+    packed, metrics = run_round(request)
+    return Message(
+        content=RecordDict({"arrays": packed_record(packed), "metrics": MetricRecord(metrics)}), reply_to=msg
+    )
+
+
+def run_round(request: RoundRequest) -> tuple[dict, dict]:
+    """The site's round (in its worker, or here): (its new packed weights, the metrics of its reply)."""
+    entered, start = time.time(), time.perf_counter()
+    node = request.node
+    if str(node.get("fault", "")) == "hang":  # test-only: a site that never answers
+        time.sleep(10**6)
     worker = str(node.get("worker", ""))
     if worker:
         from client.worker import call_worker
@@ -41,15 +54,13 @@ def train(msg: Message, context: Context) -> Message:
         reply = call_worker(worker, request)
     else:
         reply = Site().run(request)
-    metrics = MetricRecord(
-        {
-            **reply.metrics,
-            "worker": int(bool(worker)),
-            "client-seconds": time.perf_counter() - start,
-            # wall-clock stamps for the round-overhead breakdown (tests/bench/bench_federation.py)
-            "process-started-at": process_started_at(),
-            "entered-at": entered,
-            "left-at": time.time(),
-        }
-    )
-    return Message(content=RecordDict({"arrays": packed_record(reply.packed), "metrics": metrics}), reply_to=msg)
+    metrics = {
+        **reply.metrics,
+        "worker": int(bool(worker)),
+        "client-seconds": time.perf_counter() - start,
+        # wall-clock stamps for the round-overhead breakdown (tests/bench/bench_federation.py)
+        "process-started-at": process_started_at(),
+        "entered-at": entered,
+        "left-at": time.time(),
+    }
+    return reply.packed, metrics

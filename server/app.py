@@ -20,6 +20,7 @@ from flwr.serverapp.strategy import FedAvg
 
 from server.aggregation import Aggregator
 from server.grid import PollingGrid
+from server.secure import SecureFedAvg, run_secure
 from server.validation import reply_problem, site_metrics
 from shared.federation import Aggregation
 from shared.weights import Layout, array_record
@@ -143,6 +144,32 @@ def aggregation_settings(cfg) -> Aggregation:
         screen_distance=float(cfg["screen-distance"]),
         malicious_sites=int(cfg["malicious-sites"]),
         trim_fraction=float(cfg["trim-fraction"]),
+        secure_aggregation=bool(cfg.get("secure-aggregation", False)),
+    )
+
+
+def build_strategy(cfg, settings: Aggregation, layout: Layout, state: dict, round_config: dict):
+    """The plain path's checked FedAvg (or robust aggregator), or SecAgg+'s legacy FedAvg. After the
+    start, a round needs only min-clients sites: a site that drops out does not stall the run."""
+    least = int(cfg["min-clients"])
+    if settings.secure_aggregation:
+        return SecureFedAvg(
+            layout,
+            layout.pack(state),
+            round_config,
+            settings.expected_examples,
+            fraction_fit=1.0,
+            fraction_evaluate=0.0,
+            min_fit_clients=least,
+            min_available_clients=least,
+        )
+    return CheckedFedAvg(
+        layout,
+        Aggregator(settings),
+        fraction_train=1.0,
+        fraction_evaluate=0.0,
+        min_train_nodes=least,
+        min_available_nodes=least,
     )
 
 
@@ -186,17 +213,16 @@ def main(grid: Grid, context: Context) -> None:
     rounds = int(cfg["rounds"])
     state, provenance = initial_state(cfg, preset)
     layout = Layout.of(state)
-    initial = array_record(layout, state)
     nodes = wait_for_sites(grid, int(cfg["clients"]), float(cfg["round-timeout"]))
-    # after the start, a round needs only min-clients sites: a site that drops out does not stall the run
-    strategy = CheckedFedAvg(
-        layout,
-        Aggregator(aggregation_settings(cfg)),
-        fraction_train=1.0,
-        fraction_evaluate=0.0,
-        min_train_nodes=int(cfg["min-clients"]),
-        min_available_nodes=int(cfg["min-clients"]),
-    )
+    settings = aggregation_settings(cfg)
+    round_config: dict[str, int | str] = {
+        "preset": preset.name,
+        "rounds": rounds,
+        "round-offset": offset,
+        "views": int(cfg["views"]),
+        "seed": int(cfg["seed"]),
+    }
+    strategy = build_strategy(cfg, settings, layout, state, round_config)
     strategy.site_indices = {node: i for i, node in enumerate(sorted(nodes))}
     book = RoundLog(
         run_dir,
@@ -208,20 +234,16 @@ def main(grid: Grid, context: Context) -> None:
         views=int(cfg["views"]),
         provenance=provenance,
     )
-    strategy.start(
-        grid=PollingGrid(grid),
-        initial_arrays=initial,
-        num_rounds=rounds - offset,
-        timeout=float(cfg["round-timeout"]),
-        train_config=ConfigRecord(
-            {
-                "preset": preset.name,
-                "rounds": rounds,
-                "round-offset": offset,
-                "views": int(cfg["views"]),
-                "seed": int(cfg["seed"]),
-            }
-        ),
-        evaluate_fn=book.after_round,
-    )
+    if isinstance(strategy, SecureFedAvg):
+        strategy.after_round = book.after_round
+        run_secure(PollingGrid(grid), context, strategy, rounds - offset, float(cfg["round-timeout"]))
+    else:
+        strategy.start(
+            grid=PollingGrid(grid),
+            initial_arrays=array_record(layout, state),
+            num_rounds=rounds - offset,
+            timeout=float(cfg["round-timeout"]),
+            train_config=ConfigRecord(dict(round_config)),
+            evaluate_fn=book.after_round,
+        )
     atomic_write_json(run_dir / "finished.json", {"rounds": rounds})

@@ -159,6 +159,7 @@ def new_settings(args) -> tuple[Path, dict]:
         "screen-distance": float(fed.aggregation.screen_distance),
         "malicious-sites": fed.aggregation.malicious_sites,
         "trim-fraction": float(fed.aggregation.trim_fraction),
+        "secure-aggregation": fed.aggregation.secure_aggregation,
     }
 
 

@@ -64,6 +64,7 @@ class RoundLog:
             "bytes_received": info.get("received_bytes", 0),
             "started_at": info.get("started"),
             "replies_at": info.get("replies_at"),
+            **({"secure": True} if info.get("secure") else {}),  # SecAgg+: the server saw only the sum
         }
         if self.eval_data and self.eval_every and server_round > 0 and global_round % self.eval_every == 0:
             line["nvs"] = self._evaluate(state)

@@ -29,6 +29,7 @@ SITE_METRICS = frozenset(
         "process-started-at",
         "entered-at",
         "left-at",
+        "secure",  # the reply went through SecAgg+ (client/secure.py)
     }
 )
 

@@ -28,6 +28,7 @@ class Aggregation:
     screen_distance: float = 10.0  # reject updates this x farther from the global model than the median (0: off)
     malicious_sites: int = 0  # f, for krum, multi-krum and bulyan
     trim_fraction: float = 0.2  # cut from each end by trimmed-mean
+    secure_aggregation: bool = False  # SecAgg+: the server sees only the sum (server/secure.py)
 
     def problem(self, min_clients: int) -> str | None:
         """Why these settings cannot run with rounds of `min_clients` or more replies (None if they can)."""
@@ -39,6 +40,8 @@ class Aggregation:
                 return f"{name} must be 0 (off) or a finite number >= 1, got {value!r}"
         if self.expected_examples < 0 or self.malicious_sites < 0:
             return "expected_examples and malicious_sites must be >= 0"
+        if self.secure_aggregation and self.method != "fedavg":
+            return f"secure_aggregation hides each site's update, so it cannot run {self.method!r}: use fedavg"
         if not 0 <= self.trim_fraction < 0.5:
             return f"trim_fraction must be in [0, 0.5), got {self.trim_fraction!r}"
         need = {"krum": 2 * self.malicious_sites + 3, "multi-krum": 2 * self.malicious_sites + 3}
@@ -123,6 +126,8 @@ def load_federation(path: Path, **overrides) -> Federation:
         "malicious_sites": int,
         "trim_fraction": numbers,
     }
+    if "secure_aggregation" in raw and not isinstance(raw["secure_aggregation"], bool):
+        raise UserError(f"{path}: secure_aggregation must be true or false, got {raw['secure_aggregation']!r}")
     for key, kind in {**types, **optional}.items():
         if key in raw and (not isinstance(raw[key], kind) or isinstance(raw[key], bool)):
             raise UserError(f"{path}: {key} must be {getattr(kind, '__name__', 'a number')}, got {raw[key]!r}")

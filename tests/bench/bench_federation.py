@@ -27,10 +27,16 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def federate(tmp: Path, preset: str, rounds: int) -> list[dict]:
+def federate(tmp: Path, preset: str, rounds: int, extra: str = "") -> list[dict]:
+    """A two-site federation of `rounds` rounds (federation-file lines `extra` added): its metrics lines
+    after round 0."""
+    if extra:  # beside the plain run's files
+        tmp = tmp / extra.split("=")[0].strip()
+        tmp.mkdir(parents=True, exist_ok=True)
     fed = tmp / f"{preset}.toml"
     fed.write_text(
         f'preset = "{preset}"\nrounds = {rounds}\nclients = 2\nmin_clients = 2\nround_timeout = 3600\neval_every = 0\n'
+        + extra
     )
     port = free_port()
     sites = [tmp / f"{preset}-site{k}" for k in range(2)]
@@ -184,3 +190,31 @@ def step_rate(tmp: Path, preset: str, lines: list[dict]) -> str:
             f"| {preset} | {in_round:.3f} | {alone:.3f} | {in_round / alone:.2f} |",
         ]
     )
+
+
+def test_secure_aggregation_cost(tmp_path):
+    """SecAgg+ (server/secure.py) against the plain FedAvg round, same sites, same data, one run:
+    seconds per round after the first (a round's wall, from the server's configure to its
+    aggregate; the first round includes rendering-free set-up and the sites' first model build)."""
+    import statistics
+
+    plain = federate(tmp_path, "tiny", 4)
+    secure = federate(tmp_path, "tiny", 4, "secure_aggregation = true\n")
+    per = {
+        name: statistics.median(ln["round_seconds"] for ln in lines[1:])
+        for name, lines in (("plain", plain), ("secure", secure))
+    }
+    table = "\n".join(
+        [
+            "\n### tiny: secure aggregation (SecAgg+) against plain FedAvg, 2 sites, median of rounds 2-4",
+            "| aggregation | round s | ratio |",
+            "|---|---:|---:|",
+            f"| plain FedAvg | {per['plain']:.1f} | 1.00 |",
+            f"| SecAgg+ | {per['secure']:.1f} | {per['secure'] / per['plain']:.2f} |",
+        ]
+    )
+    print(table)
+    OUT.mkdir(parents=True, exist_ok=True)
+    with open(OUT / "federation.md", "a") as f:
+        f.write(table + "\n")
+    assert all(ln.get("secure") for ln in secure) and not any(ln.get("secure") for ln in plain)

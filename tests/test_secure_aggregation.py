@@ -1,0 +1,115 @@
+"""Secure aggregation end to end at tiny through Flower's engine (issue 17): two sites, SecAgg+,
+`secure_aggregation = true`. The server's strategy only ever receives the one unmasked sum (it
+refuses to go on otherwise: server/secure.py), and that sum is the mean of what the sites trained,
+to SecAgg+'s quantisation."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from safetensors.numpy import load_file
+from test_federation_e2e import start_clients, stop
+
+from shared.errors import UserError
+from shared.federation import load_federation
+from shared.transport import spare_loopback_port
+
+BIN = sys.executable.rsplit("/", 1)[0]
+QUANTUM = 16 / 2**22  # SecAgg+: [-8, 8] in 2**22 levels
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_secure_aggregation_two_sites_the_server_sees_only_the_sum(tmp_path):
+    port = spare_loopback_port()
+    fed = tmp_path / "secure.toml"
+    fed.write_text(
+        'preset = "tiny"\nrounds = 2\nclients = 2\nmin_clients = 2\nround_timeout = 600\neval_every = 0\n'
+        "secure_aggregation = true\n"
+    )
+    run_dir, record = tmp_path / "run", tmp_path / "updates"
+    server = subprocess.Popen(
+        [f"{BIN}/server", "--federation", str(fed), "--run-dir", str(run_dir), "--port", str(port)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    clients = start_clients(tmp_path, port, record=record, data_seeds=[0, 1])
+    try:
+        out, _ = server.communicate(timeout=840)
+    finally:
+        stop(clients)
+    (tmp_path / "server.out").write_text(out)
+    assert server.returncode == 0, out[-4000:]
+    assert "Secure aggregation completed" in out
+    lines = [json.loads(s) for s in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    assert [ln["round"] for ln in lines] == [0, 1, 2] and all(ln["secure"] for ln in lines[1:])
+    for ln in lines[1:]:
+        assert [c["status"] for c in ln["clients"]] == ["accepted", "accepted"]
+        assert all(c["metrics"]["secure"] == 1 and c["weight"] == 1 for c in ln["clients"])
+    start = load_file(run_dir / "rounds" / "round-0000.safetensors")
+    for r in (1, 2):
+        sent = [load_file(p) for p in sorted(record.glob(f"round-{r:04d}-*.safetensors"))]
+        got = load_file(run_dir / "rounds" / f"round-{r:04d}.safetensors")
+        assert len(sent) == 2
+        for key, value in got.items():
+            if np.issubdtype(value.dtype, np.floating):
+                mean = (sent[0][key].astype(np.float64) + sent[1][key]) / 2
+                assert np.abs(value - mean).max() <= 2 * QUANTUM, key
+                assert not np.array_equal(value, sent[0][key]) or np.array_equal(sent[0][key], sent[1][key])
+            else:
+                assert np.array_equal(value, start[key]), key  # integer buffers stay the server's
+
+
+def test_secure_aggregation_refuses_robust_aggregators(tmp_path):
+    path = tmp_path / "f.toml"
+    path.write_text(
+        'preset="tiny"\nrounds=2\nclients=2\nmin_clients=2\nround_timeout=10\neval_every=1\n'
+        'secure_aggregation=true\naggregation="median"\n'
+    )
+    with pytest.raises(UserError, match="secure_aggregation hides each site's update"):
+        load_federation(path)
+    path.write_text(
+        'preset="tiny"\nrounds=2\nclients=2\nmin_clients=2\nround_timeout=10\neval_every=1\nsecure_aggregation=1\n'
+    )
+    with pytest.raises(UserError, match="secure_aggregation must be true or false"):
+        load_federation(path)
+
+
+def secure_strategy():
+    from server.secure import SecureFedAvg
+    from shared.weights import Layout
+
+    state = {"w": np.zeros((2, 3), np.float32), "n": np.zeros((), np.int64)}
+    layout = Layout.of(state)
+    return SecureFedAvg(layout, layout.pack(state), {"preset": "tiny"}, 0, min_fit_clients=1, min_available_clients=1)
+
+
+def fit(value: float, loss: float = 0.1):
+    from flwr.common import Code, FitRes, Status, ndarrays_to_parameters
+
+    return FitRes(Status(Code.OK, ""), ndarrays_to_parameters([np.full(6, value, np.float64)]), 1, {"loss": loss})
+
+
+def test_secure_aggregation_strategy_refuses_to_see_two_different_updates():
+    from types import SimpleNamespace
+
+    s = secure_strategy()
+    a, b = SimpleNamespace(node_id=1), SimpleNamespace(node_id=2)
+    params, metrics = s.aggregate_fit(1, [(a, fit(0.5, 0.1)), (b, fit(0.5, 0.3))], [])
+    assert metrics["loss"] == pytest.approx(0.2) and s.rounds[1]["secure"]
+    packed = s.packed(params)
+    assert packed["float32"].dtype == np.float32 and np.allclose(packed["float32"], 0.5)  # cast back from float64
+    with pytest.raises(RuntimeError, match="saw 2 different update vectors"):
+        s.aggregate_fit(2, [(a, fit(0.5)), (b, fit(0.7))], [])
+
+
+def test_secure_aggregation_a_halted_round_fails_the_run():
+    from flwr.common import ndarrays_to_parameters
+
+    s = secure_strategy()
+    s.evaluate(0, ndarrays_to_parameters([np.zeros(6, np.float32)]))  # round 0: the initial weights
+    with pytest.raises(RuntimeError, match="round 1: secure aggregation halted"):
+        s.evaluate(1, ndarrays_to_parameters([np.zeros(6, np.float32)]))
