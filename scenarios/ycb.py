@@ -124,10 +124,6 @@ class YcbModel:
     scale: tuple[float, float, float]
 
 
-def _floats(text: str | None, default: tuple[float, ...]) -> tuple[float, ...]:
-    return tuple(float(v) for v in text.split()) if text else default
-
-
 def inside(folder: Path, name: str | None, default: str) -> Path:
     """The file a URDF names, which must lie inside the object's own folder (no `..`, no absolute path)."""
     path = (folder / (name or default)).resolve()
@@ -136,42 +132,60 @@ def inside(folder: Path, name: str | None, default: str) -> Path:
     return path
 
 
+def _child(node: ET.Element | None, path: str, urdf: Path) -> ET.Element:
+    found = node.find(path) if node is not None else None
+    if found is None:
+        raise UserError(f"{urdf} is not a usable YCB object URDF: it has no <{path}>")
+    return found
+
+
+def _value(node: ET.Element | None, default: float, urdf: Path) -> float:
+    """The `value` attribute of `node` as a number (`default` when there is no node)."""
+    if node is None:
+        return default
+    try:
+        return float(node.get("value", ""))
+    except ValueError:
+        raise UserError(f"{urdf} is not a usable YCB object URDF: <{node.tag}> value {node.get('value')!r}") from None
+
+
+def _vector(text: str | None, default: tuple[float, float, float], urdf: Path) -> tuple[float, float, float]:
+    if not text:
+        return default
+    try:
+        x, y, z = (float(v) for v in text.split())
+    except ValueError:
+        raise UserError(f"{urdf} is not a usable YCB object URDF: {text!r} is not three numbers") from None
+    return (x, y, z)
+
+
 def read_model(folder: Path) -> YcbModel:
     """The object in `folder` as its model.urdf describes it; a broken URDF is a one-line error."""
     urdf = folder / "model.urdf"
     try:
         link = ET.parse(urdf).getroot().find("link")
-        coll = link.find("collision/geometry/mesh")
-        vis = link.find("visual/geometry/mesh")
-        collision = inside(folder, coll.get("filename") if coll is not None else None, "collision_vhacd.obj")
-        visual = inside(folder, vis.get("filename"), "") if vis is not None else None
-        inertial, contact = link.find("inertial"), link.find("contact")
-
-        def contact_value(tag: str, default: float) -> float:
-            node = contact.find(tag) if contact is not None else None
-            return float(node.get("value")) if node is not None else default
-
-        origin = inertial.find("origin")
-        values = {
-            "mass": float(inertial.find("mass").get("value")),
-            "inertial_position": _floats(origin.get("xyz") if origin is not None else None, (0.0, 0.0, 0.0)),
-            "lateral_friction": contact_value("lateral_friction", 1.0),
-            "rolling_friction": contact_value("rolling_friction", 0.0),
-            "scale": _floats(coll.get("scale") if coll is not None else None, (1.0, 1.0, 1.0)),
-        }
     except (ET.ParseError, OSError) as e:
         raise UserError(f"cannot read {urdf}: {e}".splitlines()[0]) from None
-    except (AttributeError, TypeError, ValueError) as e:
-        raise UserError(f"{urdf} is not a usable YCB object URDF (a link with inertial mass and meshes): {e}") from None
+    coll = link.find("collision/geometry/mesh") if link is not None else None
+    vis = link.find("visual/geometry/mesh") if link is not None else None
+    inertial = _child(link, "inertial", urdf)
+    contact = link.find("contact") if link is not None else None
+    origin = inertial.find("origin")
+    collision = inside(folder, coll.get("filename") if coll is not None else None, "collision_vhacd.obj")
+    visual = inside(folder, vis.get("filename"), "") if vis is not None else None
     if not collision.is_file():
         raise UserError(f"YCB object {folder.name} has no collision mesh ({collision.name})")
     texture = folder / "texture_map.png"
     return YcbModel(
         name=folder.name,
+        mass=_value(_child(inertial, "mass", urdf), 0.0, urdf),
+        inertial_position=_vector(origin.get("xyz") if origin is not None else None, (0.0, 0.0, 0.0), urdf),
+        lateral_friction=_value(contact.find("lateral_friction") if contact is not None else None, 1.0, urdf),
+        rolling_friction=_value(contact.find("rolling_friction") if contact is not None else None, 0.0, urdf),
         collision_mesh=collision,
         visual_mesh=visual if visual is not None and visual.is_file() else None,
         texture=texture if texture.is_file() else None,
-        **values,
+        scale=_vector(coll.get("scale") if coll is not None else None, (1.0, 1.0, 1.0), urdf),
     )
 
 
@@ -253,7 +267,7 @@ def render_asset(model: YcbModel, cache: Path | None = None) -> RenderAsset:
     if model.visual_mesh is None:
         fallbacks.append("visual mesh missing: rendering the collision mesh")
     texture = None
-    if textured:
+    if model.visual_mesh is not None and model.texture is not None:  # textured
         texture = folder / "texture.png"
         if not texture.exists():
             img = read_texture(model.texture)
