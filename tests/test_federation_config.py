@@ -98,6 +98,8 @@ def test_a_saved_federation_reads_back_equal(tmp_path):
     robust = Aggregation("bulyan", weight_cap=2.0, expected_examples=5000, malicious_sites=1)
     fed = Federation("big", "small", 3, 8, 7, 900.0, 0, aggregation=robust)
     assert load_federation(save_federation(fed, tmp_path / "big.toml")) == fed
+    secure = Federation("secure", "tiny", 2, 2, 2, 60.0, 0, aggregation=Aggregation(secure_aggregation=True))
+    assert load_federation(save_federation(secure, tmp_path / "secure.toml")) == secure
     assert not list(tmp_path.glob(".*.tmp"))  # written under a temporary name, then renamed
 
 
