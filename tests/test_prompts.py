@@ -11,7 +11,10 @@ from shared.language.prompts import VERBS, Prompt, demonstration_prompts, draw_p
 
 def scene_record(scene: int = 0, objects: int = 4) -> dict:
     shapes, colours = list(PRISM_SHAPES), list(PALETTE)
-    objs = [{"shape": shapes[k % len(shapes)], "colour": colours[(3 * k) % len(colours)]} for k in range(objects)]
+    objs = [  # as scenarios write them
+        {"kind": "prism", "prism": {"shape": shapes[k % len(shapes)], "colour": colours[(3 * k) % len(colours)]}}
+        for k in range(objects)
+    ]
     return {"scene_index": scene, "objects": objs, "demos": [{"object": k} for k in range(objects)]}
 
 
@@ -52,6 +55,11 @@ def test_prompt_words_and_record_round_trip():
         "a",
         "a",
     ]
+
+
+def test_prompts_need_a_prism():
+    with pytest.raises(ValueError, match="prismatic"):
+        draw_prompt({"kind": "ycb", "name": "YcbBanana"}, 0, np.random.default_rng(0))
 
 
 def test_prompt_colours_are_the_palettes_names():

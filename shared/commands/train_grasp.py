@@ -14,7 +14,8 @@ def add_parser(sub) -> None:
         help="train a grasp value model on demonstrations",
         description="Train a grasp value model on datasets with demonstrations (prism-simple in the thesis). "
         "base: backbone from scratch, trained jointly; grasp: frozen --backbone, pose loss; "
-        "dgrasp: frozen --backbone, pose + trajectory loss.",
+        "dgrasp: frozen --backbone, pose + trajectory loss; clip: dgrasp's losses with a CLIP-conditioned "
+        "readout and a generated prompt per demonstration (--clip-model, 1 view).",
     )
     p.add_argument(
         "--data",
@@ -24,7 +25,9 @@ def add_parser(sub) -> None:
         metavar="F.mcap",
         help="training datasets with demonstrations (scenarios render)",
     )
-    p.add_argument("--variant", required=True, choices=("base", "grasp", "dgrasp"), help="which of the thesis's models")
+    p.add_argument(
+        "--variant", required=True, choices=("base", "grasp", "dgrasp", "clip"), help="which of the thesis's models"
+    )
     p.add_argument("--views", type=int, choices=(1, 3), default=1, help="source views per sample (default: 1)")
     p.add_argument("--backbone", type=Path, help="trained backbone (.safetensors) for grasp and dgrasp")
     p.add_argument("--preset", default="tiny", help="tiny, small or paper (default: tiny)")
@@ -37,6 +40,12 @@ def add_parser(sub) -> None:
         type=vit_weights_arg,
         metavar="FILE|HUB_ID",
         help="base variant: pretrained ViT (timm key names), a safetensors file or a hub id",
+    )
+    p.add_argument(
+        "--clip-model",
+        metavar="DIR|HUB_ID",
+        help="clip variant: CLIP (a Hugging Face CLIPModel directory, or a hub id fetched when online, "
+        "e.g. openai/clip-vit-base-patch32)",
     )
     p.set_defaults(run=run)
 
@@ -70,6 +79,7 @@ def run(args) -> int:
         resume=args.resume,
         seed=args.seed,
         vit_weights=args.vit_weights,
+        clip_model=args.clip_model,
     )
     print(f"train-grasp: grasp model written to {final}", file=sys.stderr)
     return 0

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-VARIANTS = ("base", "grasp", "dgrasp")
+VARIANTS = ("base", "grasp", "dgrasp", "clip")
 """base: backbone untrained, trained jointly with the readout, pose loss (thesis "base grasp").
 grasp: frozen pretrained backbone, readout only, pose loss ("mVNeRF grasp").
-dgrasp: frozen pretrained backbone, readout only, pose + trajectory loss ("mVNeRF dGrasp")."""
+dgrasp: frozen pretrained backbone, readout only, pose + trajectory loss ("mVNeRF dGrasp").
+clip: dgrasp's losses with the CLIP readout and a prompt per demonstration (thesis 5.2), 1 view."""
 
 
 @dataclass(frozen=True)

@@ -17,7 +17,9 @@ from torch import nn
 from shared.checkpoint import load_checkpoint, save_checkpoint
 from shared.config.nerf import NerfConfig
 from shared.errors import UserError
+from shared.grasp.clip_readout import ClipGraspValueReadout, ClipReadoutConfig
 from shared.grasp.embedding import support_embeddings
+from shared.grasp.language import LanguageInputs, tcp_image_vectors
 from shared.grasp.readout import GraspValueReadout, ReadoutConfig
 from shared.grasp.spd import SupportPoseGeometry
 from shared.nerf.field import SourceViews
@@ -28,7 +30,12 @@ KIND = "grasp-value-model"
 
 class GraspValueModel(nn.Module):
     def __init__(
-        self, backbone: MVNeRF, readout: GraspValueReadout, geometry: SupportPoseGeometry, views: int, variant: str
+        self,
+        backbone: MVNeRF,
+        readout: GraspValueReadout | ClipGraspValueReadout,
+        geometry: SupportPoseGeometry,
+        views: int,
+        variant: str,
     ):
         super().__init__()
         self.backbone, self.readout, self.geometry = backbone, readout, geometry
@@ -41,11 +48,18 @@ class GraspValueModel(nn.Module):
         variant: str,
         geometry: SupportPoseGeometry | None = None,
         readout_cfg: ReadoutConfig | None = None,
+        clip_dim: int = 512,
     ) -> GraspValueModel:
+        """A new model; the `clip` variant's readout is the CLIP readout for CLIP vectors of `clip_dim`."""
         from shared.geometry.gripper import GripperConfig
 
         geometry = geometry or SupportPoseGeometry.for_gripper(GripperConfig())
-        readout = GraspValueReadout(readout_cfg or ReadoutConfig(), backbone.cfg.field.width)
+        width = backbone.cfg.field.width
+        readout: GraspValueReadout | ClipGraspValueReadout
+        if variant == "clip":
+            readout = ClipGraspValueReadout(ClipReadoutConfig(readout_cfg or ReadoutConfig(), clip_dim=clip_dim), width)
+        else:
+            readout = GraspValueReadout(readout_cfg or ReadoutConfig(), width)
         return GraspValueModel(backbone, readout, geometry, views, variant)
 
     @property
@@ -68,10 +82,20 @@ class GraspValueModel(nn.Module):
         return support_embeddings(self.backbone, sources, position, quaternion, self.geometry, chunk=chunk)
 
     def values(
-        self, sources: SourceViews, position: torch.Tensor, quaternion: torch.Tensor, chunk: int | None = None
+        self,
+        sources: SourceViews,
+        position: torch.Tensor,
+        quaternion: torch.Tensor,
+        chunk: int | None = None,
+        language: LanguageInputs | None = None,
     ) -> torch.Tensor:
-        """Q for (B, N) candidate poses -> (B, N)."""
-        return self.readout(self.embeddings(sources, position, quaternion, chunk))
+        """Q for (B, N) candidate poses -> (B, N); the clip variant needs the prompt's `language` inputs."""
+        emb = self.embeddings(sources, position, quaternion, chunk)
+        if self.variant != "clip":
+            return self.readout(emb)
+        if language is None:
+            raise ValueError("the clip variant's values need a prompt (LanguageInputs)")
+        return self.readout(emb, tcp_image_vectors(language, position), language.text[:, None, :])
 
     def sidecar(self) -> dict[str, Any]:
         return {
@@ -103,7 +127,7 @@ def load_grasp_model(path: Path, device: torch.device | str = "cpu") -> tuple[Gr
         backbone = MVNeRF(NerfConfig.from_dict(sidecar["nerf"]))
         backbone.load_state_dict({k[9:]: v for k, v in tensors.items() if k.startswith("backbone.")}, strict=True)
         geometry = SupportPoseGeometry(**sidecar["geometry"])
-        readout = GraspValueReadout(ReadoutConfig(**sidecar["readout"]), backbone.cfg.field.width)
+        readout = readout_from_sidecar(sidecar, backbone.cfg.field.width)
         readout.load_state_dict({k[8:]: v for k, v in tensors.items() if k.startswith("readout.")}, strict=True)
     except (KeyError, TypeError, RuntimeError, ValueError) as e:
         raise UserError(
@@ -113,6 +137,13 @@ def load_grasp_model(path: Path, device: torch.device | str = "cpu") -> tuple[Gr
     model.freeze_backbone()
     model.readout.eval()
     return model.to(device), sidecar
+
+
+def readout_from_sidecar(sidecar: dict[str, Any], width: int) -> GraspValueReadout | ClipGraspValueReadout:
+    if sidecar.get("variant") == "clip":
+        spec = dict(sidecar["readout"])
+        return ClipGraspValueReadout(ClipReadoutConfig(readout=ReadoutConfig(**spec.pop("readout")), **spec), width)
+    return GraspValueReadout(ReadoutConfig(**sidecar["readout"]), width)
 
 
 def observation_value_fn(

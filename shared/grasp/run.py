@@ -17,6 +17,7 @@ import torch
 from shared.config.grasp import VARIANTS, GraspTrainConfig
 from shared.dataset.reader import fingerprint
 from shared.errors import UserError
+from shared.files import atomic_write_json
 from shared.grasp.data import GraspSampleDataset
 from shared.grasp.model import GraspValueModel, load_grasp_model, save_grasp_model
 from shared.grasp.train import make_optimizer, training_step
@@ -31,7 +32,13 @@ log = logging.getLogger(__name__)
 
 
 def _initial_model(
-    variant: str, views: int, preset: Preset, backbone: Path | None, vit_weights: Path | None, seed: int
+    variant: str,
+    views: int,
+    preset: Preset,
+    backbone: Path | None,
+    vit_weights: Path | None,
+    seed: int,
+    clip_dim: int = 512,
 ) -> tuple[GraspValueModel, dict]:
     if variant == "base":
         net, report = build_model(preset, vit_weights, seed)
@@ -50,7 +57,7 @@ def _initial_model(
         }
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed + 1)
-        model = GraspValueModel.create(net, views, variant)
+        model = GraspValueModel.create(net, views, variant, clip_dim=clip_dim)
     if model.frozen_backbone:
         model.freeze_backbone()
     return model, info
@@ -82,22 +89,37 @@ def train_grasp_run(
     resume: bool = False,
     seed: int = 0,
     vit_weights: Path | None = None,
+    clip_model: str | None = None,
     device: torch.device | None = None,
 ) -> Path:
-    """Train (or resume) a grasp value model; returns the final model file."""
+    """Train (or resume) a grasp value model; returns the final model file. The clip variant needs
+    `clip_model` (a CLIPModel directory or hub id: shared.language.clip.load_clip)."""
     if variant not in VARIANTS:
         raise UserError(f"unknown variant {variant!r}; valid: {', '.join(VARIANTS)}")
+    if (variant == "clip") != (clip_model is not None):
+        raise UserError("--clip-model goes with --variant clip, and --variant clip needs it")
     device = device or default_device()
     cfg = preset.grasp
-    dataset = GraspSampleDataset(data, views, seed)
+    clip = None
+    if clip_model is not None:
+        from shared.language.clip import load_clip
+
+        clip = load_clip(clip_model, device)
+    dataset = GraspSampleDataset(data, views, seed, clip=clip)
     fingerprints = [fingerprint(p) for p in data]
     fresh = _run_settings(preset, cfg, variant, views, seed, data, fingerprints, steps, backbone, vit_weights)
-    matching = ("data_fingerprints", "views", "preset", "variant")
+    fresh["clip_model"] = clip.source if clip else None
+    matching = ("data_fingerprints", "views", "preset", "variant", "clip_model")
     config = start_or_resume(run_dir, resume, fresh, matching, "data, --views, --preset or --variant")
     total, seed = config["total_steps"], config["seed"]
     dataset.seed = seed
     stored = {k: Path(config[k]) if config[k] else None for k in ("backbone", "vit_weights")}
-    model, info = _initial_model(variant, views, preset, stored["backbone"], stored["vit_weights"], seed)
+    model, info = _initial_model(
+        variant, views, preset, stored["backbone"], stored["vit_weights"], seed, clip.dim if clip else 512
+    )
+    if clip is not None:
+        info["clip_model"] = clip.source
+        atomic_write_json(run_dir / "prompts.json", {"seed": seed, "scenes": dataset.prompts()})
     model.to(device)
     optimizer = make_optimizer(model, cfg)
     checkpoints = _GraspCheckpoints(

@@ -15,11 +15,13 @@ import torch
 
 from shared.config.grasp import GraspTrainConfig
 from shared.geometry.workspace import Workspace
+from shared.grasp.embedding import NUM_ACTIVATIONS
 from shared.grasp.gradients import (
     embedding_jacobian,
     naive_value_and_pose_gradient,
     value_and_pose_gradient,
 )
+from shared.grasp.language import FusedReadout, LanguageInputs, fused, tcp_image_vectors
 from shared.grasp.losses import (
     pose_loss,
     pose_negatives,
@@ -51,23 +53,33 @@ def grasp_losses(
     """The losses of one batch (tensors on the model's device); `loss` is what to minimise."""
     with torch.set_grad_enabled(torch.is_grad_enabled() and not model.frozen_backbone):
         sources = model.encode(batch["images"], batch["K"], batch["camera_from_world"])
+    language = batch_language(batch) if model.variant == "clip" else None
     grasp = batch["grasp"]
     pos, quat = grasp[:, :3], grasp[:, 3:]
     neg_pos, neg_quat = pose_negatives(pos, quat, box, cfg.negatives, cfg.near_negatives, generator=generator)
-    values = model.values(sources, torch.cat([pos[:, None], neg_pos], 1), torch.cat([quat[:, None], neg_quat], 1))
+    cand_pos, cand_quat = [pos[:, None], neg_pos], [quat[:, None], neg_quat]
+    if language is not None:  # the prompt's object is the positive; the other objects' grasps are negatives
+        cand_pos.append(batch["others"][..., :3])
+        cand_quat.append(batch["others"][..., 3:])
+    values = model.values(sources, torch.cat(cand_pos, 1), torch.cat(cand_quat, 1), language=language)
+    if language is not None:
+        hidden = torch.cat(
+            [torch.ones_like(values[:, : -batch["others"].shape[1]], dtype=torch.bool), batch["others_mask"]], 1
+        )
+        values = values.masked_fill(~hidden, float("-inf"))
     out = {"pose_loss": pose_loss(values)}
     out["positive_probability"] = torch.softmax(values.detach(), 1)[:, 0].mean()
     loss = out["pose_loss"]
-    if model.variant == "dgrasp":
+    if model.variant in ("dgrasp", "clip"):
         window, following = batch["window"], batch["window_next"]
         near = trajectory_samples(window, following, cfg.perturbations, generator=generator)  # (B, 6, n, ...)
         B = window.shape[0]
-        embed = lambda p, q: model.embeddings(sources, p, q)  # noqa: E731
+        embed, readout = pose_functions(model, sources, language)
         pos_r, quat_r = near.position.reshape(B, -1, 3), near.quaternion.reshape(B, -1, 4)
         if cfg.pose_gradient == "jacobian":
-            _, grad_pos, grad_quat = value_and_pose_gradient(model.readout, *embedding_jacobian(embed, pos_r, quat_r))
+            _, grad_pos, grad_quat = value_and_pose_gradient(readout, *embedding_jacobian(embed, pos_r, quat_r))
         else:
-            _, grad_pos, grad_quat = naive_value_and_pose_gradient(model.readout, embed, pos_r, quat_r)
+            _, grad_pos, grad_quat = naive_value_and_pose_gradient(readout, embed, pos_r, quat_r)
         out["trajectory_loss"] = trajectory_loss(
             grad_pos.reshape(near.step_position.shape),
             grad_quat.reshape(near.step_quaternion.shape),
@@ -79,6 +91,25 @@ def grasp_losses(
     return out
 
 
+def batch_language(batch: dict[str, torch.Tensor]) -> LanguageInputs:
+    """The clip variant's inputs from a batch (shared.grasp.data: the 1 source view's grid and calibration)."""
+    H, W = batch["images"].shape[-2:]
+    return LanguageInputs(batch["clip_grid"], batch["K"][:, 0], batch["camera_from_world"][:, 0], H, W, batch["text"])
+
+
+def pose_functions(model: GraspValueModel, sources, language: LanguageInputs | None):
+    """(embed_fn(position, quaternion), readout) for grad_a Q: the support-pose embeddings and the
+    readout, or for the clip variant [embeddings, TCP image vector] and the readout that splits them."""
+    if language is None:
+        return (lambda p, q: model.embeddings(sources, p, q)), model.readout
+    shape = (model.geometry.num_poses, NUM_ACTIVATIONS, model.backbone.cfg.field.width)
+
+    def embed(p: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+        return fused(model.embeddings(sources, p, q), tcp_image_vectors(language, p))
+
+    return embed, FusedReadout(model.readout, language.text, shape)
+
+
 def training_step(
     model: GraspValueModel,
     optimizer: torch.optim.Optimizer,
@@ -88,7 +119,7 @@ def training_step(
     device: torch.device,
 ) -> dict[str, float]:
     t0 = time.perf_counter()
-    batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+    batch = {k: v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
     model.readout.train()
     if not model.frozen_backbone:
         model.backbone.train()

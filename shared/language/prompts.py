@@ -63,7 +63,11 @@ class Prompt:
 
 
 def draw_prompt(obj: dict, object_index: int, rng: np.random.Generator) -> Prompt:
-    """A prompt for the object `obj` (a scene record's entry with "shape" and "colour")."""
+    """A prompt for the object `obj`: a scene record's prism entry (its "prism" holds "shape" and
+    "colour"; a bare {"shape", "colour"} also does). YCB objects have no colour word: not prompted."""
+    obj = obj.get("prism", obj)
+    if "shape" not in obj or "colour" not in obj:
+        raise ValueError("prompts name prismatic objects (their shape and colour); this object has neither")
     named_shape = rng.random() < P_SHAPE
     named_colour = bool(rng.random() < P_COLOUR_WITH_SHAPE) if named_shape else True
     verb = VERBS[int(rng.integers(len(VERBS)))]
