@@ -65,12 +65,18 @@ def test_clip_items_carry_prompt_grid_and_the_other_objects_grasps(datasets, tin
         GraspSampleDataset([datasets["prism-simple"]], num_views=3, seed=3, clip=clip)
 
 
-@pytest.mark.slow
-def test_clip_training_lowers_its_loss_and_the_model_reloads(datasets, backbone, tiny_clip, tmp_path):
-    run = tmp_path / "clip"
+@pytest.fixture(scope="module")
+def trained(datasets, backbone, tiny_clip, tmp_path_factory):
+    run = tmp_path_factory.mktemp("clip-run") / "clip"
     argv = ["train-grasp", "--data", str(datasets["prism-simple"]), "--variant", "clip", "--views", "1"]
     argv += ["--backbone", str(backbone), "--clip-model", str(tiny_clip), "--preset", "tiny", "--steps", "30"]
     assert fedgrasp([*argv, "--run-dir", str(run)]) == 0
+    return run
+
+
+@pytest.mark.slow
+def test_clip_training_lowers_its_loss_and_the_model_reloads(trained, datasets, tiny_clip):
+    run = trained
     lines = [json.loads(s) for s in (run / "metrics.jsonl").read_text().splitlines()]
     for key in ("pose_loss", "trajectory_loss"):
         assert np.mean([ln[key] for ln in lines[-2:]]) < np.mean([ln[key] for ln in lines[:2]]) - 0.02, key
@@ -94,3 +100,60 @@ def test_clip_training_lowers_its_loss_and_the_model_reloads(datasets, backbone,
         values.append(float(model.values(sources, pos, quat, language=lang)))
         assert tcp_image_vectors(lang, pos).shape == (1, 1, clip.dim)
     assert values[0] != values[1]
+
+
+FAST_POLICY = "candidates = 16\nsteps = 2\nbatch = 16\n"
+
+
+@pytest.mark.slow
+def test_clip_language_eval_end_to_end(trained, tmp_path, capsys):
+    policy = tmp_path / "fast.toml"
+    policy.write_text(FAST_POLICY)
+    out = tmp_path / "language.json"
+    argv = ["eval-grasp", "--language", "--grasp-model", str(trained / "model.safetensors"), "--scenes", "2"]
+    assert fedgrasp([*argv, "--repeats", "2", "--policy-config", str(policy), "--out", str(out)]) == 0
+    result = json.loads(out.read_text())
+    for who in ("clip", "random"):
+        assert set(result[who]) >= {"success", "colour", "shape", "both", "confusion", "prompts", "outcomes"}
+        assert len(result[who]["per_repeat"]) == 2
+        for attribute in ("shape", "colour"):
+            assert (tmp_path / f"language-{who}-{attribute}.png").stat().st_size > 0
+    assert result["random"]["success"]["mean"] == 1.0
+    captured = capsys.readouterr()
+    assert "eval-grasp --language: success" in captured.err
+    table = (tmp_path / "language.md").read_text()  # table 5.7, the thesis's numbers beside ours
+    assert "| CLIP policy | thesis | 0.933 | 0.614 | 0.772 | 0.578 |" in table and "| random | thesis | - |" in table
+    assert f"{result['clip']['both']['mean']:.3f}" in table and "### Table 5.7" in captured.out
+    # the grasp model must be a clip one
+    assert fedgrasp(["eval-grasp", "--language", "--out", str(tmp_path / "x.json")]) == 2
+
+
+@pytest.mark.slow
+def test_clip_plan_with_a_prompt(trained, datasets, tmp_path, capsys):
+    import cv2
+
+    from shared.dataset import DatasetReader
+    from shared.grasp.calibration import CameraCalibration, save_calibration
+
+    scene = DatasetReader(datasets["prism-simple"]).scene(0)
+    images, cams = [], []
+    for i, view in enumerate(scene.views):
+        path = tmp_path / f"cam{i}.png"
+        cv2.imwrite(str(path), cv2.cvtColor(view.rgb, cv2.COLOR_RGB2BGR))
+        images += ["--image", str(path)]
+        cams.append(CameraCalibration.from_geometry(path.name, view.intrinsics, view.world_from_camera))
+    save_calibration(tmp_path / "cams.json", cams)
+    policy = tmp_path / "fast.toml"
+    policy.write_text(FAST_POLICY)
+    base = ["plan", "--grasp-model", str(trained / "model.safetensors"), *images]
+    base += ["--calibration", str(tmp_path / "cams.json"), "--policy-config", str(policy), "--top", "3"]
+    poses = {}
+    for prompt in ("pick up the red L-shape", "take a blue cross"):
+        out = tmp_path / f"{prompt[-5:]}.json"
+        assert fedgrasp([*base, "--prompt", prompt, "--out", str(out)]) == 0
+        plan = json.loads(out.read_text())
+        assert plan["prompt"] == prompt and len(plan["grasps"]) == 3
+        poses[prompt] = plan["grasps"]
+    assert poses["pick up the red L-shape"] != poses["take a blue cross"]  # the prompt steers the values
+    assert fedgrasp([*base, "--out", str(tmp_path / "none.json")]) == 2
+    assert "a clip grasp model needs --prompt" in capsys.readouterr().err

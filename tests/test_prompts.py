@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from scenarios.prisms import PALETTE, PRISM_SHAPES
-from shared.language.prompts import VERBS, Prompt, demonstration_prompts, draw_prompt, indefinite_article
+from shared.language.prompts import VERBS, Prompt, demonstration_prompts, draw_prompt, indefinite_article, strip_article
 
 
 def scene_record(scene: int = 0, objects: int = 4) -> dict:
@@ -43,7 +43,8 @@ def test_prompts_are_deterministic_per_seed_scene_and_demonstration():
 
 def test_prompt_words_and_record_round_trip():
     p = Prompt(2, "pick up", "the", "red", "L-shape")
-    assert (p.text, p.query) == ("pick up the red L-shape", "pick up red L-shape")
+    assert (p.text, p.query) == ("pick up the red L-shape", "pick up red l-shape")
+    assert strip_article("Pick up  the Red L-shape") == p.query  # a user's prompt, as CLIP is given it
     q = Prompt(0, "take", "an", "orange", None)
     assert (q.text, q.query) == ("take an orange object", "take orange object")
     assert Prompt(1, "grasp", "a", None, "block-ring").text == "grasp a block ring"

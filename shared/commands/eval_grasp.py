@@ -58,6 +58,14 @@ def add_parser(sub) -> None:
     p.add_argument(
         "--record", type=Path, metavar="DIR", help="write one MCAP per episode (observations, candidates, outcomes)"
     )
+    p.add_argument(
+        "--language",
+        action="store_true",
+        help="thesis 5.2 (table 5.7): prism-simple scenes of 2-5 objects, each object prompted by colour and "
+        "shape in turn; success and colour/shape/both match of the nearest object, beside the random baseline "
+        "(a clip grasp model; confusion matrices as PNGs beside --out)",
+    )
+    p.add_argument("--clip-model", metavar="DIR|HUB_ID", help="--language: CLIP (default: the grasp model's own)")
     p.add_argument("--out", required=True, type=output_file, help="results JSON")
     p.set_defaults(run=run)
 
@@ -67,6 +75,8 @@ def run(args) -> int:
     from shared.evaluation.episode import evaluate_scenarios
     from shared.files import atomic_write_json
 
+    if args.language:
+        return _language(args)
     if (args.grasp_model is None) == (args.baseline is None):
         raise UserError("give either --grasp-model or --baseline")
     factory, preset, settings = _model_planner(args) if args.baseline is None else _baseline_planner(args)
@@ -128,3 +138,60 @@ def _baseline_planner(args):
     if args.policy_config:
         raise UserError("--policy-config is for the policy on a grasp model; a baseline has none")
     return baseline_factory(args.baseline), get_preset(args.preset or "tiny"), {"baseline": args.baseline}
+
+
+def _language(args) -> int:
+    """Table 5.7: the clip model and the random baseline on the same scenes and repeats."""
+    from shared.config.policy import load_policy_config
+    from shared.errors import UserError
+    from shared.evaluation.language import confusion_figure, evaluate_language
+    from shared.evaluation.planner import prompt_planner_factory
+    from shared.files import atomic_write_json
+    from shared.grasp.model import load_grasp_model
+    from shared.language.clip import load_clip
+    from shared.nerf.run import default_device
+    from shared.plots import save_figure
+    from shared.presets import get_preset
+
+    if args.grasp_model is None or args.baseline is not None:
+        raise UserError("--language evaluates a clip --grasp-model (the random baseline comes with it)")
+    model, sidecar = load_grasp_model(args.grasp_model, default_device())
+    if sidecar.get("variant") != "clip":
+        raise UserError(f"--language needs a clip grasp model; {args.grasp_model} is {sidecar.get('variant')!r}")
+    clip = load_clip(args.clip_model or sidecar.get("clip_model") or "", default_device())
+    preset = get_preset(args.preset or sidecar.get("preset", "tiny"))
+    cfg = load_policy_config(args.policy_config, preset.policy) if args.policy_config else preset.policy
+    size = {"width": preset.render.width, "height": preset.render.height, "renderer": args.renderer}
+    ours = evaluate_language(prompt_planner_factory(model, clip, cfg), args.scenes, args.repeats, args.seed, **size)
+    random = evaluate_language(None, args.scenes, args.repeats, args.seed, **size)
+    result = {
+        "clip": ours,
+        "random": random,
+        "settings": {
+            "grasp_model": str(args.grasp_model),
+            "clip_model": clip.source,
+            "policy": cfg.to_dict(),
+            "preset": preset.name,
+            "scenes": args.scenes,
+            "repeats": args.repeats,
+            "seed": args.seed,
+        },
+    }
+    atomic_write_json(args.out, result)
+    from shared.files import atomic_write_text
+    from shared.studies.report import language_table
+
+    table = language_table(result, args.out.name)
+    atomic_write_text(args.out.with_suffix(".md"), table + "\n")
+    print(table)
+    for who, res in (("clip", ours), ("random", random)):
+        for attribute in ("shape", "colour"):
+            fig = confusion_figure(res, attribute, f"{who}: {attribute}")
+            save_figure(fig, args.out.with_name(f"{args.out.stem}-{who}-{attribute}.png"))
+    line = ", ".join(f"{m} {ours[m]['mean']:.2f}" for m in ("success", "colour", "shape", "both"))
+    print(
+        f"eval-grasp --language: {line} (random: colour {random['colour']['mean']:.2f}, shape "
+        f"{random['shape']['mean']:.2f}, both {random['both']['mean']:.2f}) -> {args.out}",
+        file=sys.stderr,
+    )
+    return 0

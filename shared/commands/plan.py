@@ -41,6 +41,11 @@ def add_parser(sub) -> None:
         "--preset", default="paper", help="preset whose policy settings to use without --policy-config (default: paper)"
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the initial candidates (default: 0)")
+    p.add_argument(
+        "--prompt",
+        help='clip grasp models: the object to grasp, e.g. "pick up the red L-shape" (thesis 5.2)',
+    )
+    p.add_argument("--clip-model", metavar="DIR|HUB_ID", help="--prompt: CLIP (default: the grasp model's own)")
     p.add_argument("--out", required=True, type=output_file, help="poses JSON")
     p.set_defaults(run=run)
 
@@ -58,7 +63,10 @@ def run(args) -> int:
     cfg = load_policy_config(args.policy_config, base) if args.policy_config else base
     observation = load_observation(args.image, args.calibration)
     model, sidecar = load_grasp_model(args.grasp_model, default_device())
-    ranked = plan_grasps(model, observation.images, observation.K, observation.camera_from_world, cfg, args.seed)
+    language = _language(args, sidecar, observation)
+    ranked = plan_grasps(
+        model, observation.images, observation.K, observation.camera_from_world, cfg, args.seed, language=language
+    )
     atomic_write_json(
         args.out,
         {
@@ -69,9 +77,33 @@ def run(args) -> int:
             "policy": cfg.to_dict(),
             "policy_file": str(policy_path(args.policy_config)) if args.policy_config else None,
             "seed": args.seed,
+            "prompt": args.prompt,
             "grasps": grasps_json(ranked.top(args.top)),
         },
     )
     best = ranked.values[0].item()
     print(f"plan: {min(args.top, len(ranked))} poses (best value {best:.3f}) -> {args.out}", file=sys.stderr)
     return 0
+
+
+def _language(args, sidecar: dict, observation):
+    """The prompt's inputs for a clip model (None for the others); a prompt without one is an error."""
+    from shared.errors import UserError
+
+    clip_model = sidecar.get("variant") == "clip"
+    if clip_model != (args.prompt is not None):
+        raise UserError(
+            "a clip grasp model needs --prompt"
+            if clip_model
+            else "--prompt is for clip grasp models (train-grasp --variant clip)"
+        )
+    if not clip_model:
+        return None
+    from shared.grasp.language import observation_language
+    from shared.language.clip import load_clip
+    from shared.language.prompts import strip_article
+    from shared.nerf.run import default_device
+
+    clip = load_clip(args.clip_model or sidecar.get("clip_model") or "", default_device())
+    images, K, cfw = observation.images, observation.K, observation.camera_from_world
+    return observation_language(clip, images, K, cfw, strip_article(args.prompt))

@@ -11,6 +11,7 @@ from shared.evaluation.episode_types import PlannedGrasp, PlannerFactory
 from shared.geometry import Pose
 from shared.grasp.model import GraspValueModel
 from shared.grasp.planning import plan_grasps
+from shared.language.clip import Clip
 from shared.nerf.data import view_tensors
 
 
@@ -34,5 +35,22 @@ def model_planner_factory(model: GraspValueModel, cfg: PolicyConfig, keep: int =
             return planned_from_ranked(plan_grasps(model, t["images"], t["K"], t["camera_from_world"], cfg, seed), keep)
 
         return planner
+
+    return factory
+
+
+def prompt_planner_factory(model: GraspValueModel, clip: Clip, cfg: PolicyConfig):
+    """factory(seed) -> plan(views, prompt) -> Pose: the policy on a clip model's value for the prompt."""
+    from shared.grasp.language import observation_language
+
+    def factory(seed: int):
+        def plan(views, prompt) -> Pose:
+            t = view_tensors(views)
+            device = next(model.parameters()).device
+            lang = observation_language(clip, t["images"].to(device), t["K"], t["camera_from_world"], prompt.query)
+            ranked = plan_grasps(model, t["images"], t["K"], t["camera_from_world"], cfg, seed, language=lang)
+            return planned_from_ranked(ranked, 1).pose
+
+        return plan
 
     return factory

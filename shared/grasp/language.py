@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from shared.language.clip import sample_grid
+from shared.language.clip import Clip, sample_grid
 
 
 @dataclass
@@ -68,3 +68,14 @@ class FusedReadout(nn.Module):
 def fused(embeddings: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
     """[embeddings (..., P, A, W) flattened, image vector (..., D)] -> (..., P*A*W + D)."""
     return torch.cat([embeddings.flatten(-3), image], dim=-1)
+
+
+def observation_language(
+    clip: Clip, images: torch.Tensor, K: torch.Tensor, camera_from_world: torch.Tensor, query: str
+):
+    """The clip variant's inputs for one observation of V views (V, 3, H, W) and a prompt (without
+    its article): each view's patch grid, its calibration and the prompt's text vector."""
+    H, W = images.shape[-2:]
+    grid = clip.image_grid(images.to(next(clip.model.parameters()).device))
+    text = clip.text([query]).expand(images.shape[0], -1)
+    return LanguageInputs(grid, K, camera_from_world, H, W, text)

@@ -152,11 +152,13 @@ def observation_value_fn(
     K: torch.Tensor,
     camera_from_world: torch.Tensor,
     chunk: int | None = None,
+    language: LanguageInputs | None = None,
 ):
     """Q(o, ·) for one observation of V calibrated views (V, 3, H, W): value_fn(pos (n,3), quat (n,4)) -> (n,).
 
     The image features are computed here, once. A 1-view model given several views sums its
-    per-view values (thesis eq. 3.28); a 3-view model needs exactly three views.
+    per-view values (thesis eq. 3.28); a 3-view model needs exactly three views. The clip variant
+    needs the prompt's `language` inputs, one row per view (shared.grasp.language.observation_language).
     """
     V = images.shape[0]
     if model.views == 1:
@@ -171,7 +173,7 @@ def observation_value_fn(
 
     def value_fn(position: torch.Tensor, quaternion: torch.Tensor) -> torch.Tensor:
         values = model.values(
-            sources, position[None].expand(batch, -1, -1), quaternion[None].expand(batch, -1, -1), chunk
+            sources, position[None].expand(batch, -1, -1), quaternion[None].expand(batch, -1, -1), chunk, language
         )
         return values.sum(0)
 

@@ -10,6 +10,7 @@ import torch
 
 from shared.config.policy import PolicyConfig
 from shared.geometry.workspace import Workspace
+from shared.grasp.language import LanguageInputs
 from shared.grasp.model import GraspValueModel, observation_value_fn
 from shared.grasp.policy import RankedGrasps, optimise
 
@@ -24,13 +25,16 @@ def plan_grasps(
     box: Workspace = Workspace(),
     chunk: int | None = None,
     initial: tuple[torch.Tensor, torch.Tensor] | None = None,
+    language: LanguageInputs | None = None,
 ) -> RankedGrasps:
     """All candidates ranked by value, best first, for V views (V, 3, H, W) with K (V, 3, 3) and
     camera_from_world (V, 4, 4). Deterministic for a given seed. `initial`: the candidates to ascend
-    from instead of uniform ones (`policy.optimise`)."""
+    from instead of uniform ones (`policy.optimise`). `language`: the prompt, for the clip variant."""
     device = next(model.parameters()).device
     with torch.no_grad():
-        value_fn = observation_value_fn(model, images.to(device), K.to(device), camera_from_world.to(device), chunk)
+        images, K, camera_from_world = images.to(device), K.to(device), camera_from_world.to(device)
+        lang = language.to(device) if language is not None else None
+        value_fn = observation_value_fn(model, images, K, camera_from_world, chunk, lang)
     generator = torch.Generator().manual_seed(seed)
     return optimise(value_fn, box, cfg, generator=generator, device=device, initial=initial)
 

@@ -51,8 +51,9 @@ class Prompt:
 
     @property
     def query(self) -> str:
-        """What CLIP's text encoder is given: the sentence without its article."""
-        return f"{self.verb} {self.noun_phrase}"
+        """What CLIP's text encoder is given: the sentence without its article (as `strip_article`
+        makes a user's prompt)."""
+        return strip_article(self.text)
 
     def to_record(self) -> dict:
         return {**asdict(self), "text": self.text}
@@ -60,6 +61,11 @@ class Prompt:
     @classmethod
     def from_record(cls, rec: dict) -> Prompt:
         return cls(int(rec["object"]), str(rec["verb"]), str(rec["article"]), rec.get("colour"), rec.get("shape"))
+
+
+def strip_article(text: str) -> str:
+    """A user's prompt as CLIP is given it: lower case, single spaces, without "the", "a", "an"."""
+    return " ".join(w for w in text.lower().split() if w not in ("the", "a", "an"))
 
 
 def draw_prompt(obj: dict, object_index: int, rng: np.random.Generator) -> Prompt:

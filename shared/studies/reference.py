@@ -95,3 +95,9 @@ TUNED_POLICY = {
         ("dgrasp", 3): (1.00, 0.71, 1.00, 0.71, 0.85),
     },
 }
+
+# table 5.7: language-conditioned grasping (CLIP policy; random baseline, which is always "lifted")
+LANGUAGE: dict[str, dict[str, float | None]] = {
+    "clip": {"success": 0.933, "colour": 0.614, "shape": 0.772, "both": 0.578},
+    "random": {"success": None, "colour": 0.472, "shape": 0.547, "both": 0.372},
+}

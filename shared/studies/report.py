@@ -207,3 +207,29 @@ def tables_text(run_dir: Path) -> str:
     start = text.find("## Results")
     ends = [i for i in (text.find("## Pictures", start), text.find("## Wall time", start)) if i > 0]
     return text[start : min(ends) if ends else None].strip()
+
+
+def language_table(result: dict, source: str) -> str:
+    """Table 5.7 (thesis 5.2.3) from an `eval-grasp --language` result, the thesis's numbers beside ours."""
+    from shared.studies.reference import LANGUAGE
+
+    cols = ("success", "colour", "shape", "both")
+    rows = ["| policy | source | success | colour | shape | both |", "|---|---|---:|---:|---:|---:|"]
+    for who, name in (("clip", "CLIP policy"), ("random", "random")):
+        cells = [f"{result[who][c]['mean']:.3f} ± {result[who][c]['std']:.3f}" for c in cols]
+        if who == "random":
+            cells[0] = "-"  # counted as lifted by definition
+        rows.append(f"| {name} | ours | " + " | ".join(cells) + " |")
+        ref = [f"{v:.3f}" if (v := LANGUAGE[who][c]) is not None else "-" for c in cols]
+        rows.append(f"| {name} | thesis | " + " | ".join(ref) + " |")
+    scale = result["settings"]
+    return "\n".join(
+        [
+            "### Table 5.7: language-conditioned grasping (success: lifted; the rest: the nearest object matches)",
+            "",
+            *rows,
+            "",
+            f"Ours from: `{source}` ({scale['scenes']} scenes x {scale['repeats']} repeats, preset {scale['preset']}, "
+            f"CLIP {scale['clip_model']}; thesis: 60 scenes x 6 repeats, CLIP ViT-B/32)",
+        ]
+    )
