@@ -63,6 +63,10 @@ def test_clip_items_carry_prompt_grid_and_the_other_objects_grasps(datasets, tin
     assert len(prompts) == len(ds) and all(p["prompts"] for p in prompts)
     with pytest.raises(Exception, match="1-view"):
         GraspSampleDataset([datasets["prism-simple"]], num_views=3, seed=3, clip=clip)
+    ignored = GraspSampleDataset([datasets["prism-simple"]], num_views=1, seed=3, clip=clip, other_objects="ignored")
+    assert "others" not in ignored[0] and torch.equal(ignored[0]["text"], item["text"])
+    with pytest.raises(Exception, match="one of negatives, ignored"):
+        GraspSampleDataset([datasets["prism-simple"]], num_views=1, seed=3, clip=clip, other_objects="positives")
 
 
 @pytest.fixture(scope="module")

@@ -47,6 +47,13 @@ def add_parser(sub) -> None:
         help="clip variant: CLIP (a Hugging Face CLIPModel directory, or a hub id fetched when online, "
         "e.g. openai/clip-vit-base-patch32)",
     )
+    p.add_argument(
+        "--other-objects",
+        choices=("negatives", "ignored"),
+        default="negatives",
+        help="clip variant: the grasps demonstrated on the scene's other objects are negatives for the prompt "
+        "(default) or left out (the thesis does not say)",
+    )
     p.set_defaults(run=run)
 
 
@@ -80,6 +87,7 @@ def run(args) -> int:
         seed=args.seed,
         vit_weights=args.vit_weights,
         clip_model=args.clip_model,
+        other_objects=args.other_objects,
     )
     print(f"train-grasp: grasp model written to {final}", file=sys.stderr)
     return 0

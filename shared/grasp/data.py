@@ -39,10 +39,20 @@ def trajectory_window(trajectory: np.ndarray, start: int, length: int = WINDOW) 
 
 
 MAX_OTHERS = 8  # other objects' grasps per item (prism-simple scenes hold 2-5 objects)
+# what the clip variant does with the grasps demonstrated on the scene's other objects (the thesis is
+# silent): "negatives" scores them against the prompted one in the pose loss; "ignored" leaves them out
+OTHER_OBJECTS = ("negatives", "ignored")
 
 
 class GraspSampleDataset(Dataset):
-    def __init__(self, paths: list[Path], num_views: int, seed: int = 0, clip: Clip | None = None):
+    def __init__(
+        self,
+        paths: list[Path],
+        num_views: int,
+        seed: int = 0,
+        clip: Clip | None = None,
+        other_objects: str = "negatives",
+    ):
         if not paths:
             raise UserError("no dataset files given (--data)")
         self.readers = [DatasetReader(p) for p in paths]
@@ -60,7 +70,9 @@ class GraspSampleDataset(Dataset):
                 f"no demonstrations in {', '.join(str(p) for p in paths)}; render the data without --no-demos"
             )
         self.num_views, self.seed, self.epoch = num_views, seed, 0
-        self.clip = clip
+        self.clip, self.other_objects = clip, other_objects
+        if other_objects not in OTHER_OBJECTS:
+            raise UserError(f"other objects' grasps are one of {', '.join(OTHER_OBJECTS)}, not {other_objects!r}")
         if clip is not None and num_views != 1:
             raise UserError("the clip variant conditions a 1-view backbone (thesis 5.2): use --views 1")
         self._grids: dict[tuple[int, int, int], torch.Tensor] = {}

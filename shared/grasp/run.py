@@ -90,6 +90,7 @@ def train_grasp_run(
     seed: int = 0,
     vit_weights: Path | None = None,
     clip_model: str | None = None,
+    other_objects: str = "negatives",
     device: torch.device | None = None,
 ) -> Path:
     """Train (or resume) a grasp value model; returns the final model file. The clip variant needs
@@ -105,11 +106,12 @@ def train_grasp_run(
         from shared.language.clip import load_clip
 
         clip = load_clip(clip_model, device)
-    dataset = GraspSampleDataset(data, views, seed, clip=clip)
+    dataset = GraspSampleDataset(data, views, seed, clip=clip, other_objects=other_objects)
     fingerprints = [fingerprint(p) for p in data]
     fresh = _run_settings(preset, cfg, variant, views, seed, data, fingerprints, steps, backbone, vit_weights)
     fresh["clip_model"] = clip.source if clip else None
-    matching = ("data_fingerprints", "views", "preset", "variant", "clip_model")
+    fresh["other_objects"] = other_objects if clip else None
+    matching = ("data_fingerprints", "views", "preset", "variant", "clip_model", "other_objects")
     config = start_or_resume(run_dir, resume, fresh, matching, "data, --views, --preset or --variant")
     total, seed = config["total_steps"], config["seed"]
     dataset.seed = seed
@@ -118,7 +120,7 @@ def train_grasp_run(
         variant, views, preset, stored["backbone"], stored["vit_weights"], seed, clip.dim if clip else 512
     )
     if clip is not None:
-        info["clip_model"] = clip.source
+        info.update(clip_model=clip.source, other_objects=other_objects)
         atomic_write_json(run_dir / "prompts.json", {"seed": seed, "scenes": dataset.prompts()})
     model.to(device)
     optimizer = make_optimizer(model, cfg)

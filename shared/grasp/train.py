@@ -58,11 +58,12 @@ def grasp_losses(
     pos, quat = grasp[:, :3], grasp[:, 3:]
     neg_pos, neg_quat = pose_negatives(pos, quat, box, cfg.negatives, cfg.near_negatives, generator=generator)
     cand_pos, cand_quat = [pos[:, None], neg_pos], [quat[:, None], neg_quat]
-    if language is not None:  # the prompt's object is the positive; the other objects' grasps are negatives
+    others = language is not None and "others" in batch
+    if others:  # the prompt's object is the positive; the other objects' grasps are negatives
         cand_pos.append(batch["others"][..., :3])
         cand_quat.append(batch["others"][..., 3:])
     values = model.values(sources, torch.cat(cand_pos, 1), torch.cat(cand_quat, 1), language=language)
-    if language is not None:
+    if others:
         hidden = torch.cat(
             [torch.ones_like(values[:, : -batch["others"].shape[1]], dtype=torch.bool), batch["others_mask"]], 1
         )
