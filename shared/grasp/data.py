@@ -135,9 +135,5 @@ class GraspSampleDataset(Dataset):
         mask = torch.zeros(MAX_OTHERS, dtype=torch.bool)
         mask[: len(others)] = True
         padded = torch.stack(others + [grasp] * (MAX_OTHERS - len(others)))
-        return {
-            "clip_grid": self._grids[(r, i, view)],
-            "text": self._texts[prompt.query],
-            "others": padded,
-            "others_mask": mask,
-        }
+        out = {"clip_grid": self._grids[(r, i, view)], "text": self._texts[prompt.query]}
+        return {**out, "others": padded, "others_mask": mask} if self.other_objects == "negatives" else out
