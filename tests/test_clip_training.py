@@ -134,23 +134,13 @@ def test_clip_language_eval_end_to_end(trained, tmp_path, capsys):
 
 @pytest.mark.slow
 def test_clip_plan_with_a_prompt(trained, datasets, tmp_path, capsys):
-    import cv2
+    from calibrated_views import calibrated_views
 
-    from shared.dataset import DatasetReader
-    from shared.grasp.calibration import CameraCalibration, save_calibration
-
-    scene = DatasetReader(datasets["prism-simple"]).scene(0)
-    images, cams = [], []
-    for i, view in enumerate(scene.views):
-        path = tmp_path / f"cam{i}.png"
-        cv2.imwrite(str(path), cv2.cvtColor(view.rgb, cv2.COLOR_RGB2BGR))
-        images += ["--image", str(path)]
-        cams.append(CameraCalibration.from_geometry(path.name, view.intrinsics, view.world_from_camera))
-    save_calibration(tmp_path / "cams.json", cams)
+    images, cams = calibrated_views(datasets["prism-simple"], 0, tmp_path)
     policy = tmp_path / "fast.toml"
     policy.write_text(FAST_POLICY)
     base = ["plan", "--grasp-model", str(trained / "model.safetensors"), *images]
-    base += ["--calibration", str(tmp_path / "cams.json"), "--policy-config", str(policy), "--top", "3"]
+    base += ["--calibration", str(cams), "--policy-config", str(policy), "--top", "3"]
     poses = {}
     for prompt in ("pick up the red L-shape", "take a blue cross"):
         out = tmp_path / f"{prompt[-5:]}.json"

@@ -2,15 +2,13 @@
 
 import json
 
-import cv2
 import numpy as np
 import pytest
 import torch
+from calibrated_views import calibrated_views
 
 from shared.commands import main as fedgrasp
 from shared.config.policy import load_policy_config
-from shared.dataset import DatasetReader
-from shared.grasp.calibration import CameraCalibration, save_calibration
 from shared.nerf.checkpoints import save_backbone
 from shared.nerf.model import MVNeRF
 from shared.presets import get_preset
@@ -114,14 +112,7 @@ def test_tune_writes_a_loadable_policy_and_its_history(grasp_model, datasets, tm
 
 def test_plan_from_calibrated_images(grasp_model, datasets, tmp_path, capsys):
     model, policy = grasp_model
-    scene = DatasetReader(datasets["prism-simple"]).scene(0)
-    images, cams = [], []
-    for i, view in enumerate(scene.views):
-        path = tmp_path / f"cam{i}.png"
-        cv2.imwrite(str(path), cv2.cvtColor(view.rgb, cv2.COLOR_RGB2BGR))
-        images += ["--image", str(path)]
-        cams.append(CameraCalibration.from_geometry(path.name, view.intrinsics, view.world_from_camera))
-    save_calibration(tmp_path / "cams.json", cams)
+    images, _ = calibrated_views(datasets["prism-simple"], 0, tmp_path)
     out = tmp_path / "poses.json"
     args = [
         "plan",
