@@ -23,6 +23,7 @@ from server.grid import PollingGrid
 from server.secure import SecureFedAvg, run_secure
 from server.validation import reply_problem, site_metrics
 from shared.federation import Aggregation
+from shared.processes import die_with_parent
 from shared.weights import Layout, array_record
 
 log = logging.getLogger("fedgrasp.server")
@@ -206,6 +207,9 @@ def main(grid: Grid, context: Context) -> None:
     from shared.files import atomic_write_json
     from shared.presets import get_preset
 
+    # Flower's SuperExec starts this process; a hard-killed `server` takes the SuperLink and the
+    # SuperExec with it, and without this the ServerApp would be left running on its own
+    die_with_parent()
     cfg = context.run_config
     run_dir = Path(str(cfg["run-dir"]))
     preset = get_preset(str(cfg["preset"]))

@@ -80,6 +80,18 @@ def _die_with_parent() -> None:
     ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
 
 
+def die_with_parent() -> None:
+    """This process gets SIGTERM when its parent dies (Linux; elsewhere nothing). For a process
+    someone else starts (Flower's SuperExec starts the ServerApp): if the parent is already gone,
+    exit now."""
+    if not sys.platform.startswith("linux"):
+        return
+    parent = os.getppid()
+    _die_with_parent()
+    if os.getppid() != parent or parent == 1:
+        os._exit(1)
+
+
 def tied_to_parent() -> dict[str, Any]:
     """Popen keywords for a child that must not outlive this process (Linux; elsewhere none).
     Start such children from the main thread: the signal follows the starting thread."""
