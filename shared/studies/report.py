@@ -187,7 +187,8 @@ def wall_time(timings: dict[str, float]) -> list[str]:
         *[f"| {k} | {v:.0f} |" for k, v in timings.items()],
         f"| total | {sum(timings.values()):.0f} |",
         "",
-        "From `timings.json` (stages skipped on a resume keep their first time).",
+        "From `timings.json`: each stage's wall seconds over all its segments (one interrupted and resumed",
+        "counts both, to within 10 s); stages done before a resume keep their time.",
         "",
     ]
 

@@ -3,12 +3,17 @@
 A stage's result file is written last (atomically), and a stage whose result exists is skipped
 on `--resume`. A failing stage names itself and leaves the results of the earlier ones in place.
 The comparison (shared.compare.pipeline) is one; every thesis experiment is written the same way.
+
+Wall times (`timings.json`) count every segment of a stage: while a stage runs, its seconds so
+far are written every `HEARTBEAT_S` to `timings-running.json` (and when it fails), so a stage
+killed and resumed adds what it had done (to within one heartbeat) to its resumed segment.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -19,6 +24,8 @@ from shared.errors import UserError
 from shared.files import atomic_write_json
 
 log = logging.getLogger(__name__)
+HEARTBEAT_S = 10.0  # how often a running stage's seconds so far are saved
+RUNNING = "timings-running.json"  # seconds of stages begun and not finished (earlier segments)
 
 
 def open_study(run_dir: Path, marker_name: str, settings: dict[str, Any], resume: bool) -> None:
@@ -50,17 +57,72 @@ class Study:
             log.info("stage %s: done before (%s)", name, result)
             return json.loads(result.read_text()) if result.suffix == ".json" else result
         print(f"{self.label}: stage {name} ...", flush=True)
-        start = time.perf_counter()
-        try:
-            out = fn()
-        except UserError as e:
-            raise UserError(f"stage {name} failed: {e}") from None
-        except Exception as e:  # a bug or a crash inside a stage: say which stage, keep earlier results
-            raise UserError(
-                f"stage {name} failed: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
-            ) from e
-        self.timings[name] = round(time.perf_counter() - start, 1)
+        with _StageClock(self.path(RUNNING), name) as clock:
+            try:
+                out = fn()
+            except UserError as e:
+                raise UserError(f"stage {name} failed: {e}") from None
+            except Exception as e:  # a bug or a crash inside a stage: say which stage, keep earlier results
+                raise UserError(
+                    f"stage {name} failed: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
+                ) from e
+            self.timings[name] = round(clock.finish(), 1)
         timings_path = self.path("timings.json")
         saved = json.loads(timings_path.read_text()) if timings_path.exists() else {}
         atomic_write_json(timings_path, {**saved, **self.timings})
         return out
+
+
+class _StageClock:
+    """One stage's wall seconds over all its segments: the earlier ones from `path`, this one's
+    saved there every HEARTBEAT_S by a daemon thread, and on leaving unless `finish` was called."""
+
+    def __init__(self, path: Path, name: str) -> None:
+        self.path, self.name = path, name
+        self.earlier = float(_read(path).get(name, 0.0))
+        self.start = time.perf_counter()
+        self.finished = False
+        self.stop = threading.Event()
+        self.lock = threading.Lock()
+        self.thread = threading.Thread(target=self._beat, name=f"clock {name}", daemon=True)
+
+    def seconds(self) -> float:
+        return self.earlier + time.perf_counter() - self.start
+
+    def _save(self, value: float | None) -> None:
+        with self.lock:
+            running = _read(self.path)
+            if value is None:
+                running.pop(self.name, None)
+            else:
+                running[self.name] = round(value, 1)
+            atomic_write_json(self.path, running)
+
+    def _beat(self) -> None:
+        while not self.stop.wait(HEARTBEAT_S):
+            self._save(self.seconds())
+
+    def finish(self) -> float:
+        """This stage is done: its total seconds (no longer kept as running)."""
+        self.finished, total = True, self.seconds()
+        self.stop.set()
+        self.thread.join()
+        self._save(None)
+        return total
+
+    def __enter__(self) -> _StageClock:
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if not self.finished:
+            self.stop.set()
+            self.thread.join()
+            self._save(self.seconds())
+
+
+def _read(path: Path) -> dict[str, float]:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):  # none yet, or unreadable: start counting from zero
+        return {}
