@@ -88,14 +88,16 @@ PRESETS: dict[str, Preset] = {
     # small: the largest scale at which the whole comparison runs on 2 CPU cores in about 3 hours and
     # grasping works (issue 15): tiny's networks, which already grasp (DESIGN "Presets"), at 160x120
     # on 160 scenes per scenario, 10 rounds (= pool epochs, ~3,200 steps), tiny's readout settings for
-    # 3,000 steps (6,000 steps or 24 near negatives did not grasp better on held-out scenes).
+    # 3,000 steps (6,000 steps or 24 near negatives did not grasp better on held-out scenes);
+    # 512 policy candidates (the evaluations were 55 % of the wall with 1,024; on held-out scenes,
+    # seed 1000, the pool model's strict success was 0.54 with 512 and 0.50 with 1,024, 48 objects).
     "small": Preset(
         "small",
         RenderPreset(width=160, height=120, views_per_scene=6, train_scenes=160, test_scenes=4),
         TINY_NERF,
         replace(TINY_TRAIN, steps=3_000, log_every=50, checkpoint_every=250),
         replace(TINY_GRASP, steps=3_000, log_every=50, checkpoint_every=250),
-        PolicyConfig(candidates=1024, steps=32, batch=1024),
+        PolicyConfig(candidates=512, steps=32, batch=512),
         CompareConfig(
             rounds=10,
             grasp_scenes=20,
