@@ -27,3 +27,27 @@ def test_small_report_matches_its_json():
 
 def test_results_folder_stays_small():
     assert sum(p.stat().st_size for p in SMALL.rglob("*") if p.is_file()) < 5 * 2**20
+
+
+def test_language_table_matches_its_json():
+    """Table 5.7 at small (`docs/results/small/language/`): every "ours" cell is the JSON's mean ± std."""
+    import json
+    import re
+
+    folder = SMALL / "language"
+    data = json.loads((folder / "language.json").read_text())
+    checked = 0
+    for text in ((folder / "language.md").read_text(), (REPO / "README.md").read_text()):
+        rows = re.findall(r"^\| (CLIP policy|random) \| ours \| (.+) \|$", text, flags=re.M)
+        assert len(rows) == 2, rows
+        for who, cells in rows:
+            entry = data["clip" if who == "CLIP policy" else "random"]
+            for cell, metric in zip(cells.split(" | "), ("success", "colour", "shape", "both"), strict=True):
+                if cell.strip() == "-":
+                    assert who == "random" and metric == "success"
+                    continue
+                mean, std = (float(v) for v in cell.split("±"))
+                assert abs(mean - entry[metric]["mean"]) <= 0.0005 + 1e-9, (who, metric, cell)
+                assert abs(std - entry[metric]["std"]) <= 0.0005 + 1e-9, (who, metric, cell)
+                checked += 1
+    assert checked == 14
