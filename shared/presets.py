@@ -88,7 +88,8 @@ PRESETS: dict[str, Preset] = {
     # small: the largest scale at which the whole comparison runs on 2 CPU cores in about 3 hours and
     # grasping works (issue 15): tiny's networks, which already grasp (DESIGN "Presets"), at 160x120
     # on 160 scenes per scenario, 10 rounds (= pool epochs, ~3,200 steps), tiny's readout settings for
-    # 3,000 steps (6,000 steps or 24 near negatives did not grasp better on held-out scenes);
+    # 3,000 steps (neither 24 near negatives, 6,000 steps (0.35 against 0.56 on the test scenes, as a
+    # diagnosis) nor 480 demonstration scenes (0.42 against 0.50 on held-out scenes) grasped better);
     # 512 policy candidates (the evaluations were 55 % of the wall with 1,024; on held-out scenes,
     # seed 1000, the pool model's strict success was 0.54 with 512 and 0.50 with 1,024, 48 objects).
     "small": Preset(
