@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import re
 from pathlib import Path
 
 from report_check import check_report
@@ -31,9 +33,6 @@ def test_results_folder_stays_small():
 
 def test_language_table_matches_its_json():
     """Table 5.7 at small (`docs/results/small/language/`): every "ours" cell is the JSON's mean ± std."""
-    import json
-    import re
-
     folder = SMALL / "language"
     data = json.loads((folder / "language.json").read_text())
     checked = 0

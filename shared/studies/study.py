@@ -74,8 +74,9 @@ class Study:
 
 
 class _StageClock:
-    """One stage's wall seconds over all its segments: the earlier ones from `path`, this one's
-    saved there every HEARTBEAT_S by a daemon thread, and on leaving unless `finish` was called."""
+    """One stage's wall seconds over all its segments: the earlier ones from `path`; this one's
+    saved there every HEARTBEAT_S by a daemon thread, and on leaving: removed if `finish` was
+    called, else kept for the next segment. Only the thread writes until it has been joined."""
 
     def __init__(self, path: Path, name: str) -> None:
         self.path, self.name = path, name
@@ -83,42 +84,36 @@ class _StageClock:
         self.start = time.perf_counter()
         self.finished = False
         self.stop = threading.Event()
-        self.lock = threading.Lock()
         self.thread = threading.Thread(target=self._beat, name=f"clock {name}", daemon=True)
 
     def seconds(self) -> float:
         return self.earlier + time.perf_counter() - self.start
 
     def _save(self, value: float | None) -> None:
-        with self.lock:
-            running = _read(self.path)
-            if value is None:
-                running.pop(self.name, None)
-            else:
-                running[self.name] = round(value, 1)
-            atomic_write_json(self.path, running)
+        running = _read(self.path)
+        if value is None:
+            running.pop(self.name, None)
+        else:
+            running[self.name] = round(value, 1)
+        atomic_write_json(self.path, running)
 
     def _beat(self) -> None:
         while not self.stop.wait(HEARTBEAT_S):
             self._save(self.seconds())
 
     def finish(self) -> float:
-        """This stage is done: its total seconds (no longer kept as running)."""
-        self.finished, total = True, self.seconds()
-        self.stop.set()
-        self.thread.join()
-        self._save(None)
-        return total
+        """This stage is done: its total seconds (no longer kept as running once the block ends)."""
+        self.finished = True
+        return self.seconds()
 
     def __enter__(self) -> _StageClock:
         self.thread.start()
         return self
 
     def __exit__(self, *exc: object) -> None:
-        if not self.finished:
-            self.stop.set()
-            self.thread.join()
-            self._save(self.seconds())
+        self.stop.set()
+        self.thread.join()
+        self._save(None if self.finished else self.seconds())
 
 
 def _read(path: Path) -> dict[str, float]:
