@@ -90,8 +90,9 @@ PRESETS: dict[str, Preset] = {
     # on 160 scenes per scenario, 10 rounds (= pool epochs, ~3,200 steps), tiny's readout settings for
     # 3,000 steps (neither 24 near negatives, 6,000 steps (0.35 against 0.56 on the test scenes, as a
     # diagnosis) nor 480 demonstration scenes (0.42 against 0.50 on held-out scenes) grasped better);
-    # 512 policy candidates (the evaluations were 55 % of the wall with 1,024; on held-out scenes,
-    # seed 1000, the pool model's strict success was 0.54 with 512 and 0.50 with 1,024, 48 objects).
+    # 512 policy candidates (the evaluations were 55 % of the wall with 1,024; on 20 held-out scenes,
+    # 10 each of seeds 1000 and 2000, the pool model's strict success was 0.52 with 512 and 0.51 with
+    # 1,024, 90 object attempts each, in half the time).
     "small": Preset(
         "small",
         RenderPreset(width=160, height=120, views_per_scene=6, train_scenes=160, test_scenes=4),
