@@ -16,7 +16,7 @@ from shared.studies.reference import TABLES
 NVS = {"psnr": 2, "ssim": 3, "lpips": 3}
 
 
-def _cell_values(cell: str) -> tuple[float, float | None] | None:
+def cell_values(cell: str) -> tuple[float, float | None] | None:
     if cell == "n/a":
         return None
     parts = [p.strip() for p in cell.split("±")]
@@ -40,7 +40,7 @@ def check_report(run_dir: Path, report: str) -> int:
             cells = [c.strip() for c in row.strip().strip("|").split("|")[2:]]
             entries = [data["scenarios"].get(s) for s in SCENARIOS] + [data["mean"]]
             for cell, entry in zip(cells, entries, strict=True):
-                got = _cell_values(cell)
+                got = cell_values(cell)
                 if got is None:
                     assert entry is None or (metric in NVS and entry.get(metric) is None), (title, source, cell)
                     continue

@@ -6,7 +6,7 @@ import json
 import re
 from pathlib import Path
 
-from report_check import check_report
+from report_check import cell_values, check_report
 
 REPO = Path(__file__).resolve().parents[1]
 SMALL = REPO / "docs" / "results" / "small"
@@ -45,7 +45,9 @@ def test_language_table_matches_its_json():
                 if cell.strip() == "-":
                     assert who == "random" and metric == "success"
                     continue
-                mean, std = (float(v) for v in cell.split("±"))
+                got = cell_values(cell.strip())
+                assert got is not None and got[1] is not None, (who, metric, cell)
+                mean, std = got
                 assert abs(mean - entry[metric]["mean"]) <= 0.0005 + 1e-9, (who, metric, cell)
                 assert abs(std - entry[metric]["std"]) <= 0.0005 + 1e-9, (who, metric, cell)
                 checked += 1

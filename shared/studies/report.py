@@ -73,15 +73,15 @@ def table(
         if thesis is not None:
             lines.append(f"| {label} | thesis | " + " | ".join(fmt(v, metric) for v in thesis) + " |")
     lines += ["", "Ours from: " + ", ".join(f"`{source}`" for _, source, _ in rows), ""]
-    return lines + (noise_note(run_dir, [source for _, source, _ in rows], metric) if spread else [])
+    return lines + (noise_note(run_dir, [source for _, source, _ in rows]) if spread and metric in GRASP else [])
 
 
-def noise_note(run_dir: Path, sources: Sequence[Path], metric: str) -> list[str]:
+def noise_note(run_dir: Path, sources: Sequence[Path]) -> list[str]:
     """How far a grasp cell is from noise: the std over repeats measures only the policy's sampling
     (same scenes each repeat); a success rate over n object attempts has a binomial standard error
     of up to sqrt(0.25 / n), whatever the repeats say."""
     data = next((d for d in (load(run_dir / s) for s in sources) if d is not None), None)
-    if metric not in GRASP or data is None or "objects" not in data["mean"]:
+    if data is None or "objects" not in data["mean"]:
         return []
     counts = [(s, data["scenarios"][s]["objects"]) for s in SCENARIOS if s in data["scenarios"]]
     errors = ", ".join(f"{s} {(0.25 / n) ** 0.5:.2f} ({n})" for s, n in counts if n > 0)
