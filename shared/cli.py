@@ -9,6 +9,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from shared.errors import UserError
+from shared.host_memory import keep_freed_memory
 from shared.network import go_offline
 
 
@@ -79,6 +80,7 @@ def output_file(text: str) -> Path:
 def run_command(prog: str, func: Callable[[], int | None]) -> int:
     """Run a command body: user mistakes become one line on stderr and exit code 2."""
     logging.basicConfig(level=logging.WARNING, format=f"{prog}: %(levelname)s: %(message)s")
+    keep_freed_memory()
     try:
         return int(func() or 0)
     except UserError as e:

@@ -21,10 +21,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from shared.grasp.readout import ReadoutConfig, ScaleResBlock, SupportPoseBlock
+from shared.nerf.activations import EAGER
 
 
 @dataclass(frozen=True)
@@ -49,6 +49,7 @@ class ClipGraspValueReadout(nn.Module):
         self.first = ScaleResBlock(r.num_poses * r.pose_width + 3 * cfg.clip_width, cfg.hidden, cfg.mid)
         self.second = ScaleResBlock(cfg.mid, cfg.mid, cfg.out)
         self.head = nn.Linear(cfg.out, 1)
+        self.acts = EAGER  # shared.nerf.activations.use_activations swaps them for compilation
 
     def forward(self, emb: torch.Tensor, image: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
         """Grasp values (...,) from support-pose embeddings (..., P, A, W), the CLIP image vector
@@ -62,4 +63,4 @@ class ClipGraspValueReadout(nn.Module):
         poses = self.support_pose(emb).flatten(-2)
         clip = [self.image(image), self.text(text), self.product(image * text)]  # the block's ELU comes first
         h = self.second(self.first(torch.cat([poses, *clip], dim=-1)))
-        return self.head(F.elu(h)).squeeze(-1)
+        return self.head(self.acts.elu(h)).squeeze(-1)

@@ -67,6 +67,6 @@ def _embed(
     B, N = position.shape[:2]
     points, dirs = decompose(position, quaternion, geometry)  # (B, N, P, 3)
     P = points.shape[-2]
-    out = model.query(sources, points.reshape(B, N * P, 3), dirs.reshape(B, N * P, 3), fine=fine)
-    emb = stack_activations(out.activations)  # (B, N * P, 4, W)
+    acts = model.query_activations(sources, points.reshape(B, N * P, 3), dirs.reshape(B, N * P, 3), fine=fine)
+    emb = stack_activations(acts)  # (B, N * P, 4, W)
     return emb.reshape(B, N, P, *emb.shape[-2:])

@@ -21,8 +21,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F
 from torch import nn
+
+from shared.nerf.activations import EAGER
 
 
 @dataclass(frozen=True)
@@ -41,9 +42,13 @@ class SupportPoseBlock(nn.Module):
         super().__init__()
         self.per_activation = nn.ModuleList(nn.Linear(embed_width, width) for _ in range(num_activations))
         self.fuse = nn.Linear(num_activations * width, width)
+        self.acts = EAGER  # shared.nerf.activations.use_activations swaps them for compilation
 
     def forward(self, emb: torch.Tensor) -> torch.Tensor:
-        parts = [F.elu(layer(emb[..., a, :])) for a, layer in enumerate(self.per_activation)]
+        # unbind, not emb[..., a, :]: the backward of A selections builds A zero tensors of emb's
+        # full size (a tenth of a policy step at small), unbind's backward stacks once; equal bits
+        elu = self.acts.elu
+        parts = [elu(layer(x)) for x, layer in zip(emb.unbind(-2), self.per_activation, strict=True)]
         return self.fuse(torch.cat(parts, dim=-1))
 
 
@@ -56,9 +61,11 @@ class ScaleResBlock(nn.Module):
         self.fc0 = nn.Linear(size_in, size_hidden)
         self.fc1 = nn.Linear(size_hidden, size_out)
         self.shortcut = nn.Linear(size_in, size_out, bias=False) if size_in != size_out else nn.Identity()
+        self.acts = EAGER
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.shortcut(x) + self.fc1(F.elu(self.fc0(F.elu(x))))
+        elu = self.acts.elu
+        return self.shortcut(x) + self.fc1(elu(self.fc0(elu(x))))
 
 
 class GraspValueReadout(nn.Module):
@@ -69,6 +76,7 @@ class GraspValueReadout(nn.Module):
         self.scale = ScaleResBlock(cfg.num_poses * cfg.pose_width, cfg.hidden, cfg.out)
         self.res = ScaleResBlock(cfg.out, cfg.out, cfg.out)
         self.head = nn.Linear(cfg.out, 1)
+        self.acts = EAGER
 
     def forward(self, emb: torch.Tensor) -> torch.Tensor:
         """Grasp values (...,) of candidates with embeddings (..., num_poses, num_activations, W)."""
@@ -77,4 +85,4 @@ class GraspValueReadout(nn.Module):
             raise ValueError(f"expected embeddings (..., {P}, {A}, W), got {tuple(emb.shape)}")
         h = self.support_pose(emb).flatten(-2)  # (..., P * pose_width), pose-major
         h = self.res(self.scale(h))
-        return self.head(F.elu(h)).squeeze(-1)
+        return self.head(self.acts.elu(h)).squeeze(-1)

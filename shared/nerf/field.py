@@ -16,6 +16,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from shared.config.nerf import FieldConfig
+from shared.nerf.activations import EAGER
 from shared.nerf.encoding import encoded_size, positional_encoding
 
 
@@ -52,11 +53,13 @@ class ResBlock(nn.Module):
     def __init__(self, width: int):
         super().__init__()
         self.fc0, self.fc1 = nn.Linear(width, width), nn.Linear(width, width)
+        self.acts = EAGER  # shared.nerf.activations.use_activations swaps them for compilation
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         # x + fc1(relu(fc0(relu(x)))); the inner ReLU and the residual add act in place on fresh
         # Linear outputs (autograd needs neither), so each costs one pass over the rows, not two
-        return self.fc1(F.relu(self.fc0(F.relu(x)), inplace=True)).add_(x)
+        relu = self.acts.relu
+        return self.fc1(relu(self.fc0(relu(x)), inplace=True)).add_(x)
 
 
 def sample_views(sources: SourceViews, points: torch.Tensor, dirs: torch.Tensor):
@@ -125,10 +128,16 @@ class MultiViewField(nn.Module):
         x, d, sampled = sample_views(sources, points, dirs)
         return self.mlp(self.encodings(x, d), sampled)
 
-    def mlp(self, encoded: torch.Tensor, sampled: torch.Tensor) -> FieldOutput:
-        """The layers on the per-view encodings and samples (B, V, N, .): the input layer meets each
-        part with its own columns of the weight (`split_linear`: the per-view input of the full width
-        is never materialised), f1 per view on flat rows, the mean over views, f2 and the heads."""
+    def activations(self, points: torch.Tensor, dirs: torch.Tensor, sources: SourceViews) -> FieldActivations:
+        """Only what the grasp model reads at world points/directions (B, N, 3): the density and
+        colour heads are not run (equal, bit for bit, to `forward(...).activations`)."""
+        x, d, sampled = sample_views(sources, points, dirs)
+        return self._trunk(self.encodings(x, d), sampled)
+
+    def _trunk(self, encoded: torch.Tensor, sampled: torch.Tensor) -> FieldActivations:
+        """The layers before the heads on the per-view encodings and samples (B, V, N, .): the input
+        layer meets each part with its own columns of the weight (`split_linear`: the per-view input
+        of the full width is never materialised), f1 per view on flat rows, the mean over views, f2."""
         B, V, N = sampled.shape[:3]
         h = split_linear(self.input, [encoded, sampled])  # (B * V * N, width)
         for block in self.f1:
@@ -138,9 +147,15 @@ class MultiViewField(nn.Module):
         for block in self.f2:
             h = block(h)
             f2_out.append(h.view(B, N, -1))
-        h = F.relu(h)
+        return FieldActivations(f1_mean.view(B, N, -1), tuple(f2_out))
+
+    def mlp(self, encoded: torch.Tensor, sampled: torch.Tensor) -> FieldOutput:
+        """The trunk and the density and colour heads on the last f2 block's output."""
+        acts = self._trunk(encoded, sampled)
+        B, N = acts.f2[-1].shape[:2]
+        h = F.relu(acts.f2[-1].reshape(B * N, -1))
         return FieldOutput(
             density=F.softplus(self.density_head(h)).view(B, N),
             rgb=torch.sigmoid(self.colour_head(h)).view(B, N, 3),
-            activations=FieldActivations(f1_mean.view(B, N, -1), tuple(f2_out)),
+            activations=acts,
         )

@@ -9,7 +9,7 @@ from torch import nn
 
 from shared.config.nerf import NerfConfig
 from shared.nerf.encoder import VisualEmbedding
-from shared.nerf.field import FieldOutput, MultiViewField, SourceViews
+from shared.nerf.field import FieldActivations, FieldOutput, MultiViewField, SourceViews
 from shared.nerf.renderer import RenderResult, volume_render
 from shared.nerf.sampler import importance_samples, stratified_samples
 
@@ -40,6 +40,12 @@ class MVNeRF(nn.Module):
     def query(self, sources: SourceViews, points: torch.Tensor, dirs: torch.Tensor, fine: bool = True) -> FieldOutput:
         """The field at world points/directions (B, N, 3), activations included (for the grasp model)."""
         return (self.fine if fine else self.coarse)(points, dirs, sources)
+
+    def query_activations(
+        self, sources: SourceViews, points: torch.Tensor, dirs: torch.Tensor, fine: bool = True
+    ) -> FieldActivations:
+        """`query(...).activations` without running the density and colour heads (the grasp model's path)."""
+        return (self.fine if fine else self.coarse).activations(points, dirs, sources)
 
     def render_rays(
         self,
