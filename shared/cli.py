@@ -61,6 +61,20 @@ def positive_int(text: str) -> int:
     return value
 
 
+COMPILE_MODES = ("auto", "on", "off")
+
+
+def add_compile(p: argparse.ArgumentParser, default: str = "off") -> None:
+    """`--compile {auto,on,off}` (`shared.compilation`)."""
+    p.add_argument(
+        "--compile",
+        choices=COMPILE_MODES,
+        default=default,
+        help="torch.compile the policy's value step: on, off (eager) or auto (on where a C++ compiler "
+        f"is found and the device is CPU or CUDA; default: {default})",
+    )
+
+
 def port_number(text: str) -> int:
     """A TCP port: 1 to 65535."""
     value = positive_int(text)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from shared.cli import output_file, positive_int
+from shared.cli import add_compile, output_file, positive_int
 from shared.config.policy import EXTRA_POLICIES, THESIS_POLICIES
 from shared.evaluation.baselines import BASELINES
 from shared.scenario_names import SCENARIOS as SCENARIO_NAMES
@@ -67,6 +67,7 @@ def add_parser(sub) -> None:
     )
     p.add_argument("--clip-model", metavar="DIR|HUB_ID", help="--language: CLIP (default: the grasp model's own)")
     p.add_argument("--out", required=True, type=output_file, help="results JSON")
+    add_compile(p)
     p.set_defaults(run=run)
 
 
@@ -111,6 +112,7 @@ def run(args) -> int:
 
 
 def _model_planner(args):
+    from shared.compilation import resolve
     from shared.config.policy import load_policy_config, policy_path
     from shared.evaluation.planner import model_planner_factory
     from shared.grasp.model import load_grasp_model
@@ -120,14 +122,16 @@ def _model_planner(args):
     model, sidecar = load_grasp_model(args.grasp_model, default_device())
     preset = get_preset(args.preset or sidecar.get("preset", "tiny"))
     cfg = load_policy_config(args.policy_config, preset.policy) if args.policy_config else preset.policy
+    compile = resolve(args.compile, default_device())
     settings = {
+        "compiled": compile,
         "grasp_model": str(args.grasp_model),
         "variant": sidecar.get("variant"),
         "views": model.views,
         "policy": cfg.to_dict(),
         "policy_file": str(policy_path(args.policy_config)) if args.policy_config else None,
     }
-    return model_planner_factory(model, cfg), preset, settings
+    return model_planner_factory(model, cfg, compile=compile), preset, settings
 
 
 def _baseline_planner(args):
@@ -162,7 +166,10 @@ def _language(args) -> int:
     preset = get_preset(args.preset or sidecar.get("preset", "tiny"))
     cfg = load_policy_config(args.policy_config, preset.policy) if args.policy_config else preset.policy
     size = {"width": preset.render.width, "height": preset.render.height, "renderer": args.renderer}
-    ours = evaluate_language(prompt_planner_factory(model, clip, cfg), args.scenes, args.repeats, args.seed, **size)
+    from shared.compilation import resolve
+
+    planner = prompt_planner_factory(model, clip, cfg, compile=resolve(args.compile, default_device()))
+    ours = evaluate_language(planner, args.scenes, args.repeats, args.seed, **size)
     random = evaluate_language(None, args.scenes, args.repeats, args.seed, **size)
     result = {
         "clip": ours,

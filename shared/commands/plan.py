@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from shared.cli import output_file, positive_int
+from shared.cli import add_compile, output_file, positive_int
 from shared.config.policy import EXTRA_POLICIES, THESIS_POLICIES
 
 
@@ -47,6 +47,7 @@ def add_parser(sub) -> None:
     )
     p.add_argument("--clip-model", metavar="DIR|HUB_ID", help="--prompt: CLIP (default: the grasp model's own)")
     p.add_argument("--out", required=True, type=output_file, help="poses JSON")
+    add_compile(p)
     p.set_defaults(run=run)
 
 
@@ -64,8 +65,18 @@ def run(args) -> int:
     observation = load_observation(args.image, args.calibration)
     model, sidecar = load_grasp_model(args.grasp_model, default_device())
     language = _language(args, sidecar, observation)
+    from shared.compilation import resolve
+
+    compile = resolve(args.compile, default_device())
     ranked = plan_grasps(
-        model, observation.images, observation.K, observation.camera_from_world, cfg, args.seed, language=language
+        model,
+        observation.images,
+        observation.K,
+        observation.camera_from_world,
+        cfg,
+        args.seed,
+        language=language,
+        compile=compile,
     )
     atomic_write_json(
         args.out,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from shared.cli import output_file, positive_int
+from shared.cli import add_compile, output_file, positive_int
 
 
 def add_parser(sub) -> None:
@@ -30,12 +30,14 @@ def add_parser(sub) -> None:
     p.add_argument("--ycb-root", help="YCB objects for YCB scenes")
     p.add_argument("--seed", type=int, default=0, help="seed of the sampler and the policy (default: 0)")
     p.add_argument("--out", required=True, type=output_file, help="best policy TOML; the history goes beside it")
+    add_compile(p)
     p.set_defaults(run=run)
 
 
 def run(args) -> int:
     from tqdm import tqdm
 
+    from shared.compilation import resolve
     from shared.config.policy import save_policy_config
     from shared.errors import UserError
     from shared.evaluation.planner import model_planner_factory
@@ -45,6 +47,7 @@ def run(args) -> int:
     from shared.presets import get_preset
 
     model, sidecar = load_grasp_model(args.grasp_model, default_device())
+    compile = resolve(args.compile, default_device())
     preset = get_preset(args.preset or sidecar.get("preset", "tiny"))
     records = held_out_records(args.data)[: args.scenes]
     if not records:
@@ -58,7 +61,7 @@ def run(args) -> int:
     try:
         study = tune(
             records,
-            lambda cfg, seed: model_planner_factory(model, cfg)(seed),
+            lambda cfg, seed: model_planner_factory(model, cfg, compile=compile)(seed),
             preset.policy,
             args.trials,
             args.repeats,

@@ -26,20 +26,24 @@ def planned_from_ranked(ranked: Any, keep: int = 32) -> PlannedGrasp:
     return PlannedGrasp(Pose.from_array(candidates[0]), candidates, values)
 
 
-def model_planner_factory(model: GraspValueModel, cfg: PolicyConfig, keep: int = 32) -> PlannerFactory:
-    """factory(seed) -> planner(views): the policy on this model's value, seeded per episode."""
+def model_planner_factory(
+    model: GraspValueModel, cfg: PolicyConfig, keep: int = 32, compile: bool = False
+) -> PlannerFactory:
+    """factory(seed) -> planner(views): the policy on this model's value, seeded per episode
+    (`compile`: its value step under torch.compile, `plan_grasps`)."""
 
     def factory(seed: int):
         def planner(views):
             t = view_tensors(views)
-            return planned_from_ranked(plan_grasps(model, t["images"], t["K"], t["camera_from_world"], cfg, seed), keep)
+            ranked = plan_grasps(model, t["images"], t["K"], t["camera_from_world"], cfg, seed, compile=compile)
+            return planned_from_ranked(ranked, keep)
 
         return planner
 
     return factory
 
 
-def prompt_planner_factory(model: GraspValueModel, clip: Clip, cfg: PolicyConfig):
+def prompt_planner_factory(model: GraspValueModel, clip: Clip, cfg: PolicyConfig, compile: bool = False):
     """factory(seed) -> plan(views, prompt) -> Pose: the policy on a clip model's value for the prompt."""
     from shared.grasp.language import observation_language
 
@@ -48,7 +52,9 @@ def prompt_planner_factory(model: GraspValueModel, clip: Clip, cfg: PolicyConfig
             t = view_tensors(views)
             device = next(model.parameters()).device
             lang = observation_language(clip, t["images"].to(device), t["K"], t["camera_from_world"], prompt.query)
-            ranked = plan_grasps(model, t["images"], t["K"], t["camera_from_world"], cfg, seed, language=lang)
+            ranked = plan_grasps(
+                model, t["images"], t["K"], t["camera_from_world"], cfg, seed, language=lang, compile=compile
+            )
             return planned_from_ranked(ranked, 1).pose
 
         return plan

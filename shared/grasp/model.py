@@ -7,6 +7,7 @@ the support-pose geometry, the variant and the number of source views.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -15,6 +16,7 @@ import torch
 from torch import nn
 
 from shared.checkpoint import load_checkpoint, save_checkpoint
+from shared.compilation import compiled
 from shared.config.nerf import NerfConfig
 from shared.errors import UserError
 from shared.grasp.clip_readout import ClipGraspValueReadout, ClipReadoutConfig
@@ -22,6 +24,7 @@ from shared.grasp.embedding import support_embeddings
 from shared.grasp.language import LanguageInputs, tcp_image_vectors
 from shared.grasp.readout import GraspValueReadout, ReadoutConfig
 from shared.grasp.spd import SupportPoseGeometry
+from shared.nerf.activations import FROM_OUTPUTS, use_activations
 from shared.nerf.field import SourceViews
 from shared.nerf.model import MVNeRF
 
@@ -153,12 +156,18 @@ def observation_value_fn(
     camera_from_world: torch.Tensor,
     chunk: int | None = None,
     language: LanguageInputs | None = None,
+    compile: bool = False,
 ):
     """Q(o, ·) for one observation of V calibrated views (V, 3, H, W): value_fn(pos (n,3), quat (n,4)) -> (n,).
 
     The image features are computed here, once. A 1-view model given several views sums its
     per-view values (thesis eq. 3.28); a 3-view model needs exactly three views. The clip variant
     needs the prompt's `language` inputs, one row per view (shared.grasp.language.observation_language).
+
+    compile: the value (and so its backward, the pose gradients) runs under torch.compile
+    (`shared.compilation`), one compiled function per process for every model and observation;
+    the model's nonlinearities are switched to `shared.nerf.activations.FROM_OUTPUTS` for it
+    (equal values; gradients equal to rounding).
     """
     V = images.shape[0]
     if model.views == 1:
@@ -169,12 +178,32 @@ def observation_value_fn(
         sources = model.encode(images[None], K[None], camera_from_world[None])
     else:
         raise UserError(f"this {model.views}-view grasp model needs {model.views} views, got {V}")
-    batch = sources.images.shape[0]
+    if compile:
+        use_activations(model, FROM_OUTPUTS)
+    values = _compiled_summed_values() if compile else summed_values
 
     def value_fn(position: torch.Tensor, quaternion: torch.Tensor) -> torch.Tensor:
-        values = model.values(
-            sources, position[None].expand(batch, -1, -1), quaternion[None].expand(batch, -1, -1), chunk, language
-        )
-        return values.sum(0)
+        return values(model, sources, position, quaternion, chunk, language)
 
     return value_fn
+
+
+def summed_values(
+    model: GraspValueModel,
+    sources: SourceViews,
+    position: torch.Tensor,
+    quaternion: torch.Tensor,
+    chunk: int | None,
+    language: LanguageInputs | None,
+) -> torch.Tensor:
+    """Q of candidates (n, 3) / (n, 4) summed over the batch of `sources` (the views of a 1-view model) -> (n,)."""
+    batch = sources.images.shape[0]
+    values = model.values(
+        sources, position[None].expand(batch, -1, -1), quaternion[None].expand(batch, -1, -1), chunk, language
+    )
+    return values.sum(0)
+
+
+@functools.cache
+def _compiled_summed_values():
+    return compiled(summed_values, "the grasp value")

@@ -26,15 +26,17 @@ def plan_grasps(
     chunk: int | None = None,
     initial: tuple[torch.Tensor, torch.Tensor] | None = None,
     language: LanguageInputs | None = None,
+    compile: bool = False,
 ) -> RankedGrasps:
     """All candidates ranked by value, best first, for V views (V, 3, H, W) with K (V, 3, 3) and
     camera_from_world (V, 4, 4). Deterministic for a given seed. `initial`: the candidates to ascend
-    from instead of uniform ones (`policy.optimise`). `language`: the prompt, for the clip variant."""
+    from instead of uniform ones (`policy.optimise`). `language`: the prompt, for the clip variant. `compile`: the value step under torch.compile
+    (`observation_value_fn`)."""
     device = next(model.parameters()).device
     with torch.no_grad():
         images, K, camera_from_world = images.to(device), K.to(device), camera_from_world.to(device)
         lang = language.to(device) if language is not None else None
-        value_fn = observation_value_fn(model, images, K, camera_from_world, chunk, lang)
+        value_fn = observation_value_fn(model, images, K, camera_from_world, chunk, lang, compile)
     generator = torch.Generator().manual_seed(seed)
     return optimise(value_fn, box, cfg, generator=generator, device=device, initial=initial)
 
