@@ -7,7 +7,7 @@ TORCH_VERSION := 2.13.0
 # Developer checkouts have the YCB test objects beside them; users fetch theirs (scenarios fetch-ycb).
 YCB_ROOT ?= $(firstword $(FEDGRASP_YCB_ROOT) $(wildcard ../shared/assets/ycb))
 
-.PHONY: install nginx lint test demo bench clean
+.PHONY: install nginx lint test demo bench paper-check clean
 
 install: $(STAMP) nginx
 
@@ -41,6 +41,11 @@ demo: install
 
 bench: install
 	$(PY) -m pytest -q -s tests/bench -o python_files='bench_*.py'
+
+# One backbone, readout and policy step of the paper preset on CUDA, measured (a few minutes on a GPU):
+# seconds, peak memory, FLOPs per step, and whether each moved its weights (README "Scale").
+paper-check: install
+	$(VENV)/bin/fedgrasp scale-check --preset paper --device cuda --compile auto --candidates 2048 --nerf-batch 8 --grasp-batch 16 --out paper-check.json
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache

@@ -127,10 +127,10 @@ def test_failed_compilation_runs_eager(monkeypatch, tmp_path, caplog):
 
 @pytest.mark.slow
 @pytest.mark.skipif(compilation.missing_toolchain() is not None, reason="no C++ toolchain for inductor")
-def test_compiled_value_and_gradients_equal_eager(monkeypatch, tmp_path):
+def test_compiled_value_and_gradients_equal_eager():
     """Values and pose gradients of the compiled value step against eager: 1-view (3 views summed)
-    and 3-view models, at the shrinking batch sizes pruning hands it, then a pruned ascent."""
-    monkeypatch.setenv(compilation.INDUCTOR_CACHE_ENV, str(tmp_path))
+    and 3-view models, at the shrinking batch sizes pruning hands it, then a pruned ascent. In the
+    stable cache folder, as a user's run: cold, this test compiles for minutes on 2 cores."""
     torch._dynamo.reset()
     images, K, cfw = _observation()
     pos0, quat0 = uniform_poses(64, Workspace(), torch.Generator().manual_seed(2))

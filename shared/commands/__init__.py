@@ -17,6 +17,7 @@ from shared.commands import (
     eval_nerf,
     landscape,
     plan,
+    scale_check,
     study,
     train_grasp,
     train_nerf,
@@ -35,6 +36,7 @@ COMMANDS = (
     plan,
     study,
     compare,
+    scale_check,
     demo,
     weights,
 )

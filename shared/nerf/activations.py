@@ -26,7 +26,7 @@ import torch.nn.functional as F
 
 class _ReLUFromOutput(torch.autograd.Function):
     @staticmethod
-    def forward(x: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+    def forward(x: torch.Tensor) -> torch.Tensor:
         return torch.relu(x)
 
     @staticmethod
@@ -34,14 +34,14 @@ class _ReLUFromOutput(torch.autograd.Function):
         ctx.save_for_backward(output)
 
     @staticmethod
-    def backward(ctx: Any, grad: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+    def backward(ctx: Any, grad: torch.Tensor) -> torch.Tensor:
         (out,) = ctx.saved_tensors
         return torch.where(out > 0, grad, 0.0)
 
 
 class _ELUFromOutput(torch.autograd.Function):
     @staticmethod
-    def forward(x: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+    def forward(x: torch.Tensor) -> torch.Tensor:
         return F.elu(x)
 
     @staticmethod
@@ -49,7 +49,7 @@ class _ELUFromOutput(torch.autograd.Function):
         ctx.save_for_backward(output)
 
     @staticmethod
-    def backward(ctx: Any, grad: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+    def backward(ctx: Any, grad: torch.Tensor) -> torch.Tensor:
         (out,) = ctx.saved_tensors
         return grad * torch.where(out > 0, 1.0, out + 1.0)
 
@@ -79,4 +79,4 @@ def use_activations(module: torch.nn.Module, acts: Activations) -> None:
     blocks, the readouts)."""
     for m in module.modules():
         if isinstance(getattr(m, "acts", None), Activations):
-            m.acts = acts
+            setattr(m, "acts", acts)  # noqa: B010 - nn.Module's attribute types do not include dataclasses

@@ -91,7 +91,7 @@ matmul_rate = benchkit.MatmulReference(SEED).rate
 report = benchkit.report_fixture(
     "policy.md",
     "# Implicit grasp policy and simulated attempts (`tests/bench/bench_policy.py`)",
-    ("machine", "policy", "split", "pruning", "episodes", "notes"),
+    ("machine", "policy", "split", "compiled", "pruning", "episodes", "notes"),
 )
 threads = benchkit.threads_fixture()
 
@@ -238,6 +238,137 @@ def test_policy_throughput(report, threads):
         "| encoder share (plan) | plan s is | threads |",
         "|---|---|---:|---|---|---:|---|---:|---:|---|---:|",
         *split_rows,
+        "",
+    ]
+
+
+# --- part 1a: compiled against eager, and glibc's freed blocks kept ---------------------------------
+# One value step (values + gradients to the poses) of the small preset's batch on a 1-view model, 3 views
+# summed: eager, then `--compile on` (shared.compilation) in the same process; compile time cold (a fresh
+# cache folder) and from the cache (dynamo reset, the same folder). Then the eager step in two child
+# processes, glibc's default allocator against `shared.host_memory.keep_freed_memory`, side by side.
+COMPILED_PRESET, COMPILED_STEPS = "small", 5
+ALLOCATOR_CHILD = """
+import sys, time, torch
+sys.path[:0] = [{bench!r}, {repo!r}]
+from shared.host_memory import keep_freed_memory
+if sys.argv[1] == "kept":
+    assert keep_freed_memory()
+import benchkit
+from shared.geometry.workspace import Workspace
+from shared.grasp.model import observation_value_fn
+from shared.grasp.poses import uniform_poses
+torch.set_num_threads({threads})
+obs = benchkit.observe({preset!r}, {scene!r}, 0)
+model = benchkit.grasp_model(benchkit.fresh_backbone({preset!r}, 0), 1, "dgrasp", 1, readout_eval=True)
+with torch.no_grad():
+    fn = observation_value_fn(model, obs["images"], obs["K"], obs["camera_from_world"])
+pos0, quat0 = uniform_poses({batch}, Workspace(), torch.Generator().manual_seed(2))
+def step():
+    p, q = pos0.clone().requires_grad_(True), quat0.clone().requires_grad_(True)
+    return torch.autograd.grad(fn(p, q).sum(), (p, q))
+step()
+times = []
+for _ in range({steps}):
+    t = time.perf_counter(); step(); times.append(time.perf_counter() - t)
+print(min(times), sorted(times)[len(times) // 2])
+"""
+
+
+def _step_seconds(value_fn, pos0, quat0, steps: int) -> tuple[float, float]:
+    """(best, median) seconds of one value step after a warm-up step."""
+
+    def step():
+        p, q = pos0.clone().requires_grad_(True), quat0.clone().requires_grad_(True)
+        return torch.autograd.grad(value_fn(p, q).sum(), (p, q))
+
+    step()
+    times = []
+    for _ in range(steps):
+        t = time.perf_counter()
+        step()
+        times.append(time.perf_counter() - t)
+    return min(times), sorted(times)[len(times) // 2]
+
+
+def test_compiled_value_step(report, threads, tmp_path, monkeypatch):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from shared import compilation
+
+    preset = get_preset(COMPILED_PRESET)
+    batch = preset.policy.batch
+    obs = observe(COMPILED_PRESET, SCENE, SEED)
+    pos0, quat0 = uniform_poses(batch, Workspace(), torch.Generator().manual_seed(SEED + 2))
+    rows = []
+    recheck_threads(report)
+    eager_fn = observation_value_fn(
+        grasp_model(fresh_backbone(COMPILED_PRESET, SEED), 1), obs["images"], obs["K"], obs["camera_from_world"]
+    )
+    eager = _step_seconds(eager_fn, pos0, quat0, COMPILED_STEPS)
+    rows.append(f"| eager | {1e3 * eager[0]:,.0f} | {1e3 * eager[1]:,.0f} | 1.00 | | | {torch.get_num_threads()} |")
+    lacking = compilation.missing_toolchain()
+    if lacking is None:
+        monkeypatch.setenv(compilation.INDUCTOR_CACHE_ENV, str(tmp_path / "inductor"))
+        compile_s = []
+        for _ in ("cold", "cached"):
+            torch._dynamo.reset()
+            fn = observation_value_fn(
+                grasp_model(fresh_backbone(COMPILED_PRESET, SEED), 1),
+                obs["images"],
+                obs["K"],
+                obs["camera_from_world"],
+                compile=True,
+            )
+            p, q = pos0.clone().requires_grad_(True), quat0.clone().requires_grad_(True)
+            t = time.perf_counter()
+            torch.autograd.grad(fn(p, q).sum(), (p, q))
+            compile_s.append(time.perf_counter() - t)
+        fast = _step_seconds(fn, pos0, quat0, COMPILED_STEPS)
+        torch._dynamo.reset()
+        rows.append(
+            f"| --compile on | {1e3 * fast[0]:,.0f} | {1e3 * fast[1]:,.0f} | **{eager[0] / fast[0]:.2f}** | "
+            f"{compile_s[0]:.0f} | {compile_s[1]:.0f} | {torch.get_num_threads()} |"
+        )
+    else:
+        rows.append(f"| --compile on | not run: {lacking} | | | | | |")
+    here = Path(__file__).resolve().parent
+    child = ALLOCATOR_CHILD.format(
+        bench=str(here),
+        repo=str(here.parents[1]),
+        threads=torch.get_num_threads(),
+        preset=COMPILED_PRESET,
+        scene=SCENE,
+        batch=batch,
+        steps=COMPILED_STEPS,
+    )
+    allocator = {}
+    for kind in ("default", "kept"):
+        out = subprocess.run([sys.executable, "-c", child, kind], capture_output=True, text=True, check=True)
+        allocator[kind] = [float(x) for x in out.stdout.split()[-2:]]
+    d, k = allocator["default"], allocator["kept"]
+    rows.append(
+        f"| eager, child process, glibc's default allocator | {1e3 * d[0]:,.0f} | {1e3 * d[1]:,.0f} | | | | {torch.get_num_threads()} |"
+    )
+    rows.append(
+        f"| eager, child process, freed blocks kept (every command) | {1e3 * k[0]:,.0f} | {1e3 * k[1]:,.0f} | "
+        f"**{d[0] / k[0]:.2f}** vs default | | | {torch.get_num_threads()} |"
+    )
+    assert eager[0] > 0 and all(v > 0 for v in d + k)
+    report["compiled"] = [
+        "## The value step compiled against eager; glibc's freed blocks kept",
+        "",
+        f"One value step (values + gradients to the poses) of {batch} candidates at `{COMPILED_PRESET}`, 1-view model, 3 views",
+        f"summed; best and median of {COMPILED_STEPS} after a warm-up. *compile s*: the first call of the compiled step,",
+        "cold (an empty cache folder) and from the cache (dynamo reset, the same folder). The last two rows run the eager",
+        "step in child processes, with glibc's default allocator and with `shared.host_memory.keep_freed_memory` (which every",
+        "command calls); the rows above run in this process, whose allocator is glibc's default.",
+        "",
+        "| step | best ms | median ms | speed-up (best) | compile s (cold) | compile s (cached) | threads |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+        *rows,
         "",
     ]
 
