@@ -70,8 +70,8 @@ def add_compile(p: argparse.ArgumentParser, default: str = "off") -> None:
         "--compile",
         choices=COMPILE_MODES,
         default=default,
-        help="torch.compile the policy's value step: on, off (eager) or auto (on where a C++ compiler "
-        f"is found and the device is CPU or CUDA; default: {default})",
+        help="torch.compile the policy's value step: on, off (eager) or auto (on for CUDA, off on CPU, "
+        f"where it measured no faster; default: {default})",
     )
 
 

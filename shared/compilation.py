@@ -1,11 +1,15 @@
-"""`--compile {auto,on,off}`: torch.compile (inductor) for the functions that pay, one cache, eager
-when it cannot run.
+"""`--compile {auto,on,off}`: torch.compile (inductor) for the policy's value step, one cache,
+eager when it cannot run.
 
-- `off`: eager, the code as it runs without this module (bit for bit).
+- `off` (the default): eager, the code as it runs without this module (bit for bit).
 - `on`: compile; where no C++ compiler (or no Python headers) is found, or the device is neither
   CPU nor CUDA, or compilation itself fails, the function runs eager and the program says so
   once (a log line, never a traceback, never a silent difference).
-- `auto`: `on` where a compiler is found and the device is CPU or CUDA, else `off`, silently.
+- `auto`: `on` on CUDA, `off` on CPU. On the CPUs this project was measured on (2 cores, AVX-512,
+  torch 2.13) the compiled value step did not pay: 0.83x to 1.26x of eager at `small` with static
+  shapes, 0.55x once pruning's shrinking batches had made the graph dynamic, after 145 s of cold
+  compilation (24 s from the cache) per graph; `make bench` (policy.md, "compiled") measures it
+  again on the machine at hand. `on` still compiles on CPU for whoever measures otherwise.
 
 Inductor's caches (generated kernels, compiled graphs) live in one stable folder,
 `$FEDGRASP_CACHE/inductor` or `~/.cache/fedgrasp/inductor`, so a second process, a site
@@ -62,9 +66,9 @@ def _say_once(message: str) -> None:
 
 def resolve(mode: CompileMode, device: torch.device | str) -> bool:
     """Whether to compile under `mode` on `device`; `on` that cannot compile says why, once."""
-    if mode == "off":
-        return False
     kind = torch.device(device).type
+    if mode == "off" or (mode == "auto" and kind != "cuda"):
+        return False
     lacking = missing_toolchain() if kind == "cpu" else None
     if kind not in ("cpu", "cuda"):
         lacking = f"the device is {kind}, and only CPU and CUDA are compiled"
@@ -76,9 +80,16 @@ def resolve(mode: CompileMode, device: torch.device | str) -> bool:
 
 
 def use_cache_dir() -> Path:
-    """Point inductor at `cache_dir()` (unless the user set $TORCHINDUCTOR_CACHE_DIR); child
-    processes inherit it."""
-    folder = Path(os.environ.setdefault(INDUCTOR_CACHE_ENV, str(cache_dir())))
+    """Point inductor at `cache_dir()` unless the user chose another folder with
+    $TORCHINDUCTOR_CACHE_DIR; child processes inherit it. Inductor writes its own default
+    (/tmp/torchinductor_$USER, lost at reboot) into that variable the first time it asks, so
+    that value counts as not chosen."""
+    from torch._inductor.runtime.cache_dir_utils import default_cache_dir
+
+    current = os.environ.get(INDUCTOR_CACHE_ENV)
+    if current is None or os.path.abspath(current) == os.path.abspath(default_cache_dir()):
+        os.environ[INDUCTOR_CACHE_ENV] = str(cache_dir())
+    folder = Path(os.environ[INDUCTOR_CACHE_ENV])
     folder.mkdir(parents=True, exist_ok=True)
     return folder
 

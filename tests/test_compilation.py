@@ -4,6 +4,8 @@ and the policy path's savings that must not change a bit (heads skipped, glibc's
 from __future__ import annotations
 
 import logging
+import os
+from pathlib import Path
 
 import pytest
 import torch
@@ -81,15 +83,16 @@ def test_keep_freed_memory(monkeypatch):
 
 def test_resolve_modes(monkeypatch, caplog):
     assert compilation.resolve("off", "cpu") is False
+    assert compilation.resolve("auto", "cpu") is False  # measured no faster on CPU (shared.compilation)
+    assert compilation.resolve("off", "cuda") is False
     if compilation.missing_toolchain() is None:
-        assert compilation.resolve("auto", "cpu") is True
         assert compilation.resolve("on", "cpu") is True
     monkeypatch.setenv("CXX", "/nonexistent/c++")
     assert "no C++ compiler" in (compilation.missing_toolchain() or "")
     compilation._say_once.cache_clear()
     with caplog.at_level(logging.WARNING, logger="fedgrasp.compile"):
         assert compilation.resolve("auto", "cpu") is False
-        assert not caplog.records  # auto falls back silently
+        assert not caplog.records  # auto is off on CPU, silently
         assert compilation.resolve("on", "cpu") is False
         assert compilation.resolve("on", "cpu") is False
     assert len(caplog.records) == 1 and "running eager" in caplog.records[0].getMessage()
@@ -98,10 +101,16 @@ def test_resolve_modes(monkeypatch, caplog):
 
 
 def test_cache_dir_follows_env(monkeypatch, tmp_path):
+    from torch._inductor.runtime.cache_dir_utils import default_cache_dir
+
     monkeypatch.setenv(compilation.CACHE_ENV, str(tmp_path))
     monkeypatch.delenv(compilation.INDUCTOR_CACHE_ENV, raising=False)
     assert compilation.cache_dir() == tmp_path / "inductor"
     assert compilation.use_cache_dir() == tmp_path / "inductor" and (tmp_path / "inductor").is_dir()
+    monkeypatch.setenv(compilation.INDUCTOR_CACHE_ENV, default_cache_dir())  # what inductor sets itself
+    assert compilation.use_cache_dir() == tmp_path / "inductor"
+    monkeypatch.setenv(compilation.INDUCTOR_CACHE_ENV, str(tmp_path / "mine"))  # the user's choice stands
+    assert compilation.use_cache_dir() == tmp_path / "mine"
 
 
 def test_failed_compilation_runs_eager(monkeypatch, tmp_path, caplog):
@@ -127,10 +136,17 @@ def test_failed_compilation_runs_eager(monkeypatch, tmp_path, caplog):
 
 @pytest.mark.slow
 @pytest.mark.skipif(compilation.missing_toolchain() is not None, reason="no C++ toolchain for inductor")
-def test_compiled_value_and_gradients_equal_eager():
+def test_compiled_value_and_gradients_equal_eager(monkeypatch):
     """Values and pose gradients of the compiled value step against eager: 1-view (3 views summed)
-    and 3-view models, at the shrinking batch sizes pruning hands it, then a pruned ascent. In the
-    stable cache folder, as a user's run: cold, this test compiles for minutes on 2 cores."""
+    and 3-view models, at the shrinking batch sizes pruning hands it, then a pruned ascent.
+
+    Cold, its graphs compile for about 8 minutes on 2 cores, so inductor's cache is kept between
+    runs of the suite in ~/.cache/fedgrasp-tests/inductor ($FEDGRASP_TEST_INDUCTOR_CACHE): the
+    cache is keyed by the graphs and inductor's settings, so a changed model compiles anew."""
+    cache = os.environ.get("FEDGRASP_TEST_INDUCTOR_CACHE") or str(
+        Path.home() / ".cache" / "fedgrasp-tests" / "inductor"
+    )
+    monkeypatch.setenv(compilation.INDUCTOR_CACHE_ENV, cache)
     torch._dynamo.reset()
     images, K, cfw = _observation()
     pos0, quat0 = uniform_poses(64, Workspace(), torch.Generator().manual_seed(2))
