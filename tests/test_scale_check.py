@@ -43,3 +43,21 @@ def test_paper_preset_steps_on_cpu():
     assert [f.name for f in figures] == ["backbone", "readout", "policy"]
     for f in figures:
         assert f.ok(), f
+
+
+def test_readme_scale_table_matches_its_json():
+    """README's paper-preset table states what docs/results/scale/paper-cpu.json measured."""
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    steps = {s["name"]: s for s in json.loads((root / "docs/results/scale/paper-cpu.json").read_text())["steps"]}
+    rows = {}
+    for line in (root / "README.md").read_text().splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) == 5 and cells[0].split(" ")[0] in steps and cells[2].replace(".", "").isdigit():
+            rows[cells[0].split(" ")[0]] = cells
+    assert set(rows) == set(steps)
+    for name, cells in rows.items():
+        assert float(cells[2]) == round(steps[name]["seconds"], 1)
+        assert float(cells[3]) == round(steps[name]["peak_gib"], 1)
+        assert int(cells[4].replace(",", "")) == round(steps[name]["gflop"])
