@@ -6,10 +6,10 @@ eager when it cannot run.
   CPU nor CUDA, or compilation itself fails, the function runs eager and the program says so
   once (a log line, never a traceback, never a silent difference).
 - `auto`: `on` on CUDA, `off` on CPU. On the CPUs this project was measured on (2 cores, AVX-512,
-  torch 2.13) the compiled value step did not pay: 0.83x to 1.26x of eager at `small` with static
-  shapes, 0.55x once pruning's shrinking batches had made the graph dynamic, after 145 s of cold
-  compilation (24 s from the cache) per graph; `make bench` (policy.md, "compiled") measures it
-  again on the machine at hand. `on` still compiles on CPU for whoever measures otherwise.
+  torch 2.13) the compiled value step did not pay: 0.55x of eager at `small` as shipped (`make
+  bench`, policy.md "compiled"), 0.83x to 1.26x for other cuts of the same function, after 111 to
+  145 s of cold compilation per graph (14 to 24 s from the cache); the bench measures it again on
+  the machine at hand. `on` still compiles on CPU for whoever measures otherwise.
 
 Inductor's caches (generated kernels, compiled graphs) live in one stable folder,
 `$FEDGRASP_CACHE/inductor` or `~/.cache/fedgrasp/inductor`, so a second process, a site

@@ -23,6 +23,10 @@ only; elementwise work, grid_sample and gathers count zero) over the mean step t
 backward to the left operand (the frozen backbone's activations get gradients, its weights do not), counted
 the same way, repeated to a bounded number of FLOPs, best of its repeats, in the same run.
 
+Part 1a (compiled): one value step of the small preset's batch eager and under `--compile on` in this
+process (compile time cold and from the cache as rows of their own), and the eager step in two child
+processes with glibc's default allocator and with `shared.host_memory.keep_freed_memory`.
+
 Part 2 (simulated attempts): `shared.evaluation.episode.run_episode` on the same test scenes at the tiny image
 size (80x60, tiny renderer), with a trivial planner that always returns one fixed top-down pose and with
 the real policy (`model_planner_factory`, tiny preset policy) on tiny 1-view and 3-view models. One
