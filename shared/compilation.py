@@ -35,7 +35,9 @@ import torch
 CompileMode = Literal["auto", "on", "off"]  # shared.cli.COMPILE_MODES, the flag's choices
 CACHE_ENV = "FEDGRASP_CACHE"
 INDUCTOR_CACHE_ENV = "TORCHINDUCTOR_CACHE_DIR"  # where inductor looks (torch._inductor.runtime.cache_dir_utils)
-COMPILERS = ("g++", "c++", "clang++")  # inductor's CPU backend builds C++; $CXX first when set
+DEFAULT_CXX = (
+    "g++"  # what inductor's CPU backend runs on Linux unless $CXX names another (torch._inductor.config.cpp.cxx)
+)
 
 log = logging.getLogger("fedgrasp.compile")
 F = TypeVar("F", bound=Callable)
@@ -50,9 +52,8 @@ def cache_dir() -> Path:
 def missing_toolchain() -> str | None:
     """What inductor's CPU backend lacks on this machine (None: nothing): a C++ compiler or Python.h."""
     cxx = os.environ.get("CXX")
-    found = shutil.which(cxx) if cxx else next((c for c in COMPILERS if shutil.which(c)), None)
-    if found is None:
-        return f"no C++ compiler ({cxx!r} from $CXX not found)" if cxx else "no C++ compiler (g++, c++ or clang++)"
+    if shutil.which(cxx or DEFAULT_CXX) is None:
+        return f"no C++ compiler ({cxx!r} from $CXX not found)" if cxx else "no C++ compiler (g++; or name one in $CXX)"
     headers = Path(sysconfig.get_paths()["include"]) / "Python.h"
     if not headers.is_file():
         return f"no Python headers ({headers} is missing; e.g. the python3-dev package)"
@@ -84,35 +85,57 @@ def use_cache_dir() -> Path:
     $TORCHINDUCTOR_CACHE_DIR; child processes inherit it. Inductor writes its own default
     (/tmp/torchinductor_$USER, lost at reboot) into that variable the first time it asks, so
     that value counts as not chosen."""
-    from torch._inductor.runtime.cache_dir_utils import default_cache_dir
-
     current = os.environ.get(INDUCTOR_CACHE_ENV)
-    if current is None or os.path.abspath(current) == os.path.abspath(default_cache_dir()):
+    if current is None or os.path.abspath(current) == os.path.abspath(_inductor_default()):
         os.environ[INDUCTOR_CACHE_ENV] = str(cache_dir())
     folder = Path(os.environ[INDUCTOR_CACHE_ENV])
     folder.mkdir(parents=True, exist_ok=True)
     return folder
 
 
+def _inductor_default() -> str:
+    """The folder inductor uses when nobody chose one (its own rule, where this torch has it)."""
+    try:
+        from torch._inductor.runtime.cache_dir_utils import default_cache_dir
+    except ImportError:  # older torch: the same rule, /tmp/torchinductor_<user>
+        import getpass
+        import tempfile
+
+        return os.path.join(tempfile.gettempdir(), f"torchinductor_{getpass.getuser()}")
+    return default_cache_dir()
+
+
 def compiled(fn: F, name: str) -> F:
     """`fn` under torch.compile (inductor, automatic dynamic shapes), falling back to `fn` itself
-    (with one log line naming `name` and the reason) if compiling it fails."""
-    import torch._dynamo.exc
-    import torch._inductor.exc
+    (with one log line naming `name` and the reason) if compiling it fails.
 
+    The first call also differentiates the result once (when it carries a gradient) inside the
+    same guard, so a backward that aot_autograd compiles lazily fails here, not later in the
+    caller's `autograd.grad`. Any exception of the compiled call falls back: a genuine error of
+    `fn` then comes again from the eager call, with its own message."""
     use_cache_dir()
     fast = torch.compile(fn)
-    state = {"eager": False}
+    state = {"eager": False, "checked": False}
 
     @functools.wraps(fn)
     def run(*args, **kwargs):
         if state["eager"]:
             return fn(*args, **kwargs)
         try:
-            return fast(*args, **kwargs)
-        except (torch._dynamo.exc.BackendCompilerFailed, torch._inductor.exc.InductorError, OSError) as e:
+            out = fast(*args, **kwargs)
+            if not state["checked"]:
+                _backward_once(out, args)
+                state["checked"] = True
+            return out
+        except Exception as e:
             state["eager"] = True
             _say_once(f"compiling {name} failed, running it eager: {str(e).strip().splitlines()[0][:200]}")
             return fn(*args, **kwargs)
 
     return run  # type: ignore[return-value]
+
+
+def _backward_once(out, args) -> None:
+    leaves = [a for a in args if isinstance(a, torch.Tensor) and a.requires_grad]
+    if isinstance(out, torch.Tensor) and out.requires_grad and leaves:
+        torch.autograd.grad(out.sum(), leaves, retain_graph=True, allow_unused=True)

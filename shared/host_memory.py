@@ -17,7 +17,6 @@ Only glibc is told anything: on other C libraries (macOS, musl) this does nothin
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import os
 
 M_TRIM_THRESHOLD = -1  # glibc's mallopt parameter numbers (malloc.h)
@@ -34,12 +33,8 @@ def keep_freed_memory() -> bool:
     $FEDGRASP_MALLOC_DEFAULT=1 asks for the allocator's defaults."""
     if os.environ.get(ENV_OFF) == "1":
         return False
-    name = ctypes.util.find_library("c")
-    if name is None:
-        return False
     try:
-        libc = ctypes.CDLL(name)
-        mallopt = libc.mallopt
+        mallopt = ctypes.CDLL(None).mallopt  # the process's own C library (no ldconfig lookup)
     except (OSError, AttributeError):
         return False
     mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int

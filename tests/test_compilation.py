@@ -17,7 +17,7 @@ from shared.grasp.model import GraspValueModel, observation_value_fn
 from shared.grasp.policy import optimise
 from shared.grasp.poses import uniform_poses
 from shared.host_memory import ENV_OFF, keep_freed_memory
-from shared.nerf.activations import EAGER, FROM_OUTPUTS, use_activations
+from shared.nerf.activations import EAGER, FROM_OUTPUTS, activations_of, use_activations
 from shared.nerf.model import MVNeRF
 from shared.presets import get_preset
 
@@ -59,6 +59,9 @@ def test_models_start_eager_and_switch():
     model = _model(1)
     acts = [m.acts for m in model.modules() if hasattr(m, "acts")]
     assert acts and all(a is EAGER for a in acts)
+    with activations_of(model, FROM_OUTPUTS):
+        assert all(m.acts is FROM_OUTPUTS for m in model.modules() if hasattr(m, "acts"))
+    assert all(m.acts is EAGER for m in model.modules() if hasattr(m, "acts"))  # its own again
     use_activations(model, FROM_OUTPUTS)
     assert all(m.acts is FROM_OUTPUTS for m in model.modules() if hasattr(m, "acts"))
 
@@ -151,9 +154,9 @@ def test_compiled_value_and_gradients_equal_eager(monkeypatch):
     images, K, cfw = _observation()
     pos0, quat0 = uniform_poses(64, Workspace(), torch.Generator().manual_seed(2))
     for views in (1, 3):
-        model = _model(views)
+        model, compiled_model = _model(views), _model(views)
         eager = observation_value_fn(model, images, K, cfw)
-        fast = observation_value_fn(_model(views), images, K, cfw, compile=True)
+        fast = observation_value_fn(compiled_model, images, K, cfw, compile=True)
         for n in (64, 32, 16):
             results = []
             for fn in (eager, fast):
@@ -162,6 +165,7 @@ def test_compiled_value_and_gradients_equal_eager(monkeypatch):
                 results.append((v.detach(), *torch.autograd.grad(v.sum(), (p, q))))
             for a, b in zip(*results, strict=True):
                 torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-4 * float(a.abs().max()))
+        assert all(m.acts is EAGER for m in compiled_model.modules() if hasattr(m, "acts"))  # restored
         cfg = PolicyConfig(candidates=64, steps=6, batch=64, prune_every=2, prune_keep=0.5, prune_min=8)
         ranked = optimise(fast, Workspace(), cfg, generator=torch.Generator().manual_seed(3))
         ref = optimise(eager, Workspace(), cfg, generator=torch.Generator().manual_seed(3))

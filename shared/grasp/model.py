@@ -24,7 +24,7 @@ from shared.grasp.embedding import support_embeddings
 from shared.grasp.language import LanguageInputs, tcp_image_vectors
 from shared.grasp.readout import GraspValueReadout, ReadoutConfig
 from shared.grasp.spd import SupportPoseGeometry
-from shared.nerf.activations import FROM_OUTPUTS, use_activations
+from shared.nerf.activations import FROM_OUTPUTS, activations_of
 from shared.nerf.field import SourceViews
 from shared.nerf.model import MVNeRF
 
@@ -166,8 +166,8 @@ def observation_value_fn(
 
     compile: the value (and so its backward, the pose gradients) runs under torch.compile
     (`shared.compilation`), one compiled function per process for every model and observation;
-    the model's nonlinearities are switched to `shared.nerf.activations.FROM_OUTPUTS` for it
-    (equal values; gradients equal to rounding).
+    while it runs, the model's nonlinearities are `shared.nerf.activations.FROM_OUTPUTS` (equal
+    values; gradients equal to rounding), and the model's own are back when it returns.
     """
     V = images.shape[0]
     if model.views == 1:
@@ -178,12 +178,12 @@ def observation_value_fn(
         sources = model.encode(images[None], K[None], camera_from_world[None])
     else:
         raise UserError(f"this {model.views}-view grasp model needs {model.views} views, got {V}")
-    if compile:
-        use_activations(model, FROM_OUTPUTS)
-    values = _compiled_summed_values() if compile else summed_values
 
     def value_fn(position: torch.Tensor, quaternion: torch.Tensor) -> torch.Tensor:
-        return values(model, sources, position, quaternion, chunk, language)
+        if not compile:
+            return summed_values(model, sources, position, quaternion, chunk, language)
+        with activations_of(model, FROM_OUTPUTS):  # only while the compiled value runs
+            return _compiled_summed_values()(model, sources, position, quaternion, chunk, language)
 
     return value_fn
 

@@ -16,7 +16,8 @@ ELU (exp(x) against (exp(x) - 1) + 1), which `tests/test_compilation.py` checks.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import contextlib
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -80,3 +81,15 @@ def use_activations(module: torch.nn.Module, acts: Activations) -> None:
     for m in module.modules():
         if isinstance(getattr(m, "acts", None), Activations):
             setattr(m, "acts", acts)  # noqa: B010 - nn.Module's attribute types do not include dataclasses
+
+
+@contextlib.contextmanager
+def activations_of(module: torch.nn.Module, acts: Activations) -> Iterator[None]:
+    """`acts` in every submodule that declares them while the block runs; each one's own after."""
+    saved = [(m, m.acts) for m in module.modules() if isinstance(getattr(m, "acts", None), Activations)]
+    use_activations(module, acts)
+    try:
+        yield
+    finally:
+        for m, own in saved:
+            setattr(m, "acts", own)  # noqa: B010

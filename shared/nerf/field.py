@@ -152,8 +152,9 @@ class MultiViewField(nn.Module):
     def mlp(self, encoded: torch.Tensor, sampled: torch.Tensor) -> FieldOutput:
         """The trunk and the density and colour heads on the last f2 block's output."""
         acts = self._trunk(encoded, sampled)
-        B, N = acts.f2[-1].shape[:2]
-        h = F.relu(acts.f2[-1].reshape(B * N, -1))
+        last = acts.f2[-1] if acts.f2 else acts.f1_mean  # the heads read the trunk's last output
+        B, N = last.shape[:2]
+        h = F.relu(last.reshape(B * N, -1))
         return FieldOutput(
             density=F.softplus(self.density_head(h)).view(B, N),
             rgb=torch.sigmoid(self.colour_head(h)).view(B, N, 3),

@@ -15,7 +15,9 @@ them):
 
 Each step reports seconds, the peak memory it reached (CUDA: allocated by torch; CPU: the
 process's peak resident set, which only grows), the FLOPs torch's FlopCounterMode counts in it
-(matmuls, convolutions, attention), whether the weights it trains changed, and its loss.
+(matmuls, convolutions, attention), whether the weights it trains changed, and its loss. The
+timed step runs outside the FLOP counter (a dispatch mode: it slows every op, and compiled code
+does not run under it); the FLOPs come from a second, counted step of the same kind.
 `fedgrasp scale-check` prints them; `tests/test_scale_check.py` runs them on CPU;
 `make paper-check` runs them on CUDA.
 """
@@ -67,18 +69,24 @@ def _peak_gib(device: torch.device) -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
 
 
-def _measured(device: torch.device, run: Callable[[], float]) -> tuple[float, float, float]:
-    """(seconds, GFLOP, loss) of `run()` (which returns its loss), FLOPs counted in the same run."""
+def _measured(
+    device: torch.device, run: Callable[[], float], check: Callable[[], bool]
+) -> tuple[float, float, float, bool]:
+    """One `run()` (which returns its loss), timed, and `check()` right after it; then a second
+    run, its FLOPs counted: (seconds, GFLOP, loss, check)."""
     if device.type == "cuda":
         torch.cuda.synchronize(device)
         torch.cuda.reset_peak_memory_stats(device)
-    counter = FlopCounterMode(display=False)
     start = time.perf_counter()
-    with counter:
-        loss = run()
+    loss = run()
     if device.type == "cuda":
         torch.cuda.synchronize(device)
-    return time.perf_counter() - start, counter.get_total_flops() / 1e9, loss
+    seconds = time.perf_counter() - start
+    checked = check()
+    counter = FlopCounterMode(display=False)
+    with counter:
+        run()
+    return seconds, counter.get_total_flops() / 1e9, loss, checked
 
 
 def _snapshot(params) -> list[torch.Tensor]:
@@ -141,7 +149,11 @@ def _backbone_step(preset, backbone, images, K, cfw, views, nerf_batch, generato
     }
     optimizer = nerf_optimizer(backbone, cfg)
     before = _snapshot(backbone.parameters())
-    seconds, gflop, loss = _measured(device, lambda: nerf_step(backbone, optimizer, batch, cfg, generator)["loss"])
+    seconds, gflop, loss, moved = _measured(
+        device,
+        lambda: nerf_step(backbone, optimizer, batch, cfg, generator)["loss"],
+        lambda: _moved(before, backbone.parameters()),
+    )
     s = preset.nerf.sampling
     return StepFigures(
         "backbone",
@@ -149,7 +161,7 @@ def _backbone_step(preset, backbone, images, K, cfw, views, nerf_batch, generato
         seconds,
         _peak_gib(device),
         gflop,
-        _moved(before, backbone.parameters()),
+        moved,
         loss,
     )
 
@@ -170,8 +182,10 @@ def _readout_step(preset, model, images, K, cfw, grasp_batch, generator, device)
     }
     optimizer = grasp_optimizer(model, cfg)
     before = _snapshot(model.readout.parameters())
-    seconds, gflop, loss = _measured(
-        device, lambda: grasp_step(model, optimizer, batch, cfg, generator, device)["loss"]
+    seconds, gflop, loss, moved = _measured(
+        device,
+        lambda: grasp_step(model, optimizer, batch, cfg, generator, device)["loss"],
+        lambda: _moved(before, model.readout.parameters()),
     )
     return StepFigures(
         "readout",
@@ -179,7 +193,7 @@ def _readout_step(preset, model, images, K, cfw, grasp_batch, generator, device)
         seconds,
         _peak_gib(device),
         gflop,
-        _moved(before, model.readout.parameters()),
+        moved,
         loss,
     )
 
@@ -197,10 +211,12 @@ def _policy_step(preset, model, images, K, cfw, candidates, compile, device, see
         grads.extend(torch.autograd.grad(values.sum(), (pos, quat)))
         return float(values.detach().mean())
 
+    def gradients_ok() -> bool:
+        return all(torch.isfinite(g).all() for g in grads) and any(bool(g.abs().sum() > 0) for g in grads)
+
     if compile:  # the first call compiles; the figures are of a compiled step, not of compiling
         step()
         grads.clear()
-    seconds, gflop, loss = _measured(device, step)
-    moved = all(torch.isfinite(g).all() for g in grads) and any(bool(g.abs().sum() > 0) for g in grads)
+    seconds, gflop, loss, moved = _measured(device, step, gradients_ok)
     label = f"{n} of {preset.policy.candidates} candidates, 3 views summed" + (", compiled" if compile else "")
     return StepFigures("policy", label, seconds, _peak_gib(device), gflop, moved, loss)
