@@ -138,7 +138,10 @@ def test_failed_compilation_runs_eager(monkeypatch, tmp_path, caplog):
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(compilation.missing_toolchain() is not None, reason="no C++ toolchain for inductor")
+@pytest.mark.skipif(
+    compilation.missing_toolchain() is not None,
+    reason="needs g++ (or $CXX) and Python.h: inductor's CPU backend builds C++ kernels; without them --compile runs eager, tested above",
+)
 def test_compiled_value_and_gradients_equal_eager(monkeypatch):
     """Values and pose gradients of the compiled value step against eager: 1-view (3 views summed)
     and 3-view models, at the shrinking batch sizes pruning hands it, then a pruned ascent.

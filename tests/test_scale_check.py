@@ -26,7 +26,10 @@ def test_tiny_scale_check_command(tmp_path, capsys):
     assert table.count("| True |") == 3
 
 
-@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message of a machine without CUDA")
+@pytest.mark.skipif(
+    torch.cuda.is_available(),
+    reason="with CUDA present --device cuda runs instead of refusing; the refusal is what this tests",
+)
 def test_cuda_missing_is_one_line(capsys):
     assert commands.main(["scale-check", "--preset", "tiny", "--device", "cuda"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
