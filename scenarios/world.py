@@ -26,6 +26,7 @@ TABLE_HALF_EXTENTS = (0.75, 0.75, 0.025)
 TABLE_RGBA = (0.36, 0.34, 0.32, 1.0)
 PRISM_DENSITY = 400.0  # kg / m^3 (wood-like)
 TABLE_ID = 255  # per-pixel id of the table in rendered id images
+PROBE_RADIUS = 1e-4  # m: surface_distance's probe sphere
 
 
 @dataclass
@@ -66,6 +67,7 @@ class World:
         p.changeDynamics(self.table, -1, lateralFriction=1.0)
         self.objects = []
         self.gripper: Gripper | None = None  # loaded by the first grasp
+        self._probe: int | None = None  # surface_distance's sphere, made on first use
 
     time_step = TIME_STEP
 
@@ -153,6 +155,26 @@ class World:
     def pose(self, body: int) -> Pose:
         pos, orn = self.p.getBasePositionAndOrientation(body)
         return Pose(np.array(pos), np.array(orn))
+
+    def surface_distance(self, position: np.ndarray) -> float:
+        """Distance from `position` to the nearest object's surface (0 inside or touching; inf
+        with no objects): PyBullet's closest points to a 0.1 mm probe sphere, plus its radius."""
+        if not self.objects:
+            return float("inf")
+        if self._probe is None:
+            self._probe = self.p.createCollisionShape(pybullet.GEOM_SPHERE, radius=PROBE_RADIUS)
+        at = [float(v) for v in position]
+        best = float("inf")
+        for o in self.objects:
+            points = self.p.getClosestPoints(
+                bodyA=o.body,
+                bodyB=-1,
+                distance=min(best, 10.0),
+                collisionShapeB=self._probe,
+                collisionShapePositionB=at,
+            )
+            best = min([best, *(pt[8] + PROBE_RADIUS for pt in points)])
+        return max(0.0, best)
 
     def aabb(self, body: int) -> tuple[np.ndarray, np.ndarray]:
         lo, hi = self.p.getAABB(body)

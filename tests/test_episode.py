@@ -22,9 +22,11 @@ from shared.evaluation.episode import (
     eval_stream,
     evaluate_scenarios,
     open_scene,
+    outcome_of,
     play_episode,
     run_episode,
 )
+from shared.evaluation.outcomes import EpisodeOutcome, load_episodes, save_evaluation
 from shared.evaluation.recording import EpisodeRecorder
 from shared.geometry import CameraIntrinsics, Pose
 from shared.geometry.gripper import GripperConfig
@@ -111,6 +113,36 @@ def test_recovery_after_failures_counts_through_scoring():
     first = result.outcomes[2].object_index
     assert all(first + 1 not in np.unique(v.ids) for v in planner.seen[3])
     assert any(first + 1 in np.unique(v.ids) for v in planner.seen[2])
+    # per object: both lifted, neither within the strict budget of n = 2 attempts
+    outcome = outcome_of(result, EpisodeConfig("prism-simple", 0, seed=0), repeat=1, planner_seed=7)
+    assert outcome.score() == s
+    assert [(o.index, o.label, o.lifted_at) for o in outcome.objects] == [
+        (first, "red block", 2),
+        (1 - first, "red block", 3),
+    ]
+    assert [o.strict(2) for o in outcome.objects] == [False, False]
+    assert [o.with_recovery(2) for o in outcome.objects] == [True, True]
+    record = outcome.to_record()
+    assert [o["strict"] for o in record["objects"]] == [False, False] and record["planner_seed"] == 7
+    assert EpisodeOutcome.from_record(json.loads(json.dumps(record))) == outcome
+    # the miss 28 cm up is ~24 cm from the blocks' top edges; the scripted grasps close around them
+    assert 0.2 < result.attempts[0].tcp_distance_m < 0.26
+    assert result.attempts[2].tcp_distance_m < 0.02
+
+
+def test_surface_distance_is_the_distance_to_the_nearest_face():
+    world = World()
+    try:
+        assert world.surface_distance(np.zeros(3)) == float("inf")  # no objects
+        spec = PrismSpec("block", "red", centred(shape_parts("block", 0.10, 0.0, 0.015, 0.04)))
+        obj = world.add_prism(spec, Pose(np.array([0.0, 0.0, 0.02]), np.array([0.0, 0.0, 0.0, 1.0])))
+        lo, hi = world.aabb(obj.body)
+        top = float(hi[2])
+        assert world.surface_distance(np.array([0.0, 0.0, top + 0.1])) == pytest.approx(0.1, abs=2e-3)
+        assert world.surface_distance(np.array([float(hi[0]) + 0.15, 0.0, 0.02])) == pytest.approx(0.15, abs=2e-3)
+        assert world.surface_distance(np.array([0.0, 0.0, 0.02])) == 0.0  # inside
+    finally:
+        world.close()
 
 
 def test_evaluation_scenes_come_from_their_own_seed_stream():
@@ -164,7 +196,27 @@ def test_tiny_evaluation_produces_the_issue_json(tmp_path, ycb_root):
         progress=False,
     )
     out = json.loads(json.dumps(out))  # JSON-serialisable as is
-    assert set(out) == {"scenarios", "mean"}
+    assert set(out) == {"scenarios", "mean", "episodes"}
+    episodes = [EpisodeOutcome.from_record(r) for r in out["episodes"]]
+    assert [(e.scenario, e.scene_index, e.repeat, e.planner_seed) for e in episodes] == [
+        (s, 0, r, 3 + r) for s in ("prism-simple", "ycb-simple") for r in (0, 1)
+    ]
+    assert all(e.seed_stream == eval_stream(e.scenario) and e.scene_seed == 3 for e in episodes)
+    for s in ("prism-simple", "ycb-simple"):  # the totals are the outcomes' (one path)
+        mine = [e for e in episodes if e.scenario == s]
+        assert sum(len(e.objects) for e in mine) == out["scenarios"][s]["objects"]
+        assert sum(len(e.attempts) for e in mine) == out["scenarios"][s]["attempts"]
+    assert all(o.lifted_at is None and not o.strict(len(e.objects)) for e in episodes for o in e.objects)
+    labels = {
+        s: {o.label for e in episodes if e.scenario == s for o in e.objects} for s in ("prism-simple", "ycb-simple")
+    }
+    assert all(label.startswith("Ycb") for label in labels["ycb-simple"])  # YCB names
+    assert all(len(label.split()) == 2 for label in labels["prism-simple"])  # "<colour> <shape>"
+    saved = save_evaluation(tmp_path / "eval.json", out)
+    assert saved.name == "eval.episodes.jsonl.gz"
+    assert json.loads((tmp_path / "eval.json").read_text())["episodes_file"] == saved.name
+    assert load_episodes(tmp_path / "eval.json") == episodes
+    assert saved.read_bytes() == (save_evaluation(tmp_path / "eval.json", out).read_bytes())  # deterministic bytes
     assert set(out["scenarios"]) == {"prism-simple", "ycb-simple"}
     assert seeds == [3, 4, 3, 4]  # repeat r plans with seed + r
     for block in [*out["scenarios"].values(), out["mean"]]:

@@ -9,29 +9,43 @@ import pytest
 from shared.evaluation.baselines import baseline_factory
 from shared.evaluation.episode import evaluate_scenarios
 from shared.evaluation.journal import EpisodeJournal
+from shared.evaluation.outcomes import AttemptOutcome, EpisodeOutcome, episode_outcome
 from shared.evaluation.scoring import EpisodeScore
 
 SCORE = EpisodeScore(objects=3, attempts=4, lifted_strict=2, lifted_with_recovery=3, cleared_vgn=3, attempts_vgn=4)
+LIFTS = (0, None, 2, 1)  # attempt k lifted object LIFTS[k] (None: a miss): 2 of 3 within 3 attempts, 3 within 6
+
+
+def outcome(scene: int, repeat: int) -> EpisodeOutcome:
+    attempts = [
+        AttemptOutcome(k, o is not None, o, "lifted" if o is not None else "grasp-slipped", 0.01 * k)
+        for k, o in enumerate(LIFTS)
+    ]
+    labels = {0: "red cube", 1: "blue L-shape", 2: "green T-shape"}
+    return episode_outcome("prism-simple", scene, 0, "prism-simple/grasp-eval", repeat, repeat, labels, attempts)
 
 
 def test_journal_round_trip_and_torn_tail(tmp_path):
     path = tmp_path / "eval.json.episodes.jsonl"
     j = EpisodeJournal(path, {"scenes": {"prism-simple": 2}, "policy": "p"})
-    j.add(("prism-simple", 0, 1), SCORE)
-    j.add(("prism-simple", 1, 0), SCORE)
+    j.add(outcome(0, 1))
+    j.add(outcome(1, 0))
     with open(path, "a") as f:
         f.write('{"scenario": "prism-simple", "scene": 1, "rep')  # killed mid-write
     again = EpisodeJournal(path, {"scenes": {"prism-simple": 2}, "policy": "p"})
-    assert len(again) == 2 and ("prism-simple", 0, 1) in again and again.scores[("prism-simple", 1, 0)] == SCORE
+    assert (
+        len(again) == 2 and ("prism-simple", 0, 1) in again and again.outcomes[("prism-simple", 1, 0)] == outcome(1, 0)
+    )
+    assert again.outcomes[("prism-simple", 1, 0)].score() == SCORE
     assert ("prism-simple", 0, 0) not in again
     assert all(json.loads(line) for line in path.read_text().splitlines())  # the torn tail is gone
-    again.add(("prism-simple", 0, 0), SCORE)
+    again.add(outcome(0, 0))
     assert len(EpisodeJournal(path, {"scenes": {"prism-simple": 2}, "policy": "p"})) == 3
 
 
 def test_journal_of_other_settings_starts_afresh(tmp_path):
     path = tmp_path / "j.jsonl"
-    EpisodeJournal(path, {"policy": "a"}).add(("prism-simple", 0, 0), SCORE)
+    EpisodeJournal(path, {"policy": "a"}).add(outcome(0, 0))
     assert len(EpisodeJournal(path, {"policy": "b"})) == 0
     assert len(EpisodeJournal(path, {"policy": "b"})) == 0  # b's header replaced a's episodes
     path.write_bytes(b"\xff\xfe not json")

@@ -62,3 +62,11 @@ def test_language_random_baseline_counts_every_pick_as_lifted():
     assert 0 <= result["both"]["mean"] <= result["shape"]["mean"] <= 1
     shape = np.asarray(result["confusion"]["shape"]["counts"])
     assert shape.sum() == result["prompts"]  # every prompt lands in one cell
+    kept = result["outcomes"]  # every prompt, with the scene, repeat and turn it came from
+    assert len(kept) == result["prompts"] and {o["repeat"] for o in kept} == {0, 1}
+    assert {o["seed_stream"] for o in kept} == {"prism-simple/language-eval"}
+    per_scene = {(o["repeat"], o["scene"]): [] for o in kept}
+    for o in kept:
+        per_scene[(o["repeat"], o["scene"])].append(o["turn"])
+    assert all(turns == list(range(len(turns))) for turns in per_scene.values())
+    assert {s for r, s in per_scene if r == 0} == {s for r, s in per_scene if r == 1}  # the same scenes

@@ -74,7 +74,7 @@ def add_parser(sub) -> None:
 def run(args) -> int:
     from shared.errors import UserError
     from shared.evaluation.episode import evaluate_scenarios
-    from shared.files import atomic_write_json
+    from shared.evaluation.outcomes import save_evaluation
 
     if args.language:
         return _language(args)
@@ -101,11 +101,11 @@ def run(args) -> int:
         "seed": args.seed,
         "renderer": args.renderer,
     }
-    atomic_write_json(args.out, result)
+    episodes = save_evaluation(args.out, result)
     m = result["mean"]
     print(
         f"eval-grasp: strict success {m['strict_success']['mean']:.2f}, lifted with recovery "
-        f"{m['lifted_with_recovery']['mean']:.2f}, percent cleared {m['percent_cleared']['mean']:.2f} -> {args.out}",
+        f"{m['lifted_with_recovery']['mean']:.2f}, percent cleared {m['percent_cleared']['mean']:.2f} -> {args.out} (per object: {episodes.name})",
         file=sys.stderr,
     )
     return 0

@@ -41,6 +41,7 @@ from shared.evaluation.episode_types import (
     PlannerFactory,
     ScenePlanner,
 )
+from shared.evaluation.outcomes import AttemptOutcome, EpisodeOutcome, episode_outcome, object_label
 from shared.evaluation.scoring import (
     METRICS,
     Attempt,
@@ -169,6 +170,7 @@ def play_episode(
     if n < 1:
         raise ValueError("an episode needs a scene with at least one object")
     world = scene.world
+    labels = {i: object_label(r) for i, r in scene.objects.items()}
     records: list[AttemptRecord] = []
     render_s = 0.0
     while len(records) < 2 * n and world.objects:
@@ -185,6 +187,7 @@ def play_episode(
         if not isinstance(planned, PlannedGrasp):
             raise TypeError(f"the planner must return a PlannedGrasp, got {type(planned).__name__}")
         t2 = time.perf_counter()
+        distance = world.surface_distance(planned.pose.position)
         outcome = execute_grasp(world, planned.pose)
         if outcome.success and outcome.object_index is not None:
             world.remove_object(outcome.object_index)
@@ -192,7 +195,7 @@ def play_episode(
         world.settle()
         t3 = time.perf_counter()
         record = AttemptRecord(
-            Attempt(outcome.success, outcome.object_index), outcome.stage, planned.pose, t2 - t1, t3 - t2
+            Attempt(outcome.success, outcome.object_index), outcome.stage, planned.pose, t2 - t1, t3 - t2, distance
         )
         records.append(record)
         if recorder is not None:
@@ -206,7 +209,7 @@ def play_episode(
     timings = EpisodeTimings(
         build_seconds, render_s, sum(r.planner_seconds for r in records), sum(r.simulation_seconds for r in records)
     )
-    result = EpisodeResult(scene.scenario, scene.scene_index, n, tuple(records), score, timings)
+    result = EpisodeResult(scene.scenario, scene.scene_index, n, tuple(records), score, timings, labels)
     if recorder is not None:
         recorder.summary(result.summary())
     return result
@@ -275,11 +278,13 @@ def evaluate_scenarios(
     Repeat r plans with `planner_factory(seed + r)` (a fresh planner per episode); the scenes are
     the same in every repeat (scene seed `scene_seed`, default `seed`). Returns
     `{"scenarios": {S: {"strict_success": {"mean", "std"}, "lifted_with_recovery": {...},
-    "percent_cleared": {...}, "objects": n, "attempts": n}}, "mean": {...}}`: rates pooled over a
-    repeat's scenes, mean and population std over repeats (`scoring.aggregate`); "objects" and
-    "attempts" are totals over all scenes and repeats; "mean" combines the scenarios with
-    `scoring.mean_over_scenarios`. `on_episode(repeat, result)` sees every episode played; a
-    `journal`'s episodes are not played again, and those played are added to it."""
+    "percent_cleared": {...}, "objects": n, "attempts": n}}, "mean": {...}, "episodes": [...]}`:
+    rates pooled over a repeat's scenes, mean and population std over repeats (`scoring.aggregate`);
+    "objects" and "attempts" are totals over all scenes and repeats; "mean" combines the scenarios
+    with `scoring.mean_over_scenarios`; "episodes" holds every episode's per-object outcome record
+    (`outcomes.EpisodeOutcome.to_record`), from which the rates were computed. `on_episode(repeat,
+    result)` sees every episode played; a `journal`'s episodes are not played again, and those
+    played are added to it."""
     from tqdm import tqdm
 
     names = list(dict.fromkeys(scenarios))
@@ -291,6 +296,7 @@ def evaluate_scenarios(
     if record_dir is not None:
         Path(record_dir).mkdir(parents=True, exist_ok=True)
     per_scenario: dict[str, Any] = {}
+    episodes: list[EpisodeOutcome] = []
     bar = tqdm(
         total=sum(count.values()) * repeats, desc="grasp episodes", unit="episode", disable=None if progress else True
     )
@@ -303,7 +309,9 @@ def evaluate_scenarios(
             scores: list[list[EpisodeScore]] = [[] for _ in range(repeats)]
             for cfg in configs[s]:
                 for r in range(repeats):
-                    scores[r].append(_score(cfg, r, episode, journal, on_episode))
+                    outcome = _outcome(cfg, r, seed + r, episode, journal, on_episode)
+                    episodes.append(outcome)
+                    scores[r].append(outcome.score())
                     bar.update(1)
             per_scenario[s] = aggregate(scores)
     finally:
@@ -311,26 +319,47 @@ def evaluate_scenarios(
     return {
         "scenarios": {s: _public(v) for s, v in per_scenario.items()},
         "mean": _public(mean_over_scenarios(list(per_scenario.values()))),
+        "episodes": [e.to_record() for e in episodes],
     }
 
 
-def _score(
+def outcome_of(result: EpisodeResult, cfg: EpisodeConfig, repeat: int, planner_seed: int) -> EpisodeOutcome:
+    """The per-object outcome record of a played episode."""
+    attempts = [
+        AttemptOutcome(k, a.attempt.lifted, a.attempt.object_index, a.stage, float(a.tcp_distance_m))
+        for k, a in enumerate(result.attempts)
+    ]
+    return episode_outcome(
+        cfg.scenario,
+        cfg.scene_index,
+        cfg.seed,
+        eval_stream(cfg.scenario),
+        repeat,
+        planner_seed,
+        result.labels,
+        attempts,
+    )
+
+
+def _outcome(
     cfg: EpisodeConfig,
     repeat: int,
+    planner_seed: int,
     play: Callable[[EpisodeConfig, int], EpisodeResult],
     journal: EpisodeJournal | None,
     on_episode: Callable[[int, EpisodeResult], None] | None,
-) -> EpisodeScore:
-    """The score of one episode: from the journal, else played (and journalled)."""
+) -> EpisodeOutcome:
+    """The outcome of one episode: from the journal, else played (and journalled)."""
     key = (cfg.scenario, cfg.scene_index, repeat)
     if journal is not None and key in journal:
-        return journal.scores[key]
+        return journal.outcomes[key]
     result = play(cfg, repeat)
+    outcome = outcome_of(result, cfg, repeat, planner_seed)
     if journal is not None:
-        journal.add(key, result.score)
+        journal.add(outcome)
     if on_episode is not None:
         on_episode(repeat, result)
-    return result.score
+    return outcome
 
 
 def _checked(scenarios: Sequence[str], scenes: int, repeats: int) -> list[str]:

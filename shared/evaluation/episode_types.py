@@ -5,7 +5,7 @@ use them without PyBullet)."""
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -68,6 +68,7 @@ class AttemptRecord:
     pose: Pose  # the TCP pose executed
     planner_seconds: float
     simulation_seconds: float  # execute_grasp, removal and settling
+    tcp_distance_m: float = float("nan")  # executed TCP to the nearest object's surface, before the grasp
 
 
 @dataclass(frozen=True)
@@ -86,6 +87,7 @@ class EpisodeResult:
     attempts: tuple[AttemptRecord, ...]
     score: EpisodeScore
     timings: EpisodeTimings
+    labels: dict[int, str] = field(default_factory=dict)  # objects at the start: index -> what it is
 
     @property
     def outcomes(self) -> list[Attempt]:

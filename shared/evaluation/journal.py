@@ -2,8 +2,8 @@
 
 A grasp evaluation at `small` runs for most of an hour; without this, a session that ends inside
 it loses every episode played so far. `EpisodeJournal` is a JSON-lines file: a first line with the
-evaluation's settings, then one line per finished episode (scenario, scene index, repeat and its
-`EpisodeScore`), each flushed and fsynced before the next episode starts. Opening a journal whose
+evaluation's settings, then one line per finished episode (its per-object outcome record,
+`shared.evaluation.outcomes.EpisodeOutcome`), each flushed and fsynced before the next episode starts. Opening a journal whose
 settings differ starts it afresh (the old episodes belong to another evaluation); a torn last line
 (a kill mid-write) is dropped. Episodes are deterministic given (scene, repeat): the planner of
 repeat r is built from seed + r for each episode, so a resumed evaluation scores what an
@@ -14,42 +14,37 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import asdict, fields
 from pathlib import Path
 from typing import Any
 
-from shared.evaluation.scoring import EpisodeScore
-
-_SCORE_FIELDS = tuple(f.name for f in fields(EpisodeScore))
-Key = tuple[str, int, int]  # (scenario, scene index, repeat)
+from shared.evaluation.outcomes import EpisodeOutcome, Key
 
 
 class EpisodeJournal:
-    """Scores of finished episodes of one evaluation, kept in `path` (created when missing)."""
+    """Outcomes of finished episodes of one evaluation, kept in `path` (created when missing)."""
 
     def __init__(self, path: Path, settings: dict[str, Any]) -> None:
         self.path = Path(path)
         self.settings = json.loads(json.dumps(settings))  # as it reads back
-        self.scores: dict[Key, EpisodeScore] = self._read()
-        if not self.scores:
+        self.outcomes: dict[Key, EpisodeOutcome] = self._read()
+        if not self.outcomes:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._write_lines([{"settings": self.settings}], "w")
 
     def __contains__(self, key: Key) -> bool:
-        return key in self.scores
+        return key in self.outcomes
 
     def __len__(self) -> int:
-        return len(self.scores)
+        return len(self.outcomes)
 
-    def add(self, key: Key, score: EpisodeScore) -> None:
-        scenario, scene, repeat = key
-        self.scores[key] = score
-        self._write_lines([{"scenario": scenario, "scene": scene, "repeat": repeat, **asdict(score)}], "a")
+    def add(self, outcome: EpisodeOutcome) -> None:
+        self.outcomes[outcome.key] = outcome
+        self._write_lines([outcome.to_record()], "a")
 
     def remove(self) -> None:
         self.path.unlink(missing_ok=True)
 
-    def _read(self) -> dict[Key, EpisodeScore]:
+    def _read(self) -> dict[Key, EpisodeOutcome]:
         """The episodes already in the file, when its settings are this evaluation's (else none)."""
         try:
             lines = self.path.read_text().splitlines()
@@ -63,18 +58,18 @@ class EpisodeJournal:
                 break  # a torn last line; anything after it is not trusted either
         if not records or records[0] != {"settings": self.settings}:
             return {}
-        scores: dict[Key, EpisodeScore] = {}
+        outcomes: dict[Key, EpisodeOutcome] = {}
         good = [records[0]]
         for r in records[1:]:
             try:
-                key = (str(r["scenario"]), int(r["scene"]), int(r["repeat"]))
-                scores[key] = EpisodeScore(**{f: int(r[f]) for f in _SCORE_FIELDS})
-            except (KeyError, TypeError, ValueError):
+                outcome = EpisodeOutcome.from_record(r)
+            except (KeyError, TypeError, ValueError, AttributeError):
                 break
+            outcomes[outcome.key] = outcome
             good.append(r)
         # rewrite what was understood, so a torn tail never sits between two good lines
         self._write_lines(good, "w")
-        return scores
+        return outcomes
 
     def _write_lines(self, records: list[dict[str, Any]], mode: str) -> None:
         text = "".join(json.dumps(r, sort_keys=True) + "\n" for r in records)

@@ -8,7 +8,8 @@ object lifted before its turn is not prompted. Each prompt names the object's co
 attempt: physical success (an object was lifted) and, judged on the object nearest the attempted
 TCP position whatever was lifted, whether its colour, its shape and both match the prompt. The
 random baseline picks a present object uniformly and counts as lifted (thesis). Rates per repeat,
-then mean and population std over repeats; confusion counts (prompted -> nearest) over all.
+then mean and population std over repeats; confusion counts (prompted -> nearest) over all. Every
+prompt's outcome is kept with its scene index, seed stream, repeat and turn in the scene.
 """
 
 from __future__ import annotations
@@ -162,19 +163,25 @@ def evaluate_language(
     from tqdm import tqdm
 
     per_repeat: list[list[PromptOutcome]] = [[] for _ in range(repeats)]
+    records: list[dict[str, Any]] = []
     bar = tqdm(total=scenes * repeats, desc="language episodes", unit="episode", disable=None if progress else True)
     try:
         for r in range(repeats):
             plan = planner_factory(seed + r) if planner_factory is not None else None
             for index, scene in language_scenes(seed, scenes, width, height, renderer):
                 try:
-                    per_repeat[r] += play_prompts(scene, plan, np.random.default_rng([seed + r, index]))
+                    played = play_prompts(scene, plan, np.random.default_rng([seed + r, index]))
                 finally:
                     scene.close()
+                per_repeat[r] += played
+                records += [
+                    {"scene": index, "seed_stream": STREAM, "repeat": r, "turn": k, **outcome_record(o)}
+                    for k, o in enumerate(played)
+                ]
                 bar.update(1)
     finally:
         bar.close()
-    flat = [o for rep in per_repeat for o in rep]
+    flat = [o for rep in per_repeat for o in rep]  # the rates and confusions are of these outcomes
     from scenarios.prisms import PALETTE, PRISM_SHAPES
 
     return {
@@ -183,7 +190,7 @@ def evaluate_language(
             "shape": {"labels": list(PRISM_SHAPES), "counts": confusion(flat, "shape", list(PRISM_SHAPES))},
             "colour": {"labels": list(PALETTE), "counts": confusion(flat, "colour", list(PALETTE))},
         },
-        "outcomes": [outcome_record(o) for o in flat],
+        "outcomes": records,
     }
 
 

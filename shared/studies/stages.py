@@ -166,6 +166,7 @@ def evaluate_baseline(setup: Setup, baseline: str, repeats: int, out: Path) -> d
 def _evaluate(setup: Setup, factory, repeats: int, out: Path, settings: dict) -> dict:
     from shared.evaluation.episode import evaluate_scenarios
     from shared.evaluation.journal import EpisodeJournal
+    from shared.evaluation.outcomes import save_evaluation
 
     p = setup.preset
     scenes = {s: p.compare.scenes(s) for s in SCENARIOS}
@@ -186,7 +187,7 @@ def _evaluate(setup: Setup, factory, repeats: int, out: Path, settings: dict) ->
         journal=journal,
     )
     result["settings"] = settings
-    atomic_write_json(out, result)
+    save_evaluation(out, result)  # the per-object outcomes beside `out`, for paired comparisons
     journal.remove()
     return result
 
