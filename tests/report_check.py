@@ -53,3 +53,43 @@ def check_report(run_dir: Path, report: str) -> int:
                         assert abs(std - entry[metric]["std"]) <= 0.005 + 1e-9, (title, source, cell)
                 checked += 1
     return checked
+
+
+def check_intervals(run_dir: Path, report: str) -> int:
+    """Each model's per-scenario rate in "Intervals and paired comparisons" against its evaluation
+    JSON (objects pooled over repeats equals the mean over repeats: every repeat plays the same
+    objects), its interval around it; each pair row's A and B rates against the models' rows.
+    Returns the cells checked."""
+    checked = 0
+    for block in report.split("### Intervals and paired comparisons")[1:]:
+        block = block.split("\n## ")[0]
+        sources = re.findall(r"`([^`]+)\.episodes\.jsonl\.gz`", block.split("Outcomes from:")[1].splitlines()[0])
+        for metric_block in block.split("#### ")[1:]:
+            head, _, body = metric_block.partition("\n")
+            metric = "strict_success" if head.startswith("strict success") else "lifted_with_recovery"
+            rows = [[c.strip() for c in ln.strip().strip("|").split("|")] for ln in body.splitlines()]
+            rows = [r for r in rows if len(r) >= 2 and not set(r[1]) <= set("-:") and r[0] not in ("model", "A - B")]
+            if head.endswith("each model"):
+                header = re.search(r"\| model \| (.+) \|", body).group(1).split(" | ")
+                rates = {}
+                for row, source in zip(rows, sources, strict=True):
+                    data = json.loads((run_dir / f"{source}.json").read_text())
+                    for scope, cell in zip(header, row[1:], strict=True):
+                        rate, low, high = map(float, re.match(r"([\d.]+) \[([\d.]+), ([\d.]+)\]", cell).groups())
+                        assert low <= rate <= high, (source, scope, cell)
+                        rates[(row[0], scope)] = rate
+                        if scope in data["scenarios"]:
+                            assert abs(rate - data["scenarios"][scope][metric]["mean"]) <= 0.005 + 1e-9, (source, cell)
+                            checked += 1
+            else:
+                for row in rows:
+                    a, b = row[0].split(" - ")
+                    scope = row[1]
+                    assert (
+                        abs(float(row[4]) - rates[(a, scope)]) <= 0.01
+                        and abs(float(row[5]) - rates[(b, scope)]) <= 0.01
+                    )
+                    low, high = map(float, re.search(r"\[([-+\d.]+), ([-+\d.]+)\]", row[6]).groups())
+                    assert low <= float(row[6].split()[0]) <= high, row
+                    checked += 1
+    return checked

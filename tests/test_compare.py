@@ -5,7 +5,7 @@ import json
 import re
 
 import pytest
-from report_check import check_report
+from report_check import check_intervals, check_report
 from timm_checkpoint import write_timm_checkpoint
 
 from shared.commands import main as fedgrasp
@@ -74,6 +74,11 @@ def test_tiny_comparison_end_to_end(tmp_path, ycb_server, capsys, monkeypatch):
     # the same, by the report's own source lists: PSNR and SSIM of 3 backbones, both grasp tables of 6 rows
     # (LPIPS has no weights here), 5 cells each
     assert check_report(run, report) == 5 * (2 * len(BACKBONES) + 2 * (len(BACKBONES) + len(BASELINE_LABELS)))
+    # each model's rate per scenario (both metrics) and the six pairs (backbones, and each against base) in
+    # every scenario and over all, from the per-object outcomes the evaluations kept beside their JSON
+    models = len(BACKBONES) + len(BASELINE_LABELS)
+    assert check_intervals(run, report) == 2 * (models * len(SCENARIOS) + 6 * (len(SCENARIOS) + 1))
+    assert all((run / "grasp" / f"{m}-eval.episodes.jsonl.gz").exists() for m in (*BACKBONES, *BASELINE_LABELS))
     scripted = json.loads((run / "grasp" / "scripted-eval.json").read_text())
     assert scripted["mean"]["lifted_with_recovery"]["mean"] > 0  # ground truth lifts something, even at tiny
     diagnosis = report.split("### Diagnosis")[1].split("### ")[0]

@@ -3,12 +3,13 @@ thesis's numbers beside ours, table 5.6 as reference only, the scale, pictures, 
 
 from __future__ import annotations
 
+import itertools
 import json
 from pathlib import Path
 
 from shared.config.policy import policy_path
 from shared.presets import Preset
-from shared.studies import report
+from shared.studies import paired_report, report
 from shared.studies.diagnosis_report import diagnosis, learning_curves
 from shared.studies.reference import REAL_WORLD, TABLES, THESIS
 
@@ -43,7 +44,8 @@ def write_report(run_dir: Path, preset: Preset, backbones: tuple[str, ...], view
         if metric in report.GRASP:
             rows += [(BASELINE_LABELS[n], Path(source.format(n)), None) for n in preset.compare.baselines]
         lines += report.table(run_dir, f"Table {number}: {title}", rows, metric, column="backbone", spread=True)
-    lines += [*BASELINE_NOTE, *diagnosis(run_dir, backbones), *learning_curves(run_dir), *real_world(backbones)]
+    lines += [*BASELINE_NOTE, *paired_section(run_dir, backbones, preset.compare.baselines)]
+    lines += [*diagnosis(run_dir, backbones), *learning_curves(run_dir), *real_world(backbones)]
     return report.save_report(run_dir, [*lines, *_pictures(run_dir, backbones)])
 
 
@@ -61,6 +63,15 @@ BASELINE_NOTE = [
     "(its own table 4.2 policy unless a policy was given). Cells: mean ± std over the policy's repeats.",
     "",
 ]
+
+
+def paired_section(run_dir: Path, backbones: tuple[str, ...], baselines: tuple[str, ...]) -> list[str]:
+    """Intervals for every grasp evaluation; the pairs compared are the backbones among themselves
+    and each backbone against the base model (random and scripted are references, not rivals)."""
+    models = [(b, Path(f"grasp/{b}-eval.json")) for b in (*backbones, *baselines)]
+    pairs = list(itertools.combinations(backbones, 2))
+    pairs += [(b, "base") for b in backbones if "base" in baselines]
+    return paired_report.section(run_dir, models, pairs)
 
 
 def real_world(backbones: tuple[str, ...]) -> list[str]:

@@ -77,18 +77,13 @@ def table(
 
 
 def noise_note(run_dir: Path, sources: Sequence[Path]) -> list[str]:
-    """How far a grasp cell is from noise: the std over repeats measures only the policy's sampling
-    (same scenes each repeat); a success rate over n object attempts has a binomial standard error
-    of up to sqrt(0.25 / n), whatever the repeats say."""
-    data = next((d for d in (load(run_dir / s) for s in sources) if d is not None), None)
-    if data is None or "objects" not in data["mean"]:
+    """What the ± of a grasp cell is, and where the noise is judged instead."""
+    if all(load(run_dir / s) is None for s in sources):
         return []
-    counts = [(s, data["scenarios"][s]["objects"]) for s in SCENARIOS if s in data["scenarios"]]
-    errors = ", ".join(f"{s} {(0.25 / n) ** 0.5:.2f} ({n})" for s, n in counts if n > 0)
     return [
         "The ± is the standard deviation over the policy's repeats on the same scenes: it measures the policy's "
-        "sampling only. A success rate over n object attempts (all repeats) has a binomial standard error of up "
-        f"to sqrt(0.25 / n): {errors}; differences between cells under about twice that are not evidence.",
+        "sampling only, not the choice of scenes. Whether two cells differ is read from the intervals and paired "
+        "comparisons below, never from the ±.",
         "",
     ]
 

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import ClassVar
 
 from shared.files import atomic_write_json
-from shared.studies import report
+from shared.studies import paired_report, report
 from shared.studies.reference import DEFAULT_POLICY, MODEL_NAMES, TUNED_POLICY
 from shared.studies.stages import (
     Setup,
@@ -136,6 +136,9 @@ def write_report(run_dir: Path, setup: Setup) -> Path:
             (MODEL_NAMES[m], Path("grasp") / f"{key(*m)}-{policy}.json", thesis[m]) for m in MODEL_NAMES if m in thesis
         ]
         lines += report.table(run_dir, f"Table {number}: {title}", rows, metric)
+    for policy in dict.fromkeys(policy for _, _, policy, _ in TABLES):
+        models = [(MODEL_NAMES[m], Path("grasp") / f"{key(*m)}-{policy}.json") for m in MODEL_NAMES]
+        lines += [f"## Paired comparisons, {policy} policy", "", *paired_report.section(run_dir, models)]
     pictures = ["## Pictures", "", "Grasp-value landscapes around a demonstrated grasp (thesis figure 3.14):", ""]
     for m, name in MODEL_NAMES.items():
         pictures += report.picture(run_dir, run_dir / "grasp" / f"{key(*m)}-landscape" / "landscapes.png", name)

@@ -1,0 +1,207 @@
+"""Paired comparison of two grasp evaluations on the same scenes and planner seeds.
+
+Two models evaluated on the same test scenes (same scene seeds) with the same planner seeds give
+one pair of outcomes per object: (scenario, scene, repeat, object) lifted by A, by B. From these:
+
+- the difference in a success rate (A - B, objects pooled) with a 95 % interval from a cluster
+  bootstrap over scenes: the objects of one scene (all repeats) are resampled together, because
+  they share a layout and so their outcomes move together (`scipy.stats.bootstrap`, percentile
+  method, on per-scene sums; the statistic is the ratio of summed differences to summed objects);
+- an exact McNemar test on the discordant objects (A lifted and B not, or the reverse): under
+  "no difference" each discordant object goes either way with probability 1/2
+  (`scipy.stats.binomtest`). It treats objects as independent, which the bootstrap does not;
+- Holm's step-down correction across the pairs of one table (`holm`);
+- the decision: "distinguishable" only when the Holm-adjusted p is below alpha *and* the
+  interval excludes 0, else "not distinguishable at this size";
+- the smallest difference this evaluation could have detected: (z(1 - alpha / 2m) + z(power)) x
+  the bootstrap standard error, for m pairs (Holm's strictest step), power 0.8.
+
+`pairs_needed` sizes an evaluation: the paired objects needed to detect a difference at a given
+disagreement rate (Connor 1987's McNemar formula), times the design effect of clustering.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import stats
+
+from shared.evaluation.outcomes import EpisodeOutcome
+
+METRICS = ("strict_success", "lifted_with_recovery")
+ALPHA, POWER, LEVEL = 0.05, 0.8, 0.95
+RESAMPLES = 4999
+ObjectKey = tuple[str, int, int, int]  # (scenario, scene index, repeat, object index)
+
+
+def object_outcomes(episodes: Sequence[EpisodeOutcome], metric: str) -> dict[ObjectKey, tuple[bool, int]]:
+    """Per object: whether it counts under `metric` (METRICS), and its episode's planner seed."""
+    if metric not in METRICS:
+        raise ValueError(f"unknown metric {metric!r}; valid: {', '.join(METRICS)}")
+    out: dict[ObjectKey, tuple[bool, int]] = {}
+    for e in episodes:
+        n = len(e.objects)
+        for o in e.objects:
+            hit = o.strict(n) if metric == "strict_success" else o.with_recovery(n)
+            out[(e.scenario, e.scene_index, e.repeat, o.index)] = (hit, e.planner_seed)
+    return out
+
+
+@dataclass(frozen=True)
+class Pairs:
+    """Matched outcomes of A and B: one row per object, and the scene (cluster) each belongs to."""
+
+    a: np.ndarray  # (N,) bool
+    b: np.ndarray  # (N,) bool
+    cluster: np.ndarray  # (N,) int, 0..scenes-1
+
+    @property
+    def scenes(self) -> int:
+        return int(self.cluster.max()) + 1 if self.cluster.size else 0
+
+
+def match(a: Sequence[EpisodeOutcome], b: Sequence[EpisodeOutcome], metric: str, scenario: str | None = None) -> Pairs:
+    """The objects both evaluations played with the same planner seed (of `scenario`, or all)."""
+    oa, ob = object_outcomes(a, metric), object_outcomes(b, metric)
+    keys = sorted(k for k in oa.keys() & ob.keys() if oa[k][1] == ob[k][1] and scenario in (None, k[0]))
+    scenes: dict[tuple[str, int], int] = {}
+    cluster = [scenes.setdefault((k[0], k[1]), len(scenes)) for k in keys]
+    return Pairs(
+        np.array([oa[k][0] for k in keys], dtype=bool),
+        np.array([ob[k][0] for k in keys], dtype=bool),
+        np.array(cluster, dtype=np.int64),
+    )
+
+
+@dataclass(frozen=True)
+class Comparison:
+    a: str
+    b: str
+    scope: str  # a scenario, or "all"
+    metric: str
+    scenes: int
+    objects: int  # matched object outcomes (all repeats)
+    rate_a: float
+    rate_b: float
+    difference: float  # rate_a - rate_b
+    low: float  # 95 % cluster-bootstrap interval of the difference
+    high: float
+    standard_error: float  # the bootstrap's
+    a_only: int  # discordant: A lifted, B did not
+    b_only: int
+    p: float  # exact McNemar, two-sided
+    p_holm: float = float("nan")
+    detectable: float = float("nan")  # smallest detectable |difference| at POWER
+
+    @property
+    def disagreement(self) -> float:
+        return (self.a_only + self.b_only) / self.objects if self.objects else 0.0
+
+    @property
+    def distinguishable(self) -> bool:
+        return bool(self.p_holm < ALPHA and (self.low > 0 or self.high < 0))
+
+    def decision(self) -> str:
+        return "distinguishable" if self.distinguishable else "not distinguishable at this size"
+
+
+def difference_interval(pairs: Pairs, rng: np.random.Generator) -> tuple[float, float, float]:
+    """The cluster-bootstrap 95 % interval (percentile) and standard error of rate(A) - rate(B)."""
+    d = np.bincount(pairs.cluster, weights=pairs.a.astype(float) - pairs.b.astype(float))
+    n = np.bincount(pairs.cluster).astype(float)
+    if len(d) < 2 or np.allclose(d / n, d[0] / n[0]):  # one scene, or every scene alike: nothing to resample
+        value = float(d.sum() / n.sum())
+        return value, value, 0.0
+
+    def ratio(ds: np.ndarray, ns: np.ndarray, axis: int = -1) -> np.ndarray:
+        return ds.sum(axis=axis) / ns.sum(axis=axis)
+
+    res = stats.bootstrap(
+        (d, n),
+        ratio,
+        paired=True,
+        vectorized=True,
+        n_resamples=RESAMPLES,
+        confidence_level=LEVEL,
+        method="percentile",
+        rng=rng,
+    )
+    return float(res.confidence_interval.low), float(res.confidence_interval.high), float(res.standard_error)
+
+
+def mcnemar_exact(a_only: int, b_only: int) -> float:
+    """Two-sided exact McNemar p: the discordant objects as a Binomial(a_only + b_only, 1/2)."""
+    total = a_only + b_only
+    return 1.0 if total == 0 else float(stats.binomtest(a_only, total, 0.5).pvalue)
+
+
+def compare(a_label: str, b_label: str, pairs: Pairs, metric: str, scope: str, seed: int = 0) -> Comparison:
+    """The paired comparison of one pair on `pairs` (Holm's p and the detectable size come from `correct`)."""
+    if pairs.a.size == 0:
+        raise ValueError(f"{a_label} and {b_label} share no objects with the same planner seed in {scope}")
+    low, high, se = difference_interval(pairs, np.random.default_rng(seed))
+    a_only = int(np.sum(pairs.a & ~pairs.b))
+    b_only = int(np.sum(~pairs.a & pairs.b))
+    return Comparison(
+        a_label,
+        b_label,
+        scope,
+        metric,
+        pairs.scenes,
+        int(pairs.a.size),
+        float(pairs.a.mean()),
+        float(pairs.b.mean()),
+        float(pairs.a.mean() - pairs.b.mean()),
+        low,
+        high,
+        se,
+        a_only,
+        b_only,
+        mcnemar_exact(a_only, b_only),
+    )
+
+
+def holm(p: Sequence[float]) -> list[float]:
+    """Holm's step-down adjusted p-values (monotone, capped at 1), in the order given."""
+    order = sorted(range(len(p)), key=lambda i: p[i])
+    adjusted, running = [0.0] * len(p), 0.0
+    for rank, i in enumerate(order):
+        running = max(running, min(1.0, (len(p) - rank) * p[i]))
+        adjusted[i] = running
+    return adjusted
+
+
+def correct(comparisons: Sequence[Comparison]) -> list[Comparison]:
+    """The comparisons of one family with Holm's p and the smallest detectable difference filled in."""
+    from dataclasses import replace
+
+    m = max(1, len(comparisons))
+    z = stats.norm.ppf(1 - ALPHA / (2 * m)) + stats.norm.ppf(POWER)
+    adjusted = holm([c.p for c in comparisons])
+    return [replace(c, p_holm=q, detectable=float(z * c.standard_error)) for c, q in zip(comparisons, adjusted)]
+
+
+def pairs_needed(
+    difference: float, disagreement: float, design_effect: float = 1.0, alpha: float = ALPHA, power: float = POWER
+) -> int:
+    """Paired objects needed to detect `difference` (two-sided `alpha`, `power`) when the two models
+    disagree on a fraction `disagreement` of objects (Connor 1987), times `design_effect` (the
+    variance of the clustered estimate over that of independent pairs)."""
+    delta, psi = abs(difference), disagreement
+    if not 0 < delta < psi <= 1:
+        raise ValueError(f"need 0 < |difference| < disagreement <= 1, got {difference} and {disagreement}")
+    za, zb = stats.norm.ppf(1 - alpha / 2), stats.norm.ppf(power)
+    n = (za * math.sqrt(psi) + zb * math.sqrt(psi - delta**2)) ** 2 / delta**2
+    return math.ceil(n * max(1.0, design_effect))
+
+
+def design_effect(c: Comparison) -> float:
+    """The bootstrap variance of the difference over the variance if objects were independent pairs."""
+    if c.objects == 0:
+        return 1.0
+    psi, delta = c.disagreement, c.difference
+    independent = (psi - delta**2) / c.objects
+    return float(c.standard_error**2 / independent) if independent > 0 else 1.0

@@ -1,0 +1,131 @@
+"""A study report's paired comparisons (`shared.evaluation.paired`) and per-model intervals, as markdown.
+
+Every grasp evaluation of a study keeps its per-object outcomes beside its JSON; for each pair of
+models the report lists, per scenario and over all scenarios, the difference in a success rate
+with its cluster-bootstrap interval, the exact McNemar p, Holm's p across the pairs of that scope,
+the decision, and the smallest difference the evaluation could have detected.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from shared.errors import UserError
+from shared.evaluation import paired
+from shared.evaluation.outcomes import EpisodeOutcome, load_episodes, outcomes_path
+from shared.scenario_names import SCENARIOS
+
+TITLES = {"strict_success": "strict success", "lifted_with_recovery": "lifted with recovery"}
+ALL = "all"
+
+
+def _episodes(run_dir: Path, models: Sequence[tuple[str, Path]]) -> tuple[dict[str, list[EpisodeOutcome]], list[str]]:
+    got, missing = {}, []
+    for label, source in models:
+        if not (run_dir / source).exists():
+            continue  # not evaluated in this study
+        try:
+            got[label] = load_episodes(run_dir / source)
+        except UserError:
+            missing.append(label)
+    return got, missing
+
+
+def _scopes(episodes: dict[str, list[EpisodeOutcome]]) -> list[str]:
+    present = [s for s in SCENARIOS if any(e.scenario == s for eps in episodes.values() for e in eps)]
+    return present + [ALL] if len(present) > 1 else present
+
+
+def _scope(scope: str) -> str | None:
+    return None if scope == ALL else scope
+
+
+def interval_cell(episodes: list[EpisodeOutcome], metric: str, scope: str) -> str:
+    """ "rate [low, high]": the rate with its 95 % cluster-bootstrap interval over scenes."""
+    pairs = paired.match(episodes, episodes, metric, _scope(scope))
+    if pairs.a.size == 0:
+        return "n/a"
+    own = paired.Pairs(pairs.a, np.zeros_like(pairs.a), pairs.cluster)  # rate(A) - 0
+    low, high, _ = paired.difference_interval(own, np.random.default_rng(0))
+    return f"{pairs.a.mean():.2f} [{low:.2f}, {high:.2f}]"
+
+
+def comparisons(
+    episodes: dict[str, list[EpisodeOutcome]], pairs: Sequence[tuple[str, str]], metric: str
+) -> list[paired.Comparison]:
+    """Every pair in every scope, Holm-corrected across the pairs of each scope."""
+    out = []
+    for scope in _scopes(episodes):
+        family = []
+        for a, b in pairs:
+            matched = paired.match(episodes[a], episodes[b], metric, _scope(scope))
+            if matched.a.size:
+                family.append(paired.compare(a, b, matched, metric, scope))
+        out += paired.correct(family)
+    return out
+
+
+def section(
+    run_dir: Path,
+    models: Sequence[tuple[str, Path]],
+    pairs: Sequence[tuple[str, str]] | None = None,
+    metrics: Sequence[str] = paired.METRICS,
+) -> list[str]:
+    """Markdown: per metric, each model's rates with intervals, then the paired comparisons of
+    `pairs` (default: every pair of `models`) among those whose outcomes are on disk."""
+    episodes, missing = _episodes(run_dir, models)
+    wanted = list(pairs) if pairs is not None else list(itertools.combinations([m for m, _ in models], 2))
+    wanted = [(a, b) for a, b in wanted if a in episodes and b in episodes]
+    lines = ["### Intervals and paired comparisons", ""]
+    if missing:
+        lines += [f"No per-object outcomes for {', '.join(missing)} (evaluated before they were kept).", ""]
+    if not episodes:
+        return lines
+    scopes = _scopes(episodes)
+    lines += [
+        "Rates over objects (all repeats) with 95 % intervals from a cluster bootstrap over scenes (a scene's "
+        "objects resampled together, "
+        f"{paired.RESAMPLES} resamples). Each pair is compared on the same objects (same scenes, same planner "
+        "seeds): the difference A - B with its bootstrap interval, the exact McNemar test on the objects only "
+        "one of them lifted (A only / B only), and Holm's correction across the pairs of each scenario row ('all': every scenario's objects pooled, "
+        "not the tables' unweighted mean over scenarios). "
+        f"A pair is *distinguishable* when Holm's p < {paired.ALPHA} and the interval excludes 0; *detectable* "
+        f"is the smallest difference this evaluation would find with power {paired.POWER} at Holm's strictest "
+        "level. With a few scenes an interval is itself uncertain: read those rows as sizes, not decisions.",
+        "",
+    ]
+    sources = [f"`{outcomes_path(source)}`" for label, source in models if label in episodes]
+    lines += ["Outcomes from: " + ", ".join(sources), ""]
+    for metric in metrics:
+        lines += [
+            f"#### {TITLES[metric]}: each model",
+            "",
+            "| model | " + " | ".join(scopes) + " |",
+            "|---|" + "---:|" * len(scopes),
+            *[
+                f"| {m} | " + " | ".join(interval_cell(eps, metric, s) for s in scopes) + " |"
+                for m, eps in episodes.items()
+            ],
+            "",
+        ]
+        if not wanted:
+            continue
+        lines += [
+            f"#### {TITLES[metric]}: pairs",
+            "",
+            "| A - B | scenario | scenes | objects | A | B | difference [95 %] | A only / B only "
+            "| McNemar p | Holm p | decision | detectable |",
+            "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|",
+        ]
+        for c in comparisons(episodes, wanted, metric):
+            lines.append(
+                f"| {c.a} - {c.b} | {c.scope} | {c.scenes} | {c.objects} | {c.rate_a:.2f} | {c.rate_b:.2f} "
+                f"| {c.difference:+.2f} [{c.low:+.2f}, {c.high:+.2f}] | {c.a_only} / {c.b_only} | {c.p:.3g} "
+                f"| {c.p_holm:.3g} | {c.decision()} | {c.detectable:.2f} |"
+            )
+        lines.append("")
+    return lines

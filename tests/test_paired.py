@@ -1,0 +1,158 @@
+"""Paired comparisons of grasp evaluations on synthetic outcomes whose answers are known."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from shared.evaluation.outcomes import AttemptOutcome, EpisodeOutcome, episode_outcome
+from shared.evaluation.paired import (
+    Pairs,
+    compare,
+    correct,
+    design_effect,
+    difference_interval,
+    holm,
+    match,
+    mcnemar_exact,
+    pairs_needed,
+)
+
+
+def episodes(lifted: np.ndarray, scenario: str = "prism-simple", planner_seed=lambda r: r) -> list[EpisodeOutcome]:
+    """Episodes from a (scenes, repeats, objects) bool array: object o of a scene is lifted at
+    attempt o when lifted[s, r, o] (strict), else every attempt up to 2n misses."""
+    out = []
+    scenes, repeats, n = lifted.shape
+    for s in range(scenes):
+        for r in range(repeats):
+            attempts = []
+            for o in range(n):
+                hit = bool(lifted[s, r, o])
+                attempts.append(AttemptOutcome(o, hit, o if hit else None, "lifted" if hit else "nothing-grasped", 0.0))
+            labels = {o: f"red shape{o}" for o in range(n)}
+            out.append(episode_outcome(scenario, s, 1, f"{scenario}/grasp-eval", r, planner_seed(r), labels, attempts))
+    return out
+
+
+def clustered(rng, scenes: int, p: float, shift: float = 0.0, spread: float = 1.5, objects: int = 3):
+    """Outcomes of two models sharing each scene's difficulty (a random effect on the logit)."""
+    logit = np.log(p / (1 - p)) + spread * rng.standard_normal((scenes, 1, 1))
+    pa = 1 / (1 + np.exp(-(logit + shift)))
+    pb = 1 / (1 + np.exp(-logit))
+    u = rng.random((scenes, 2, objects))  # the same draw for both where they agree on difficulty
+    return u < pa, u < pb, pa, pb
+
+
+def test_identical_models_cover_zero_and_are_not_distinguishable():
+    lifted = np.random.default_rng(0).random((20, 2, 3)) < 0.5
+    a = b = episodes(lifted)
+    (c,) = correct([compare("a", "b", match(a, b, "strict_success"), "strict_success", "all")])
+    assert c.difference == 0 and c.low <= 0 <= c.high and c.p == 1.0 and c.p_holm == 1.0
+    assert c.a_only == c.b_only == 0 and c.objects == 20 * 2 * 3 and c.scenes == 20
+    assert not c.distinguishable and c.decision() == "not distinguishable at this size"
+
+
+def test_under_no_difference_the_mcnemar_p_is_not_anticonservative():
+    rng = np.random.default_rng(1)
+    ps = []
+    for _ in range(400):  # independent models of equal skill: the discordant objects split 1/2
+        a, b = rng.random(120) < 0.5, rng.random(120) < 0.5
+        ps.append(mcnemar_exact(int(np.sum(a & ~b)), int(np.sum(~a & b))))
+    ps = np.array(ps)
+    for level in (0.05, 0.2, 0.5):  # exact McNemar is discrete, so at most the level, and close to it
+        assert level - 0.1 < np.mean(ps < level) <= level + 0.03
+    assert np.mean(ps) == pytest.approx(0.5, abs=0.07)
+
+
+def test_a_model_that_is_always_better_is_distinguishable():
+    rng = np.random.default_rng(2)
+    b = rng.random((30, 2, 3)) < 0.3
+    a = np.ones_like(b)
+    (c,) = correct([compare("a", "b", match(episodes(a), episodes(b), "strict_success"), "strict_success", "all")])
+    assert c.b_only == 0 and c.a_only == int((~b).sum())
+    assert c.difference == pytest.approx(1 - b.mean()) and c.low > 0.5 and c.p < 1e-10
+    assert c.distinguishable and c.detectable < c.difference
+
+
+def test_cluster_bootstrap_interval_covers_the_true_difference_near_95_percent():
+    rng = np.random.default_rng(3)
+    covered, runs = 0, 150
+    for _ in range(runs):
+        a, b, pa, pb = clustered(rng, scenes=60, p=0.4, shift=0.6)
+        truth = float(pa.mean() - pb.mean())  # the expected difference over these scenes
+        low, high, _ = difference_interval(
+            Pairs(a.ravel(), b.ravel(), np.repeat(np.arange(60), 6)), np.random.default_rng(rng.integers(1 << 30))
+        )
+        covered += low <= truth <= high
+    assert 0.90 <= covered / runs <= 0.99
+
+
+def test_only_objects_played_with_the_same_planner_seed_are_paired():
+    lifted = np.random.default_rng(4).random((5, 2, 3)) < 0.5
+    a = episodes(lifted)
+    b = episodes(lifted, planner_seed=lambda r: 7 if r == 1 else r)  # repeat 1 used another seed
+    pairs = match(a, b, "strict_success")
+    assert pairs.a.size == 5 * 3 and pairs.scenes == 5
+    other = episodes(lifted, scenario="prism-clutter")
+    assert match(a + other, a + other, "strict_success", scenario="prism-clutter").a.size == 5 * 2 * 3
+    with pytest.raises(ValueError, match="share no objects"):
+        compare("a", "b", match(a, other, "strict_success"), "strict_success", "all")
+
+
+def test_holm_matches_a_worked_example():
+    # sorted: .005 x 4 = .02, .01 x 3 = .03, .03 x 2 = .06, .04 x 1 = .04 -> raised to .06
+    assert holm([0.01, 0.04, 0.03, 0.005]) == pytest.approx([0.03, 0.06, 0.06, 0.02])
+    assert holm([0.9, 0.8]) == [1.0, 1.0] and holm([]) == []
+
+
+def test_sample_size_matches_the_mcnemar_formula():
+    # Connor (1987): 0.10 at 20 % and 30 % disagreement, alpha .05 two-sided, power .8
+    assert pairs_needed(0.10, 0.20) == 155
+    assert pairs_needed(0.10, 0.30) == 234
+    assert pairs_needed(0.05, 0.20) > 4 * 150
+    assert pairs_needed(0.10, 0.20, design_effect=2.0) == 310  # 2 x 154.6
+    with pytest.raises(ValueError):
+        pairs_needed(0.3, 0.2)
+
+
+def test_clustered_outcomes_have_a_design_effect_above_one():
+    rng = np.random.default_rng(5)
+    a, b = rng.random(480) < 0.5, rng.random(480) < 0.5  # every object on its own
+    independent = compare("a", "b", Pairs(a, b, np.repeat(np.arange(80), 6)), "strict_success", "x")
+    # whole scenes agree or disagree together: one draw per scene copied to its six objects
+    a1, b1 = rng.random(80) < 0.5, rng.random(80) < 0.5
+    together = compare(
+        "a", "b", Pairs(np.repeat(a1, 6), np.repeat(b1, 6), np.repeat(np.arange(80), 6)), "strict_success", "x"
+    )
+    assert design_effect(together) > 3 * design_effect(independent)
+
+
+def test_report_section_decides_on_synthetic_evaluations(tmp_path):
+    import sys
+    from pathlib import Path
+
+    from shared.evaluation.outcomes import save_evaluation
+    from shared.evaluation.scoring import aggregate
+    from shared.studies.paired_report import section
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from report_check import check_intervals
+
+    rng = np.random.default_rng(6)
+    weak = rng.random((40, 2, 3)) < 0.3
+    models = {"strong": np.ones_like(weak), "weak": weak, "twin": weak}
+    for name, lifted in models.items():
+        eps = episodes(lifted)
+        per = aggregate([[e.score() for e in eps if e.repeat == r] for r in (0, 1)])
+        scen = {m: {"mean": per[m]["mean"], "std": per[m]["std"]} for m in ("strict_success", "lifted_with_recovery")}
+        save_evaluation(
+            tmp_path / "grasp" / f"{name}.json",
+            {"scenarios": {"prism-simple": scen}, "mean": scen, "episodes": [e.to_record() for e in eps]},
+        )
+    text = "\n".join(section(tmp_path, [(n, Path("grasp") / f"{n}.json") for n in [*models, "absent"]]))
+    assert "absent" not in text  # never evaluated: no row, no complaint
+    pairs = {ln.split(" | ")[0].strip("| "): ln for ln in text.splitlines() if " - " in ln and "| prism-simple |" in ln}
+    assert "| distinguishable |" in pairs["strong - weak"] and "| distinguishable |" in pairs["strong - twin"]
+    assert "not distinguishable at this size" in pairs["weak - twin"] and "+0.00 [+0.00, +0.00]" in pairs["weak - twin"]
+    assert check_intervals(tmp_path, "### Intervals and paired comparisons\n" + text.split("\n", 1)[1]) == 2 * 3 + 2 * 3
