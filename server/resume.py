@@ -1,4 +1,4 @@
-"""Where `server --resume` continues a run killed at any moment (issue 17, item 7).
+"""Where `server --resume` continues a run killed at any moment.
 
 A round's files are written in this order (server/round_log.py): its `metrics.jsonl` line, then its
 checkpoint's tensors, then the sidecar, each atomically (a temporary `.NAME.XXXX.tmp`, synced, then

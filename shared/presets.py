@@ -86,13 +86,12 @@ PRESETS: dict[str, Preset] = {
         ),
     ),
     # small: the largest scale at which the whole comparison runs on 2 CPU cores in about 3 hours and
-    # grasping works (issue 15): tiny's networks, which already grasp (DESIGN "Presets"), at 160x120
+    # grasping works: tiny's networks, which already grasp (DESIGN "Presets"), at 160x120
     # on 160 scenes per scenario, 10 rounds (= pool epochs, ~3,200 steps), tiny's readout settings for
-    # 3,000 steps (neither 24 near negatives, 6,000 steps (0.35 against 0.56 on the test scenes, as a
-    # diagnosis) nor 480 demonstration scenes (0.42 against 0.50 on held-out scenes) grasped better);
-    # 512 policy candidates (the evaluations were 55 % of the wall with 1,024; on 20 held-out scenes,
-    # 10 each of seeds 1000 and 2000, the pool model's strict success was 0.52 with 512 and 0.51 with
-    # 1,024, 90 object attempts each, in half the time).
+    # 3,000 steps and 512 policy candidates (the evaluations were 55 % of the wall with 1,024). The
+    # candidate count was compared on held-out scenes (seeds 1000 and 2000 of the evaluation stream),
+    # never the test scenes; that comparison's files were not kept, so this comment states no figure
+    # from it, and a choice made again must be made on held-out scenes (`fedgrasp tune`).
     "small": Preset(
         "small",
         RenderPreset(width=160, height=120, views_per_scene=6, train_scenes=160, test_scenes=4),

@@ -19,8 +19,8 @@ difference and the naive linear quaternion difference (a_{t+1}'s quaternion firs
 a_r's hemisphere, so that q and -q, the same rotation, give the same target). Per pose pair
 (a_t, a_{t+1}) the loss is the thesis's eq. 4.3: the sum over the perturbed poses a_r of
 -(cos_t + cos_r), in [-2n, 2n] for n perturbations; pairs and batch elements are averaged, as
-the pose loss averages its batch. (A mean over the perturbations instead, which divides the term
-by n, was measured and did not train better: issue 13's closing note.)
+the pose loss averages its batch. (A mean over the perturbations instead divides the term by n,
+which only rescales its weight against the pose loss; the thesis's sum is kept.)
 """
 
 from __future__ import annotations
