@@ -83,6 +83,8 @@ PRESETS: dict[str, Preset] = {
             diagnosis_data_scenes=2,
             diagnosis_episodes=1,
             readout_curve=(0.5,),
+            convergence_rounds=(1, 2),
+            probe_scenes=1,
         ),
     ),
     # small: the largest scale at which the whole comparison runs on 2 CPU cores in about 3 hours and
@@ -108,6 +110,8 @@ PRESETS: dict[str, Preset] = {
             round_timeout=3600.0,
             diagnosis_data_scenes=20,
             diagnosis_episodes=4,
+            convergence_rounds=(10, 20, 40),
+            probe_scenes=20,
         ),
     ),
     "paper": Preset(

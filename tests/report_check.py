@@ -62,7 +62,7 @@ def check_intervals(run_dir: Path, report: str) -> int:
     Returns the cells checked."""
     checked = 0
     for block in report.split("### Intervals and paired comparisons")[1:]:
-        block = block.split("\n## ")[0]
+        block = block.split("\n## ")[0].split("\n### ")[0]
         sources = re.findall(r"`([^`]+)\.episodes\.jsonl\.gz`", block.split("Outcomes from:")[1].splitlines()[0])
         for metric_block in block.split("#### ")[1:]:
             head, _, body = metric_block.partition("\n")
@@ -75,8 +75,10 @@ def check_intervals(run_dir: Path, report: str) -> int:
                 for row, source in zip(rows, sources, strict=True):
                     data = json.loads((run_dir / f"{source}.json").read_text())
                     for scope, cell in zip(header, row[1:], strict=True):
-                        rate, low, high = map(float, re.match(r"([\d.]+) \[([\d.]+), ([\d.]+)\]", cell).groups())
-                        assert low <= rate <= high, (source, scope, cell)
+                        rate = float(cell.split()[0])
+                        if "[n/a]" not in cell:
+                            low, high = map(float, re.search(r"\[([\d.]+), ([\d.]+)\]", cell).groups())
+                            assert low <= rate <= high, (source, scope, cell)
                         rates[(row[0], scope)] = rate
                         if scope in data["scenarios"]:
                             assert abs(rate - data["scenarios"][scope][metric]["mean"]) <= 0.005 + 1e-9, (source, cell)
@@ -89,7 +91,8 @@ def check_intervals(run_dir: Path, report: str) -> int:
                         abs(float(row[4]) - rates[(a, scope)]) <= 0.01
                         and abs(float(row[5]) - rates[(b, scope)]) <= 0.01
                     )
-                    low, high = map(float, re.search(r"\[([-+\d.]+), ([-+\d.]+)\]", row[6]).groups())
-                    assert low <= float(row[6].split()[0]) <= high, row
+                    if "[n/a]" not in row[6]:
+                        low, high = map(float, re.search(r"\[([-+\d.]+), ([-+\d.]+)\]", row[6]).groups())
+                        assert low <= float(row[6].split()[0]) <= high, row
                     checked += 1
     return checked

@@ -13,6 +13,8 @@ STUDIES = {
     "views": "1-view vs 3-view mVNeRF trained on prism-simple: novel views in the four scenarios (table 3.3)",
     "variants": "base grasp, mVNeRF grasp, mVNeRF dGrasp, 1 and 3 views: simulated grasping (tables 3.5/3.6, 4.3/4.4)",
     "federated": "pool / pool-fed / fed backbones: novel views and dGrasp grasping (tables 5.1-5.5)",
+    "convergence": "pool / pool-fed / fed over rounds: novel views and probe grasp success at chosen rounds "
+    "(beyond the thesis)",
 }
 
 
@@ -42,8 +44,20 @@ def add_options(p: argparse.ArgumentParser) -> None:
         help="pretrained ViT (timm key names) for every backbone and base grasp model: a safetensors file or a "
         "hub id; default: the thesis's ImageNet ViT when 'fedgrasp weights' has fetched it, else random init",
     )
+    conv = p.add_argument_group("convergence study")
+    conv.add_argument(
+        "--data-from",
+        type=Path,
+        metavar="DIR",
+        help="use the data of a comparison's run directory (same preset) instead of rendering it again",
+    )
     fed = p.add_argument_group("federated study")
-    fed.add_argument("--views", type=int, choices=(1, 3), help="source views of backbones and readouts (default: 1)")
+    fed.add_argument(
+        "--views",
+        type=int,
+        choices=(1, 3),
+        help="source views of backbones and readouts (default: 1; also convergence)",
+    )
     fed.add_argument("--only", type=backbone_list, help="e.g. pool,fed (default: all three)")
     fed.add_argument(
         "--policy-config",
@@ -80,9 +94,12 @@ def run(args) -> int:
     from shared.studies.stages import Setup
 
     preset = get_preset(args.preset)
-    given = [f"--{k.replace('_', '-')}" for k in ("views", "only", "policy_config") if getattr(args, k) is not None]
+    given = [f"--{k.replace('_', '-')}" for k in ("only", "policy_config") if getattr(args, k) is not None]
+    given += ["--views"] if args.views is not None and args.name not in ("federated", "convergence") else []
     if args.name != "federated" and given:
         raise UserError(f"{', '.join(given)}: an option of the federated study only")
+    if args.data_from is not None and args.name != "convergence":
+        raise UserError("--data-from: an option of the convergence study only")
     if args.policy_config is not None:
         from shared.config.policy import load_policy_config
 
@@ -132,6 +149,10 @@ def run_study(args, setup) -> Path:
         from shared.studies.variants import run_variants_study
 
         return run_variants_study(args.run_dir, setup, args.resume)
+    if args.name == "convergence":
+        from shared.studies.convergence import run_convergence
+
+        return run_convergence(args.run_dir, setup, args.resume, args.data_from, args.views or 1)
     from shared.studies.federated import run_comparison
     from shared.studies.reference import BACKBONES
 

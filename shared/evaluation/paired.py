@@ -94,7 +94,7 @@ class Comparison:
     b_only: int
     p: float  # exact McNemar, two-sided
     p_holm: float = float("nan")
-    detectable: float = float("nan")  # smallest detectable |difference| at POWER
+    detectable: float = float("nan")  # smallest detectable |difference| at POWER (nan: no error to size it by)
 
     @property
     def disagreement(self) -> float:
@@ -109,10 +109,14 @@ class Comparison:
 
 
 def difference_interval(pairs: Pairs, rng: np.random.Generator) -> tuple[float, float, float]:
-    """The cluster-bootstrap 95 % interval (percentile) and standard error of rate(A) - rate(B)."""
+    """The cluster-bootstrap 95 % interval (percentile) and standard error of rate(A) - rate(B).
+    One scene leaves nothing to resample: (nan, nan, nan). Scenes that all give the same value
+    make the bootstrap a point mass: (value, value, 0), whose zero error sizes nothing."""
     d = np.bincount(pairs.cluster, weights=pairs.a.astype(float) - pairs.b.astype(float))
     n = np.bincount(pairs.cluster).astype(float)
-    if len(d) < 2 or np.allclose(d / n, d[0] / n[0]):  # one scene, or every scene alike: nothing to resample
+    if len(d) < 2:
+        return math.nan, math.nan, math.nan
+    if np.allclose(d / n, d[0] / n[0]):
         value = float(d.sum() / n.sum())
         return value, value, 0.0
 
@@ -181,7 +185,10 @@ def correct(comparisons: Sequence[Comparison]) -> list[Comparison]:
     m = max(1, len(comparisons))
     z = stats.norm.ppf(1 - ALPHA / (2 * m)) + stats.norm.ppf(POWER)
     adjusted = holm([c.p for c in comparisons])
-    return [replace(c, p_holm=q, detectable=float(z * c.standard_error)) for c, q in zip(comparisons, adjusted)]
+    return [
+        replace(c, p_holm=q, detectable=float(z * c.standard_error) if c.standard_error > 0 else math.nan)
+        for c, q in zip(comparisons, adjusted)
+    ]
 
 
 def pairs_needed(

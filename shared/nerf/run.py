@@ -75,8 +75,11 @@ def train_run(
     seed: int = 0,
     vit_weights: Path | None = None,
     device: torch.device | None = None,
+    epoch_checkpoints: bool = False,
 ) -> Path:
-    """Train (or resume) a backbone; returns the final model checkpoint."""
+    """Train (or resume) a backbone; returns the final model checkpoint. `epoch_checkpoints`: keep
+    a checkpoint at the end of every epoch (`checkpoints/step-S` with S a multiple of the epoch's
+    steps) instead of every `checkpoint_every` steps, so epoch e's model can be read back."""
     device = device or default_device()
     cfg = preset.nerf_train
     dataset = ViewSampleDataset(data, num_sources=views, seed=seed)
@@ -87,6 +90,7 @@ def train_run(
         **_run_settings(preset, views, seed, data, fingerprints, vit_weights),
         "total_steps": total,
         "steps_per_epoch": per_epoch,
+        "epoch_checkpoints": epoch_checkpoints,
     }
     config = start_or_resume(
         run_dir, resume, fresh, ("data_fingerprints", "views", "preset"), "data, --views or --preset"
@@ -105,7 +109,8 @@ def train_run(
         **weights_provenance(vit_report),
     }
     checkpoints = _BackboneCheckpoints(model, sidecar, per_epoch, device)
-    run = TrainingRun(run_dir, _loop_config(cfg, total, per_epoch), optimizer, checkpoints)
+    every = per_epoch if config.get("epoch_checkpoints") else cfg.checkpoint_every
+    run = TrainingRun(run_dir, _loop_config(cfg, total, per_epoch, every), optimizer, checkpoints)
     if resume:
         run.resume()
     step_fn = step_function(model, optimizer, cfg, seed=seed, total_steps=total, device=device)
@@ -128,13 +133,13 @@ def _run_settings(
     }
 
 
-def _loop_config(cfg: TrainConfig, total: int, per_epoch: int) -> LoopConfig:
+def _loop_config(cfg: TrainConfig, total: int, per_epoch: int, checkpoint_every: int) -> LoopConfig:
     rays = cfg.rays_per_sample * cfg.batch_size
     return LoopConfig(
         total,
         per_epoch,
         cfg.log_every,
-        cfg.checkpoint_every,
+        checkpoint_every,
         "train-nerf",
         postfix=(("loss", ".4f"), ("psnr_fine", ".1f")),
         summarise=lambda w: _rays_per_second(w, rays),

@@ -17,18 +17,27 @@ from shared.transport import spare_loopback_port
 
 
 def run_federation(
-    setup: Setup, name: str, sites: list[str], views: int, data_dir: Path, run_dir: Path, log_path: Path
+    setup: Setup,
+    name: str,
+    sites: list[str],
+    views: int,
+    data_dir: Path,
+    run_dir: Path,
+    log_path: Path,
+    rounds: int | None = None,
 ) -> Path:
-    """Run (or resume) the federation for the preset's rounds; returns the final round's checkpoint.
+    """Run (or resume) the federation for `rounds` (default: the preset's comparison rounds);
+    returns the final round's checkpoint (every round's is kept in `run_dir/rounds`).
     Site k is started with `--site-index k`, so its sampling seed is fixed by the federation, not
     by the order in which the sites happen to connect."""
     bindir = Path(sys.executable).parent
     cc = setup.preset.compare
-    final = run_dir / "rounds" / f"round-{cc.rounds:04d}.safetensors"
+    rounds = rounds or cc.rounds
+    final = run_dir / "rounds" / f"round-{rounds:04d}.safetensors"
     if final.exists() and final.with_suffix(".json").exists():
         return final
     fed = save_federation(
-        Federation(name, setup.preset.name, cc.rounds, len(sites), len(sites), cc.round_timeout, 0, tuple(sites)),
+        Federation(name, setup.preset.name, rounds, len(sites), len(sites), cc.round_timeout, 0, tuple(sites)),
         run_dir.parent / f"{name}.toml",
     )
     port = spare_loopback_port()

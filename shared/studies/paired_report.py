@@ -9,6 +9,7 @@ the decision, and the smallest difference the evaluation could have detected.
 from __future__ import annotations
 
 import itertools
+import math
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -51,7 +52,18 @@ def interval_cell(episodes: list[EpisodeOutcome], metric: str, scope: str) -> st
         return "n/a"
     own = paired.Pairs(pairs.a, np.zeros_like(pairs.a), pairs.cluster)  # rate(A) - 0
     low, high, _ = paired.difference_interval(own, np.random.default_rng(0))
-    return f"{pairs.a.mean():.2f} [{low:.2f}, {high:.2f}]"
+    return f"{pairs.a.mean():.2f} {interval(low, high, signed=False)}"
+
+
+def interval(low: float, high: float, signed: bool = True) -> str:
+    """ "[low, high]", or "[n/a]" when there was nothing to resample (one scene)."""
+    if math.isnan(low):
+        return "[n/a]"
+    return f"[{low:+.2f}, {high:+.2f}]" if signed else f"[{low:.2f}, {high:.2f}]"
+
+
+def size(value: float) -> str:
+    return "n/a" if math.isnan(value) else f"{value:.2f}"
 
 
 def comparisons(
@@ -80,6 +92,8 @@ def section(
     episodes, missing = _episodes(run_dir, models)
     wanted = list(pairs) if pairs is not None else list(itertools.combinations([m for m, _ in models], 2))
     wanted = [(a, b) for a, b in wanted if a in episodes and b in episodes]
+    if not episodes and not missing:
+        return []  # nothing evaluated yet
     lines = ["### Intervals and paired comparisons", ""]
     if missing:
         lines += [f"No per-object outcomes for {', '.join(missing)} (evaluated before they were kept).", ""]
@@ -95,7 +109,9 @@ def section(
         "not the tables' unweighted mean over scenarios). "
         f"A pair is *distinguishable* when Holm's p < {paired.ALPHA} and the interval excludes 0; *detectable* "
         f"is the smallest difference this evaluation would find with power {paired.POWER} at Holm's strictest "
-        "level. With a few scenes an interval is itself uncertain: read those rows as sizes, not decisions.",
+        "level. With a few scenes an interval is itself uncertain: read those rows as sizes, not decisions. "
+        "n/a: one scene leaves the bootstrap nothing to resample; an interval of one value (every scene alike) "
+        "has no error to size a detectable difference by.",
         "",
     ]
     sources = [f"`{outcomes_path(source)}`" for label, source in models if label in episodes]
@@ -124,8 +140,8 @@ def section(
         for c in comparisons(episodes, wanted, metric):
             lines.append(
                 f"| {c.a} - {c.b} | {c.scope} | {c.scenes} | {c.objects} | {c.rate_a:.2f} | {c.rate_b:.2f} "
-                f"| {c.difference:+.2f} [{c.low:+.2f}, {c.high:+.2f}] | {c.a_only} / {c.b_only} | {c.p:.3g} "
-                f"| {c.p_holm:.3g} | {c.decision()} | {c.detectable:.2f} |"
+                f"| {c.difference:+.2f} {interval(c.low, c.high)} | {c.a_only} / {c.b_only} | {c.p:.3g} "
+                f"| {c.p_holm:.3g} | {c.decision()} | {size(c.detectable)} |"
             )
         lines.append("")
     return lines

@@ -61,7 +61,14 @@ def render_demonstrations(setup: Setup, path: Path, seed: int) -> str:
 
 
 def train_local_backbone(
-    setup: Setup, data: list[Path], views: int, run: Path, out: Path, kind: str, epochs: int | None = None
+    setup: Setup,
+    data: list[Path],
+    views: int,
+    run: Path,
+    out: Path,
+    kind: str,
+    epochs: int | None = None,
+    epoch_checkpoints: bool = False,
 ) -> dict:
     """An mVNeRF backbone trained on one machine, for `epochs` passes over `data` (the comparison's
     pool: as many as the federations have rounds, the thesis matches global epochs) or else for the
@@ -77,6 +84,7 @@ def train_local_backbone(
         epochs=epochs,
         resume=(run / "config.json").exists(),
         vit_weights=setup.vit_weights,
+        epoch_checkpoints=epoch_checkpoints,
     )
     length = {"epochs": epochs} if epochs is not None else {"steps": setup.preset.nerf_train.steps}
     result = {"checkpoint": str(final), "kind": kind, "views": views, "sites": 1, **length}
