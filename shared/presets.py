@@ -103,9 +103,14 @@ PRESETS: dict[str, Preset] = {
         PolicyConfig(candidates=512, steps=32, batch=512),
         CompareConfig(
             rounds=10,
-            grasp_scenes=20,
-            other_grasp_scenes=3,
-            grasp_repeats=2,
+            # sized to decide (shared/evaluation/paired.py): 120 prism-simple scenes are ~306 objects
+            # (2.55 per scene), enough for a paired difference of 0.10 at power 0.8 when the models
+            # disagree on 25 % of objects (194 pairs; 291 with a design effect of 1.5 from objects that
+            # share a scene); 30 scenes in each other scenario; one repeat, since repeats of the same
+            # scenes add little (their outcomes agree closely) while new scenes are new evidence
+            grasp_scenes=120,
+            other_grasp_scenes=30,
+            grasp_repeats=1,
             default_policy_repeats=2,
             round_timeout=3600.0,
             diagnosis_data_scenes=20,
