@@ -60,10 +60,42 @@ def build_parser() -> ArgumentParser:
         "restarted after a crash counts as online for up to two 30 s heartbeats)",
     )
     p.add_argument("--ycb-root", help="YCB objects (default: $FEDGRASP_YCB_ROOT, else the per-user cache)")
+    p.add_argument(
+        "--allow-preset",
+        type=preset_list,
+        default=("tiny", "small"),
+        metavar="NAMES",
+        help="presets this site agrees to train (they set its rendering and training cost); a round asking "
+        "for another is refused (default: tiny,small; paper must be allowed by name)",
+    )
+    p.add_argument(
+        "--allow-views",
+        type=views_list,
+        default=("1", "3"),
+        metavar="COUNTS",
+        help="source-view counts this site agrees to train with (default: 1,3)",
+    )
     p.add_argument("--record-updates", type=Path, help=argparse.SUPPRESS)  # tests: keep a copy of every reply's weights
     p.add_argument("--fault", choices=("nan", "hang"), help=argparse.SUPPRESS)  # tests: a site that misbehaves
     add_offline(p)
     return p
+
+
+def preset_list(text: str) -> tuple[str, ...]:
+    from shared.presets import PRESETS
+
+    names = tuple(n.strip() for n in text.split(",") if n.strip())
+    bad = [n for n in names if n not in PRESETS]
+    if bad or not names:
+        raise argparse.ArgumentTypeError(f"unknown preset {', '.join(bad) or repr(text)}; valid: {', '.join(PRESETS)}")
+    return names
+
+
+def views_list(text: str) -> tuple[str, ...]:
+    counts = tuple(n.strip() for n in text.split(",") if n.strip())
+    if not counts or any(c not in ("1", "3") for c in counts):
+        raise argparse.ArgumentTypeError(f"source views are 1 or 3, got {text!r}")
+    return counts
 
 
 def serve(args) -> int:
@@ -82,6 +114,7 @@ def serve(args) -> int:
 
         site_datasets(args.scenario, get_preset(args.preset), args.seed, data_dir, ycb_root or None)
     node_config = f"scenario='{args.scenario}' data-dir='{data_dir}' seed={args.seed} ycb-root='{ycb_root}'"
+    node_config += f" allow-preset='{','.join(args.allow_preset)}' allow-views='{','.join(args.allow_views)}'"
     if args.threads is not None:
         node_config += f" threads={args.threads}"
     if args.site_index is not None:

@@ -54,6 +54,11 @@ class Site:
         start = time.perf_counter()
         threads = site_threads(int(node.get("threads", 0)))
         torch.set_num_threads(threads)
+        allowed_presets = str(node.get("allow-preset", "")).split(",")
+        if str(config["preset"]) not in allowed_presets:  # the preset and views set this site's cost
+            raise ValueError(f"this site does not allow preset {str(config['preset'])[:40]!r} (--allow-preset)")
+        if str(config["views"]) not in str(node.get("allow-views", "")).split(","):
+            raise ValueError(f"this site does not allow {str(config['views'])[:8]} source views (--allow-views)")
         preset = get_preset(str(config["preset"]))
         # this site's index: `client --site-index` if given, else the one the server assigned (server/app.py)
         index = int(node["site-index"]) if "site-index" in node else int(config["site-index"])

@@ -21,7 +21,7 @@ from flwr.serverapp.strategy import FedAvg
 from server.aggregation import Aggregator
 from server.grid import PollingGrid
 from server.secure import SecureFedAvg, run_secure
-from server.validation import reply_problem, site_metrics
+from server.validation import reply_problem, short, site_metrics
 from shared.federation import Aggregation
 from shared.processes import die_with_parent
 from shared.weights import Layout, array_record
@@ -116,7 +116,7 @@ class CheckedFedAvg(FedAvg):
         """(the round log's entry for this reply, its unpacked update: empty unless it passed every check)."""
         node = msg.metadata.src_node_id
         if msg.has_error():
-            log.warning("round %d: node %s failed: %s", server_round, node, msg.error.reason)
+            log.warning("round %d: node %s failed: %s", server_round, node, short(msg.error.reason))
             return {"node": node, "status": "failed"}, {}
         packed = metrics = None
         if "arrays" in msg.content.array_records and "metrics" in msg.content.metric_records:

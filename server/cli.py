@@ -194,17 +194,31 @@ def submit_and_wait(env: dict[str, str], run_config: dict, run_dir: Path) -> tup
 
 
 def relay_run(command: list[str], env: dict[str, str]) -> tuple[str | None, int]:
-    """Run `flwr run`, copying its output to ours: (the run id it started, its exit code)."""
+    """Run `flwr run`, copying its output to ours: (the run id it started, its exit code). Whatever
+    ends the relay (SIGTERM's SystemExit included) stops the child first: `Popen.__exit__` would wait
+    for a child that only ends with the run."""
     run_id = None
-    with subprocess.Popen(
-        command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, **tied_to_parent()
-    ) as proc:
+    proc = subprocess.Popen(
+        command,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,
+        **tied_to_parent(),
+    )
+    try:
         assert proc.stdout is not None
         for line in proc.stdout:
             sys.stdout.write(line)
             sys.stdout.flush()
             found = STARTED.search(line)
             run_id = run_id or (found.group(1) if found else None)
+        proc.wait()
+    finally:
+        stop_group(proc, grace=5.0)
+        if proc.stdout is not None:
+            proc.stdout.close()
     return run_id, proc.returncode
 
 

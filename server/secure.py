@@ -23,6 +23,7 @@ is in `make bench` (tests/bench/bench_secure_aggregation.py).
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Callable
 from typing import Any
@@ -31,9 +32,11 @@ import numpy as np
 from flwr.common import FitIns, Parameters, ndarrays_to_parameters, parameters_to_ndarrays
 from flwr.server.strategy import FedAvg as LegacyFedAvg
 
-from server.validation import site_metrics
+from server.validation import metrics_problem, short, site_metrics
 from shared.weights import Layout, packed_record
 
+log = logging.getLogger(__name__)
+CLIP_RANGE = 8.0  # SecAgg+'s clipping range (flwr's default, client/secure.py clips to it): a weighted mean stays inside
 SHARES = 1.0  # every site sends a share of its keys to every other (SecAgg+'s `num_shares` as a fraction)
 THRESHOLD = 0.6  # shares needed to reconstruct a dropped site's masks (SecAgg+'s reconstruction threshold)
 
@@ -83,9 +86,15 @@ class SecureFedAvg(LegacyFedAvg):
         sums = {tuple(fit.parameters.tensors) for _, fit in results}
         if len(sums) > 1:  # SecAgg+ puts the one unmasked sum in every reply
             raise RuntimeError(f"round {server_round}: the server saw {len(sums)} different update vectors")
-        clients = []
+        clients, problems = [], []
         for proxy, fit in results:
-            kept, ignored = site_metrics(dict(fit.metrics))
+            metrics = dict(fit.metrics)
+            problem = metrics_problem(metrics)
+            if problem is not None:  # the plain path's checks; one bad reply spoils the sum it is in
+                problems.append(f"node {proxy.node_id}: {problem}")
+                clients.append({"node": proxy.node_id, "status": "rejected", "reason": problem})
+                continue
+            kept, ignored = site_metrics(metrics)
             entry = {"node": proxy.node_id, "status": "accepted", "metrics": kept, "weight": fit.num_examples}
             clients.append({**entry, **({"ignored": ignored} if ignored else {})})
         answered = {c["node"] for c in clients}
@@ -93,7 +102,16 @@ class SecureFedAvg(LegacyFedAvg):
         info.update(clients=clients, received_bytes=0, replies_at=time.time(), secure=True)
         if not results:
             return None, {}
-        losses = [(float(fit.metrics.get("loss", 0.0)), fit.num_examples) for _, fit in results]
+        if not problems:
+            problems = aggregate_problems(parameters_to_ndarrays(results[0][1].parameters))
+        if problems:  # keep the round's old weights: the sum cannot be taken apart to drop one site
+            for c in clients:
+                if c["status"] == "accepted":
+                    c.update(status="rejected", reason="the round's secure aggregate was refused")
+            info["refused"] = short("; ".join(problems))
+            log.warning("round %d: refused the secure aggregate: %s", server_round, info["refused"])
+            return None, {}
+        losses = [(float(fit.metrics["loss"]), fit.num_examples) for _, fit in results]
         loss = sum(x * n for x, n in losses) / max(1, sum(n for _, n in losses))
         return results[0][1].parameters, {"loss": loss}
 
@@ -106,6 +124,19 @@ class SecureFedAvg(LegacyFedAvg):
         if self.after_round is not None:
             self.after_round(server_round, packed_record(self.packed(parameters)))
         return None
+
+
+def aggregate_problems(arrays: list[np.ndarray]) -> list[str]:
+    """Why an unmasked aggregate cannot be the new global model: it must be finite and, as a weighted
+    mean of values each site clipped to the clipping range, inside it (a site's weight factor of 0 or
+    a tiny one, SecAgg+'s division, breaks both). A quantisation step of slack is allowed."""
+    slack = 2 * CLIP_RANGE / 2**22
+    for k, a in enumerate(arrays):
+        if not np.all(np.isfinite(a)):
+            return [f"aggregate array {k} is not finite"]
+        if a.size and float(np.max(np.abs(a))) > CLIP_RANGE + slack:
+            return [f"aggregate array {k} reaches {float(np.max(np.abs(a))):.3g}, outside the clipping range"]
+    return []
 
 
 def run_secure(grid, context, strategy: SecureFedAvg, rounds: int, timeout: float) -> None:

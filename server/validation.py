@@ -40,23 +40,30 @@ def site_metrics(metrics: dict) -> tuple[dict, list[str]]:
     return kept, sorted(str(k)[:40] for k in metrics if k not in SITE_METRICS)[:8]
 
 
+REASON_CHARACTERS = 200  # a reason a site's reply can influence is cut to this in logs and the round log
+
+
+def short(text: object, limit: int = REASON_CHARACTERS) -> str:
+    """`text` on one line, cut to `limit` characters: what a site sends must not flood or forge log lines."""
+    line = " ".join(str(text).split())
+    return line if len(line) <= limit else line[: limit - 3] + "..."
+
+
 def metrics_problem(metrics: dict) -> str | None:
     """Why a site's reply metrics cannot be used (None if they can): `num-examples` must be a
-    positive integer, `loss` a finite number, and every other number finite."""
+    positive integer, `loss` a finite number, and every other metric one finite number (a list,
+    string or bytes is refused: the round log keeps scalars only)."""
     for key in REQUIRED_METRICS:
         if key not in metrics:
-            return f"metrics lack {key!r}"
+            return f"metrics lack {short(key, 40)!r}"
     n = metrics["num-examples"]
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-        return f"num-examples must be a positive integer, got {n!r}"
+        return short(f"num-examples must be a positive integer, got {n!r}")
     for key, value in metrics.items():
-        values = value if isinstance(value, list) else [value]
-        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
-            return f"metric {key!r} is not a number: {value!r}"
-        if not all(math.isfinite(v) for v in values):
-            return f"metric {key!r} is not finite: {value!r}"
-    if isinstance(metrics["loss"], list):
-        return f"loss must be one number, got {metrics['loss']!r}"
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            return short(f"metric {str(key)[:40]!r} is not one number: {type(value).__name__}")
+        if not math.isfinite(value):
+            return short(f"metric {str(key)[:40]!r} is not finite: {value!r}")
     return None
 
 

@@ -101,5 +101,13 @@ def tied_to_parent() -> dict[str, Any]:
 def exit_on_hangup() -> None:
     """SIGTERM and SIGHUP (a closed terminal or ssh session) raise SystemExit, so `finally` blocks
     stop the children this process started."""
-    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
-    signal.signal(signal.SIGHUP, lambda *_: sys.exit(129))
+    signal.signal(signal.SIGTERM, lambda *_: _exit_once(143))
+    signal.signal(signal.SIGHUP, lambda *_: _exit_once(129))
+
+
+def _exit_once(code: int) -> None:
+    """Leave with `code`; a second signal while the `finally` blocks stop the children is ignored
+    (it would raise inside them and leave children running: systemd and `docker stop` repeat it)."""
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    signal.signal(signal.SIGHUP, signal.SIG_IGN)
+    sys.exit(code)

@@ -54,3 +54,15 @@ def alive(pid: int) -> bool:
     except OSError:
         return False
     return state != "Z"
+
+
+def descendants(pid: int) -> dict[int, bytes]:
+    """Every process below `pid` (children, theirs, ...), with its command line."""
+    table = cmdlines()
+    found: dict[int, bytes] = {}
+    frontier = {pid}
+    while frontier:
+        kids = {p: cmd for p, (ppid, cmd) in table.items() if ppid in frontier and p not in found}
+        found.update(kids)
+        frontier = set(kids)
+    return found

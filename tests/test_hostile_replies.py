@@ -32,15 +32,17 @@ def packed(scale: float = 1.0) -> dict[str, np.ndarray]:
         ({"num-examples": None}, "lack 'num-examples'"),
         ({"loss": None}, "lack 'loss'"),
         ({"loss": float("nan")}, "'loss' is not finite"),
-        ({"loss": [0.1, 0.2]}, "loss must be one number"),
+        ({"loss": [0.1, 0.2]}, "'loss' is not one number: list"),
         ({"steps": float("inf")}, "'steps' is not finite"),
-        ({"train-seconds": "forty"}, "not a number"),
+        ({"steps": [1.0] * 10_000}, "'steps' is not one number: list"),  # the round log keeps scalars only
+        ({"train-seconds": "forty"}, "not one number: str"),
+        ({"x" * 5000: "bad"}, "'xxxxxxxx"),  # a long name is cut, not logged whole
     ],
 )
 def test_bad_metrics_are_rejected_with_the_reason(change, words):
     metrics = {k: v for k, v in {**GOOD, **change}.items() if v is not None}
     update, problem = reply_problem(LAYOUT, GLOBAL, packed(), metrics)
-    assert update == {} and problem is not None and words in problem
+    assert update == {} and problem is not None and words in problem and len(problem) <= 200
 
 
 def test_good_reply_unpacks_and_missing_records_are_named():

@@ -1,5 +1,6 @@
 """Killed however it is killed, `server` leaves no flower-superlink and no nginx serving, and its
-port free (issue 17, item 5)."""
+port free; SIGTERM (what `kill`, systemd and `docker stop` send) ends `server` and `client`
+within 10 s at any stage, with nothing of Flower's left."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ import time
 from pathlib import Path
 
 import pytest
-from process_table import alive, port_free, servers_children
+from process_table import alive, descendants, port_free, servers_children
 
 from shared.transport import spare_loopback_port
 
@@ -35,12 +36,17 @@ def _server_and_its_children(tmp_path: Path) -> tuple[subprocess.Popen, dict[int
     return server, children, port
 
 
-@pytest.mark.parametrize("sig, code", [(signal.SIGKILL, -signal.SIGKILL), (signal.SIGHUP, 129)])
-def test_hard_kill_leaves_no_superlink_or_proxy_serving(tmp_path, sig, code):
+@pytest.mark.parametrize(
+    "sig, code, within", [(signal.SIGKILL, -signal.SIGKILL, 60), (signal.SIGHUP, 129, 60), (signal.SIGTERM, 143, 10)]
+)
+def test_hard_kill_leaves_no_superlink_or_proxy_serving(tmp_path, sig, code, within):
     server, children, port = _server_and_its_children(tmp_path)
     try:
         os.kill(server.pid, sig)
-        assert server.wait(timeout=60) == code
+        if sig == signal.SIGTERM:
+            time.sleep(0.3)
+            os.kill(server.pid, sig)  # systemd and docker repeat it: the second must not cut the cleanup short
+        assert server.wait(timeout=within) == code
         deadline = time.monotonic() + 30
         while any(alive(pid) for pid in children) and time.monotonic() < deadline:
             time.sleep(0.2)
@@ -52,3 +58,35 @@ def test_hard_kill_leaves_no_superlink_or_proxy_serving(tmp_path, sig, code):
         for pid in children:
             if alive(pid):
                 os.kill(pid, signal.SIGKILL)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_sigterm_mid_round_ends_a_site_and_then_the_server_within_10_s(tmp_path):
+    from test_federation_e2e import start_clients, start_server, stop
+
+    port = spare_loopback_port()
+    server = start_server(tmp_path, port, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    clients = start_clients(tmp_path, port)
+    try:
+        deadline = time.monotonic() + 300
+        while not any(b"flwr-clientapp" in c for c in descendants(clients[0].pid).values()):  # its round runs
+            assert time.monotonic() < deadline and server.poll() is None, "no site ever started a round"
+            time.sleep(0.2)
+        below = descendants(clients[0].pid)
+        started = time.monotonic()
+        os.kill(clients[0].pid, signal.SIGTERM)
+        assert clients[0].wait(timeout=10) == 143 and time.monotonic() - started < 10
+        time.sleep(0.5)
+        assert not {p: c for p, c in below.items() if alive(p)}, "the site left processes running"
+        run = tmp_path / "run"
+        children = {**servers_children(run), **descendants(server.pid)}
+        started = time.monotonic()
+        os.kill(server.pid, signal.SIGTERM)
+        assert server.wait(timeout=10) == 143 and time.monotonic() - started < 10
+        time.sleep(0.5)
+        left = {p: c.decode(errors="replace")[:80] for p, c in children.items() if alive(p)}
+        assert not left, f"still running after SIGTERM mid-round: {left}"
+        assert port_free(port)
+    finally:
+        stop([server, *clients])

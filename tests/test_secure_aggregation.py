@@ -87,10 +87,11 @@ def secure_strategy():
     return SecureFedAvg(layout, layout.pack(state), {"preset": "tiny"}, 0, min_fit_clients=1, min_available_clients=1)
 
 
-def fit(value: float, loss: float = 0.1):
+def fit(value: float, loss=0.1, **metrics):
     from flwr.common import Code, FitRes, Status, ndarrays_to_parameters
 
-    return FitRes(Status(Code.OK, ""), ndarrays_to_parameters([np.full(6, value, np.float64)]), 1, {"loss": loss})
+    sent = {"loss": loss, "num-examples": 4, **metrics}
+    return FitRes(Status(Code.OK, ""), ndarrays_to_parameters([np.full(6, value, np.float64)]), 1, sent)
 
 
 def test_secure_aggregation_strategy_refuses_to_see_two_different_updates():
@@ -104,6 +105,28 @@ def test_secure_aggregation_strategy_refuses_to_see_two_different_updates():
     assert packed["float32"].dtype == np.float32 and np.allclose(packed["float32"], 0.5)  # cast back from float64
     with pytest.raises(RuntimeError, match="saw 2 different update vectors"):
         s.aggregate_fit(2, [(a, fit(0.5)), (b, fit(0.7))], [])
+
+
+@pytest.mark.parametrize(
+    "value, metrics, why",
+    [
+        (np.inf, {}, "not finite"),  # a weight factor of 0: SecAgg+'s division makes it inf
+        (9.0, {}, "outside the clipping range"),  # a tiny one scales the mean past +-8
+        (0.5, {"loss": "0.1"}, "is not one number: str"),
+        (0.5, {"steps": b"\x00" * 64}, "is not one number: bytes"),
+        (0.5, {"steps": [1.0, 2.0]}, "is not one number: list"),
+    ],
+)
+def test_secure_aggregation_refuses_an_aggregate_it_cannot_trust(value, metrics, why):
+    from types import SimpleNamespace
+
+    s = secure_strategy()
+    a, b = SimpleNamespace(node_id=1), SimpleNamespace(node_id=2)
+    params, _ = s.aggregate_fit(1, [(a, fit(value, **metrics)), (b, fit(value))], [])
+    assert params is None  # the workflow keeps the round's old weights
+    assert why in s.rounds[1]["refused"] and len(s.rounds[1]["refused"]) <= 200
+    assert {c["status"] for c in s.rounds[1]["clients"]} == {"rejected"}
+    assert all(len(c["reason"]) <= 200 for c in s.rounds[1]["clients"])
 
 
 def test_secure_aggregation_a_halted_round_fails_the_run():

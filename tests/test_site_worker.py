@@ -30,7 +30,15 @@ def global_weights(seed: int = 0) -> dict[str, np.ndarray]:
 
 def request(tmp_path: Path, packed, server_round: int, **node) -> RoundRequest:
     return RoundRequest(
-        node={"scenario": "prism-simple", "data-dir": str(tmp_path / "site"), "seed": 3, "threads": 1, **node},
+        node={
+            "scenario": "prism-simple",
+            "data-dir": str(tmp_path / "site"),
+            "seed": 3,
+            "threads": 1,
+            "allow-preset": "tiny",
+            "allow-views": "1",
+            **node,
+        },
         config={
             "preset": "tiny",
             "rounds": 3,
@@ -68,6 +76,19 @@ def test_a_failed_round_comes_back_as_its_reason_and_the_worker_goes_on(tmp_path
         with pytest.raises(RuntimeError, match="does not match this site's preset tiny"):
             call_worker(folder, request(tmp_path, wrong, 1))
         assert call_worker(folder, request(tmp_path, packed, 1)).metrics["steps"] > 0
+
+
+def test_a_site_refuses_weights_that_are_not_finite_and_presets_or_views_it_did_not_allow(tmp_path):
+    packed = global_weights()
+    broken = {k: v.copy() for k, v in packed.items()}
+    broken["float32"][7] = np.nan
+    with pytest.raises(ValueError, match="does not allow preset 'tiny'"):
+        Site().run(request(tmp_path, packed, 1, **{"allow-preset": "small"}))
+    with pytest.raises(ValueError, match="does not allow 1 source views"):
+        Site().run(request(tmp_path, packed, 1, **{"allow-views": "3"}))
+    assert not (tmp_path / "site").exists()  # refused before rendering anything
+    with pytest.raises(ValueError, match="the global model is not finite"):
+        Site().run(request(tmp_path, broken, 1))
 
 
 def test_only_callers_with_the_key_reach_the_worker_and_it_cleans_up(tmp_path):

@@ -77,6 +77,9 @@ class SiteRounds:
         problem = layout.problem(packed)
         if problem is not None:
             raise ValueError(f"the global model does not match this site's preset {preset.name}: {problem}")
+        bad = [k for k, v in packed.items() if np.issubdtype(v.dtype, np.floating) and not np.all(np.isfinite(v))]
+        if bad:
+            raise ValueError(f"the global model is not finite (NaN or inf in its {', '.join(bad)} weights)")
         model.load_state_dict({k: torch.from_numpy(v.copy()) for k, v in layout.unpack(packed).items()})
         optimizer = make_optimizer(model, preset.nerf_train)
         per_epoch = epoch_steps(dataset, preset.nerf_train)

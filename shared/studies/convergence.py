@@ -154,7 +154,7 @@ def checkpoint_at(run_dir: Path, name: str, r: int, last: int) -> Path:
         if r == last:
             return run / "model.safetensors"
         per_epoch = int(json.loads((run / "config.json").read_text())["steps_per_epoch"])
-        path = run / "checkpoints" / f"step-{r * per_epoch}.safetensors"
+        path = run / "checkpoints" / f"step-{r * per_epoch:07d}.safetensors"
     else:
         path = run_dir / "runs" / name / "rounds" / f"round-{r:04d}.safetensors"
     if not path.exists():

@@ -49,6 +49,7 @@ def run_federation(
         server_cmd += ["--federation", str(fed), "--run-dir", str(run_dir), "--views", str(views)]
         server_cmd += ["--vit-weights", str(setup.vit_weights)] if setup.vit_weights else []
     extra = ["--ycb-root", setup.ycb_root] if setup.ycb_root else []
+    extra += ["--allow-preset", setup.preset.name, "--allow-views", str(views)]  # what this study asks of its sites
     with open(log_path, "ab") as log:
         server = subprocess.Popen(server_cmd, stdout=log, stderr=subprocess.STDOUT)
         clients = [
