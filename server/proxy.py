@@ -33,9 +33,18 @@ from shared.processes import owns_listener, stop_group, tied_to_parent
 from shared.transport import ServerTLS, cert_names, dial_host, load_certificate
 
 UPSTREAM_HOST = "127.0.0.1"
-MAX_BODY = "4g"  # a push-object carries one chunk of model weights; paper-scale models stay well below
-TIMEOUT_S = 900  # pull-messages may wait for a round; nginx's 60 s default would cut it
 DENIED = "X-Fedgrasp-Proxy"  # the header nginx adds to its own refusals (never on the SuperLink's replies)
+# Limits that fit the real traffic. The SuperLink reads a whole body into memory before Flower checks
+# the node's signature, so the body cap is what bounds an unauthenticated client's cost there:
+CHUNK = 5 * 2**20  # flwr 1.42 splits arrays into objects of at most this (FLWR_PRIVATE_MAX_ARRAY_CHUNK_SIZE)
+MAX_BODY = f"{(2 * CHUNK + 2**20) // 2**20}m"  # a push-object: one chunk, framed; twice over plus 1 MiB of slack
+BODY_BUFFER = "1m"  # bodies past this are buffered in client_body/ on disk, not in nginx's memory
+HEADER_TIMEOUT_S = 10  # a request's headers must arrive within this (one SuperNode request is small)
+BODY_TIMEOUT_S = 30  # between two reads of a body: a slow upload is cut off, not held open
+UPSTREAM_TIMEOUT_S = 120  # flwr 1.42's pull-messages answers at once; a minute or two covers a big push
+PER_ADDRESS = 64  # connections from one address at once: a SuperNode keeps a few; 600 slow ones are refused
+WORKER_CONNECTIONS = 4096  # client and upstream connections together, so 600 slow ones do not starve a site
+SIGNED = ("flwr-public-key", "flwr-signature", "flwr-timestamp")  # flwr 1.42's SuperNode signs every request
 
 
 def find_nginx() -> Path:
@@ -85,42 +94,63 @@ def nginx_conf(folder: Path, host: str, port: int, upstream_port: int, tls: Serv
     prefix = fleet_routes()[0].rsplit("/", 1)[0]
     listen = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
     scheme = "https" if tls else "http"
-    server_tls = upstream_tls = ""
+    server_tls = upstream_tls = unsigned = ""
     if tls:
         server_tls = (
-            f"listen {listen} ssl;\n    ssl_certificate {tls.cert};\n    ssl_certificate_key {tls.key};\n"
+            f"listen {listen} ssl;\n    ssl_certificate {quoted(tls.cert)};\n"
+            f"    ssl_certificate_key {quoted(tls.key)};\n"
             "    ssl_protocols TLSv1.2 TLSv1.3;"
         )
         name = upstream_name(tls)
-        upstream_tls = "proxy_ssl_protocols TLSv1.2 TLSv1.3;"
-        if name is not None:
-            upstream_tls += (
-                f"\n      proxy_ssl_verify on;\n      proxy_ssl_trusted_certificate {tls.ca};"
-                f"\n      proxy_ssl_name {name};\n      proxy_ssl_server_name on;"
+        if name is None:
+            raise UserError(
+                f"--tls-cert {tls.cert} names only IP addresses; the proxy verifies the SuperLink by a DNS name "
+                "(add one, e.g. localhost: deploy/certs.py does)"
             )
+        upstream_tls = (
+            "proxy_ssl_protocols TLSv1.2 TLSv1.3;\n      proxy_ssl_verify on;"
+            f"\n      proxy_ssl_trusted_certificate {quoted(tls.ca)};"
+            f"\n      proxy_ssl_name {name};\n      proxy_ssl_server_name on;"
+        )
+        # with TLS the SuperLink authenticates every site: a request without Flower's signature headers
+        # would only be refused there, after its body was read; refuse it here for nothing
+        unsigned = "".join(
+            f'\n      if ($http_{h.replace("-", "_")} = "") {{ add_header {DENIED} unsigned always; return 403; }}'
+            for h in SIGNED
+        )
     else:
         server_tls = f"listen {listen};"
-    temp = "\n  ".join(
-        f"{kind}_temp_path {folder / kind};" for kind in ("client_body", "proxy", "fastcgi", "uwsgi", "scgi")
-    )
+    temp = "\n  ".join(f"{kind}_temp_path {quoted(temp_folder(folder) / kind)};" for kind in TEMP_KINDS)
+    workers = worker_user()
+    user = f"user {workers[2]} {workers[3]};\n" if workers is not None else ""
     return f"""# written by fedgrasp's server (server/proxy.py) for this run; rewritten at every start
-worker_processes 1;
-pid {folder / "nginx.pid"};
-error_log {folder / "error.log"} warn;
-events {{ worker_connections 512; }}
+{user}worker_processes 1;
+worker_rlimit_nofile {2 * WORKER_CONNECTIONS + 64};
+pid {quoted(folder / "nginx.pid")};
+error_log {quoted(folder / "error.log")} warn;
+events {{ worker_connections {WORKER_CONNECTIONS}; }}
 http {{
-  access_log {folder / "access.log"};
+  access_log {quoted(folder / "access.log")};
   {temp}
+  limit_conn_zone $binary_remote_addr zone=per_address:1m;
+  limit_conn per_address {PER_ADDRESS};
+  limit_conn_status 429;
   client_max_body_size {MAX_BODY};
-  proxy_read_timeout {TIMEOUT_S}s;
-  proxy_send_timeout {TIMEOUT_S}s;
-  proxy_request_buffering off;
+  client_body_buffer_size {BODY_BUFFER};
+  client_header_timeout {HEADER_TIMEOUT_S}s;
+  client_body_timeout {BODY_TIMEOUT_S}s;
+  send_timeout {UPSTREAM_TIMEOUT_S}s;
+  keepalive_timeout 30s;
+  proxy_connect_timeout 10s;
+  proxy_read_timeout {UPSTREAM_TIMEOUT_S}s;
+  proxy_send_timeout {UPSTREAM_TIMEOUT_S}s;
+  proxy_request_buffering on;  # a body is read whole (within the limits) before the SuperLink sees it
   proxy_buffering off;
   server_tokens off;
   server {{
     {server_tls}
     location ~ ^{prefix}/({names})$ {{
-      limit_except POST {{ deny all; }}
+      limit_except POST {{ deny all; }}{unsigned}
       proxy_pass {scheme}://{UPSTREAM_HOST}:{upstream_port}{prefix}/$1;
       proxy_http_version 1.1;
       proxy_set_header Host $host;
@@ -135,12 +165,63 @@ http {{
 """
 
 
+TEMP_KINDS = ("client_body", "proxy", "fastcgi", "uwsgi", "scgi")
+
+
+def temp_folder(folder: Path) -> Path:
+    """Where the workers buffer bodies: under `folder`, or as root (workers are nobody, who may not
+    pass through a run directory under a 0700 home) a folder of nobody's own in the system's
+    temporary directory, named after the run's proxy folder so a restart finds it again."""
+    if worker_user() is None:
+        return folder
+    import hashlib
+    import tempfile
+
+    key = hashlib.sha256(str(folder).encode()).hexdigest()[:16]
+    path = Path(tempfile.gettempdir()) / f"fedgrasp-nginx-{key}"
+    path.mkdir(mode=0o711, exist_ok=True)
+    if path.is_symlink() or path.stat().st_uid != 0:
+        raise UserError(f"{path} exists and is not this server's (remove it)")
+    path.chmod(0o711)  # root's, not listable; the workers pass through to their own 0700 folders
+    return path
+
+
+def worker_user() -> tuple[int, int, str, str] | None:
+    """As root, nginx's workers drop to an unprivileged user (they parse what anyone sends): nobody and
+    its group, named explicitly (builds differ in their default); None when we are not root."""
+    if os.geteuid() != 0:
+        return None
+    import grp
+    import pwd
+
+    nobody = pwd.getpwnam("nobody")
+    return nobody.pw_uid, nobody.pw_gid, nobody.pw_name, grp.getgrgid(nobody.pw_gid).gr_name
+
+
+def quoted(path: Path | str) -> str:
+    """A path as one nginx token: double-quoted, so a space or `;` in a run directory stays part of it."""
+    text = str(path)
+    if any(c in text for c in '"\\\n\r$'):
+        raise UserError(f"{text!r}: a path with a quote, backslash, newline or $ cannot be given to nginx")
+    return f'"{text}"'
+
+
 def start_proxy(run_dir: Path, host: str, port: int, upstream_port: int, tls: ServerTLS | None) -> subprocess.Popen:
     """nginx in the foreground, tied to this process, listening (checked: by itself) on host:port."""
     folder = (run_dir / "proxy").resolve()
     folder.mkdir(parents=True, exist_ok=True)
+    folder.chmod(0o700)
     conf = folder / "nginx.conf"
     atomic_write_text(conf, nginx_conf(folder, host, port, upstream_port, tls))
+    temp = temp_folder(folder)
+    for kind in TEMP_KINDS:  # bodies past BODY_BUFFER are written here by the workers
+        (temp / kind).mkdir(mode=0o700, exist_ok=True)
+        if (workers := worker_user()) is not None:
+            os.chown(temp / kind, workers[0], workers[1])
+    for name in ("access.log", "error.log"):  # nginx appends to a log it finds and keeps its mode
+        log = folder / name
+        log.touch(mode=0o600, exist_ok=True)
+        log.chmod(0o600)
     proc = subprocess.Popen(
         [str(find_nginx()), "-p", str(folder), "-e", str(folder / "error.log"), "-c", str(conf), "-g", "daemon off;"],
         stdout=open(run_dir / "proxy.log", "ab"),
@@ -163,13 +244,15 @@ def start_proxy(run_dir: Path, host: str, port: int, upstream_port: int, tls: Se
     raise UserError(f"nginx did not listen on {host}:{port} within 30 s (see {folder / 'error.log'})")
 
 
-def post(url: str, tls: ServerTLS | None, body: bytes = b"") -> tuple[int, dict[str, str]]:
+def post(
+    url: str, tls: ServerTLS | None, body: bytes = b"", headers: dict[str, str] | None = None
+) -> tuple[int, dict[str, str]]:
     """POST `body` to `url` (the CA of `tls` trusted): (status, headers)."""
     import httpx
 
     verify: ssl.SSLContext | bool = ssl.create_default_context(cafile=str(tls.ca)) if tls else False
     with httpx.Client(verify=verify, timeout=10) as client:
-        reply = client.post(url, content=body, headers={"Content-Type": "application/protobuf"})
+        reply = client.post(url, content=body, headers={"Content-Type": "application/protobuf", **(headers or {})})
         return reply.status_code, {k.lower(): v for k, v in reply.headers.items()}
 
 
@@ -182,7 +265,12 @@ def check_proxy(dial: str, port: int, tls: ServerTLS | None) -> None:
         status, headers = post(f"{base}/v1/control/list-runs", tls)
         if status != 403 or DENIED.lower() not in headers:
             raise UserError(f"the proxy on port {port} let a Control API request through (HTTP {status})")
-        status, headers = post(base + fleet_routes()[0], tls)
+        if tls is not None:
+            status, headers = post(base + fleet_routes()[0], tls)
+            if status != 403 or DENIED.lower() not in headers:
+                raise UserError(f"the proxy on port {port} let a request without Flower's signature through")
+        # signature headers of the right names (their values fail the SuperLink's check, as they should)
+        status, headers = post(base + fleet_routes()[0], tls, headers=dict.fromkeys(SIGNED, "0"))
     except httpx.HTTPError as e:
         raise UserError(f"cannot reach the proxy on {dial}:{port}: {e}") from None
     if DENIED.lower() in headers or status in (502, 503, 504):

@@ -36,7 +36,9 @@ from server.validation import metrics_problem, short, site_metrics
 from shared.weights import Layout, packed_record
 
 log = logging.getLogger(__name__)
-CLIP_RANGE = 8.0  # SecAgg+'s clipping range (flwr's default, client/secure.py clips to it): a weighted mean stays inside
+CLIP_RANGE = (
+    8.0  # SecAgg+'s clipping range (flwr's default, client/secure.py clips to it): a weighted mean stays inside
+)
 SHARES = 1.0  # every site sends a share of its keys to every other (SecAgg+'s `num_shares` as a fraction)
 THRESHOLD = 0.6  # shares needed to reconstruct a dropped site's masks (SecAgg+'s reconstruction threshold)
 

@@ -59,7 +59,9 @@ def flwr_env(run_dir: Path, dial: str, port: int, tls: ServerTLS | None) -> dict
     )
     # Flower's processes start helpers (flower-superexec) by name: put this environment's scripts first
     path = f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}"
-    return {**os.environ, **FLOWER_POLLING, "FLWR_HOME": str(home), "PATH": path}
+    # FLWR_INTERNAL_GRPC_*=1 would start Flower's legacy gRPC APIs on 0.0.0.0, around the proxy
+    inherited = {k: v for k, v in os.environ.items() if not k.startswith("FLWR_INTERNAL_GRPC")}
+    return {**inherited, **FLOWER_POLLING, "FLWR_HOME": str(home), "PATH": path}
 
 
 def list_runs(env: dict[str, str]) -> dict[str, str]:

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from server.proxy import DENIED, check_proxy, fleet_routes, nginx_conf, post, start_proxy
+from server.proxy import DENIED, SIGNED, check_proxy, fleet_routes, nginx_conf, post, start_proxy
 from server.superlink import flwr_env, start_superlink
 from shared.errors import UserError
 from shared.processes import listening_inodes, owns_listener, stop_group
@@ -98,9 +98,14 @@ def test_control_api_refused_to_flowers_own_cli_through_the_proxy(link_and_proxy
 def test_control_api_proxy_passes_the_fleet_routes_and_only_posts(link_and_proxy):
     proxy_port, _, tls, _, proxy = link_and_proxy
     check_proxy("127.0.0.1", proxy_port, tls)  # what `server` runs before the federation opens
+    signed = dict.fromkeys(SIGNED, "0")  # the header names Flower's SuperNode signs with (values checked upstream)
     for route in fleet_routes():
-        status, headers = post(f"https://127.0.0.1:{proxy_port}{route}", tls)
+        status, headers = post(f"https://127.0.0.1:{proxy_port}{route}", tls, headers=signed)
         assert DENIED.lower() not in headers and status not in (403, 502), (route, status)
+        status, headers = post(f"https://127.0.0.1:{proxy_port}{route}", tls)  # unsigned: refused by nginx
+        assert status == 403 and headers[DENIED.lower()] == "unsigned", (route, status)
+        one_missing = {k: v for k, v in signed.items() if k != "flwr-signature"}
+        assert post(f"https://127.0.0.1:{proxy_port}{route}", tls, headers=one_missing)[0] == 403
     import httpx
 
     with httpx.Client(verify=str(tls.ca)) as client:
@@ -129,6 +134,46 @@ def test_control_api_nginx_conf_names_every_fleet_route_and_no_other():
     assert all(r.rsplit("/", 1)[1] in conf for r in routes)
     assert "control" not in conf and "runtime" not in conf
     assert "listen 0.0.0.0:9092;" in conf and "proxy_pass http://127.0.0.1:40000/v1/fleet/$1;" in conf
+
+
+def test_control_api_nginx_conf_quotes_paths_and_refuses_what_cannot_be_quoted():
+    conf = nginx_conf(Path("/srv/my run;x/proxy"), "0.0.0.0", 9092, 40000, None)
+    assert 'pid "/srv/my run;x/proxy/nginx.pid";' in conf and 'access_log "/srv/my run;x/proxy/access.log";' in conf
+    with pytest.raises(UserError, match="cannot be given to nginx"):
+        nginx_conf(Path('/srv/a"b'), "0.0.0.0", 9092, 40000, None)
+
+
+def test_control_api_a_certificate_naming_only_addresses_is_refused(tmp_path):
+    """nginx verifies the upstream by a DNS name only: a user's certificate with addresses alone is an
+    error, not a silently unverified hop (deploy.certs always adds localhost)."""
+    import datetime
+    import ipaddress
+    from types import SimpleNamespace
+
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import NameOID
+
+    key = ec.generate_private_key(ec.SECP256R1())
+    name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "10.0.0.5")])
+    now = datetime.datetime.now(datetime.UTC)
+    cert = (
+        x509.CertificateBuilder()
+        .subject_name(name)
+        .issuer_name(name)
+        .public_key(key.public_key())
+        .serial_number(1)
+        .not_valid_before(now)
+        .not_valid_after(now + datetime.timedelta(days=1))
+        .add_extension(x509.SubjectAlternativeName([x509.IPAddress(ipaddress.ip_address("10.0.0.5"))]), False)
+        .sign(key, hashes.SHA256())
+    )
+    pem = tmp_path / "server.pem"
+    pem.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+    tls = SimpleNamespace(cert=pem, key=tmp_path / "server.key", ca=pem)
+    with pytest.raises(UserError, match="names only IP addresses"):
+        nginx_conf(tmp_path, "127.0.0.1", 9092, 40000, tls)
 
 
 def test_control_api_missing_nginx_is_one_line(monkeypatch, tmp_path):

@@ -1,0 +1,98 @@
+"""Nobody without a key can exhaust the server through the sites' port: nginx's limits, measured on
+127.0.0.1 against an upstream that counts what reaches it (server/proxy.py's limits and reasons)."""
+
+from __future__ import annotations
+
+import http.server
+import socket
+import threading
+import time
+
+import pytest
+from test_control_api import nginx_or_skip
+
+from server.proxy import CHUNK, HEADER_TIMEOUT_S, PER_ADDRESS, SIGNED, fleet_routes, post, start_proxy
+from shared.processes import stop_group
+from shared.transport import spare_loopback_port
+
+
+class Counting(http.server.BaseHTTPRequestHandler):
+    """An upstream that answers every POST with 200 and counts the bodies it read."""
+
+    seen: list[int] = []
+
+    def do_POST(self):  # noqa: N802 (http.server's name)
+        length = int(self.headers.get("Content-Length", 0))
+        self.rfile.read(length)
+        Counting.seen.append(length)
+        self.send_response(200)
+        self.send_header("Content-Length", "0")
+        self.end_headers()
+
+    def log_message(self, *args):
+        pass
+
+
+@pytest.fixture
+def proxy_to_counter(tmp_path):
+    nginx_or_skip()
+    Counting.seen = []
+    upstream = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Counting)
+    threading.Thread(target=upstream.serve_forever, daemon=True).start()
+    port = spare_loopback_port()
+    proxy = start_proxy(tmp_path, "127.0.0.1", port, upstream.server_address[1], None)
+    try:
+        yield port, proxy
+    finally:
+        stop_group(proxy)
+        upstream.shutdown()
+
+
+def test_exhaust_an_oversized_body_gets_413_and_never_reaches_the_superlink(proxy_to_counter):
+    port, _ = proxy_to_counter
+    url = f"http://127.0.0.1:{port}{fleet_routes()[0]}"
+    signed = dict.fromkeys(SIGNED, "0")
+    assert post(url, None, b"x" * CHUNK, headers=signed)[0] == 200  # a real push-object's size passes
+    assert Counting.seen == [CHUNK]
+    assert post(url, None, b"x" * (3 * CHUNK), headers=signed)[0] == 413
+    assert Counting.seen == [CHUNK]  # refused by nginx, the upstream read nothing of it
+
+
+def slow_connections(port: int, count: int, source: str, whole_headers: bool) -> list[socket.socket]:
+    """`count` connections from `source` that send part of a request and then nothing: half its
+    headers, or its headers and 10 of its 100 body bytes."""
+    head = b"POST " + fleet_routes()[0].encode() + b" HTTP/1.1\r\nHost: x\r\nContent-Length: 100\r\n"
+    out = []
+    for _ in range(count):
+        s = socket.socket()
+        s.bind((source, 0))
+        try:
+            s.connect(("127.0.0.1", port))
+            s.sendall(head + (b"\r\n" + b"z" * 10 if whole_headers else b""))
+        except OSError:  # refused or reset: a limit at work
+            s.close()
+            continue
+        out.append(s)
+    return out
+
+
+def test_exhaust_600_slow_connections_from_one_address_leave_another_served(proxy_to_counter, tmp_path):
+    """300 connections that never finish their headers (held until the header timeout) and 300 that
+    never finish their bodies (past PER_ADDRESS refused with 429), all from 127.0.0.2."""
+    port, _ = proxy_to_counter
+    url = f"http://127.0.0.1:{port}{fleet_routes()[0]}"
+    signed = dict.fromkeys(SIGNED, "0")
+    held = slow_connections(port, 300, "127.0.0.2", False) + slow_connections(port, 300, "127.0.0.2", True)
+    try:
+        time.sleep(1.0)
+        started = time.monotonic()
+        assert post(url, None, b"y" * 1000, headers=signed)[0] == 200  # a site on another address: served at once
+        assert time.monotonic() - started < 2 and Counting.seen == [1000]  # no slow body reached the upstream
+        cut = held[0]
+        cut.settimeout(HEADER_TIMEOUT_S + 5)
+        assert cut.recv(64) == b""  # closed by nginx once its headers were overdue
+    finally:
+        for s in held:
+            s.close()
+    log = (tmp_path / "proxy" / "access.log").read_text()
+    assert log.count(" 429 ") >= 300 - PER_ADDRESS - 5  # the slow bodies past the per-address limit
