@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import sys
+import tempfile
 from pathlib import Path
 
+from client.fab_guard import guard_folder
 from client.supernode import join
 from client.worker import site_worker
 from shared.cli import ArgumentParser, add_offline, port_number, positive_int, run_command
@@ -124,7 +127,10 @@ def serve(args) -> int:
     if args.fault:
         node_config += f" fault='{args.fault}'"
     bindir = Path(sys.executable).parent
-    env = {**os.environ, **FLOWER_POLLING, "PATH": f"{bindir}{os.pathsep}{os.environ.get('PATH', '')}"}
+    guard = Path(tempfile.mkdtemp(prefix="fedgrasp-fab-guard-"))
+    # our flwr-clientapp first: it checks each FAB the server sends before Flower installs it (client/fab_guard.py)
+    path = os.pathsep.join([str(guard_folder(guard)), str(bindir), os.environ.get("PATH", "")])
+    env = {**os.environ, **FLOWER_POLLING, "PATH": path}
     security = tls.supernode_args() if tls else ["--insecure"]
     argv = [
         str(bindir / "flower-supernode"),
@@ -136,9 +142,12 @@ def serve(args) -> int:
         "--port",
         str(args.port),
     ]
-    with site_worker() as worker:  # trains the rounds here, in this process (client/worker.py)
-        argv[argv.index("--node-config") + 1] += f" worker='{worker}'"
-        return join(argv, env, args.superlink, args.rejoin_wait)
+    try:
+        with site_worker() as worker:  # trains the rounds here, in this process (client/worker.py)
+            argv[argv.index("--node-config") + 1] += f" worker='{worker}'"
+            return join(argv, env, args.superlink, args.rejoin_wait)
+    finally:
+        shutil.rmtree(guard, ignore_errors=True)
 
 
 def main(argv: list[str] | None = None) -> int:
