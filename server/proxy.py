@@ -219,9 +219,8 @@ def start_proxy(run_dir: Path, host: str, port: int, upstream_port: int, tls: Se
         if (workers := worker_user()) is not None:
             os.chown(temp / kind, workers[0], workers[1])
     for name in ("access.log", "error.log"):  # nginx appends to a log it finds and keeps its mode
-        log = folder / name
-        log.touch(mode=0o600, exist_ok=True)
-        log.chmod(0o600)
+        (folder / name).touch(mode=0o600, exist_ok=True)
+        (folder / name).chmod(0o600)
     proc = subprocess.Popen(
         [str(find_nginx()), "-p", str(folder), "-e", str(folder / "error.log"), "-c", str(conf), "-g", "daemon off;"],
         stdout=open(run_dir / "proxy.log", "ab"),

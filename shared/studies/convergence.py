@@ -24,6 +24,7 @@ Run directory:
 
 from __future__ import annotations
 
+import functools
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -80,7 +81,7 @@ def run_convergence(run_dir: Path, setup: Setup, resume: bool, data_from: Path |
     c = Convergence(run_dir, setup=setup, views=views, policy=policy)
     manifest = c.stage("data", c.path("data", "manifest.json"), lambda: data(c, data_from))
     for name in BACKBONES:
-        c.stage(f"{name}: backbone", c.path("backbones", f"{name}.json"), lambda name=name: train(c, name, manifest))
+        c.stage(f"{name}: backbone", c.path("backbones", f"{name}.json"), functools.partial(train, c, name, manifest))
         for r in c.rounds:
             point_stages(c, name, r, manifest)
     c.stage("summary", c.path("convergence.json"), lambda: summarise(c.run_dir, c.rounds))
