@@ -19,7 +19,7 @@ from flwr.serverapp import Grid, ServerApp
 from flwr.serverapp.strategy import FedAvg
 
 from server.aggregation import Aggregator
-from server.grid import PollingGrid
+from server.grid import PollingGrid, objects_for
 from server.secure import SecureFedAvg, run_secure
 from server.validation import reply_problem, short, site_metrics
 from shared.federation import Aggregation
@@ -217,6 +217,9 @@ def main(grid: Grid, context: Context) -> None:
     rounds = int(cfg["rounds"])
     state, provenance = initial_state(cfg, preset)
     layout = Layout.of(state)
+    # a reply with more objects than the packed model's chunks is not fetched (server/grid.py); SecAgg+
+    # sends the masked update as 64-bit integers, twice the bytes
+    cap = objects_for(layout.pack(state)) * (2 if bool(cfg.get("secure-aggregation", False)) else 1)
     nodes = wait_for_sites(grid, int(cfg["clients"]), float(cfg["round-timeout"]))
     settings = aggregation_settings(cfg)
     round_config: dict[str, int | str] = {
@@ -240,10 +243,10 @@ def main(grid: Grid, context: Context) -> None:
     )
     if isinstance(strategy, SecureFedAvg):
         strategy.after_round = book.after_round
-        run_secure(PollingGrid(grid), context, strategy, rounds - offset, float(cfg["round-timeout"]))
+        run_secure(PollingGrid(grid, max_objects=cap), context, strategy, rounds - offset, float(cfg["round-timeout"]))
     else:
         strategy.start(
-            grid=PollingGrid(grid),
+            grid=PollingGrid(grid, max_objects=cap),
             initial_arrays=array_record(layout, state),
             num_rounds=rounds - offset,
             timeout=float(cfg["round-timeout"]),
