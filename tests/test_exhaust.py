@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import http.server
 import socket
 import threading
@@ -96,3 +97,68 @@ def test_exhaust_600_slow_connections_from_one_address_leave_another_served(prox
             s.close()
     log = (tmp_path / "proxy" / "access.log").read_text()
     assert log.count(" 429 ") >= 300 - PER_ADDRESS - 5  # the slow bodies past the per-address limit
+
+
+def vm_hwm_kib(pid: int) -> int:
+    """Peak resident memory of a process (Linux /proc: VmHWM)."""
+    from pathlib import Path
+
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1])
+    return 0
+
+
+def one_site_round(tmp_path, load: int) -> tuple[float, int]:
+    """A real 1-site, 1-round tiny federation with `load` slow connections from 127.0.0.2 held open on
+    the server's port while it runs: (the round's seconds from the server's log, the SuperLink's peak KiB)."""
+    import json
+    import subprocess
+
+    from process_table import servers_children
+    from test_federation_e2e import BIN, start_clients, stop
+
+    fed = tmp_path / "one.toml"
+    fed.write_text('preset = "tiny"\nrounds = 1\nclients = 1\nmin_clients = 1\nround_timeout = 600\neval_every = 0\n')
+    port, run = spare_loopback_port(), tmp_path / "run"
+    server = subprocess.Popen(
+        [str(BIN / "server"), "--federation", str(fed), "--run-dir", str(run), "--port", str(port)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    held: list[socket.socket] = []
+    clients = []
+    try:
+        deadline = time.monotonic() + 120
+        while not (run / "proxy" / "nginx.pid").exists():
+            assert server.poll() is None and time.monotonic() < deadline
+            time.sleep(0.2)
+        time.sleep(1.0)
+        half = load // 2
+        held = slow_connections(port, half, "127.0.0.2", False) + slow_connections(port, load - half, "127.0.0.2", True)
+        link = next(p for p, c in servers_children(run).items() if b"flower-superlink" in c)
+        clients = start_clients(tmp_path, port, n=1)
+        peak, deadline = 0, time.monotonic() + 600
+        while server.poll() is None:  # the SuperLink's peak, sampled while the round runs
+            assert time.monotonic() < deadline, "the round did not finish"
+            with contextlib.suppress(OSError):
+                peak = max(peak, vm_hwm_kib(link))
+            time.sleep(0.5)
+        assert server.returncode == 0
+    finally:
+        for s in held:
+            s.close()
+        stop([server, *clients])
+    line = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()][-1]
+    return float(line["round_seconds"]), peak
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_exhaust_a_real_round_completes_on_time_beside_600_slow_connections(tmp_path):
+    nginx_or_skip()
+    quiet, _ = one_site_round(tmp_path / "quiet", 0)
+    loaded, peak = one_site_round(tmp_path / "loaded", 600)
+    print(f"round without load {quiet:.1f} s, beside 600 slow connections {loaded:.1f} s; SuperLink peak {peak} KiB")
+    assert loaded < 2 * quiet + 10  # on time: the slow connections cost the real site nothing that matters
+    assert 0 < peak < 1024 * 1024  # the SuperLink stayed under 1 GiB (no body reached it)

@@ -6,7 +6,7 @@ import json
 import re
 from pathlib import Path
 
-from report_check import cell_values, check_report
+from report_check import cell_values, check_intervals, check_report
 
 REPO = Path(__file__).resolve().parents[1]
 SMALL = REPO / "docs" / "results" / "small"
@@ -24,7 +24,16 @@ def test_small_report_matches_its_json():
     if not report.exists():  # the run is still going (README "Results"); its tables are checked once it lands
         assert (SMALL / "grasp" / "pool-eval.json").exists()
         return
-    assert check_report(SMALL, report.read_text()) >= 90
+    text = report.read_text()
+    assert check_report(SMALL, text) >= 90
+    if "### Intervals and paired comparisons" in text:  # reports made since outcomes are kept
+        assert check_intervals(SMALL, text) >= 2 * 6 * 4
+    convergence = SMALL / "convergence" / "report.md"
+    if convergence.exists():
+        data = json.loads((SMALL / "convergence" / "convergence.json").read_text())
+        for name, points in data["points"].items():
+            for p in points:
+                assert f"| {name} | {p['round']} | {p['site_steps']:.0f} | {p['psnr']:.2f} |" in convergence.read_text()
 
 
 def test_results_folder_stays_small():

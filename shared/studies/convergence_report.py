@@ -88,8 +88,19 @@ def summarise(run_dir: Path, rounds: tuple[int, ...]) -> dict:
         "versus_pool": versus,
         "fed_within_pool_from": within_from(versus["fed"]),
     }
+    result = _no_nan(result)  # JSON has no NaN: an interval that could not be had is null
     atomic_write_json(run_dir / "convergence.json", result)
     return result
+
+
+def _no_nan(value):
+    if isinstance(value, float) and math.isnan(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _no_nan(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_no_nan(v) for v in value]
+    return value
 
 
 def within_from(rows: list[dict]) -> int | None:
@@ -97,7 +108,8 @@ def within_from(rows: list[dict]) -> int | None:
     (a round without an interval, one probe scene, holds it only if the difference is 0)."""
     first = None
     for row in rows:
-        held = row["difference"] == 0 if math.isnan(row["low"]) else row["low"] <= 0 <= row["high"]
+        no_interval = row["low"] is None or math.isnan(row["low"])
+        held = row["difference"] == 0 if no_interval else row["low"] <= 0 <= row["high"]
         if not held:
             first = None
         elif first is None:
@@ -119,7 +131,10 @@ def figure(run_dir: Path, result: dict) -> Path:
             xs = [p[x] for p in rows]
             axes[0, col].plot(xs, [p["psnr"] for p in rows], "o-", label=name)
             ys = np.array([p["strict_success"] for p in rows])
-            err = np.array([[y - p["low"] for y, p in zip(ys, rows)], [p["high"] - y for y, p in zip(ys, rows)]])
+            err = np.array(
+                [[y - (p["low"] if p["low"] is not None else y) for y, p in zip(ys, rows)],
+                 [(p["high"] if p["high"] is not None else y) - y for y, p in zip(ys, rows)]]
+            )  # fmt: skip
             axes[1, col].errorbar(xs, ys, yerr=err, fmt="o-", capsize=3, label=name)
     axes[0, 0].set_ylabel("novel-view PSNR (dB)")
     axes[1, 0].set_ylabel("probe strict success (95 %)")
@@ -156,7 +171,7 @@ def write_report(run_dir: Path, preset: Preset, views: int, policy: str) -> Path
         "| backbone | round | site steps | PSNR | SSIM | probe strict success [95 %] |",
         "|---|---:|---:|---:|---:|---:|",
     ]
-    for name, rows in result["points"].items():
+    for name, rows in ((n, result["points"][n]) for n in BACKBONES if n in result["points"]):
         lines += [
             f"| {name} | {p['round']} | {p['site_steps']:.0f} | {p['psnr']:.2f} | {p['ssim']:.3f} "
             f"| {p['strict_success']:.2f} {interval(p['low'], p['high'], signed=False)} |"
@@ -171,7 +186,7 @@ def write_report(run_dir: Path, preset: Preset, views: int, policy: str) -> Path
         "| backbone - pool | round | difference [95 %] | McNemar p | Holm p | detectable |",
         "|---|---:|---:|---:|---:|---:|",
     ]
-    for name, rows in result["versus_pool"].items():
+    for name, rows in ((n, result["versus_pool"][n]) for n in BACKBONES if n in result["versus_pool"]):
         lines += [
             f"| {name} - pool | {v['round']} | {v['difference']:+.2f} {interval(v['low'], v['high'])} "
             f"| {v['p']:.3g} | {v['p_holm']:.3g} | {size(v['detectable'])} |"

@@ -46,7 +46,7 @@ def _scope(scope: str) -> str | None:
 
 
 def interval_cell(episodes: list[EpisodeOutcome], metric: str, scope: str) -> str:
-    """ "rate [low, high]": the rate with its 95 % cluster-bootstrap interval over scenes."""
+    """The rate "rate [low, high]": the rate with its 95 % cluster-bootstrap interval over scenes."""
     pairs = paired.match(episodes, episodes, metric, _scope(scope))
     if pairs.a.size == 0:
         return "n/a"
@@ -55,15 +55,15 @@ def interval_cell(episodes: list[EpisodeOutcome], metric: str, scope: str) -> st
     return f"{pairs.a.mean():.2f} {interval(low, high, signed=False)}"
 
 
-def interval(low: float, high: float, signed: bool = True) -> str:
+def interval(low: float | None, high: float | None, signed: bool = True) -> str:
     """ "[low, high]", or "[n/a]" when there was nothing to resample (one scene)."""
-    if math.isnan(low):
+    if low is None or high is None or math.isnan(low):
         return "[n/a]"
     return f"[{low:+.2f}, {high:+.2f}]" if signed else f"[{low:.2f}, {high:.2f}]"
 
 
-def size(value: float) -> str:
-    return "n/a" if math.isnan(value) else f"{value:.2f}"
+def size(value: float | None) -> str:
+    return "n/a" if value is None or math.isnan(value) else f"{value:.2f}"
 
 
 def comparisons(
