@@ -1,0 +1,83 @@
+"""What the sites' port holds (`make bench`): requests per second through nginx to a real SuperLink,
+alone and beside 600 slow connections from another loopback address, and the SuperLink's peak
+memory meanwhile. Bounded: 2,000 requests per phase, on 127.0.0.1 only.
+
+Each request is a POST of a small body to a Fleet route, with signature headers of the right names
+(the SuperLink answers it with an error: what is measured is the path, not a site's work).
+The figures go to stdout and to bench-results/proxy.md (or $FEDGRASP_BENCH_OUT).
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from test_exhaust import slow_connections, vm_hwm_kib  # noqa: E402
+
+OUT = Path(os.environ.get("FEDGRASP_BENCH_OUT", Path(__file__).resolve().parents[2] / "bench-results"))
+REQUESTS, WORKERS = 2000, 8
+
+
+def requests_per_second(port: int) -> float:
+    import httpx
+
+    from server.proxy import SIGNED, fleet_routes
+
+    url = f"http://127.0.0.1:{port}{fleet_routes()[0]}"
+    headers = {"Content-Type": "application/protobuf", **dict.fromkeys(SIGNED, "0")}
+
+    def batch(n: int) -> int:
+        with httpx.Client(timeout=10) as client:
+            return sum(client.post(url, content=b"x" * 64, headers=headers).status_code < 500 for _ in range(n))
+
+    start = time.perf_counter()
+    with ThreadPoolExecutor(WORKERS) as pool:
+        answered = sum(pool.map(batch, [REQUESTS // WORKERS] * WORKERS))
+    assert answered == REQUESTS
+    return REQUESTS / (time.perf_counter() - start)
+
+
+@pytest.mark.timeout(600)
+def test_proxy_throughput_and_superlink_memory_under_slow_connections(tmp_path):
+    from server.proxy import find_nginx, start_proxy
+    from server.superlink import flwr_env, start_superlink
+    from shared.processes import stop_group
+    from shared.transport import spare_loopback_port
+
+    find_nginx()
+    link_port, port = spare_loopback_port(), spare_loopback_port()
+    link = start_superlink(tmp_path, "127.0.0.1", link_port, None, flwr_env(tmp_path, "127.0.0.1", link_port, None))
+    proxy = start_proxy(tmp_path, "127.0.0.1", port, link_port, None)
+    held: list[socket.socket] = []
+    try:
+        quiet = requests_per_second(port)
+        quiet_peak = vm_hwm_kib(link.pid)
+        held = slow_connections(port, 300, "127.0.0.2", False) + slow_connections(port, 300, "127.0.0.2", True)
+        loaded = requests_per_second(port)
+        peak = vm_hwm_kib(link.pid)
+    finally:
+        for s in held:
+            s.close()
+        stop_group(proxy)
+        stop_group(link)
+    lines = [
+        "## The sites' port: nginx + SuperLink on loopback",
+        "",
+        f"{REQUESTS} small signed POSTs to a Fleet route, {WORKERS} clients at once (`tests/bench/bench_proxy.py`).",
+        "",
+        "| phase | requests/s | SuperLink peak RSS MiB |",
+        "|---|---:|---:|",
+        f"| alone | {quiet:.0f} | {quiet_peak / 1024:.0f} |",
+        f"| beside 600 slow connections from 127.0.0.2 ({len(held)} opened) | {loaded:.0f} | {peak / 1024:.0f} |",
+        "",
+    ]
+    print("\n".join(lines))
+    OUT.mkdir(parents=True, exist_ok=True)
+    (OUT / "proxy.md").write_text("\n".join(lines))
