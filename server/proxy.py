@@ -194,8 +194,11 @@ def worker_user() -> tuple[int, int, str, str] | None:
     import grp
     import pwd
 
-    nobody = pwd.getpwnam("nobody")
-    return nobody.pw_uid, nobody.pw_gid, nobody.pw_name, grp.getgrgid(nobody.pw_gid).gr_name
+    try:
+        nobody = pwd.getpwnam("nobody")
+        return nobody.pw_uid, nobody.pw_gid, nobody.pw_name, grp.getgrgid(nobody.pw_gid).gr_name
+    except KeyError:  # no such user here: nginx's own default applies (and says so if it cannot)
+        return None
 
 
 def quoted(path: Path | str) -> str:
