@@ -121,7 +121,7 @@ meta = Metadata(run_id=1, message_id="m1", src_node_id=1, dst_node_id=5, reply_t
                 group_id="1", created_at=0.0, ttl=3600.0, message_type="train")
 msg = Message(RecordDict({{"arrays": arrays, "config": config}}), metadata=meta)
 node = {{"scenario": "prism-simple", "data-dir": {str(tmp_path / "site")!r}, "seed": 3, "threads": 1,
-        "worker": sys.argv[1]}}
+        "allow-preset": "tiny", "allow-views": "1", "worker": sys.argv[1]}}
 ctx = Context(run_id=1, node_id=5, node_config=node, state=RecordDict(), run_config={{}})
 reply = train(msg, ctx)
 metrics = reply.content["metrics"]
