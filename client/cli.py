@@ -63,6 +63,15 @@ def build_parser() -> ArgumentParser:
         "restarted after a crash counts as online for up to two 30 s heartbeats)",
     )
     p.add_argument("--ycb-root", help="YCB objects (default: $FEDGRASP_YCB_ROOT, else the per-user cache)")
+    add_allow_lists(p)
+    p.add_argument("--record-updates", type=Path, help=argparse.SUPPRESS)  # tests: keep a copy of every reply's weights
+    p.add_argument("--fault", choices=("nan", "hang"), help=argparse.SUPPRESS)  # tests: a site that misbehaves
+    add_offline(p)
+    return p
+
+
+def add_allow_lists(p: argparse.ArgumentParser) -> None:
+    """What this site's operator agrees to train: the server chooses, the site refuses the rest."""
     p.add_argument(
         "--allow-preset",
         type=preset_list,
@@ -78,10 +87,6 @@ def build_parser() -> ArgumentParser:
         metavar="COUNTS",
         help="source-view counts this site agrees to train with (default: 1,3)",
     )
-    p.add_argument("--record-updates", type=Path, help=argparse.SUPPRESS)  # tests: keep a copy of every reply's weights
-    p.add_argument("--fault", choices=("nan", "hang"), help=argparse.SUPPRESS)  # tests: a site that misbehaves
-    add_offline(p)
-    return p
 
 
 def preset_list(text: str) -> tuple[str, ...]:

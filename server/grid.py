@@ -20,7 +20,7 @@ import logging
 import math
 import time
 from collections.abc import Iterable
-from typing import Any
+from typing import Any, cast
 
 from flwr.app import Message, RecordDict
 from flwr.proto.node_pb2 import NodeInfo  # the type Grid.get_nodes yields
@@ -129,7 +129,7 @@ def _pull_capped(grid: Any, message_ids: Iterable[str], max_objects: int) -> lis
             )
             out.append(make_message(metadata=metadata, error=Error(code=ErrorCode.MESSAGE_UNAVAILABLE, reason=reason)))
             continue
-        message = inflate_object_from_contents(msg_id, contents)
+        message = cast(Message, inflate_object_from_contents(msg_id, contents))
         message.metadata.__dict__["_message_id"] = msg_id
         out.append(message)
     return out

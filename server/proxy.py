@@ -86,14 +86,8 @@ def is_address(name: str) -> bool:
     return True
 
 
-def nginx_conf(folder: Path, host: str, port: int, upstream_port: int, tls: ServerTLS | None) -> str:
-    """nginx.conf for the proxy: state under `folder`, listening on host:port. Upstream, the
-    SuperLink's certificate is verified against the CA and one of its DNS names; a certificate with
-    addresses alone is verified by nobody there (the SuperLink's loopback port was checked to be its own)."""
-    names = "|".join(r.rsplit("/", 1)[1] for r in fleet_routes())
-    prefix = fleet_routes()[0].rsplit("/", 1)[0]
-    listen = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
-    scheme = "https" if tls else "http"
+def tls_blocks(tls: ServerTLS | None, listen: str) -> tuple[str, str, str]:
+    """nginx.conf's TLS parts: the listening side, the upstream check, the refusal of unsigned requests."""
     server_tls = upstream_tls = unsigned = ""
     if tls:
         server_tls = (
@@ -120,6 +114,18 @@ def nginx_conf(folder: Path, host: str, port: int, upstream_port: int, tls: Serv
         )
     else:
         server_tls = f"listen {listen};"
+    return server_tls, upstream_tls, unsigned
+
+
+def nginx_conf(folder: Path, host: str, port: int, upstream_port: int, tls: ServerTLS | None) -> str:
+    """nginx.conf for the proxy: state under `folder`, listening on host:port. Upstream, the
+    SuperLink's certificate is verified against the CA and one of its DNS names; a certificate with
+    addresses alone is verified by nobody there (the SuperLink's loopback port was checked to be its own)."""
+    names = "|".join(r.rsplit("/", 1)[1] for r in fleet_routes())
+    prefix = fleet_routes()[0].rsplit("/", 1)[0]
+    listen = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+    scheme = "https" if tls else "http"
+    server_tls, upstream_tls, unsigned = tls_blocks(tls, listen)
     temp = "\n  ".join(f"{kind}_temp_path {quoted(temp_folder(folder) / kind)};" for kind in TEMP_KINDS)
     workers = worker_user()
     user = f"user {workers[2]} {workers[3]};\n" if workers is not None else ""

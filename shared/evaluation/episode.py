@@ -295,8 +295,6 @@ def evaluate_scenarios(
     ycb = _shared_ycb(names, ycb_root)
     if record_dir is not None:
         Path(record_dir).mkdir(parents=True, exist_ok=True)
-    per_scenario: dict[str, Any] = {}
-    episodes: list[EpisodeOutcome] = []
     bar = tqdm(
         total=sum(count.values()) * repeats, desc="grasp episodes", unit="episode", disable=None if progress else True
     )
@@ -304,16 +302,12 @@ def evaluate_scenarios(
     def episode(cfg: EpisodeConfig, r: int) -> EpisodeResult:
         return _one_episode(cfg, planner_factory(seed + r), ycb, record_dir, r, seed + r, record_top)
 
+    def played(cfg: EpisodeConfig, r: int) -> EpisodeOutcome:
+        bar.update(1)
+        return _outcome(cfg, r, seed + r, episode, journal, on_episode)
+
     try:
-        for s in names:
-            scores: list[list[EpisodeScore]] = [[] for _ in range(repeats)]
-            for cfg in configs[s]:
-                for r in range(repeats):
-                    outcome = _outcome(cfg, r, seed + r, episode, journal, on_episode)
-                    episodes.append(outcome)
-                    scores[r].append(outcome.score())
-                    bar.update(1)
-            per_scenario[s] = aggregate(scores)
+        per_scenario, episodes = _scenarios(configs, repeats, played)
     finally:
         bar.close()
     return {
@@ -321,6 +315,23 @@ def evaluate_scenarios(
         "mean": _public(mean_over_scenarios(list(per_scenario.values()))),
         "episodes": [e.to_record() for e in episodes],
     }
+
+
+def _scenarios(
+    configs: dict[str, list[EpisodeConfig]], repeats: int, played: Callable[[EpisodeConfig, int], EpisodeOutcome]
+) -> tuple[dict[str, Any], list[EpisodeOutcome]]:
+    """Every scenario's aggregate (`scoring.aggregate` over repeats) and every episode's outcome, in order."""
+    per_scenario: dict[str, Any] = {}
+    episodes: list[EpisodeOutcome] = []
+    for s, scenario_configs in configs.items():
+        scores: list[list[EpisodeScore]] = [[] for _ in range(repeats)]
+        for cfg in scenario_configs:
+            for r in range(repeats):
+                outcome = played(cfg, r)
+                episodes.append(outcome)
+                scores[r].append(outcome.score())
+        per_scenario[s] = aggregate(scores)
+    return per_scenario, episodes
 
 
 def outcome_of(result: EpisodeResult, cfg: EpisodeConfig, repeat: int, planner_seed: int) -> EpisodeOutcome:

@@ -117,31 +117,38 @@ def section(
     sources = [f"`{outcomes_path(source)}`" for label, source in models if label in episodes]
     lines += ["Outcomes from: " + ", ".join(sources), ""]
     for metric in metrics:
-        lines += [
-            f"#### {TITLES[metric]}: each model",
-            "",
-            "| model | " + " | ".join(scopes) + " |",
-            "|---|" + "---:|" * len(scopes),
-            *[
-                f"| {m} | " + " | ".join(interval_cell(eps, metric, s) for s in scopes) + " |"
-                for m, eps in episodes.items()
-            ],
-            "",
-        ]
-        if not wanted:
-            continue
-        lines += [
-            f"#### {TITLES[metric]}: pairs",
-            "",
-            "| A - B | scenario | scenes | objects | A | B | difference [95 %] | A only / B only "
-            "| McNemar p | Holm p | decision | detectable |",
-            "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|",
-        ]
-        for c in comparisons(episodes, wanted, metric):
-            lines.append(
-                f"| {c.a} - {c.b} | {c.scope} | {c.scenes} | {c.objects} | {c.rate_a:.2f} | {c.rate_b:.2f} "
-                f"| {c.difference:+.2f} {interval(c.low, c.high)} | {c.a_only} / {c.b_only} | {c.p:.3g} "
-                f"| {c.p_holm:.3g} | {c.decision()} | {size(c.detectable)} |"
-            )
-        lines.append("")
+        lines += metric_tables(episodes, scopes, wanted, metric)
     return lines
+
+
+def metric_tables(
+    episodes: dict[str, list[EpisodeOutcome]], scopes: list[str], pairs: list[tuple[str, str]], metric: str
+) -> list[str]:
+    """One metric's two tables: each model's rates with intervals, and the pairs."""
+    lines = [
+        f"#### {TITLES[metric]}: each model",
+        "",
+        "| model | " + " | ".join(scopes) + " |",
+        "|---|" + "---:|" * len(scopes),
+        *[
+            f"| {m} | " + " | ".join(interval_cell(eps, metric, s) for s in scopes) + " |"
+            for m, eps in episodes.items()
+        ],
+        "",
+    ]
+    if not pairs:
+        return lines
+    lines += [
+        f"#### {TITLES[metric]}: pairs",
+        "",
+        "| A - B | scenario | scenes | objects | A | B | difference [95 %] | A only / B only "
+        "| McNemar p | Holm p | decision | detectable |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|",
+    ]
+    for c in comparisons(episodes, pairs, metric):
+        lines.append(
+            f"| {c.a} - {c.b} | {c.scope} | {c.scenes} | {c.objects} | {c.rate_a:.2f} | {c.rate_b:.2f} "
+            f"| {c.difference:+.2f} {interval(c.low, c.high)} | {c.a_only} / {c.b_only} | {c.p:.3g} "
+            f"| {c.p_holm:.3g} | {c.decision()} | {size(c.detectable)} |"
+        )
+    return lines + [""]
