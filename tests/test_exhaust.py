@@ -118,6 +118,7 @@ def one_site_round(tmp_path, load: int) -> tuple[float, int]:
     from process_table import servers_children
     from test_federation_e2e import BIN, start_clients, stop
 
+    tmp_path.mkdir(parents=True, exist_ok=True)
     fed = tmp_path / "one.toml"
     fed.write_text('preset = "tiny"\nrounds = 1\nclients = 1\nmin_clients = 1\nround_timeout = 600\neval_every = 0\n')
     port, run = spare_loopback_port(), tmp_path / "run"
