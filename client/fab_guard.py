@@ -20,6 +20,7 @@ from __future__ import annotations
 import io
 import logging
 import os
+import shlex
 import stat
 import sys
 import tomllib
@@ -77,7 +78,8 @@ def guard_folder(folder: Path) -> Path:
     folder.mkdir(parents=True, exist_ok=True)
     folder.chmod(0o700)
     shim = folder / COMMAND
-    text = f"#!{sys.executable}\nfrom client.fab_guard import main\nmain()\n"
+    # /bin/sh runs this Python by path: a shebang line cannot hold a path with spaces, nor a long one
+    text = f'#!/bin/sh\nexec {shlex.quote(sys.executable)} -c "from client.fab_guard import main; main()" "$@"\n'
     tmp = folder / f".{COMMAND}.tmp"
     tmp.write_text(text)
     tmp.chmod(stat.S_IRWXU)

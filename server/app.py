@@ -124,8 +124,8 @@ class CheckedFedAvg(FedAvg):
             packed, metrics = {k: v.numpy() for k, v in arrays.items()}, dict(msg.content.metric_records["metrics"])
         update, problem = reply_problem(self.layout, reference, packed, metrics)
         if problem is not None:
-            log.warning("round %d: rejected the update of node %s: %s", server_round, node, problem)
-            return {"node": node, "status": "rejected", "reason": problem}, {}
+            log.warning("round %d: rejected the update of node %s: %s", server_round, node, short(problem))
+            return {"node": node, "status": "rejected", "reason": short(problem)}, {}
         assert metrics is not None  # checked by reply_problem
         kept, ignored = site_metrics(metrics)
         return {
@@ -217,9 +217,9 @@ def main(grid: Grid, context: Context) -> None:
     rounds = int(cfg["rounds"])
     state, provenance = initial_state(cfg, preset)
     layout = Layout.of(state)
-    # a reply with more objects than the packed model's chunks is not fetched (server/grid.py); SecAgg+
-    # sends the masked update as 64-bit integers, twice the bytes
-    cap = objects_for(layout.pack(state)) * (2 if bool(cfg.get("secure-aggregation", False)) else 1)
+    # a reply with more objects than the packed model's chunks is not fetched (server/grid.py); SecAgg+'s
+    # masked update is one record, so the same cap holds there
+    cap = objects_for(layout.pack(state))
     nodes = wait_for_sites(grid, int(cfg["clients"]), float(cfg["round-timeout"]))
     settings = aggregation_settings(cfg)
     round_config: dict[str, int | str] = {

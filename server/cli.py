@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from server.proxy import check_proxy, start_proxy
+from server.proxy import MAX_BODY, check_proxy, secure_body_limit, start_proxy
 from server.superlink import check_port_free, flwr_env, list_runs, register_sites, start_superlink
 from shared.cli import ArgumentParser, port_number, positive_int, run_command, vit_weights_arg
 from shared.errors import UserError
@@ -222,6 +222,17 @@ def relay_run(command: list[str], env: dict[str, str]) -> tuple[str | None, int]
     return run_id, proc.returncode
 
 
+def body_limit(settings: dict) -> str:
+    """The proxy's body cap: a 5 MiB chunk's, or under SecAgg+ the masked update's (one record)."""
+    if not settings.get("secure-aggregation"):
+        return MAX_BODY
+    from shared.nerf.run import build_model
+    from shared.presets import get_preset
+
+    model, _ = build_model(get_preset(str(settings["preset"])), None, 0)
+    return secure_body_limit(sum(p.numel() for p in model.state_dict().values() if p.is_floating_point()))
+
+
 def serve(args) -> int:
     run_dir, settings = resumed_settings(args) if args.resume is not None else new_settings(args)
     tls, keys = transport(args, run_dir, int(settings["clients"]))  # checked before anything is written
@@ -248,7 +259,7 @@ def serve(args) -> int:
     try:
         if tls is not None:
             register_sites(run_dir, keys, env)
-        children.append(start_proxy(run_dir, args.host, args.port, link_port, tls))
+        children.append(start_proxy(run_dir, args.host, args.port, link_port, tls, body_limit(settings)))
         check_proxy(dial_host(args.host), args.port, tls)
         status, code = submit_and_wait(env, run_config, run_dir)
         if status != "finished:completed":

@@ -84,6 +84,19 @@ class PollingGrid(Grid):
 
 def _pull_capped(grid: Any, message_ids: Iterable[str], max_objects: int) -> list[Message]:
     """flwr 1.42 HttpGrid.pull_messages with the object count checked before any object is fetched."""
+    import httpx
+
+    client, run_id = grid._runtime_client, grid._run.run_id
+    try:
+        return _pull(grid, client, run_id, list(message_ids), max_objects)
+    except httpx.HTTPStatusError as e:  # as Flower's: a pull too large for the runtime API is retried later
+        if e.response.status_code == httpx.codes.REQUEST_ENTITY_TOO_LARGE:
+            log.error("pulling the replies was refused as too large; trying again at the next pull")
+            return []
+        raise
+
+
+def _pull(grid: Any, client: Any, run_id: int, message_ids: list[str], max_objects: int) -> list[Message]:
     from flwr.app.error import Error
     from flwr.app.message import make_message
     from flwr.app.metadata import Metadata
@@ -96,8 +109,7 @@ def _pull_capped(grid: Any, message_ids: Iterable[str], max_objects: int) -> lis
     from flwr.supercore.inflatable.inflatable_protobuf_utils import make_pull_object_fn_protobuf
     from flwr.supercore.inflatable.inflatable_utils import ObjectPullError, inflate_object_from_contents, pull_objects
 
-    client, run_id = grid._runtime_client, grid._run.run_id
-    res = client.PullMessages(PullAppMessagesRequest(message_ids=list(message_ids)))
+    res = client.PullMessages(PullAppMessagesRequest(message_ids=message_ids))
     out: list[Message] = []
     for proto, tree in zip(res.messages_list, res.message_object_trees, strict=True):
         msg_id = proto.metadata.message_id

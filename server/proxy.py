@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import ipaddress
+import math
 import os
 import shutil
 import socket
@@ -117,7 +118,9 @@ def tls_blocks(tls: ServerTLS | None, listen: str) -> tuple[str, str, str]:
     return server_tls, upstream_tls, unsigned
 
 
-def nginx_conf(folder: Path, host: str, port: int, upstream_port: int, tls: ServerTLS | None) -> str:
+def nginx_conf(
+    folder: Path, host: str, port: int, upstream_port: int, tls: ServerTLS | None, max_body: str = MAX_BODY
+) -> str:
     """nginx.conf for the proxy: state under `folder`, listening on host:port. Upstream, the
     SuperLink's certificate is verified against the CA and one of its DNS names; a certificate with
     addresses alone is verified by nobody there (the SuperLink's loopback port was checked to be its own)."""
@@ -141,7 +144,7 @@ http {{
   limit_conn_zone $binary_remote_addr zone=per_address:1m;
   limit_conn per_address {PER_ADDRESS};
   limit_conn_status 429;
-  client_max_body_size {MAX_BODY};
+  client_max_body_size {max_body};
   client_body_buffer_size {BODY_BUFFER};
   client_header_timeout {HEADER_TIMEOUT_S}s;
   client_body_timeout {BODY_TIMEOUT_S}s;
@@ -215,13 +218,21 @@ def quoted(path: Path | str) -> str:
     return f'"{text}"'
 
 
-def start_proxy(run_dir: Path, host: str, port: int, upstream_port: int, tls: ServerTLS | None) -> subprocess.Popen:
+def secure_body_limit(float_parameters: int) -> str:
+    """The body cap under SecAgg+: its masked update travels as one record of 64-bit integers per
+    parameter, never chunked (flwr 1.42 secaggplus_mod), so one push carries 8 bytes per parameter."""
+    return f"{max(int(MAX_BODY[:-1]), math.ceil((8 * float_parameters + 2 * 2**20) / 2**20))}m"
+
+
+def start_proxy(
+    run_dir: Path, host: str, port: int, upstream_port: int, tls: ServerTLS | None, max_body: str = MAX_BODY
+) -> subprocess.Popen:
     """nginx in the foreground, tied to this process, listening (checked: by itself) on host:port."""
     folder = (run_dir / "proxy").resolve()
     folder.mkdir(parents=True, exist_ok=True)
     folder.chmod(0o700)
     conf = folder / "nginx.conf"
-    atomic_write_text(conf, nginx_conf(folder, host, port, upstream_port, tls))
+    atomic_write_text(conf, nginx_conf(folder, host, port, upstream_port, tls, max_body))
     temp = temp_folder(folder)
     for kind in TEMP_KINDS:  # bodies past BODY_BUFFER are written here by the workers
         (temp / kind).mkdir(mode=0o700, exist_ok=True)

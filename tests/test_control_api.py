@@ -182,3 +182,19 @@ def test_control_api_missing_nginx_is_one_line(monkeypatch, tmp_path):
     monkeypatch.setenv("FEDGRASP_NGINX", str(tmp_path / "nope"))
     with pytest.raises(UserError, match="FEDGRASP_NGINX=.* is not an executable file"):
         find_nginx()
+
+
+def test_control_api_body_cap_fits_a_chunk_or_under_secagg_the_masked_update():
+    from server.cli import body_limit
+    from server.proxy import MAX_BODY, secure_body_limit
+
+    assert MAX_BODY == "11m" and secure_body_limit(1000) == MAX_BODY  # one 5 MiB chunk, twice, and slack
+    assert secure_body_limit(87_300_000) == f"{-(-(8 * 87_300_000 + 2 * 2**20) // 2**20)}m"  # paper: ~668 MiB
+    assert body_limit({"secure-aggregation": False}) == MAX_BODY
+    from shared.nerf.run import build_model
+    from shared.presets import get_preset
+
+    model, _ = build_model(get_preset("tiny"), None, 0)
+    floats = sum(p.numel() for p in model.state_dict().values() if p.is_floating_point())
+    assert body_limit({"secure-aggregation": True, "preset": "tiny"}) == secure_body_limit(floats)
+    assert "client_max_body_size 700m;" in nginx_conf(Path("/srv/p"), "0.0.0.0", 9092, 40000, None, "700m")

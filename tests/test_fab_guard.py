@@ -162,5 +162,5 @@ def test_fab_a_servers_own_client_app_is_refused_in_a_real_federation(tmp_path):
 def test_fab_guard_folder_holds_an_executable_flwr_clientapp(tmp_path):
     folder = guard_folder(tmp_path / "g")
     shim = folder / COMMAND
-    assert shim.stat().st_mode & 0o777 == 0o700 and shim.read_text().startswith(f"#!{sys.executable}\n")
-    assert "from client.fab_guard import main" in shim.read_text()
+    assert shim.stat().st_mode & 0o777 == 0o700 and shim.read_text().startswith("#!/bin/sh\n")
+    assert sys.executable in shim.read_text() and "from client.fab_guard import main" in shim.read_text()

@@ -39,6 +39,10 @@ def test_journal_round_trip_and_torn_tail(tmp_path):
     assert again.outcomes[("prism-simple", 1, 0)].score() == SCORE
     assert ("prism-simple", 0, 0) not in again
     assert all(json.loads(line) for line in path.read_text().splitlines())  # the torn tail is gone
+    forged = outcome(1, 1).to_record()
+    forged["objects"][1]["lifted_at"] = 0  # disagrees with its attempts: not trusted
+    with pytest.raises(ValueError, match="disagree"):
+        EpisodeOutcome.from_record(forged)
     again.add(outcome(0, 0))
     assert len(EpisodeJournal(path, {"scenes": {"prism-simple": 2}, "policy": "p"})) == 3
 

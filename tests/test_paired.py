@@ -100,6 +100,18 @@ def test_only_objects_played_with_the_same_planner_seed_are_paired():
         compare("a", "b", match(a, other, "strict_success"), "strict_success", "all")
 
 
+def test_only_objects_of_the_same_scene_are_paired_and_other_objects_are_an_error():
+    from dataclasses import replace
+
+    lifted = np.random.default_rng(7).random((4, 1, 3)) < 0.5
+    a = episodes(lifted)
+    moved = [replace(e, scene_seed=99) for e in a]  # the same indices, other scenes
+    assert match(a, moved, "strict_success").a.size == 0
+    relabelled = [replace(e, objects=tuple(replace(o, label="Ycb other") for o in e.objects)) for e in a]
+    with pytest.raises(ValueError, match="objects differ"):
+        match(a, relabelled, "strict_success")
+
+
 def test_holm_matches_a_worked_example():
     # sorted: .005 x 4 = .02, .01 x 3 = .03, .03 x 2 = .06, .04 x 1 = .04 -> raised to .06
     assert holm([0.01, 0.04, 0.03, 0.005]) == pytest.approx([0.03, 0.06, 0.06, 0.02])

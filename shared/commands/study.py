@@ -94,6 +94,7 @@ def run(args) -> int:
     from shared.studies.stages import Setup
 
     preset = get_preset(args.preset)
+    args.run_dir = args.run_dir.expanduser().resolve()  # its manifest's paths then hold from any folder
     given = [f"--{k.replace('_', '-')}" for k in ("only", "policy_config") if getattr(args, k) is not None]
     given += ["--views"] if args.views is not None and args.name not in ("federated", "convergence") else []
     if args.name != "federated" and given:

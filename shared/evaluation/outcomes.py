@@ -121,7 +121,14 @@ class EpisodeOutcome:
             attempts,
         )
         out.score()  # raises ValueError on an impossible sequence
+        again = episode_outcome(*astuple_head(out), {o.index: o.label for o in objects}, attempts)
+        if again.objects != objects:
+            raise ValueError("the objects' lifted_at disagree with the attempts")
         return out
+
+
+def astuple_head(e: EpisodeOutcome) -> tuple[str, int, int, str, int, int]:
+    return (e.scenario, e.scene_index, e.scene_seed, e.seed_stream, e.repeat, e.planner_seed)
 
 
 def episode_outcome(

@@ -34,19 +34,20 @@ from shared.evaluation.outcomes import EpisodeOutcome
 METRICS = ("strict_success", "lifted_with_recovery")
 ALPHA, POWER, LEVEL = 0.05, 0.8, 0.95
 RESAMPLES = 4999
-ObjectKey = tuple[str, int, int, int]  # (scenario, scene index, repeat, object index)
+ObjectKey = tuple[str, str, int, int, int, int]  # (scenario, seed stream, scene seed, scene, repeat, object)
 
 
-def object_outcomes(episodes: Sequence[EpisodeOutcome], metric: str) -> dict[ObjectKey, tuple[bool, int]]:
-    """Per object: whether it counts under `metric` (METRICS), and its episode's planner seed."""
+def object_outcomes(episodes: Sequence[EpisodeOutcome], metric: str) -> dict[ObjectKey, tuple[bool, int, str]]:
+    """Per object: whether it counts under `metric` (METRICS), its episode's planner seed, its label."""
     if metric not in METRICS:
         raise ValueError(f"unknown metric {metric!r}; valid: {', '.join(METRICS)}")
-    out: dict[ObjectKey, tuple[bool, int]] = {}
+    out: dict[ObjectKey, tuple[bool, int, str]] = {}
     for e in episodes:
         n = len(e.objects)
         for o in e.objects:
             hit = o.strict(n) if metric == "strict_success" else o.with_recovery(n)
-            out[(e.scenario, e.scene_index, e.repeat, o.index)] = (hit, e.planner_seed)
+            key = (e.scenario, e.seed_stream, e.scene_seed, e.scene_index, e.repeat, o.index)
+            out[key] = (hit, e.planner_seed, o.label)
     return out
 
 
@@ -64,11 +65,16 @@ class Pairs:
 
 
 def match(a: Sequence[EpisodeOutcome], b: Sequence[EpisodeOutcome], metric: str, scenario: str | None = None) -> Pairs:
-    """The objects both evaluations played with the same planner seed (of `scenario`, or all)."""
+    """The objects both evaluations played in the same scene (scenario, seed stream, scene seed and
+    index), with the same planner seed (of `scenario`, or all). Objects whose labels differ there
+    are not the same objects (another YCB library, say): a ValueError, not a silent pairing."""
     oa, ob = object_outcomes(a, metric), object_outcomes(b, metric)
     keys = sorted(k for k in oa.keys() & ob.keys() if oa[k][1] == ob[k][1] and scenario in (None, k[0]))
-    scenes: dict[tuple[str, int], int] = {}
-    cluster = [scenes.setdefault((k[0], k[1]), len(scenes)) for k in keys]
+    differ = [k for k in keys if oa[k][2] != ob[k][2]]
+    if differ:
+        raise ValueError(f"{len(differ)} objects differ between the two evaluations' scenes, e.g. {differ[0]}")
+    scenes: dict[tuple, int] = {}
+    cluster = [scenes.setdefault(k[:4], len(scenes)) for k in keys]
     return Pairs(
         np.array([oa[k][0] for k in keys], dtype=bool),
         np.array([ob[k][0] for k in keys], dtype=bool),
