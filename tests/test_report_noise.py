@@ -1,4 +1,4 @@
-"""A grasp table's noise note: the binomial standard error from the object attempts its JSON counts."""
+"""A grasp table's noise note: what its ± is, and that noise is judged by the intervals, not the ±."""
 
 from __future__ import annotations
 
@@ -19,24 +19,21 @@ def _eval_json(path: Path, objects: dict[str, int], rate: float) -> None:
     path.write_text(json.dumps(data))
 
 
-def test_note_gives_the_binomial_error_of_each_scenario(tmp_path):
-    counts = dict(zip(SCENARIOS, (102, 16, 24, 6), strict=True))
-    _eval_json(tmp_path / "grasp" / "pool-eval.json", counts, 0.5)
+def test_note_says_the_spread_is_the_policys_and_points_at_the_intervals(tmp_path):
+    _eval_json(tmp_path / "grasp" / "pool-eval.json", dict(zip(SCENARIOS, (102, 16, 24, 6), strict=True)), 0.5)
     lines = report.table(
         tmp_path, "Table 5.4: x", [("pool", Path("grasp/pool-eval.json"), None)], "strict_success", spread=True
     )
-    note = next(line for line in lines if "binomial" in line)
-    # sqrt(0.25 / n): 0.0495, 0.125, 0.102, 0.204
-    for scenario, expected in zip(SCENARIOS, ("0.05 (102)", "0.12 (16)", "0.10 (24)", "0.20 (6)"), strict=True):
-        assert f"{scenario} {expected}" in note
+    note = next(line for line in lines if line.startswith("The ± is"))
+    assert "policy's sampling only" in note and "intervals and paired comparisons below" in note
+    assert "twice" not in note and "binomial" not in note  # one rule for noise: the intervals
     assert check_report(tmp_path, "\n".join(lines)) == len(SCENARIOS) + 1  # the note leaves the table readable
 
 
-def test_no_note_without_counts_or_spread(tmp_path):
+def test_no_note_without_spread_or_a_file(tmp_path):
     _eval_json(tmp_path / "grasp" / "pool-eval.json", dict.fromkeys(SCENARIOS, 10), 0.5)
     rows = [("pool", Path("grasp/pool-eval.json"), None)]
-    assert not any("binomial" in line for line in report.table(tmp_path, "Table 5.4: x", rows, "strict_success"))
+    assert not any("The ± is" in line for line in report.table(tmp_path, "Table 5.4: x", rows, "strict_success"))
     rows = [("pool", Path("grasp/missing-eval.json"), None)]
-    assert not any(
-        "binomial" in line for line in report.table(tmp_path, "Table 5.4: x", rows, "strict_success", spread=True)
-    )
+    lines = report.table(tmp_path, "Table 5.4: x", rows, "strict_success", spread=True)
+    assert not any("The ± is" in line for line in lines)
