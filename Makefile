@@ -7,7 +7,7 @@ TORCH_VERSION := 2.13.0
 # Developer checkouts have the YCB test objects beside them; users fetch theirs (scenarios fetch-ycb).
 YCB_ROOT ?= $(firstword $(FEDGRASP_YCB_ROOT) $(wildcard ../shared/assets/ycb))
 
-.PHONY: install nginx lint test demo bench paper-check clean
+.PHONY: install nginx lint test test-fast demo bench paper-check clean
 
 install: $(STAMP) nginx
 
@@ -31,6 +31,10 @@ lint: install
 
 test: install
 	$(PY) -m pytest -q
+
+# The edit loop's tier: everything but the tests marked slow (about 5 minutes on 2 cores)
+test-fast: install
+	$(PY) -m pytest -q -m "not slow"
 
 # The tiny pool / pool-fed / fed comparison into runs/demo (resumes an interrupted one); prints the report's tables.
 # Online, LPIPS's AlexNet is fetched first (the tiny ViT is not the thesis's ViT-B/16, so none is needed)
