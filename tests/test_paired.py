@@ -168,3 +168,27 @@ def test_report_section_decides_on_synthetic_evaluations(tmp_path):
     assert "| distinguishable |" in pairs["strong - weak"] and "| distinguishable |" in pairs["strong - twin"]
     assert "not distinguishable at this size" in pairs["weak - twin"] and "+0.00 [+0.00, +0.00]" in pairs["weak - twin"]
     assert check_intervals(tmp_path, "### Intervals and paired comparisons\n" + text.split("\n", 1)[1]) == 2 * 3 + 2 * 3
+
+
+def test_report_sizes_itself_from_its_own_disagreement(tmp_path):
+    from pathlib import Path
+
+    from shared.evaluation.outcomes import save_evaluation
+    from shared.studies.paired_report import section
+
+    rng = np.random.default_rng(8)
+    for name in ("a", "b"):  # two independent models of equal skill: about half the objects disagree
+        eps = episodes(rng.random((30, 1, 3)) < 0.5)
+        save_evaluation(
+            tmp_path / f"{name}.json", {"scenarios": {}, "mean": {}, "episodes": [e.to_record() for e in eps]}
+        )
+    text = "\n".join(section(tmp_path, [("a", Path("a.json")), ("b", Path("b.json"))]))
+    line = next(ln for ln in text.splitlines() if ln.startswith("Sizing (prism-simple"))
+    disagree = int(line.split("disagree on ")[1].split("%")[0])
+    assert 35 <= disagree <= 65
+    need = int(line.split("need about ")[1].split(" ")[0])
+    assert need >= paired_needed_floor(disagree / 100) and "this evaluation had 90." in line
+
+
+def paired_needed_floor(disagreement: float) -> int:
+    return pairs_needed(0.10, disagreement)  # the design effect only raises it

@@ -118,7 +118,34 @@ def section(
     lines += ["Outcomes from: " + ", ".join(sources), ""]
     for metric in metrics:
         lines += metric_tables(episodes, scopes, wanted, metric)
-    return lines
+    return lines + sizing(episodes, wanted, scopes[0] if scopes else None)
+
+
+SIZED_DIFFERENCE = 0.10  # the difference an evaluation is sized for (the comparison's question)
+
+
+def sizing(episodes: dict[str, list[EpisodeOutcome]], pairs: list[tuple[str, str]], scope: str | None) -> list[str]:
+    """What this evaluation says about its own size: the pairs' disagreement on the first scenario's
+    objects, the design effect the bootstrap measured, and the paired objects a difference of 0.10
+    would need at power 0.8 (McNemar, Connor 1987) against the objects it had."""
+    found = [c for c in comparisons(episodes, pairs, "strict_success") if c.scope == scope and c.standard_error > 0]
+    if not found:
+        return []
+    disagreement = float(np.median([c.disagreement for c in found]))
+    effect = float(np.median([paired.design_effect(c) for c in found]))
+    objects = found[0].objects
+    head = (
+        f"Sizing ({scope}, strict success, the median over the pairs): the models disagree on "
+        f"{disagreement:.0%} of the objects, with a design effect of {effect:.2f} from objects sharing a scene"
+    )
+    if disagreement <= SIZED_DIFFERENCE:
+        return [f"{head}; too little disagreement to size a difference of {SIZED_DIFFERENCE:.2f} by.", ""]
+    need = paired.pairs_needed(SIZED_DIFFERENCE, disagreement, effect)
+    return [
+        f"{head}. Telling apart a difference of {SIZED_DIFFERENCE:.2f} at power {paired.POWER} would need about "
+        f"{need} paired objects; this evaluation had {objects}.",
+        "",
+    ]
 
 
 def metric_tables(
