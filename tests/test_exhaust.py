@@ -31,7 +31,7 @@ class Counting(http.server.BaseHTTPRequestHandler):
         self.end_headers()
 
     def log_message(self, *args):
-        pass
+        """Quiet: the test reads its own counts, not http.server's log."""
 
 
 @pytest.fixture

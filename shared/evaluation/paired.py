@@ -142,6 +142,12 @@ def difference_interval(pairs: Pairs, rng: np.random.Generator) -> tuple[float, 
     return float(res.confidence_interval.low), float(res.confidence_interval.high), float(res.standard_error)
 
 
+def rate_interval(pairs: Pairs, rng: np.random.Generator) -> tuple[float, float]:
+    """The cluster-bootstrap 95 % interval of A's rate alone (its difference from a model lifting nothing)."""
+    low, high, _ = difference_interval(Pairs(pairs.a, np.zeros_like(pairs.a), pairs.cluster), rng)
+    return low, high
+
+
 def mcnemar_exact(a_only: int, b_only: int) -> float:
     """Two-sided exact McNemar p: the discordant objects as a Binomial(a_only + b_only, 1/2)."""
     total = a_only + b_only

@@ -49,9 +49,7 @@ def summarise(run_dir: Path, rounds: tuple[int, ...]) -> dict:
             eps = load_episodes(run_dir / "points" / f"{_tag(name, r)}-probe.json")
             episodes[(name, r)] = eps
             own = paired.match(eps, eps, "strict_success", PROBE)
-            low, high, _ = paired.difference_interval(
-                paired.Pairs(own.a, np.zeros_like(own.a), own.cluster), np.random.default_rng(0)
-            )
+            low, high = paired.rate_interval(own, np.random.default_rng(0))
             points[name].append(
                 {
                     "round": r,
@@ -117,6 +115,11 @@ def within_from(rows: list[dict]) -> int | None:
     return first
 
 
+def in_order(table: dict[str, list[dict]]) -> list[tuple[str, list[dict]]]:
+    """A per-backbone table's rows in the comparison's order of backbones."""
+    return [(n, table[n]) for n in BACKBONES if n in table]
+
+
 def figure(run_dir: Path, result: dict) -> Path:
     import matplotlib
 
@@ -171,7 +174,7 @@ def write_report(run_dir: Path, preset: Preset, views: int, policy: str) -> Path
         "| backbone | round | site steps | PSNR | SSIM | probe strict success [95 %] |",
         "|---|---:|---:|---:|---:|---:|",
     ]
-    for name, rows in ((n, result["points"][n]) for n in BACKBONES if n in result["points"]):
+    for name, rows in in_order(result["points"]):
         lines += [
             f"| {name} | {p['round']} | {p['site_steps']:.0f} | {p['psnr']:.2f} | {p['ssim']:.3f} "
             f"| {p['strict_success']:.2f} {interval(p['low'], p['high'], signed=False)} |"
@@ -186,7 +189,7 @@ def write_report(run_dir: Path, preset: Preset, views: int, policy: str) -> Path
         "| backbone - pool | round | difference [95 %] | McNemar p | Holm p | detectable |",
         "|---|---:|---:|---:|---:|---:|",
     ]
-    for name, rows in ((n, result["versus_pool"][n]) for n in BACKBONES if n in result["versus_pool"]):
+    for name, rows in in_order(result["versus_pool"]):
         lines += [
             f"| {name} - pool | {v['round']} | {v['difference']:+.2f} {interval(v['low'], v['high'])} "
             f"| {v['p']:.3g} | {v['p_holm']:.3g} | {size(v['detectable'])} |"

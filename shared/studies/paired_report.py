@@ -50,8 +50,7 @@ def interval_cell(episodes: list[EpisodeOutcome], metric: str, scope: str) -> st
     pairs = paired.match(episodes, episodes, metric, _scope(scope))
     if pairs.a.size == 0:
         return "n/a"
-    own = paired.Pairs(pairs.a, np.zeros_like(pairs.a), pairs.cluster)  # rate(A) - 0
-    low, high, _ = paired.difference_interval(own, np.random.default_rng(0))
+    low, high = paired.rate_interval(pairs, np.random.default_rng(0))
     return f"{pairs.a.mean():.2f} {interval(low, high, signed=False)}"
 
 
@@ -116,19 +115,20 @@ def section(
     ]
     sources = [f"`{outcomes_path(source)}`" for label, source in models if label in episodes]
     lines += ["Outcomes from: " + ", ".join(sources), ""]
+    found = {metric: comparisons(episodes, wanted, metric) for metric in metrics}
     for metric in metrics:
-        lines += metric_tables(episodes, scopes, wanted, metric)
-    return lines + sizing(episodes, wanted, scopes[0] if scopes else None)
+        lines += metric_tables(episodes, scopes, found[metric], metric)
+    return lines + sizing(found.get("strict_success", []), scopes[0] if scopes else None)
 
 
 SIZED_DIFFERENCE = 0.10  # the difference an evaluation is sized for (the comparison's question)
 
 
-def sizing(episodes: dict[str, list[EpisodeOutcome]], pairs: list[tuple[str, str]], scope: str | None) -> list[str]:
+def sizing(strict: list[paired.Comparison], scope: str | None) -> list[str]:
     """What this evaluation says about its own size: the pairs' disagreement on the first scenario's
     objects, the design effect the bootstrap measured, and the paired objects a difference of 0.10
     would need at power 0.8 (McNemar, Connor 1987) against the objects it had."""
-    found = [c for c in comparisons(episodes, pairs, "strict_success") if c.scope == scope and c.standard_error > 0]
+    found = [c for c in strict if c.scope == scope and c.standard_error > 0]
     if not found:
         return []
     disagreement = float(np.median([c.disagreement for c in found]))
@@ -149,7 +149,7 @@ def sizing(episodes: dict[str, list[EpisodeOutcome]], pairs: list[tuple[str, str
 
 
 def metric_tables(
-    episodes: dict[str, list[EpisodeOutcome]], scopes: list[str], pairs: list[tuple[str, str]], metric: str
+    episodes: dict[str, list[EpisodeOutcome]], scopes: list[str], found: list[paired.Comparison], metric: str
 ) -> list[str]:
     """One metric's two tables: each model's rates with intervals, and the pairs."""
     lines = [
@@ -163,7 +163,7 @@ def metric_tables(
         ],
         "",
     ]
-    if not pairs:
+    if not found:
         return lines
     lines += [
         f"#### {TITLES[metric]}: pairs",
@@ -172,7 +172,7 @@ def metric_tables(
         "| McNemar p | Holm p | decision | detectable |",
         "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|",
     ]
-    for c in comparisons(episodes, pairs, metric):
+    for c in found:
         lines.append(
             f"| {c.a} - {c.b} | {c.scope} | {c.scenes} | {c.objects} | {c.rate_a:.2f} | {c.rate_b:.2f} "
             f"| {c.difference:+.2f} {interval(c.low, c.high)} | {c.a_only} / {c.b_only} | {c.p:.3g} "
