@@ -8,6 +8,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -15,21 +16,35 @@ PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
 
 def detached_helpers(pid: int) -> list[int]:
-    """Flower's helpers that a process started in their own sessions (`flower-superexec --parent-pid PID`)."""
-    found = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                argv = (entry / "cmdline").read_bytes().split(b"\0")
-            except OSError:  # the process ended while we looked
-                continue
-            if b"--parent-pid" in argv and argv[argv.index(b"--parent-pid") + 1 :][:1] == [str(pid).encode()]:
-                found.append(int(entry.name))
+    """Flower's helpers that a process started in their own sessions (`flower-superexec --parent-pid PID`),
+    and theirs in turn (the SuperExec's `flwr-serverapp --parent-pid` names the SuperExec)."""
+    found: list[int] = []
+    parents = {str(pid).encode()}
+    while parents:
+        named, parents = parents, set()
+        for entry in Path("/proc").iterdir():
+            if entry.name.isdigit() and int(entry.name) not in found:
+                try:
+                    argv = (entry / "cmdline").read_bytes().split(b"\0")
+                except OSError:  # the process ended while we looked
+                    continue
+                if b"--parent-pid" in argv and argv[argv.index(b"--parent-pid") + 1 :][:1] in ([n] for n in named):
+                    found.append(int(entry.name))
+                    parents.add(entry.name.encode())
     return found
 
 
-def stop_group(proc: subprocess.Popen, grace: float = 20.0) -> None:
-    """Stop a process we started, everything it started in its session, and its detached helpers."""
+def _running(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[-1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def stop_group(proc: subprocess.Popen, grace: float = 20.0, helpers_grace: float = 3.0) -> None:
+    """Stop a process we started, everything it started in its session, and its detached helpers:
+    those are not our children, so their end is watched in /proc and, past `helpers_grace`, forced
+    (Flower's ServerApp process reports its end to a SuperLink that is going, and can linger)."""
     helpers = detached_helpers(proc.pid) if Path("/proc").is_dir() else []
     for pid in helpers:
         with contextlib.suppress(ProcessLookupError):
@@ -42,7 +57,14 @@ def stop_group(proc: subprocess.Popen, grace: float = 20.0) -> None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
         except ProcessLookupError:  # already gone
-            return
+            pass
+    deadline = time.monotonic() + helpers_grace
+    while any(_running(pid) for pid in helpers) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    for pid in helpers:
+        if _running(pid):
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
 
 
 def listening_inodes(port: int) -> set[int]:
