@@ -10,6 +10,7 @@ import tempfile
 from pathlib import Path
 
 from client.fab_guard import guard_folder
+from client.private_node import ISOLATE_CHOICES, open_private_node
 from client.supernode import join
 from client.worker import site_worker
 from shared.cli import ArgumentParser, add_offline, port_number, positive_int, run_command
@@ -39,6 +40,13 @@ def build_parser() -> ArgumentParser:
     )
     p.add_argument("--preset", help="render the site's data for this preset now, before joining")
     p.add_argument("--port", type=port_number, default=9094, help="local port of this SuperNode (default: 9094)")
+    p.add_argument(
+        "--isolate",
+        choices=ISOLATE_CHOICES,
+        default="auto",
+        help="run the SuperNode in a private network that no other user of this machine can reach, its one "
+        "way out to --superlink (auto: where the system allows it, else warn; default: auto)",
+    )
     p.add_argument(
         "--tls-ca",
         type=Path,
@@ -147,11 +155,17 @@ def serve(args) -> int:
         "--port",
         str(args.port),
     ]
+    private = None
     try:
+        private = open_private_node(args.superlink, args.isolate)
+        if private is not None:
+            env = private.environment(env, args.port)
         with site_worker() as worker:  # trains the rounds here, in this process (client/worker.py)
             argv[argv.index("--node-config") + 1] += f" worker='{worker}'"
-            return join(argv, env, args.superlink, args.rejoin_wait)
+            return join(argv, env, args.superlink, args.rejoin_wait, private.inside.pid if private else None)
     finally:
+        if private is not None:
+            private.close()
         shutil.rmtree(guard, ignore_errors=True)
 
 

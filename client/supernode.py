@@ -9,6 +9,7 @@ import time
 from typing import IO
 
 from shared.errors import UserError
+from shared.private_net import entering
 from shared.processes import stop_group, tied_to_parent
 
 REJOIN_PAUSE = 5.0  # seconds between tries while the server refuses to activate this site
@@ -44,10 +45,16 @@ def relay(stream: IO[bytes], sink: IO[str], seen: list[str]) -> None:
             seen.append(meaning)
 
 
-def run_supernode(argv: list[str], env: dict[str, str]) -> tuple[int, str | None]:
-    """Run flower-supernode until it exits (stopping what it started): (exit code, the refusal it reported)."""
+def run_supernode(argv: list[str], env: dict[str, str], inside: int | None = None) -> tuple[int, str | None]:
+    """Run flower-supernode (in the private network of process `inside`, if given) until it exits,
+    stopping what it started: (exit code, the refusal it reported)."""
     proc = subprocess.Popen(
-        argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True, env=env, **tied_to_parent()
+        argv,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        start_new_session=True,
+        env=env,
+        **tied_to_parent(entering(inside) if inside is not None else None),
     )
     refused: list[str] = []
     reader = threading.Thread(target=relay, args=(proc.stdout, sys.stderr, refused), daemon=True)
@@ -60,12 +67,12 @@ def run_supernode(argv: list[str], env: dict[str, str]) -> tuple[int, str | None
     return code, (refused[0] if refused else None)
 
 
-def join(argv: list[str], env: dict[str, str], superlink: str, rejoin_wait: float) -> int:
+def join(argv: list[str], env: dict[str, str], superlink: str, rejoin_wait: float, inside: int | None = None) -> int:
     """Run the SuperNode; once the server refuses to activate it, try again for up to `rejoin_wait` s
     (a site restarted after a crash counts as online until two 30 s heartbeats are missed)."""
     deadline: float | None = None
     while True:
-        code, refused = run_supernode(argv, env)
+        code, refused = run_supernode(argv, env, inside)
         if refused != NOT_ACTIVATED:
             break
         if deadline is None:

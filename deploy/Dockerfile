@@ -29,8 +29,10 @@ COPY . ./
 RUN pip install --no-deps -e . \
  && useradd --uid 1000 --create-home fedgrasp \
  && mkdir -p /data /runs /ycb \
- && chown fedgrasp /data /runs
-USER fedgrasp
+ && chown fedgrasp /data /runs /ycb
+# started as root, the entry point copies the mounted keys to a tmpfs readable by `fedgrasp` alone
+# and runs the command as `fedgrasp` (deploy/entrypoint.sh); the host's key files need not be readable by uid 1000
+ENTRYPOINT ["/app/deploy/entrypoint.sh"]
 
 FROM base AS server
 # the sites' port is nginx passing Flower's Fleet API alone (server/proxy.py); the SuperLink, with its
@@ -38,7 +40,6 @@ FROM base AS server
 USER root
 RUN apt-get update && apt-get install -y --no-install-recommends nginx && rm -rf /var/lib/apt/lists/* \
  && nginx -v
-USER fedgrasp
 EXPOSE 9092
 VOLUME ["/runs"]
 CMD ["server", "--help"]

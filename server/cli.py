@@ -11,11 +11,13 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from server.private_link import ISOLATE_CHOICES, open_private_link
 from server.proxy import MAX_BODY, check_proxy, secure_body_limit, start_proxy
 from server.superlink import check_port_free, flwr_env, list_runs, register_sites, start_superlink
 from shared.cli import ArgumentParser, port_number, positive_int, run_command, vit_weights_arg
 from shared.errors import UserError
 from shared.files import atomic_write_text
+from shared.private_net import entering
 from shared.processes import exit_on_hangup, stop_group, tied_to_parent
 from shared.transport import ServerTLS, dial_host, require_secure, spare_loopback_port
 
@@ -41,6 +43,13 @@ def build_parser() -> ArgumentParser:
         help="address the sites dial (the proxy in front of the SuperLink; default: 127.0.0.1); anything else needs TLS or --insecure",
     )
     p.add_argument("--port", type=port_number, default=9092, help="the sites' port: the Fleet API only (default: 9092)")
+    p.add_argument(
+        "--isolate",
+        choices=ISOLATE_CHOICES,
+        default="auto",
+        help="run the SuperLink in a private network that no other user of this machine can reach "
+        "(auto: where the system allows it, else warn; default: auto)",
+    )
     p.add_argument(
         "--tls-ca", type=Path, metavar="CA.crt", help="the federation's CA certificate (python -m deploy.certs)"
     )
@@ -174,26 +183,29 @@ def app_dir(run_dir: Path) -> Path:
     return folder
 
 
-def submit_and_wait(env: dict[str, str], run_config: dict, run_dir: Path) -> tuple[str | None, int]:
-    """Submit the run to the SuperLink (`flwr run`, its log relayed) and wait for it to end: its final
-    status ("finished:completed" once the ServerApp wrote finished.json; else as the SuperLink has it)."""
+def submit_and_wait(
+    env: dict[str, str], run_config: dict, run_dir: Path, inside: int | None = None
+) -> tuple[str | None, int]:
+    """Submit the run to the SuperLink (`flwr run`, its log relayed; in the private network of process
+    `inside`) and wait for it to end: its final status ("finished:completed" once the ServerApp wrote
+    finished.json; else as the SuperLink has it)."""
     (run_dir / "finished.json").unlink(missing_ok=True)
     overrides = " ".join(f"{k}={json.dumps(v)}" for k, v in run_config.items())
     flwr = Path(sys.executable).parent / "flwr"
     command = [str(flwr), "run", str(app_dir(run_dir)), "local", "--stream", "--run-config", overrides]
-    run_id, code = relay_run(command, env)
+    run_id, code = relay_run(command, env, inside)
     if code == 0 and (run_dir / "finished.json").is_file():
         return "finished:completed", code
     status, deadline = None, time.monotonic() + 60
     while run_id is not None and time.monotonic() < deadline:
-        status = list_runs(env).get(run_id)
+        status = list_runs(env, inside).get(run_id)
         if status is not None and status.startswith("finished"):
             break
         time.sleep(1)
     return status, code
 
 
-def relay_run(command: list[str], env: dict[str, str]) -> tuple[str | None, int]:
+def relay_run(command: list[str], env: dict[str, str], inside: int | None = None) -> tuple[str | None, int]:
     """Run `flwr run`, copying its output to ours: (the run id it started, its exit code). Whatever
     ends the relay (SIGTERM's SystemExit included) stops the child first: `Popen.__exit__` would wait
     for a child that only ends with the run."""
@@ -205,7 +217,7 @@ def relay_run(command: list[str], env: dict[str, str]) -> tuple[str | None, int]
         stderr=subprocess.STDOUT,
         text=True,
         start_new_session=True,
-        **tied_to_parent(),
+        **tied_to_parent(entering(inside) if inside is not None else None),
     )
     try:
         assert proc.stdout is not None
@@ -252,16 +264,21 @@ def serve(args) -> int:
             "resume-from": str(checkpoint.resolve()) if checkpoint else "",
         }
     )
-    # the SuperLink on a loopback port; the sites' port is the proxy's, opened once the keys are in
+    # the SuperLink on a loopback port (of a private network where the system allows one); the
+    # sites' port is the proxy's, opened once the keys are in
     link_port = spare_loopback_port()
     env = flwr_env(run_dir, LOOPBACK, link_port, tls)
-    children = [start_superlink(run_dir, LOOPBACK, link_port, tls, env)]
+    private = open_private_link(run_dir, link_port, args.isolate)
+    inside = private.pid if private else None
+    children: list[subprocess.Popen] = []
     try:
+        children.append(start_superlink(run_dir, LOOPBACK, link_port, tls, env, inside))
         if tls is not None:
-            register_sites(run_dir, keys, env)
-        children.append(start_proxy(run_dir, args.host, args.port, link_port, tls, body_limit(settings)))
+            register_sites(run_dir, keys, env, inside)
+        upstream = private.socket if private else link_port
+        children.append(start_proxy(run_dir, args.host, args.port, upstream, tls, body_limit(settings)))
         check_proxy(dial_host(args.host), args.port, tls)
-        status, code = submit_and_wait(env, run_config, run_dir)
+        status, code = submit_and_wait(env, run_config, run_dir, inside)
         if status != "finished:completed":
             print(f"server: the run ended as {status!r} (flwr run exited {code})", file=sys.stderr)
             return 1
@@ -270,6 +287,8 @@ def serve(args) -> int:
     finally:
         for child in reversed(children):
             stop_group(child)
+        if private:
+            private.close()
 
 
 def main(argv: list[str] | None = None) -> int:

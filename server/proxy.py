@@ -118,8 +118,13 @@ def tls_blocks(tls: ServerTLS | None, listen: str) -> tuple[str, str, str]:
     return server_tls, upstream_tls, unsigned
 
 
+def upstream_address(upstream: int | Path) -> str:
+    """nginx's name for the SuperLink: a loopback port, or the Unix socket into its private network."""
+    return f"unix:{quoted(str(upstream))[1:-1]}:" if isinstance(upstream, Path) else f"{UPSTREAM_HOST}:{upstream}"
+
+
 def nginx_conf(
-    folder: Path, host: str, port: int, upstream_port: int, tls: ServerTLS | None, max_body: str = MAX_BODY
+    folder: Path, host: str, port: int, upstream: int | Path, tls: ServerTLS | None, max_body: str = MAX_BODY
 ) -> str:
     """nginx.conf for the proxy: state under `folder`, listening on host:port. Upstream, the
     SuperLink's certificate is verified against the CA and one of its DNS names; a certificate with
@@ -160,7 +165,7 @@ http {{
     {server_tls}
     location ~ ^{prefix}/({names})$ {{
       limit_except POST {{ deny all; }}{unsigned}
-      proxy_pass {scheme}://{UPSTREAM_HOST}:{upstream_port}{prefix}/$1;
+      proxy_pass {scheme}://{upstream_address(upstream)}{prefix}/$1;
       proxy_http_version 1.1;
       proxy_set_header Host $host;
       {upstream_tls}
@@ -225,14 +230,14 @@ def secure_body_limit(float_parameters: int) -> str:
 
 
 def start_proxy(
-    run_dir: Path, host: str, port: int, upstream_port: int, tls: ServerTLS | None, max_body: str = MAX_BODY
+    run_dir: Path, host: str, port: int, upstream: int | Path, tls: ServerTLS | None, max_body: str = MAX_BODY
 ) -> subprocess.Popen:
     """nginx in the foreground, tied to this process, listening (checked: by itself) on host:port."""
     folder = (run_dir / "proxy").resolve()
     folder.mkdir(parents=True, exist_ok=True)
     folder.chmod(0o700)
     conf = folder / "nginx.conf"
-    atomic_write_text(conf, nginx_conf(folder, host, port, upstream_port, tls, max_body))
+    atomic_write_text(conf, nginx_conf(folder, host, port, upstream, tls, max_body))
     temp = temp_folder(folder)
     for kind in TEMP_KINDS:  # bodies past BODY_BUFFER are written here by the workers
         (temp / kind).mkdir(mode=0o700, exist_ok=True)

@@ -55,9 +55,10 @@ def missing(run_dir: Path, keys: list[SiteKey]) -> list[SiteKey]:
     return [k for k in keys if k.fingerprint not in done]
 
 
-def register(keys: list[SiteKey], env: dict[str, str], run_dir: Path) -> None:
-    """Register `keys` with the SuperLink of the `local` connection in env's FLWR_HOME (all at once); a
-    key that is already there counts as registered. Records every success in RUN_DIR/sites.json."""
+def register(keys: list[SiteKey], env: dict[str, str], run_dir: Path, popen: dict | None = None) -> None:
+    """Register `keys` with the SuperLink of the `local` connection in env's FLWR_HOME (all at once; each
+    `flwr` started with the Popen keywords `popen`); a key that is already there counts as registered.
+    Records every success in RUN_DIR/sites.json."""
     flwr = str(Path(sys.executable).with_name("flwr"))
     calls = [
         (
@@ -68,6 +69,7 @@ def register(keys: list[SiteKey], env: dict[str, str], run_dir: Path) -> None:
                 stderr=subprocess.STDOUT,
                 text=True,
                 env=env,
+                **(popen or {}),
             ),
         )
         for key in keys

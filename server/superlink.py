@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from shared.errors import UserError
+from shared.private_net import entering
 from shared.processes import owns_listener, stop_group, tied_to_parent
 from shared.transport import FLOWER_POLLING, ServerTLS, dial_host
 
@@ -21,11 +22,18 @@ if TYPE_CHECKING:
     from server.site_keys import SiteKey
 
 
-def wait_for_port(host: str, port: int, timeout: float, proc: subprocess.Popen) -> None:
+def wait_for_port(host: str, port: int, timeout: float, proc: subprocess.Popen, private: bool = False) -> None:
+    """Until `proc` listens on host:port; in a private network (which no one else shares) its own
+    socket table tells, as nothing outside can connect."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if proc.poll() is not None:
             raise UserError(f"flower-superlink exited with code {proc.returncode} (see its log in the run directory)")
+        if private:
+            if owns_listener(proc.pid, port, netns_of=proc.pid):
+                return
+            time.sleep(0.3)
+            continue
         with contextlib.suppress(OSError), socket.create_connection((dial_host(host), port), timeout=0.5):
             if owns_listener(proc.pid, port) is False:  # someone else answered: not our SuperLink
                 raise UserError(f"another process listens on port {port}: not the SuperLink this server started")
@@ -64,13 +72,15 @@ def flwr_env(run_dir: Path, dial: str, port: int, tls: ServerTLS | None) -> dict
     return {**inherited, **FLOWER_POLLING, "FLWR_HOME": str(home), "PATH": path}
 
 
-def list_runs(env: dict[str, str]) -> dict[str, str]:
-    """Run id -> status of every run the SuperLink knows (its database outlives restarts)."""
+def list_runs(env: dict[str, str], inside: int | None = None) -> dict[str, str]:
+    """Run id -> status of every run the SuperLink knows (its database outlives restarts); `inside`:
+    the process whose private network the SuperLink is in (shared/private_net.py)."""
     out = subprocess.run(
         [str(Path(sys.executable).with_name("flwr")), "ls", "local", "--format", "json"],
         capture_output=True,
         text=True,
         env=env,
+        **in_network(inside),
     )
     try:
         runs = json.loads(out.stdout).get("runs", [])
@@ -79,10 +89,16 @@ def list_runs(env: dict[str, str]) -> dict[str, str]:
     return {str(r.get("run-id", r.get("run_id"))): str(r.get("status")) for r in runs}
 
 
+def in_network(inside: int | None) -> dict:
+    """Popen keywords that start a child in the private network of process `inside` (None: here)."""
+    return {} if inside is None else {"preexec_fn": entering(inside)}
+
+
 def start_superlink(
-    run_dir: Path, host: str, port: int, tls: ServerTLS | None, env: dict[str, str]
+    run_dir: Path, host: str, port: int, tls: ServerTLS | None, env: dict[str, str], inside: int | None = None
 ) -> subprocess.Popen:
-    """flower-superlink with its state in RUN_DIR/superlink.db, listening (checked) on host:port."""
+    """flower-superlink with its state in RUN_DIR/superlink.db, listening (checked) on host:port, in
+    the private network of process `inside` when one is given."""
     security = tls.superlink_args() if tls else ["--insecure"]
     proc = subprocess.Popen(
         [
@@ -100,21 +116,21 @@ def start_superlink(
         stderr=subprocess.STDOUT,
         env=env,
         start_new_session=True,
-        **tied_to_parent(),
+        **tied_to_parent(entering(inside) if inside is not None else None),
     )
     try:
-        wait_for_port(host, port, 60, proc)
+        wait_for_port(host, port, 60, proc, private=inside is not None)
     except BaseException:
         stop_group(proc)
         raise
     return proc
 
 
-def register_sites(run_dir: Path, keys: list[SiteKey], env: dict[str, str]) -> None:
+def register_sites(run_dir: Path, keys: list[SiteKey], env: dict[str, str], inside: int | None = None) -> None:
     """Register the sites' keys on the running (loopback) SuperLink, before the proxy lets any site in."""
     from server.site_keys import missing, register
 
     todo = missing(run_dir, keys)
     if todo:
-        register(todo, env, run_dir)
+        register(todo, env, run_dir, in_network(inside))
         print(f"server: registered site keys: {', '.join(k.name for k in todo)}", file=sys.stderr)

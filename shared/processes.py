@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -67,10 +68,11 @@ def stop_group(proc: subprocess.Popen, grace: float = 20.0, helpers_grace: float
                 os.kill(pid, signal.SIGKILL)
 
 
-def listening_inodes(port: int) -> set[int]:
-    """Socket inodes listening on TCP `port` (any address, IPv4 and IPv6), from /proc/net (Linux)."""
+def listening_inodes(port: int, netns_of: int | str = "self") -> set[int]:
+    """Socket inodes listening on TCP `port` (any address, IPv4 and IPv6) in the network of process
+    `netns_of`, from /proc/PID/net (Linux)."""
     inodes = set()
-    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+    for table in (f"/proc/{netns_of}/net/tcp", f"/proc/{netns_of}/net/tcp6"):
         with contextlib.suppress(OSError):
             for line in Path(table).read_text().splitlines()[1:]:
                 fields = line.split()
@@ -80,11 +82,12 @@ def listening_inodes(port: int) -> set[int]:
     return inodes
 
 
-def owns_listener(pid: int, port: int) -> bool | None:
-    """Whether process `pid` holds the socket listening on `port` (None: cannot tell on this system)."""
+def owns_listener(pid: int, port: int, netns_of: int | str = "self") -> bool | None:
+    """Whether process `pid` holds the socket listening on `port` in the network of process `netns_of`
+    (None: cannot tell on this system)."""
     if not Path("/proc/net/tcp").exists():
         return None
-    inodes = listening_inodes(port)
+    inodes = listening_inodes(port, netns_of)
     with contextlib.suppress(OSError):
         for fd in Path(f"/proc/{pid}/fd").iterdir():
             with contextlib.suppress(OSError):
@@ -114,10 +117,20 @@ def die_with_parent() -> None:
         os._exit(1)
 
 
-def tied_to_parent() -> dict[str, Any]:
-    """Popen keywords for a child that must not outlive this process (Linux; elsewhere none).
-    Start such children from the main thread: the signal follows the starting thread."""
-    return {"preexec_fn": _die_with_parent} if sys.platform.startswith("linux") else {}
+def tied_to_parent(first: Callable[[], None] | None = None) -> dict[str, Any]:
+    """Popen keywords for a child that must not outlive this process (Linux; elsewhere none), after
+    `first` (e.g. shared.private_net.entering) ran in it. Start such children from the main thread:
+    the signal follows the starting thread."""
+    if not sys.platform.startswith("linux"):
+        return {"preexec_fn": first} if first else {}
+    if first is None:
+        return {"preexec_fn": _die_with_parent}
+
+    def both() -> None:
+        first()
+        _die_with_parent()
+
+    return {"preexec_fn": both}
 
 
 def exit_on_hangup() -> None:

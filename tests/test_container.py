@@ -129,21 +129,24 @@ def test_one_tiny_round_from_the_images_on_a_private_network(images, tmp_path):
     for folder in (runs, data):
         folder.mkdir()
         folder.chmod(0o777)  # the images run as uid 1000
-    for path in tls.rglob("*"):
-        path.chmod(0o755 if path.is_dir() else 0o644)  # a test's throw-away keys, readable in the container
+    # the keys stay as deploy.certs wrote them (private keys 0600, the test's user's): the entry point
+    # copies them, as root in the container, to a tmpfs only uid 1000 reads (deploy/entrypoint.sh)
+    keys = ["--tmpfs", "/run/keys:mode=0700", "-v", f"{tls}:/keys:ro"]
     podman("network", "create", "--internal", "--subnet", SUBNET, tag)
     try:
         podman(
             "run", "-d", *LIMITS, "--name", f"{tag}-server", "--network", tag, "--ip", SERVER_IP,
-            "-v", f"{tls}:/tls:ro", "-v", f"{runs}:/runs", "-v", f"{tmp_path / 'one.toml'}:/one.toml:ro",
+            *keys, "-v", f"{runs}:/runs", "-v", f"{tmp_path / 'one.toml'}:/one.toml:ro",
             images["server"], "server", "--federation", "/one.toml", "--run-dir", "/runs/one",
-            "--host", "0.0.0.0", "--port", "9092", "--tls-ca", "/tls/ca.crt", "--tls-cert", "/tls/server.pem",
-            "--tls-key", "/tls/server.key", "--site-key", "/tls/sites/lab-a.pub",
+            "--host", "0.0.0.0", "--port", "9092", "--isolate", "no", "--tls-ca", "/run/keys/ca.crt",
+            "--tls-cert", "/run/keys/server.pem", "--tls-key", "/run/keys/server.key",
+            "--site-key", "/run/keys/sites/lab-a.pub",
         )  # fmt: skip
         podman(
-            "run", "-d", *LIMITS, "--name", f"{tag}-site", "--network", tag, "-v", f"{tls}:/tls:ro", "-v", f"{data}:/data",
+            "run", "-d", *LIMITS, "--name", f"{tag}-site", "--network", tag, *keys, "-v", f"{data}:/data",
             images["client"], "client", "--scenario", "prism-simple", "--superlink", f"{SERVER_IP}:9092",
-            "--data-dir", "/data", "--tls-ca", "/tls/ca.crt", "--site-key", "/tls/sites/lab-a.key",
+            "--data-dir", "/data", "--isolate", "no", "--tls-ca", "/run/keys/ca.crt",
+            "--site-key", "/run/keys/sites/lab-a.key",
         )  # fmt: skip
         waited = podman("wait", f"{tag}-server", timeout=1500)
         logs = podman("logs", f"{tag}-server", check=False)

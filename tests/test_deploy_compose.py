@@ -38,8 +38,15 @@ def parsed(service: dict):
     return command[0], parser.parse_args(command[1:])  # values and choices check too
 
 
+KEYS, KEYS_IN = PurePosixPath("/run/keys"), PurePosixPath("/keys")  # deploy/entrypoint.sh's defaults
+
+
 def host_path(service: dict, container_path: Path) -> Path:
-    """The file on the Docker host that a container path comes from (bind mounts are relative to deploy/)."""
+    """The file on the Docker host that a container path comes from (bind mounts are relative to deploy/;
+    the entry point copies /keys to the tmpfs /run/keys, where the commands read them)."""
+    if KEYS in PurePosixPath(str(container_path)).parents:
+        container_path = Path(str(KEYS_IN / PurePosixPath(str(container_path)).relative_to(KEYS)))
+        assert any(t.split(":")[0] == str(KEYS) for t in service.get("tmpfs", [])), "the keys' copies are on disk"
     for volume in service.get("volumes", []):
         source, target = volume.split(":")[:2]
         inside = PurePosixPath(str(container_path))

@@ -31,8 +31,9 @@ def _server_and_its_children(tmp_path: Path) -> tuple[subprocess.Popen, dict[int
         assert server.poll() is None and time.monotonic() < deadline, "the server never opened its port"
         time.sleep(0.2)
     time.sleep(1.0)  # past its start: the SuperLink is serving, the run submitted, waiting for sites
-    children = servers_children(run)
+    children = {**servers_children(run), **descendants(server.pid)}
     assert any(b"flower-superlink" in c for c in children.values()) and any(b"nginx" in c for c in children.values())
+    assert any(b"shared.private_net" in c for c in children.values())  # the relay into the SuperLink's network
     return server, children, port
 
 
