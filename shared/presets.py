@@ -88,7 +88,7 @@ PRESETS: dict[str, Preset] = {
         ),
     ),
     # small: the largest scale at which the whole comparison runs on 2 CPU cores in about 3 hours and
-    # grasping works: tiny's networks, which already grasp (DESIGN "Presets"), at 160x120
+    # grasping works: tiny's networks, which already grasp (docs/results/small), at 160x120
     # on 160 scenes per scenario, 10 rounds (= pool epochs, ~3,200 steps), tiny's readout settings for
     # 3,000 steps and 512 policy candidates (the evaluations were 55 % of the wall with 1,024). The
     # candidate count was compared on held-out scenes (seeds 1000 and 2000 of the evaluation stream),

@@ -1,4 +1,4 @@
-"""The sites' port serves the Fleet API only (issue 17, item 1): a real SuperLink on a loopback port,
+"""The sites' port serves the Fleet API only: a real SuperLink on a loopback port,
 the real nginx proxy in front of it, and Control API requests that must be refused through the
 proxy from loopback, however their path is spelled, while the same requests sent to the SuperLink
 itself are answered (so they are real Control API requests). The netns test refuses them from

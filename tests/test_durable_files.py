@@ -1,4 +1,4 @@
-"""Atomic writes are durable too: the file and its folder are synced (issue 17, item 7)."""
+"""Atomic writes are durable too: the file and its folder are synced."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""A site's reply is checked field by field before it is averaged (issue 17, item 2): a hostile or
+"""A site's reply is checked field by field before it is averaged: a hostile or
 broken reply is rejected with its reason, never raised out of the strategy."""
 
 from __future__ import annotations
@@ -68,7 +68,7 @@ def test_the_round_goes_on_with_the_good_replies():
     assert np.allclose(weighted_average(accepted)["w"], (1.0 * 640 + 4.0 * 1920) / 2560)
 
 
-# --- the strategy itself, on real Flower messages (issue 17, items 3 and 4) ---
+# --- the strategy itself, on real Flower messages ---
 
 
 @pytest.fixture

@@ -1,4 +1,4 @@
-"""Where `server --resume` goes on after a hard kill at any moment (issue 17, item 7): the newest
+"""Where `server --resume` goes on after a hard kill at any moment: the newest
 checkpoint that loads and is finite, temporaries removed, metrics trimmed to the rounds kept."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Secure aggregation end to end at tiny through Flower's engine (issue 17): two sites, SecAgg+,
+"""Secure aggregation end to end at tiny through Flower's engine: two sites, SecAgg+,
 `secure_aggregation = true`. The server's strategy only ever receives the one unmasked sum (it
 refuses to go on otherwise: server/secure.py), and that sum is the mean of what the sites trained,
 to SecAgg+'s quantisation."""

@@ -1,4 +1,4 @@
-"""`server` refuses a taken port before writing anything, and knows whose listener it dialled (issue 17, item 6)."""
+"""`server` refuses a taken port before writing anything, and knows whose listener it dialled."""
 
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
 """A YCB object's model.urdf is read defensively: the files it names stay inside the object's folder,
-and a broken URDF or texture is a one-line error naming the file (issue 17, item 9)."""
+and a broken URDF or texture is a one-line error naming the file."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Grasp-value training settings (thesis 3.3.2 and 4.2.1; DESIGN "Grasp value model")."""
+"""Grasp-value training settings (thesis 3.3.2 and 4.2.1)."""
 
 from __future__ import annotations
 

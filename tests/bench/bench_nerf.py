@@ -24,8 +24,8 @@ The field is also timed in pieces: `sample_views` (projection + two grid_samples
 (direction normalisation, positional encodings), the MLP stack (the input layer split by input part,
 f1 on flat rows, mean, f2, heads) on ready inputs and the Linear layers alone (bare F.linear calls of
 the same shapes). What-ifs, measured the same way and marked as such: the Linear layers without bias,
-the input layer on the concatenated input (the form before issue 14), and fields of the goals' widths
-(64: the width `small` had when the goals were set; 128: paper's) on the same inputs. Goals (issue 14):
+the input layer on the concatenated input (the form before the per-view input layer), and fields of the goals' widths
+(64: the width `small` had when the goals were set; 128: paper's) on the same inputs. Goals:
 >= 0.45 at width 64, >= 0.55 at width 128.
 
 Threads (`benchkit.threads_fixture`): torch gets `$FEDGRASP_BENCH_THREADS` threads if set, else one per usable
@@ -76,7 +76,7 @@ from shared.training import step_generator
 SEED = 0
 SOURCE_VIEWS = 3
 VIEWS_PER_SCENE = 6
-FLOP_GOALS = {64: 0.45, 128: 0.55}  # field width -> goal of field / matmul, forward + backward (issue 14)
+FLOP_GOALS = {64: 0.45, 128: 0.55}  # field width -> goal of field / matmul, forward + backward
 DATA_GOAL = 0.05
 # Per preset: (warm-up steps, timed steps) of the run with the preset's workers, and of the comparison
 # run with the other workers setting.
@@ -323,7 +323,7 @@ def step_calls(model: MVNeRF, name: str, batch: dict) -> list[FieldCall]:
 
 
 def concat_input(field: MultiViewField, encoded, sampled):
-    """What-if (the form before issue 14): the input layer on the concatenated per-view input."""
+    """What-if (the form before the per-view input layer): the input layer on the concatenated per-view input."""
     return field.input(torch.cat([encoded, sampled], -1))
 
 

@@ -1,4 +1,4 @@
-"""Benchmark: novel-view evaluation, images per second (issue 14: "render in large ray batches under
+"""Benchmark: novel-view evaluation, images per second ("render in large ray batches under
 inference mode, encode each source set once").
 
 For tiny and small a one-scene prism-simple test set (thesis table 3.2's 3 source + 6 target views,
@@ -32,7 +32,7 @@ from shared.presets import get_preset
 
 SEED = 0
 PRESETS = ("tiny", "small")
-OLD_CHUNK = 4096  # rays per call before issue 14
+OLD_CHUNK = 4096  # rays per call before the large batches
 
 log = benchkit.logger("bench_nvs")
 report = benchkit.report_fixture(
