@@ -4,6 +4,7 @@ within 10 s at any stage, with nothing of Flower's left."""
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -90,5 +91,47 @@ def test_sigterm_mid_round_ends_a_site_and_then_the_server_within_10_s(tmp_path)
         left = {p: c.decode(errors="replace")[:80] for p, c in children.items() if alive(p)}
         assert not left, f"still running after SIGTERM mid-round: {left}"
         assert port_free(port)
+    finally:
+        stop([server, *clients])
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_sigterm_during_the_final_evaluation_ends_the_server_within_10_s(tmp_path):
+    from test_federation_e2e import start_clients, stop
+
+    views = tmp_path / "held-out.mcap"  # enough held-out views that the evaluation lasts seconds
+    rendered = subprocess.run(
+        [str(BIN / "scenarios"), "render", "--scenario", "prism-simple", "--scenes", "3", "--test-views"]
+        + ["--no-demos", "--out", str(views)],
+        capture_output=True,
+        text=True,
+    )
+    assert rendered.returncode == 0, rendered.stderr
+    fed = tmp_path / "one.toml"
+    fed.write_text('preset = "tiny"\nrounds = 1\nclients = 2\nmin_clients = 2\nround_timeout = 600\neval_every = 1\n')
+    port, run = spare_loopback_port(), tmp_path / "run"
+    argv = [str(BIN / "server"), "--federation", str(fed), "--run-dir", str(run), "--port", str(port)]
+    server = subprocess.Popen([*argv, "--eval-data", str(views)], stdout=subprocess.PIPE, text=True)
+    clients = start_clients(tmp_path, port)
+    try:
+        assert server.stdout is not None
+        last_round = False
+        for line in server.stdout:  # Flower's log, relayed: the last round's replies are in, its evaluation begun
+            last_round = last_round or "[ROUND 1/1]" in line
+            if last_round and "Global evaluation" in line:
+                break
+        else:
+            raise AssertionError(f"the server ended ({server.wait()}) before its final evaluation")
+        children = {**servers_children(run), **descendants(server.pid)}
+        started = time.monotonic()
+        os.kill(server.pid, signal.SIGTERM)
+        assert server.wait(timeout=10) == 143 and time.monotonic() - started < 10
+        time.sleep(0.5)
+        left = {p: c.decode(errors="replace")[:80] for p, c in children.items() if alive(p)}
+        assert not left, f"still running after SIGTERM in the final evaluation: {left}"
+        assert port_free(port)
+        rounds = [json.loads(line)["round"] for line in (run / "metrics.jsonl").read_text().splitlines()]
+        assert rounds == [0], "the evaluation had ended before the signal: this test did not test it"
     finally:
         stop([server, *clients])
