@@ -51,6 +51,7 @@ def test_clip_projection_matches_the_geometry_modules():
     assert np.allclose(got.numpy(), uv, atol=1e-3)
 
 
+@pytest.mark.slow
 def test_clip_items_carry_prompt_grid_and_the_other_objects_grasps(datasets, tiny_clip):
     clip = load_clip(tiny_clip)
     ds = GraspSampleDataset([datasets["prism-simple"]], num_views=1, seed=3, clip=clip)

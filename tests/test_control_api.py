@@ -68,6 +68,7 @@ def link_and_proxy(tmp_path_factory):
         stop_group(link)
 
 
+@pytest.mark.slow
 def test_control_api_refused_through_the_proxy_on_loopback(link_and_proxy):
     proxy_port, link_port, tls, _, _ = link_and_proxy
     for path in CONTROL + SPELLINGS:
@@ -77,6 +78,7 @@ def test_control_api_refused_through_the_proxy_on_loopback(link_and_proxy):
     assert post(f"https://127.0.0.1:{link_port}/v1/control/list-runs", tls)[0] == 200
 
 
+@pytest.mark.slow
 def test_control_api_refused_to_flowers_own_cli_through_the_proxy(link_and_proxy, tmp_path):
     proxy_port, link_port, tls, env, _ = link_and_proxy
     flwr = str(Path(sys.executable).with_name("flwr"))
@@ -95,6 +97,7 @@ def test_control_api_refused_to_flowers_own_cli_through_the_proxy(link_and_proxy
     assert answer["success"] is False and "403" in answer["error-message"] and "runs" not in answer, answer
 
 
+@pytest.mark.slow
 def test_control_api_proxy_passes_the_fleet_routes_and_only_posts(link_and_proxy):
     proxy_port, _, tls, _, proxy = link_and_proxy
     check_proxy("127.0.0.1", proxy_port, tls)  # what `server` runs before the federation opens
@@ -113,6 +116,7 @@ def test_control_api_proxy_passes_the_fleet_routes_and_only_posts(link_and_proxy
     assert owns_listener(proxy.pid, proxy_port) is True
 
 
+@pytest.mark.slow
 def test_control_api_superlink_listens_on_loopback_only(link_and_proxy):
     _, link_port, _, _, _ = link_and_proxy
     addresses = set()

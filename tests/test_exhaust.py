@@ -77,6 +77,7 @@ def slow_connections(port: int, count: int, source: str, whole_headers: bool) ->
     return out
 
 
+@pytest.mark.slow
 def test_exhaust_600_slow_connections_from_one_address_leave_another_served(proxy_to_counter, tmp_path):
     """300 connections that never finish their headers (held until the header timeout) and 300 that
     never finish their bodies (past PER_ADDRESS refused with 429), all from 127.0.0.2."""

@@ -44,6 +44,7 @@ def grasp_model(tmp_path_factory, datasets):
     return root / "run" / "model.safetensors", policy
 
 
+@pytest.mark.slow
 def test_eval_grasp_writes_the_issue_json(grasp_model, ycb_root, tmp_path):
     model, policy = grasp_model
     out = tmp_path / "results.json"
@@ -82,6 +83,7 @@ def test_eval_grasp_writes_the_issue_json(grasp_model, ycb_root, tmp_path):
     assert len(list((tmp_path / "rec").glob("*.mcap"))) == 4  # 2 scenes x 2 repeats
 
 
+@pytest.mark.slow
 def test_tune_writes_a_loadable_policy_and_its_history(grasp_model, datasets, tmp_path):
     model, _ = grasp_model
     out = tmp_path / "best.toml"

@@ -105,6 +105,7 @@ def test_dgrasp_training_lowers_both_losses_and_keeps_the_backbone_bit_identical
     assert max(centre) - min(centre) < 1e-4  # every patch is centred on the same grasp
 
 
+@pytest.mark.slow
 def test_resume_continues_exactly(datasets, backbone, tmp_path):
     args = [
         "train-grasp",

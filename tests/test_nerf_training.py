@@ -142,6 +142,7 @@ def run(*args):
     return subprocess.run(FEDGRASP + list(args), capture_output=True, text=True)
 
 
+@pytest.mark.slow
 def test_bad_inputs(scene_file, tmp_path):
     garbage = tmp_path / "garbage.mcap"
     garbage.write_bytes(b"no mcap here")
@@ -158,6 +159,7 @@ def test_bad_inputs(scene_file, tmp_path):
         assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr, r.stderr
 
 
+@pytest.mark.slow
 def test_mismatched_checkpoint_and_non_test_data(scene_file, tmp_path):
     model = MVNeRF(get_preset("tiny").nerf)
     save_backbone(tmp_path / "m", model, {"step": 0})

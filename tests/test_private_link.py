@@ -73,6 +73,7 @@ def listener_inside(relay_pid: int, port: int) -> subprocess.Popen:
     return proc
 
 
+@pytest.mark.slow
 def test_a_relay_is_the_only_way_into_its_network(tmp_path):
     folder = tmp_path / "s"
     folder.mkdir(mode=0o700)
@@ -92,6 +93,7 @@ def test_a_relay_is_the_only_way_into_its_network(tmp_path):
         assert relay.wait(timeout=10) == 0
 
 
+@pytest.mark.slow
 def test_the_proxy_relay_answers_connect_to_its_one_address_only(tmp_path):
     target = socket.create_server(("127.0.0.1", 0))
     port = target.getsockname()[1]
@@ -124,6 +126,7 @@ def test_the_proxy_relay_answers_connect_to_its_one_address_only(tmp_path):
         target.close()
 
 
+@pytest.mark.slow
 @as_root
 def test_unprivileged_the_same_network_can_be_made(tmp_path):
     """What a non-root user gets: the namespace made by nobody, who has no right to any other."""

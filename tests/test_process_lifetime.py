@@ -41,6 +41,7 @@ def _server_and_its_children(tmp_path: Path) -> tuple[subprocess.Popen, dict[int
 @pytest.mark.parametrize(
     "sig, code, within", [(signal.SIGKILL, -signal.SIGKILL, 60), (signal.SIGHUP, 129, 60), (signal.SIGTERM, 143, 10)]
 )
+@pytest.mark.slow
 def test_hard_kill_leaves_no_superlink_or_proxy_serving(tmp_path, sig, code, within):
     server, children, port = _server_and_its_children(tmp_path)
     try:

@@ -83,6 +83,7 @@ def test_clutter_objects_stay_inside_the_workspace(datasets):
         assert max(heights) > 0.03 or len(heights) < 3  # something is actually piled
 
 
+@pytest.mark.slow
 def test_stored_demonstrations_lift_their_object_again(datasets, ycb_root):
     ycb = YcbLibrary(ycb_root, report=False)
     world = World()

@@ -1,10 +1,13 @@
 """A site's data: rendered once, cached by scenario, preset, seed and counts, reused after restarts."""
 
+import pytest
+
 from scenarios.site_data import site_datasets
 from shared.dataset import DatasetReader
 from shared.presets import get_preset
 
 
+@pytest.mark.slow
 def test_pooled_site_renders_four_scenarios_once(tmp_path, ycb_root):
     preset = get_preset("tiny")
     first = site_datasets("pooled", preset, 3, tmp_path, str(ycb_root))
