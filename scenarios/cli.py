@@ -51,6 +51,18 @@ def build_parser() -> ArgumentParser:
     )
     i.add_argument("path", type=Path, help="dataset .mcap file")
 
+    e = sub.add_parser(
+        "export",
+        help="write one scene's calibrated views for other NeRF tools",
+        description="Write one scene's views, depths and camera poses as a nerfstudio / instant-ngp folder "
+        "(images/, depths/, transforms.json; OpenGL camera axes), e.g. to train nerfacto or splatfacto on it "
+        "as a baseline. The conventions are in shared/dataset/transforms_json.py.",
+    )
+    e.add_argument("path", type=Path, help="dataset .mcap file")
+    e.add_argument("--format", choices=("nerfstudio",), default="nerfstudio", help="the format (default: nerfstudio)")
+    e.add_argument("--scene", type=int, default=0, metavar="K", help="the scene's index in the file (default: 0)")
+    e.add_argument("--out", required=True, type=Path, help="a new (or empty) folder")
+
     f = sub.add_parser(
         "fetch-ycb",
         help="download the YCB object set",
@@ -103,6 +115,14 @@ def dataset_summary(path: Path) -> dict:
         reader.close()
 
 
+def cmd_export(args) -> int:
+    from shared.dataset.transforms_json import export_scene
+
+    views = export_scene(args.path, args.scene, args.out)
+    print(f"wrote {args.out}: scene {args.scene}, {views} views (transforms.json, images/, depths/)", file=sys.stderr)
+    return 0
+
+
 def cmd_info(args) -> int:
     print(json.dumps(dataset_summary(args.path), indent=2))
     return 0
@@ -128,7 +148,7 @@ def cmd_fetch(args) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    command = {"render": cmd_render, "info": cmd_info, "fetch-ycb": cmd_fetch}[args.command]
+    command = {"render": cmd_render, "info": cmd_info, "export": cmd_export, "fetch-ycb": cmd_fetch}[args.command]
     return run_command("scenarios", lambda: command(args))
 
 

@@ -145,3 +145,20 @@ def test_plan_from_calibrated_images(grasp_model, datasets, tmp_path, capsys):
     assert json.loads(again.read_text())["grasps"] == grasps  # deterministic for a seed
     assert fedgrasp([*args[:-4], "--calibration", str(tmp_path / "missing.json"), "--out", str(out)]) == 2
     assert "missing.json" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_plan_from_a_transforms_json_equals_plan_from_the_same_calibrated_images(grasp_model, datasets, tmp_path):
+    from scenarios.cli import main as scenarios
+
+    model, policy = grasp_model
+    images, cams = calibrated_views(datasets["prism-simple"], 0, tmp_path)
+    common = ["plan", "--grasp-model", str(model), "--top", "3", "--policy-config", str(policy)]
+    assert fedgrasp([*common, *images, "--calibration", str(cams), "--out", str(tmp_path / "ours.json")]) == 0
+    assert scenarios(["export", str(datasets["prism-simple"]), "--scene", "0", "--out", str(tmp_path / "ns")]) == 0
+    transforms = str(tmp_path / "ns" / "transforms.json")
+    assert fedgrasp([*common, "--transforms", transforms, "--out", str(tmp_path / "theirs.json")]) == 0
+    ours, theirs = (json.loads((tmp_path / f"{n}.json").read_text())["grasps"] for n in ("ours", "theirs"))
+    assert len(ours) == 3
+    for a, b in zip(ours, theirs, strict=True):  # the same views through the other convention: the same plan
+        assert np.allclose(a["position"], b["position"], atol=1e-5) and abs(a["value"] - b["value"]) < 1e-4

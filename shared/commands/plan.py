@@ -20,14 +20,17 @@ def add_parser(sub) -> None:
     p.add_argument("--grasp-model", required=True, type=Path, help="grasp model (.safetensors from train-grasp)")
     p.add_argument(
         "--image",
-        required=True,
         action="append",
         type=Path,
         metavar="IMG.png",
-        help="an RGB image (repeat: three for the thesis's setup)",
+        help="an RGB image (repeat: three for the thesis's setup); with --calibration",
     )
+    p.add_argument("--calibration", type=Path, help="cameras JSON: intrinsics and world_to_camera per image")
     p.add_argument(
-        "--calibration", required=True, type=Path, help="cameras JSON: intrinsics and world_to_camera per image"
+        "--transforms",
+        type=Path,
+        metavar="transforms.json",
+        help="instead of --image/--calibration: a nerfstudio / instant-ngp transforms.json (pinhole), all its frames",
     )
     p.add_argument("--top", type=positive_int, default=5, help="poses to write, best first (default: 5)")
     p.add_argument(
@@ -53,8 +56,9 @@ def add_parser(sub) -> None:
 
 def run(args) -> int:
     from shared.config.policy import load_policy_config, policy_path
+    from shared.errors import UserError
     from shared.files import atomic_write_json
-    from shared.grasp.calibration import load_observation
+    from shared.grasp.calibration import load_observation, load_transforms_observation
     from shared.grasp.model import load_grasp_model
     from shared.grasp.planning import grasps_json, plan_grasps
     from shared.nerf.run import default_device
@@ -62,7 +66,14 @@ def run(args) -> int:
 
     base = get_preset(args.preset).policy
     cfg = load_policy_config(args.policy_config, base) if args.policy_config else base
-    observation = load_observation(args.image, args.calibration)
+    if args.transforms is not None:
+        if args.image or args.calibration:
+            raise UserError("give --transforms or --image with --calibration, not both")
+        observation = load_transforms_observation(args.transforms)
+    elif args.image and args.calibration:
+        observation = load_observation(args.image, args.calibration)
+    else:
+        raise UserError("the views: --image (repeatable) with --calibration, or --transforms transforms.json")
     model, sidecar = load_grasp_model(args.grasp_model, default_device())
     language = _language(args, sidecar, observation)
     from shared.compilation import resolve

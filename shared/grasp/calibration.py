@@ -198,13 +198,31 @@ def load_observation(image_paths: Sequence[Path], calibration_path: Path) -> Obs
             f"image file names must be unique (calibration entries are matched by name): {', '.join(duplicates)}"
         )
     entries = load_calibration(calibration_path)
+    return observation_from(paths, entries, str(calibration_path))
+
+
+def load_transforms_observation(transforms_path: Path) -> Observation:
+    """Read calibrated views from a nerfstudio / instant-ngp transforms.json, all its frames in its
+    order (the conventions converted: shared/dataset/transforms_json.py)."""
+    from shared.dataset.transforms_json import read_transforms
+
+    frames = read_transforms(transforms_path)
+    entries = {f.image.name: CameraCalibration(f.image.name, f.width, f.height, f.K, f.world_to_camera) for f in frames}
+    if len(entries) != len(frames):
+        raise UserError(f"{transforms_path}: frames' image file names must be unique")
+    return observation_from([f.image for f in frames], entries, str(transforms_path))
+
+
+def observation_from(paths: Sequence[Path], entries: dict[str, CameraCalibration], source: str) -> Observation:
+    """The images at `paths`, each with its entry (by file name) from the calibration `source`."""
+    names = [p.name for p in paths]
     images: list[np.ndarray] = []
     Ks, extrinsics = [], []
     for path in paths:
         entry = entries.get(path.name)
         if entry is None:
             known = ", ".join(sorted(entries)) or "none"
-            raise UserError(f"{calibration_path} has no camera entry for image {path.name} (entries: {known})")
+            raise UserError(f"{source} has no camera entry for image {path.name} (entries: {known})")
         rgb = _read_rgb(path)
         h, w = rgb.shape[:2]
         if (w, h) != (entry.width, entry.height):

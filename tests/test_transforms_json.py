@@ -1,0 +1,115 @@
+"""Scenes to and from nerfstudio / instant-ngp `transforms.json`: the OpenGL camera axes and the
+half-pixel shift checked by projecting known points both ways and by back-projecting the exported
+depth of table pixels onto the table plane (z = 0); the reader's refusals are one line."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from shared.commands import main as fedgrasp
+from shared.dataset import DatasetReader
+from shared.dataset.transforms_json import read_transforms
+from shared.errors import UserError
+
+TABLE_ID = 255
+
+
+def export(datasets, tmp_path, scenario="prism-simple", scene=1):
+    from scenarios.cli import main as scenarios
+
+    out = tmp_path / "ns"
+    assert scenarios(["export", str(datasets[scenario]), "--scene", str(scene), "--out", str(out)]) == 0
+    return out, DatasetReader(datasets[scenario]).scene(scene).views
+
+
+def nerfstudio_pixel(meta: dict, frame: dict, world: np.ndarray) -> np.ndarray:
+    """Where nerfstudio's convention puts world points (N, 3): camera-to-world in OpenGL axes,
+    x = (u - cx) / fl_x, y = -(v - cy) / fl_y, looking along -z, pixel centres at +0.5."""
+    c2w = np.array(frame["transform_matrix"])
+    cam = (np.linalg.inv(c2w) @ np.c_[world, np.ones(len(world))].T).T[:, :3]
+    u = meta["fl_x"] * cam[:, 0] / -cam[:, 2] + meta["cx"]
+    v = -meta["fl_y"] * cam[:, 1] / -cam[:, 2] + meta["cy"]
+    return np.c_[u, v]
+
+
+def test_known_points_project_to_the_same_pixels_both_ways(datasets, tmp_path):
+    out, views = export(datasets, tmp_path)
+    meta = json.loads((out / "transforms.json").read_text())
+    assert meta["camera_model"] == "PINHOLE" and len(meta["frames"]) == len(views)
+    rng = np.random.default_rng(0)
+    world = rng.uniform([-0.2, -0.2, 0.0], [0.2, 0.2, 0.2], size=(50, 3))
+    for view, frame in zip(views, meta["frames"], strict=True):
+        cam = view.world_from_camera.inverse().matrix() @ np.c_[world, np.ones(len(world))].T
+        ours = (view.intrinsics.K @ cam[:3]).T
+        ours = ours[:, :2] / ours[:, 2:]
+        theirs = nerfstudio_pixel(meta, frame, world)
+        assert np.abs(theirs - (ours + 0.5)).max() < 1e-6  # the same point, half a pixel apart by convention
+    back = read_transforms(out / "transforms.json")  # and back: our K and extrinsics again
+    for view, frame in zip(views, back, strict=True):
+        assert np.abs(frame.K - view.intrinsics.K).max() < 1e-9
+        assert np.abs(frame.world_to_camera - view.world_from_camera.inverse().matrix()).max() < 1e-9
+        assert (frame.width, frame.height) == (view.intrinsics.width, view.intrinsics.height)
+
+
+def test_exported_depth_of_table_pixels_lands_on_the_table(datasets, tmp_path):
+    out, views = export(datasets, tmp_path)
+    meta = json.loads((out / "transforms.json").read_text())
+    for view, frame in zip(views, meta["frames"], strict=True):
+        rgb = cv2.cvtColor(cv2.imread(str(out / frame["file_path"])), cv2.COLOR_BGR2RGB)
+        assert np.array_equal(rgb, view.rgb)
+        units = cv2.imread(str(out / frame["depth_file_path"]), cv2.IMREAD_UNCHANGED)
+        i, j = np.nonzero(view.ids == TABLE_ID)
+        z = units[i, j].astype(np.float64) * meta["depth_unit_scale_factor"]
+        # nerfstudio's ray through pixel (i, j): its centre at (j + 0.5, i + 0.5), z-depth along -z
+        direction = np.c_[
+            (j + 0.5 - meta["cx"]) / meta["fl_x"], -(i + 0.5 - meta["cy"]) / meta["fl_y"], -np.ones(len(i))
+        ]
+        points = (np.array(frame["transform_matrix"]) @ np.c_[direction * z[:, None], np.ones(len(i))].T).T
+        assert np.abs(points[:, 2]).max() < 2e-3  # on z = 0, within the depth PNG's steps and edge pixels
+
+
+@pytest.mark.parametrize(
+    "change, words",
+    [
+        ({"camera_model": "OPENCV_FISHEYE"}, ["OPENCV_FISHEYE", "not a pinhole"]),
+        ({"k1": 0.1}, ["k1", "undistort"]),
+        ({"fl_x": None}, ["missing intrinsics", "fl_x"]),
+        ({"w": None}, ["missing intrinsics", "w and h"]),
+    ],
+)
+def test_a_camera_plan_cannot_take_is_one_line(datasets, tmp_path, capsys, change, words):
+    out, _ = export(datasets, tmp_path)
+    meta = json.loads((out / "transforms.json").read_text())
+    for key, value in change.items():
+        if value is None:
+            meta.pop(key)
+        else:
+            meta[key] = value
+    (out / "transforms.json").write_text(json.dumps(meta))
+    capsys.readouterr()
+    with pytest.raises(UserError) as e:
+        read_transforms(out / "transforms.json")
+    for word in words:
+        assert word in str(e.value)
+    code = fedgrasp(
+        ["plan", "--grasp-model", "m.safetensors", "--transforms", str(out / "transforms.json")]
+        + ["--out", str(tmp_path / "p.json")]
+    )
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and words[0] in err and not (tmp_path / "p.json").exists()
+
+
+def test_export_refuses_a_missing_scene_and_a_full_folder(datasets, tmp_path, capsys):
+    from scenarios.cli import main as scenarios
+
+    assert scenarios(["export", str(datasets["prism-simple"]), "--scene", "99", "--out", str(tmp_path / "x")]) == 2
+    assert "99" in capsys.readouterr().err and not (tmp_path / "x").exists()
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "keep.txt").write_text("mine")
+    assert scenarios(["export", str(datasets["prism-simple"]), "--out", str(tmp_path / "full")]) == 2
+    assert (tmp_path / "full" / "keep.txt").read_text() == "mine" and len(list((tmp_path / "full").iterdir())) == 1
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no half-written folder left
