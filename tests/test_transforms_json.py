@@ -69,7 +69,7 @@ def test_exported_depth_of_table_pixels_lands_on_the_table(datasets, tmp_path):
             (j + 0.5 - meta["cx"]) / meta["fl_x"], -(i + 0.5 - meta["cy"]) / meta["fl_y"], -np.ones(len(i))
         ]
         points = (np.array(frame["transform_matrix"]) @ np.c_[direction * z[:, None], np.ones(len(i))].T).T
-        assert np.abs(points[:, 2]).max() < 2e-3  # on z = 0, within the depth PNG's steps and edge pixels
+        assert np.abs(points[:, 2]).max() < 5e-4  # on z = 0 (measured: 0.05 mm at most; 5.8 mm half a pixel off)
 
 
 @pytest.mark.parametrize(
