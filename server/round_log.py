@@ -11,6 +11,7 @@ from pathlib import Path
 from flwr.app import ArrayRecord, MetricRecord
 
 from shared.checkpoint import save_checkpoint
+from shared.events import EventLog
 from shared.presets import Preset
 
 log = logging.getLogger("fedgrasp.server")
@@ -35,6 +36,7 @@ class RoundLog:
         self.eval_every, self.eval_data, self.views = eval_every, eval_data, views
         self.provenance = provenance  # where the initial ViT weights came from (shared.nerf.vit.weights_provenance)
         (run_dir / "rounds").mkdir(parents=True, exist_ok=True)
+        self.events = EventLog(run_dir, resumed_at=offset)  # TensorBoard, from the metrics lines
 
     def after_round(self, server_round: int, arrays: ArrayRecord) -> MetricRecord | None:
         global_round = server_round + self.offset
@@ -73,6 +75,7 @@ class RoundLog:
             f.write(json.dumps(line) + "\n")
             f.flush()
             os.fsync(f.fileno())
+        round_events(self.events, line)
         save_checkpoint(self.run_dir / "rounds" / f"round-{global_round:04d}", state, sidecar)
         log.info("round %d: checkpoint and metrics written", global_round)
         return MetricRecord({"round": global_round})
@@ -90,3 +93,20 @@ class RoundLog:
             for path in self.eval_data:
                 scores += evaluate_dataset(model, path, self.views, torch.device("cpu"), None)
         return summarise(scores, "not computed during federated training")
+
+
+def round_events(events: EventLog, line: dict) -> None:
+    """A round's metrics line as TensorBoard scalars: per site (by its site index, else node id) its
+    loss, example weight and whether it was accepted; per round the counts by status, bytes, seconds
+    and the novel-view scores when evaluated. Flushed: a watcher sees each round as it ends."""
+    at = int(line["round"])
+    statuses = [c["status"] for c in line["clients"]]
+    events.scalars(at, {f"sites/{s.replace(' ', '_')}": statuses.count(s) for s in set(statuses)}, prefix="round/")
+    for c in line["clients"]:
+        metrics = c.get("metrics", {})
+        name = f"site{metrics['site-index']}" if "site-index" in metrics else str(c["node"])
+        site = {"accepted": float(c["status"] == "accepted"), "weight": c.get("weight", 0)}
+        events.scalars(at, {**site, **{k: metrics[k] for k in ("loss", "train-seconds") if k in metrics}}, f"{name}/")
+    kept = ("round_seconds", "bytes_sent", "bytes_received", "nvs")
+    events.scalars(at, {k: line[k] for k in kept if k in line}, prefix="round/")
+    events.flush()

@@ -29,6 +29,7 @@ from tqdm import tqdm
 
 from shared.checkpoint import load_checkpoint, save_checkpoint
 from shared.errors import UserError
+from shared.events import EventLog
 from shared.rundir import latest_checkpoint, truncate_metrics
 
 log = logging.getLogger(__name__)
@@ -234,6 +235,7 @@ class TrainingRun:
         cfg = self.cfg
         window: list[dict[str, float]] = []
         bar = tqdm(total=cfg.total_steps, initial=self.step, desc=cfg.desc, unit="step", disable=None)
+        self.events = EventLog(self.run_dir, resumed_at=self.step)  # beside metrics.jsonl, from its lines
         try:
             with open(self.run_dir / "metrics.jsonl", "a") as metrics:
 
@@ -251,6 +253,7 @@ class TrainingRun:
             self.checkpoint(self.step)
         finally:
             bar.close()
+            self.events.close()
         return self.step
 
     def _after_step(self, at: int, window: list[dict[str, float]], metrics: Any, bar: tqdm) -> None:
@@ -265,7 +268,11 @@ class TrainingRun:
                 line.update(cfg.summarise(window))
             metrics.write(json.dumps(line) + "\n")
             metrics.flush()
+            self.events.scalars(at, line, prefix="train/", skip=("step",))
+            for i, group in enumerate(self.optimizer.param_groups):
+                self.events.scalars(at, {f"lr/group{i}": float(group["lr"])})
             bar.set_postfix({k: format(line[k], f) for k, f in cfg.postfix})
             window.clear()
         if at % cfg.checkpoint_every == 0 and at < cfg.total_steps:
             self.checkpoint(at)
+            self.events.flush()

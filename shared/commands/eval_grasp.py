@@ -74,13 +74,14 @@ def add_parser(sub) -> None:
 def run(args) -> int:
     from shared.errors import UserError
     from shared.evaluation.episode import evaluate_scenarios
-    from shared.evaluation.outcomes import save_evaluation
+    from shared.evaluation.outcomes import RunningRates, save_evaluation
 
     if args.language:
         return _language(args)
     if (args.grasp_model is None) == (args.baseline is None):
         raise UserError("give either --grasp-model or --baseline")
     factory, preset, settings = _model_planner(args) if args.baseline is None else _baseline_planner(args)
+    rates = RunningRates(args.out)
     result = evaluate_scenarios(
         args.scenarios,
         args.scenes,
@@ -92,7 +93,9 @@ def run(args) -> int:
         renderer=args.renderer,
         ycb_root=args.ycb_root,
         record_dir=args.record,
+        on_outcome=rates,
     )
+    rates.close()
     result["settings"] = {
         **settings,
         "preset": preset.name,

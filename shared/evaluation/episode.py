@@ -272,6 +272,7 @@ def evaluate_scenarios(
     progress: bool = True,
     on_episode: Callable[[int, EpisodeResult], None] | None = None,
     journal: EpisodeJournal | None = None,
+    on_outcome: Callable[[EpisodeOutcome], None] | None = None,
 ) -> dict[str, Any]:
     """Evaluate a planner on `scenes` test scenes per scenario (or `scenes[scenario]`), `repeats` times.
 
@@ -284,7 +285,8 @@ def evaluate_scenarios(
     with `scoring.mean_over_scenarios`; "episodes" holds every episode's per-object outcome record
     (`outcomes.EpisodeOutcome.to_record`), from which the rates were computed. `on_episode(repeat,
     result)` sees every episode played; a `journal`'s episodes are not played again, and those
-    played are added to it."""
+    played are added to it; `on_outcome` sees every episode's outcome in order, journalled or
+    played (e.g. `outcomes.RunningRates`)."""
     from tqdm import tqdm
 
     names = list(dict.fromkeys(scenarios))
@@ -304,7 +306,10 @@ def evaluate_scenarios(
 
     def played(cfg: EpisodeConfig, r: int) -> EpisodeOutcome:
         bar.update(1)
-        return _outcome(cfg, r, seed + r, episode, journal, on_episode)
+        outcome = _outcome(cfg, r, seed + r, episode, journal, on_episode)
+        if on_outcome is not None:
+            on_outcome(outcome)
+        return outcome
 
     try:
         per_scenario, episodes = _scenarios(configs, repeats, played)

@@ -216,3 +216,34 @@ def load_episodes(result_json: Path) -> list[EpisodeOutcome]:
         return [EpisodeOutcome.from_record(r) for r in read_outcomes(path)]
     except (KeyError, TypeError, ValueError) as e:
         raise UserError(f"{path}: not an episode outcome ({e})") from None
+
+
+def events_folder(out: Path) -> Path:
+    """Where an evaluation's TensorBoard events go: a folder named after its JSON (`X.json`: `X.events/`)."""
+    return out.with_name(out.stem + ".events")
+
+
+class RunningRates:
+    """An evaluation as it goes, in TensorBoard: per scenario, at its k-th episode, the strict and
+    with-recovery success over the objects seen so far (the same pooled rate the JSON ends with,
+    for one repeat). Every episode counts once: the folder's earlier events are purged."""
+
+    def __init__(self, out: Path) -> None:
+        from shared.events import EventLog
+
+        self.events = EventLog(events_folder(out))
+        self.seen: dict[str, list[int]] = {}  # scenario -> [episodes, objects, strict, with recovery]
+
+    def __call__(self, outcome: EpisodeOutcome) -> None:
+        n = len(outcome.objects)
+        counts = self.seen.setdefault(outcome.scenario, [0, 0, 0, 0])
+        counts[0] += 1
+        counts[1] += n
+        counts[2] += sum(o.strict(n) for o in outcome.objects)
+        counts[3] += sum(o.with_recovery(n) for o in outcome.objects)
+        rates = {"strict_success": counts[2] / max(1, counts[1]), "lifted_with_recovery": counts[3] / max(1, counts[1])}
+        self.events.scalars(counts[0], rates, prefix=f"eval/{outcome.scenario}/")
+        self.events.flush()
+
+    def close(self) -> None:
+        self.events.close()

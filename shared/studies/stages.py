@@ -174,7 +174,7 @@ def evaluate_baseline(setup: Setup, baseline: str, repeats: int, out: Path) -> d
 def _evaluate(setup: Setup, factory, repeats: int, out: Path, settings: dict) -> dict:
     from shared.evaluation.episode import evaluate_scenarios
     from shared.evaluation.journal import EpisodeJournal
-    from shared.evaluation.outcomes import save_evaluation
+    from shared.evaluation.outcomes import RunningRates, save_evaluation
 
     p = setup.preset
     scenes = {s: p.compare.scenes(s) for s in SCENARIOS}
@@ -183,6 +183,7 @@ def _evaluate(setup: Setup, factory, repeats: int, out: Path, settings: dict) ->
     # episodes finished before a kill are kept beside `out` and not played again
     played = {**settings, "width": width, "height": height, "seed": 0}
     journal = EpisodeJournal(out.with_name(out.name + ".episodes.jsonl"), played)
+    rates = RunningRates(out)  # TensorBoard, as it goes
     result = evaluate_scenarios(
         list(SCENARIOS),
         scenes,
@@ -193,7 +194,9 @@ def _evaluate(setup: Setup, factory, repeats: int, out: Path, settings: dict) ->
         height=height,
         ycb_root=setup.ycb_root,
         journal=journal,
+        on_outcome=rates,
     )
+    rates.close()
     result["settings"] = settings
     save_evaluation(out, result)  # the per-object outcomes beside `out`, for paired comparisons
     journal.remove()
