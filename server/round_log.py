@@ -69,7 +69,7 @@ class RoundLog:
             **({"secure": True} if info.get("secure") else {}),  # SecAgg+: the server saw only the sum
         }
         if self.eval_data and self.eval_every and server_round > 0 and global_round % self.eval_every == 0:
-            line["nvs"] = self._evaluate(state)
+            line["nvs"] = self._evaluate(state, global_round)
         # the line first, then the checkpoint (its sidecar last): a round whose sidecar exists has its line
         with open(self.run_dir / "metrics.jsonl", "a") as f:
             f.write(json.dumps(line) + "\n")
@@ -80,7 +80,7 @@ class RoundLog:
         log.info("round %d: checkpoint and metrics written", global_round)
         return MetricRecord({"round": global_round})
 
-    def _evaluate(self, state) -> dict:
+    def _evaluate(self, state, global_round: int) -> dict:
         import torch
 
         from shared.nerf.evaluate import evaluate_dataset, summarise
@@ -91,7 +91,8 @@ class RoundLog:
         scores = []
         with torch.no_grad():
             for path in self.eval_data:
-                scores += evaluate_dataset(model, path, self.views, torch.device("cpu"), None)
+                shown = lambda scenario, image: self.events.image(f"nvs/{scenario}", global_round, image)  # noqa: E731
+                scores += evaluate_dataset(model, path, self.views, torch.device("cpu"), None, on_first=shown)
         return summarise(scores, "not computed during federated training")
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 from test_nerf_training import tiny
 
@@ -87,3 +88,37 @@ def test_an_evaluation_shows_each_scenarios_running_rates(tmp_path):
     shown = read_scalars(events_folder(tmp_path / "pool-eval.json"))
     assert shown["eval/prism-simple/strict_success"] == [(1, 0.5), (2, 0.5)]
     assert shown["eval/prism-simple/lifted_with_recovery"] == [(1, 0.5), (2, 0.75)]
+
+
+def test_a_novel_view_evaluation_shows_its_first_render_beside_the_truth(tmp_path):
+    import torch
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from shared.nerf.evaluate import evaluate_dataset
+    from shared.nerf.model import MVNeRF
+    from shared.presets import get_preset
+
+    data = tmp_path / "test.mcap"
+    argv = ["render", "--scenario", "prism-simple", "--scenes", "1", "--test-views", "--no-demos", "--out", str(data)]
+    assert scenarios(argv) == 0
+    events, shown = EventLog(tmp_path / "run"), []
+    torch.manual_seed(0)
+
+    def first(scenario, image):
+        shown.append(image)
+        events.image(f"nvs/{scenario}", 3, image)
+
+    scores = evaluate_dataset(MVNeRF(get_preset("tiny").nerf), data, 1, torch.device("cpu"), None, on_first=first)
+    events.close()
+    assert len(scores) == 6 and len(shown) == 1  # six targets scored, one picture: render | depth | truth
+    h, w = 60, 80
+    assert shown[0].shape == (h, 3 * w, 3) and shown[0].dtype == np.uint8
+    from shared.dataset import DatasetReader
+
+    scene = DatasetReader(data).scene(0)
+    assert any(np.array_equal(shown[0][:, 2 * w :], v.rgb) for v in scene.views)  # the truth is a real view
+    accumulator = EventAccumulator(str(tmp_path / "run"), size_guidance={"images": 0})
+    accumulator.Reload()
+    assert accumulator.Tags()["images"] == ["nvs/prism-simple"]
+    (picture,) = accumulator.Images("nvs/prism-simple")
+    assert (picture.step, picture.width, picture.height) == (3, 3 * w, h)

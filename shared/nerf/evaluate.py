@@ -7,6 +7,7 @@ models from the one source view closest in direction to the target.
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -98,8 +99,17 @@ class ImageScore:
 
 
 def evaluate_dataset(
-    model: MVNeRF, path: Path, views: int, device: torch.device, png_dir: Path | None, lpips_model=None
+    model: MVNeRF,
+    path: Path,
+    views: int,
+    device: torch.device,
+    png_dir: Path | None,
+    lpips_model=None,
+    on_first: Callable[[str, np.ndarray], None] | None = None,
 ) -> list[ImageScore]:
+    """Every target view of every scene of a `--test-views` dataset rendered and scored; each render
+    beside its depth and the truth written to `png_dir` (if given); `on_first(scenario, image)` gets
+    that picture of the dataset's first target (e.g. for TensorBoard)."""
     reader = DatasetReader(path)
     if not reader.info.get("test_views"):
         raise UserError(f"{path} was not rendered with --test-views; evaluation needs the table 3.2 views")
@@ -129,9 +139,12 @@ def evaluate_dataset(
             scores.append(
                 ImageScore(scene.record["scenario"], i, t, psnr(rgb, truth), ssim(rgb.astype(np.float64), truth), lp)
             )
-            if png_dir is not None:
+            if png_dir is not None or (on_first is not None and len(scores) == 1):
                 png = side_by_side(rgb, depth, truth, s.near, s.far)
-                cv2.imwrite(str(png_dir / f"{scene.record['scenario']}-scene{i:03d}-view{t}.png"), png[..., ::-1])
+                if png_dir is not None:
+                    cv2.imwrite(str(png_dir / f"{scene.record['scenario']}-scene{i:03d}-view{t}.png"), png[..., ::-1])
+                if on_first is not None and len(scores) == 1:
+                    on_first(scene.record["scenario"], png)
     reader.close()
     return scores
 
