@@ -204,6 +204,7 @@ class LoopConfig:
     desc: str  # the progress bar's label
     postfix: tuple[tuple[str, str], ...] = (("loss", ".4f"),)  # (statistic, format) shown on the bar
     summarise: Callable[[list[dict[str, float]]], dict[str, float]] | None = None  # extra metrics per window
+    pictures: Callable[[], dict[str, Any]] | None = None  # TensorBoard images (tag -> HxWx3 uint8) at checkpoints
 
 
 class TrainingRun:
@@ -227,7 +228,13 @@ class TrainingRun:
     def checkpoint(self, at: int) -> Path:
         stem = self.run_dir / "checkpoints" / f"step-{at:07d}"
         save_optimizer(stem, self.optimizer, at)
-        return self.checkpointer.save(stem, at)
+        path = self.checkpointer.save(stem, at)
+        events = getattr(self, "events", None)
+        if self.cfg.pictures is not None and events is not None:
+            with torch.random.fork_rng():  # a picture draws no random number the training would have drawn
+                for tag, image in self.cfg.pictures().items():
+                    events.image(tag, at, image)
+        return path
 
     def run(self, loader: Callable[[int, int], DataLoader], step_fn: StepFn) -> int:
         """Train to the end: `loader(epoch, start_batch)` gives an epoch's batches from a batch on.

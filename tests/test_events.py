@@ -51,6 +51,11 @@ def test_a_resumed_training_shows_each_step_once_with_the_lines_values(scene_fil
     assert [s for s, _ in shown["train/loss"]] == [x["step"] for x in expected] == [1, 2, 3, 4, 5, 6]
     assert [v for _, v in shown["train/loss"]] == pytest.approx([x["loss"] for x in expected], rel=1e-6)
     assert [s for s, _ in shown["lr/group0"]] == [1, 2, 3, 4, 5, 6]
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    pictures = EventAccumulator(str(tmp_path / "run"), size_guidance={"images": 0})
+    pictures.Reload()  # a render of the first training view at each checkpoint (3, then 6 after the resume)
+    assert [e.step for e in pictures.Images("render/first_view")] == [3, 6]
 
 
 def round_line(at, loss):

@@ -8,7 +8,7 @@ Layout: `config.json` (resolved settings), `metrics.jsonl` (one line per logging
 from __future__ import annotations
 
 import logging
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import torch
@@ -110,7 +110,8 @@ def train_run(
     }
     checkpoints = _BackboneCheckpoints(model, sidecar, per_epoch, device)
     every = per_epoch if config.get("epoch_checkpoints") else cfg.checkpoint_every
-    run = TrainingRun(run_dir, _loop_config(cfg, total, per_epoch, every), optimizer, checkpoints)
+    loop = replace(_loop_config(cfg, total, per_epoch, every), pictures=lambda: _first_view(model, data[0], views))
+    run = TrainingRun(run_dir, loop, optimizer, checkpoints)
     if resume:
         run.resume()
     step_fn = step_function(model, optimizer, cfg, seed=seed, total_steps=total, device=device)
@@ -144,6 +145,31 @@ def _loop_config(cfg: TrainConfig, total: int, per_epoch: int, checkpoint_every:
         postfix=(("loss", ".4f"), ("psnr_fine", ".1f")),
         summarise=lambda w: _rays_per_second(w, rays),
     )
+
+
+def _first_view(model: MVNeRF, data: Path, views: int) -> dict:
+    """The first training scene's view 0 rendered from its first `views` views (itself included):
+    render | depth | truth, the picture TensorBoard shows at each checkpoint."""
+    from shared.dataset import DatasetReader
+    from shared.nerf.data import view_tensors
+    from shared.nerf.evaluate import render_view, side_by_side
+
+    device = next(model.parameters()).device
+    reader = DatasetReader(data)
+    try:
+        scene = reader.scene(0, views=list(range(views)))
+    finally:
+        reader.close()
+    t = {k: v.to(device) for k, v in view_tensors(scene.views).items()}
+    was_training = model.training
+    model.eval()  # batch norm's running statistics stay the training's
+    with torch.no_grad():
+        sources = model.encode(t["images"][None], t["K"][None], t["camera_from_world"][None])
+        h, w = scene.views[0].rgb.shape[:2]
+        rgb, depth = render_view(model, sources, t["K"][0], t["world_from_camera"][0], h, w)
+    model.train(was_training)
+    s = model.cfg.sampling
+    return {"render/first_view": side_by_side(rgb, depth, scene.views[0].rgb / 255.0, s.near, s.far)}
 
 
 def _rays_per_second(window: list[dict], rays_per_step: int) -> dict[str, float]:
