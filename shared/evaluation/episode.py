@@ -284,9 +284,8 @@ def evaluate_scenarios(
     "objects" and "attempts" are totals over all scenes and repeats; "mean" combines the scenarios
     with `scoring.mean_over_scenarios`; "episodes" holds every episode's per-object outcome record
     (`outcomes.EpisodeOutcome.to_record`), from which the rates were computed. `on_episode(repeat,
-    result)` sees every episode played; a `journal`'s episodes are not played again, and those
-    played are added to it; `on_outcome` sees every episode's outcome in order, journalled or
-    played (e.g. `outcomes.RunningRates`)."""
+    result)` sees every episode played, `on_outcome` every outcome (journalled too); a `journal`'s
+    episodes are not played again, and those played are added to it."""
     from tqdm import tqdm
 
     names = list(dict.fromkeys(scenarios))
@@ -297,19 +296,15 @@ def evaluate_scenarios(
     ycb = _shared_ycb(names, ycb_root)
     if record_dir is not None:
         Path(record_dir).mkdir(parents=True, exist_ok=True)
-    bar = tqdm(
-        total=sum(count.values()) * repeats, desc="grasp episodes", unit="episode", disable=None if progress else True
-    )
+    total, off = sum(count.values()) * repeats, None if progress else True
+    bar = tqdm(total=total, desc="grasp episodes", unit="episode", disable=off)
 
     def episode(cfg: EpisodeConfig, r: int) -> EpisodeResult:
         return _one_episode(cfg, planner_factory(seed + r), ycb, record_dir, r, seed + r, record_top)
 
     def played(cfg: EpisodeConfig, r: int) -> EpisodeOutcome:
         bar.update(1)
-        outcome = _outcome(cfg, r, seed + r, episode, journal, on_episode)
-        if on_outcome is not None:
-            on_outcome(outcome)
-        return outcome
+        return _outcome(cfg, r, seed + r, episode, journal, on_episode, on_outcome)
 
     try:
         per_scenario, episodes = _scenarios(configs, repeats, played)
@@ -364,17 +359,21 @@ def _outcome(
     play: Callable[[EpisodeConfig, int], EpisodeResult],
     journal: EpisodeJournal | None,
     on_episode: Callable[[int, EpisodeResult], None] | None,
+    on_outcome: Callable[[EpisodeOutcome], None] | None = None,
 ) -> EpisodeOutcome:
-    """The outcome of one episode: from the journal, else played (and journalled)."""
+    """The outcome of one episode: from the journal, else played (and journalled); shown to `on_outcome`."""
     key = (cfg.scenario, cfg.scene_index, repeat)
     if journal is not None and key in journal:
-        return journal.outcomes[key]
-    result = play(cfg, repeat)
-    outcome = outcome_of(result, cfg, repeat, planner_seed)
-    if journal is not None:
-        journal.add(outcome)
-    if on_episode is not None:
-        on_episode(repeat, result)
+        outcome = journal.outcomes[key]
+    else:
+        result = play(cfg, repeat)
+        outcome = outcome_of(result, cfg, repeat, planner_seed)
+        if journal is not None:
+            journal.add(outcome)
+        if on_episode is not None:
+            on_episode(repeat, result)
+    if on_outcome is not None:
+        on_outcome(outcome)
     return outcome
 
 
