@@ -57,8 +57,8 @@ def stop_group(proc: subprocess.Popen, grace: float = 20.0, helpers_grace: float
         except subprocess.TimeoutExpired:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
-        except ProcessLookupError:  # already gone
-            pass
+        except ProcessLookupError:  # already gone; its helpers may not be
+            proc.poll()
     deadline = time.monotonic() + helpers_grace
     while any(_running(pid) for pid in helpers) and time.monotonic() < deadline:
         time.sleep(0.05)

@@ -63,6 +63,18 @@ def test_hard_kill_leaves_no_superlink_or_proxy_serving(tmp_path, sig, code, wit
                 os.kill(pid, signal.SIGKILL)
 
 
+def sigterm_ends_the_server(server: subprocess.Popen, run: Path, port: int, when: str) -> None:
+    """SIGTERM ends `server` with 143 within 10 s, none of its processes left, its port free."""
+    children = {**servers_children(run), **descendants(server.pid)}
+    started = time.monotonic()
+    os.kill(server.pid, signal.SIGTERM)
+    assert server.wait(timeout=10) == 143 and time.monotonic() - started < 10
+    time.sleep(0.5)
+    left = {p: c.decode(errors="replace")[:80] for p, c in children.items() if alive(p)}
+    assert not left, f"still running after SIGTERM {when}: {left}"
+    assert port_free(port)
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(600)
 def test_sigterm_mid_round_ends_a_site_and_then_the_server_within_10_s(tmp_path):
@@ -84,14 +96,7 @@ def test_sigterm_mid_round_ends_a_site_and_then_the_server_within_10_s(tmp_path)
         time.sleep(0.5)
         assert not {p: c for p, c in below.items() if alive(p)}, "the site left processes running"
         run = tmp_path / "run"
-        children = {**servers_children(run), **descendants(server.pid)}
-        started = time.monotonic()
-        os.kill(server.pid, signal.SIGTERM)
-        assert server.wait(timeout=10) == 143 and time.monotonic() - started < 10
-        time.sleep(0.5)
-        left = {p: c.decode(errors="replace")[:80] for p, c in children.items() if alive(p)}
-        assert not left, f"still running after SIGTERM mid-round: {left}"
-        assert port_free(port)
+        sigterm_ends_the_server(server, run, port, "mid-round")
     finally:
         stop([server, *clients])
 
@@ -124,14 +129,7 @@ def test_sigterm_during_the_final_evaluation_ends_the_server_within_10_s(tmp_pat
                 break
         else:
             raise AssertionError(f"the server ended ({server.wait()}) before its final evaluation")
-        children = {**servers_children(run), **descendants(server.pid)}
-        started = time.monotonic()
-        os.kill(server.pid, signal.SIGTERM)
-        assert server.wait(timeout=10) == 143 and time.monotonic() - started < 10
-        time.sleep(0.5)
-        left = {p: c.decode(errors="replace")[:80] for p, c in children.items() if alive(p)}
-        assert not left, f"still running after SIGTERM in the final evaluation: {left}"
-        assert port_free(port)
+        sigterm_ends_the_server(server, run, port, "in the final evaluation")
         rounds = [json.loads(line)["round"] for line in (run / "metrics.jsonl").read_text().splitlines()]
         assert rounds == [0], "the evaluation had ended before the signal: this test did not test it"
     finally:
