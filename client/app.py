@@ -15,12 +15,12 @@ from typing import cast
 from flwr.app import ArrayRecord, ConfigRecord, Context, Message, MetricRecord, RecordDict
 from flwr.clientapp import ClientApp
 
+from client.faults import requested_mods
 from client.round import RoundRequest, Site
 from client.secure import is_secure, secure_aggregation_mod, secure_train
-from client.timing import process_started_at
-from shared.weights import packed_record
+from shared.federation.packing import packed_record
 
-app = ClientApp(mods=[secure_aggregation_mod])
+app = ClientApp(mods=[*requested_mods(), secure_aggregation_mod])  # the first: tests' faults only (client/faults.py)
 
 
 @app.train()
@@ -29,11 +29,11 @@ def train(msg: Message, context: Context) -> Message:
     form SecAgg+ uses, and the reply in its FitRes form, of which only the masked sum is seen."""
     if is_secure(msg):
         return secure_train(msg, context, run_round)
-    request = RoundRequest(
-        node=dict(context.node_config),
-        config=dict(cast(ConfigRecord, msg.content["config"])),
-        packed={k: v.numpy() for k, v in cast(ArrayRecord, msg.content["arrays"]).items()},
-        node_id=context.node_id,
+    request = RoundRequest.of(
+        dict(context.node_config),
+        dict(cast(ConfigRecord, msg.content["config"])),
+        {k: v.numpy() for k, v in cast(ArrayRecord, msg.content["arrays"]).items()},
+        context.node_id,
     )
     packed, metrics = run_round(request)
     return Message(
@@ -43,24 +43,13 @@ def train(msg: Message, context: Context) -> Message:
 
 def run_round(request: RoundRequest) -> tuple[dict, dict]:
     """The site's round (in its worker, or here): (its new packed weights, the metrics of its reply)."""
-    entered, start = time.time(), time.perf_counter()
-    node = request.node
-    if str(node.get("fault", "")) == "hang":  # test-only: a site that never answers
-        time.sleep(10**6)
-    worker = str(node.get("worker", ""))
+    start = time.perf_counter()
+    worker = request.node.worker
     if worker:
         from client.worker import call_worker
 
         reply = call_worker(worker, request)
     else:
         reply = Site().run(request)
-    metrics = {
-        **reply.metrics,
-        "worker": int(bool(worker)),
-        "client-seconds": time.perf_counter() - start,
-        # wall-clock stamps for the round-overhead breakdown (tests/bench/bench_federation.py)
-        "process-started-at": process_started_at(),
-        "entered-at": entered,
-        "left-at": time.time(),
-    }
+    metrics = {**reply.metrics, "worker": int(bool(worker)), "client-seconds": time.perf_counter() - start}
     return reply.packed, metrics

@@ -7,16 +7,18 @@ import os
 import shutil
 import sys
 import tempfile
+from dataclasses import replace
 from pathlib import Path
 
 from client.fab_guard import guard_folder
 from client.private_node import ISOLATE_CHOICES, open_private_node
 from client.supernode import join
 from client.worker import site_worker
-from shared.cli import ArgumentParser, add_offline, port_number, positive_int, run_command
-from shared.processes import exit_on_hangup
-from shared.scenario_names import SITE_SCENARIOS
-from shared.transport import FLOWER_POLLING, ClientTLS, require_secure, split_host_port
+from shared.base.cli import ArgumentParser, add_offline, non_negative_int, port_number, positive_int, run_command
+from shared.base.processes import exit_on_hangup
+from shared.config.scenario_names import SITE_SCENARIOS
+from shared.federation.settings import NodeSettings, config_args
+from shared.federation.transport import FLOWER_POLLING, ClientTLS, require_secure, split_host_port
 
 
 def build_parser() -> ArgumentParser:
@@ -27,7 +29,7 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of the site's scenes (default: 0)")
     p.add_argument(
         "--site-index",
-        type=int,
+        type=non_negative_int,
         metavar="N",
         help="this site's index in the federation: its training draws use a seed derived from the server's --seed "
         "and N (default: the server numbers the sites in the order of their node ids; give all sites one or none)",
@@ -72,8 +74,6 @@ def build_parser() -> ArgumentParser:
     )
     p.add_argument("--ycb-root", help="YCB objects (default: $FEDGRASP_YCB_ROOT, else the per-user cache)")
     add_allow_lists(p)
-    p.add_argument("--record-updates", type=Path, help=argparse.SUPPRESS)  # tests: keep a copy of every reply's weights
-    p.add_argument("--fault", choices=("nan", "hang"), help=argparse.SUPPRESS)  # tests: a site that misbehaves
     add_offline(p)
     return p
 
@@ -98,7 +98,7 @@ def add_allow_lists(p: argparse.ArgumentParser) -> None:
 
 
 def preset_list(text: str) -> tuple[str, ...]:
-    from shared.presets import PRESETS
+    from shared.config.presets import PRESETS
 
     names = tuple(n.strip() for n in text.split(",") if n.strip())
     bad = [n for n in names if n not in PRESETS]
@@ -117,7 +117,7 @@ def views_list(text: str) -> tuple[str, ...]:
 def serve(args) -> int:
     from scenarios.site_data import site_datasets
     from scenarios.ycb import resolve_ycb_root
-    from shared.scenario_names import site_scenarios
+    from shared.config.scenario_names import site_scenarios
 
     host, _ = split_host_port(args.superlink)
     tls = ClientTLS.from_args(args.tls_ca, args.site_key)
@@ -126,19 +126,19 @@ def serve(args) -> int:
     ycb_root = str(resolve_ycb_root(args.ycb_root)) if any(n.startswith("ycb") for n in names) else ""
     data_dir = args.data_dir.resolve()
     if args.preset:
-        from shared.presets import get_preset
+        from shared.config.presets import get_preset
 
         site_datasets(args.scenario, get_preset(args.preset), args.seed, data_dir, ycb_root or None)
-    node_config = f"scenario='{args.scenario}' data-dir='{data_dir}' seed={args.seed} ycb-root='{ycb_root}'"
-    node_config += f" allow-preset='{','.join(args.allow_preset)}' allow-views='{','.join(args.allow_views)}'"
-    if args.threads is not None:
-        node_config += f" threads={args.threads}"
-    if args.site_index is not None:
-        node_config += f" site-index={args.site_index}"
-    if args.record_updates:
-        node_config += f" record-updates='{args.record_updates.resolve()}'"
-    if args.fault:
-        node_config += f" fault='{args.fault}'"
+    node = NodeSettings(
+        scenario=args.scenario,
+        data_dir=str(data_dir),
+        seed=args.seed,
+        ycb_root=ycb_root,
+        allow_preset=tuple(args.allow_preset),
+        allow_views=tuple(args.allow_views),
+        threads=args.threads if args.threads is not None else 0,
+        site_index=args.site_index if args.site_index is not None else -1,
+    )
     bindir = Path(sys.executable).parent
     guard = Path(tempfile.mkdtemp(prefix="fedgrasp-fab-guard-"))
     # our flwr-clientapp first: it checks each FAB the server sends before Flower installs it (client/fab_guard.py)
@@ -151,7 +151,7 @@ def serve(args) -> int:
         "--superlink",
         args.superlink,
         "--node-config",
-        node_config,
+        "",
         "--port",
         str(args.port),
     ]
@@ -161,7 +161,7 @@ def serve(args) -> int:
         if private is not None:
             env = private.environment(env, args.port)
         with site_worker() as worker:  # trains the rounds here, in this process (client/worker.py)
-            argv[argv.index("--node-config") + 1] += f" worker='{worker}'"
+            argv[argv.index("--node-config") + 1] = config_args(replace(node, worker=worker).to_config())
             return join(argv, env, args.superlink, args.rejoin_wait, private.inside.pid if private else None)
     finally:
         if private is not None:

@@ -1,4 +1,4 @@
-"""The site's SuperNode in a private network (shared/private_net.py), so that its ClientAppIo port,
+"""The site's SuperNode in a private network (shared/base/private_net.py), so that its ClientAppIo port,
 which hands a ClientApp the global model and takes its update with no account check, is reachable
 by this site's own Flower processes only.
 
@@ -22,9 +22,9 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
-from shared.errors import UserError
-from shared.private_net import Unavailable, start_relay
-from shared.processes import stop_group, tied_to_parent
+from shared.base.errors import UserError
+from shared.base.private_net import Unavailable, start_relay
+from shared.base.processes import stop_group, tied_to_parent
 
 ISOLATE_CHOICES = ("auto", "yes", "no")
 PROXY_PORT = 3128  # inside the private network, where no other listener exists

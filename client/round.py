@@ -14,6 +14,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from shared.federation.settings import NodeSettings, RoundSettings
+
 if TYPE_CHECKING:
     from shared.nerf.site_round import SiteRounds
 
@@ -22,10 +24,17 @@ Metric = int | float  # what Flower's MetricRecord holds
 
 @dataclass
 class RoundRequest:
-    node: dict[str, Any]  # the SuperNode's node config (client/cli.py)
-    config: dict[str, Any]  # the server's round config (server/app.py; Flower's server-round)
-    packed: dict[str, np.ndarray]  # the global weights (shared.weights)
+    node: NodeSettings  # the SuperNode's node config (client/cli.py)
+    round: RoundSettings  # the server's round config (server/app.py; Flower's server-round)
+    packed: dict[str, np.ndarray]  # the global weights (shared.federation.packing)
     node_id: int = 0  # Flower's id of this SuperNode
+
+    @staticmethod
+    def of(node_config: dict[str, Any], round_config: dict[str, Any], packed: dict[str, np.ndarray], node_id: int):
+        """A request from the records Flower hands the ClientApp."""
+        return RoundRequest(
+            NodeSettings.from_config(node_config), RoundSettings.from_config(round_config), packed, node_id
+        )
 
 
 @dataclass
@@ -46,41 +55,34 @@ class Site:
         import torch
 
         from client.threads import site_threads
-        from shared.federation import site_sampling_seed
+        from shared.config.presets import get_preset
+        from shared.federation.file import site_sampling_seed
         from shared.nerf.site_round import SiteRounds
-        from shared.presets import get_preset
 
-        node, config = request.node, request.config
+        node, config = request.node, request.round
         start = time.perf_counter()
-        threads = site_threads(int(node.get("threads", 0)))
+        threads = site_threads(node.threads)
         torch.set_num_threads(threads)
-        allowed_presets = str(node.get("allow-preset", "")).split(",")
-        if str(config["preset"]) not in allowed_presets:  # the preset and views set this site's cost
-            raise ValueError(f"this site does not allow preset {str(config['preset'])[:40]!r} (--allow-preset)")
-        if str(config["views"]) not in str(node.get("allow-views", "")).split(","):
-            raise ValueError(f"this site does not allow {str(config['views'])[:8]} source views (--allow-views)")
-        preset = get_preset(str(config["preset"]))
+        if config.preset not in node.allow_preset:  # the preset and views set this site's cost
+            raise ValueError(f"this site does not allow preset {config.preset[:40]!r} (--allow-preset)")
+        if str(config.views) not in node.allow_views:
+            raise ValueError(f"this site does not allow {config.views} source views (--allow-views)")
+        preset = get_preset(config.preset)
         # this site's index: `client --site-index` if given, else the one the server assigned (server/app.py)
-        index = int(node["site-index"]) if "site-index" in node else int(config["site-index"])
-        seed = site_sampling_seed(int(config["seed"]), index)
-        global_round = int(config["server-round"]) + int(config["round-offset"])  # 1-based
+        index = node.site_index if node.site_index >= 0 else config.site_index
+        seed = site_sampling_seed(config.seed, index)
         self.rounds = self.rounds or SiteRounds()
         update = self.rounds.train(
             request.packed,
             preset,
             self.site_datasets(node, preset),
-            views=int(config["views"]),
+            views=config.views,
             seed=seed,
-            global_round=global_round,
-            rounds=int(config["rounds"]),
+            global_round=config.global_round,
+            rounds=config.rounds,
         )
         trained, state, result = time.time(), update.state, update.result
         step_seconds = result.data_seconds + result.compute_seconds
-        if str(node.get("fault", "")) == "nan":  # test-only: a site that sends non-finite weights
-            state = {k: v.clone().fill_(float("nan")) if v.is_floating_point() else v for k, v in state.items()}
-        if str(node.get("record-updates", "")):  # tests compare the server's average with what the sites sent
-            name = f"round-{global_round:04d}-{request.node_id}"
-            record_update(Path(str(node["record-updates"])), name, state, global_round, result.examples)
         metrics: dict[str, Metric] = {
             "num-examples": result.examples,
             "loss": result.loss,
@@ -95,20 +97,13 @@ class Site:
         }
         return RoundReply(update.layout.pack(state), metrics)
 
-    def site_datasets(self, node: dict[str, Any], preset: Any) -> list[Path]:
+    def site_datasets(self, node: NodeSettings, preset: Any) -> list[Path]:
         """The site's dataset files for `preset`, rendered on first use (scenarios.site_data)."""
         from scenarios.site_data import site_datasets
 
-        scenario, seed, data_dir = str(node["scenario"]), int(node.get("seed", 0)), Path(str(node["data-dir"]))
-        key = (scenario, preset.name, seed, str(data_dir))
+        key = (node.scenario, preset.name, node.seed, node.data_dir)
         if key not in self.datasets:
-            ycb_root = str(node.get("ycb-root", "")) or None
-            self.datasets[key] = site_datasets(scenario, preset, seed, data_dir, ycb_root)
+            self.datasets[key] = site_datasets(
+                node.scenario, preset, node.seed, Path(node.data_dir), node.ycb_root or None
+            )
         return self.datasets[key]
-
-
-def record_update(folder: Path, name: str, state, global_round: int, examples: int) -> None:
-    from shared.checkpoint import save_checkpoint
-
-    folder.mkdir(parents=True, exist_ok=True)
-    save_checkpoint(folder / name, state, {"round": global_round, "num-examples": examples})

@@ -47,7 +47,7 @@ def secure_train(msg: Message, context: Context, run_round: Callable[[RoundReque
     keys = str(fitins.config["packed-keys"]).split(",")
     packed = dict(zip(keys, parameters_to_ndarrays(fitins.parameters), strict=True))
     config: dict[str, Any] = {k: v for k, v in fitins.config.items() if k != "packed-keys"}
-    request = RoundRequest(node=dict(context.node_config), config=config, packed=packed, node_id=context.node_id)
+    request = RoundRequest.of(dict(context.node_config), config, packed, context.node_id)
     new, metrics = run_round(request)
     floats = [np.asarray(new[k]) for k in keys if np.issubdtype(new[k].dtype, np.floating)]
     for array in floats:

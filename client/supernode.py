@@ -8,9 +8,9 @@ import threading
 import time
 from typing import IO
 
-from shared.errors import UserError
-from shared.private_net import entering
-from shared.processes import stop_group, tied_to_parent
+from shared.base.errors import UserError
+from shared.base.private_net import entering
+from shared.base.processes import stop_group, tied_to_parent
 
 REJOIN_PAUSE = 5.0  # seconds between tries while the server refuses to activate this site
 NOT_ACTIVATED = (

@@ -26,9 +26,9 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-from shared.cli import ArgumentParser, run_command
-from shared.errors import UserError
-from shared.files import atomic_write_bytes
+from shared.base.cli import ArgumentParser, run_command
+from shared.base.errors import UserError
+from shared.base.files import atomic_write_bytes
 
 SITE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,62}$")
 LOOPBACK_NAMES = ("localhost", "127.0.0.1")
@@ -64,7 +64,7 @@ class Layout:
 
 
 def write_atomic(path: Path, data: bytes, private: bool) -> None:
-    """Write `data` to `path` in one step (shared.files); 0600 when `private`, else 0644."""
+    """Write `data` to `path` in one step (shared.base.files); 0600 when `private`, else 0644."""
     atomic_write_bytes(path, data, mode=0o600 if private else 0o644)
 
 

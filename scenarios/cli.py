@@ -6,14 +6,14 @@ import json
 import sys
 from pathlib import Path
 
-from scenarios.render import RenderJob, render_dataset
+from scenarios.dataset import RenderJob, render_dataset
 from scenarios.ycb import default_ycb_root
-from shared.cli import ArgumentParser, add_offline, positive_int, run_command
+from shared.base.cli import ArgumentParser, add_offline, positive_int, run_command
+from shared.base.errors import UserError
+from shared.base.network import offline
+from shared.config.presets import PRESETS, get_preset
+from shared.config.scenario_names import SCENARIOS
 from shared.dataset import DatasetReader
-from shared.errors import UserError
-from shared.network import offline
-from shared.presets import PRESETS, get_preset
-from shared.scenario_names import SCENARIOS
 
 INFO_KEYS = ("scenario", "preset", "seed", "scenes", "views_per_scene", "width", "height", "demos", "objects")
 

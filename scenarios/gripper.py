@@ -11,7 +11,7 @@ import numpy as np
 
 from scenarios.bullet import pybullet
 from scenarios.ycb import cache_dir
-from shared.files import atomic_write_text
+from shared.base.files import atomic_write_text
 from shared.geometry import Pose
 from shared.geometry.gripper import GripperConfig
 

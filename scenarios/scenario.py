@@ -12,11 +12,11 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from scenarios import prisms
-from shared.errors import UserError
+from shared.base.errors import UserError
+from shared.config.scenario_names import SCENARIOS as SCENARIO_NAMES
+from shared.config.scenario_names import check_scenario
 from shared.geometry import Pose
 from shared.geometry.transforms import axis_angle_to_quat, random_quaternion
-from shared.scenario_names import SCENARIOS as SCENARIO_NAMES
-from shared.scenario_names import check_scenario
 
 if TYPE_CHECKING:  # the world module loads PyBullet; commands that only list scenarios need not
     from scenarios.world import SceneObject, World

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from scenarios.render import RenderJob, render_dataset
-from shared.presets import Preset
-from shared.scenario_names import site_scenarios
+from scenarios.dataset import RenderJob, render_dataset
+from shared.config.presets import Preset
+from shared.config.scenario_names import site_scenarios
 
 
 def site_datasets(site: str, preset: Preset, seed: int, data_dir: Path, ycb_root: str | None = None) -> list[Path]:

@@ -14,7 +14,7 @@ import numpy as np
 from scenarios.bullet import EGLUnavailable, connect, pybullet, quiet_fd
 from scenarios.prisms import PrismSpec
 from scenarios.ycb import YcbLibrary
-from shared.errors import UserError
+from shared.base.errors import UserError
 from shared.geometry import Pose
 from shared.geometry.workspace import Workspace
 

@@ -20,9 +20,9 @@ import cv2
 import numpy as np
 
 from scenarios.prisms import PALETTE
-from shared.errors import UserError
-from shared.files import atomic_write_bytes
-from shared.network import offline
+from shared.base.errors import UserError
+from shared.base.files import atomic_write_bytes
+from shared.base.network import offline
 
 log = logging.getLogger(__name__)
 
@@ -61,7 +61,7 @@ def default_ycb_root() -> Path:
 def resolve_ycb_root(arg: str | os.PathLike | None = None, *, fetch: bool = True) -> Path:
     """`--ycb-root` if given, else $FEDGRASP_YCB_ROOT, else the per-user cache; must hold objects.
 
-    Where it holds none, and fetch is set and the machine is not offline (`shared.network`), the
+    Where it holds none, and fetch is set and the machine is not offline (`shared.base.network`), the
     pinned object set is downloaded into it first (`scenarios.fetch`, with a progress bar)."""
     root = Path(arg or os.environ.get(YCB_ROOT_ENV) or default_ycb_root()).expanduser()
     if _has_objects(root):

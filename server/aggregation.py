@@ -26,11 +26,11 @@ import numpy as np
 if TYPE_CHECKING:
     from flwr.app import Message
 
-    from shared.federation import Aggregation
+    from shared.federation.file import Aggregation
 
 
 class Aggregator:
-    """The federation file's aggregation settings (shared.federation.Aggregation), applied to a round."""
+    """The federation file's aggregation settings (shared.federation.file.Aggregation), applied to a round."""
 
     def __init__(self, settings: Aggregation):
         self.settings = settings

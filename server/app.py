@@ -22,9 +22,9 @@ from server.aggregation import Aggregator
 from server.grid import PollingGrid, objects_for
 from server.secure import SecureFedAvg, run_secure
 from server.validation import reply_problem, short, site_metrics
-from shared.federation import Aggregation
-from shared.processes import die_with_parent
-from shared.weights import Layout, array_record
+from shared.base.processes import die_with_parent
+from shared.federation.packing import Layout, array_record
+from shared.federation.settings import RoundSettings, RunSettings
 
 log = logging.getLogger("fedgrasp.server")
 app = ServerApp()
@@ -39,12 +39,12 @@ class CheckedFedAvg(FedAvg):
 
     Each site's message also carries its `site-index` (0, 1, ... in the order of the node ids first
     seen; a new node gets the next free one), from which the site derives its own sampling seed
-    (shared.federation.site_sampling_seed): two sites holding the same data train independently.
+    (shared.federation.file.site_sampling_seed): two sites holding the same data train independently.
     """
 
     def __init__(self, layout: Layout, aggregation: Aggregator, **kwargs):
         super().__init__(**kwargs)
-        self.layout = layout  # the model travels packed (shared.weights)
+        self.layout = layout  # the model travels packed (shared.federation.packing)
         self.aggregation = aggregation
         self.global_arrays: ArrayRecord | None = None
         self.rounds: dict[int, dict] = {}
@@ -136,23 +136,10 @@ class CheckedFedAvg(FedAvg):
         }, update
 
 
-def aggregation_settings(cfg) -> Aggregation:
-    """The federation file's aggregation settings, as `server` put them in the run config."""
-    return Aggregation(
-        method=str(cfg["aggregation"]),
-        weight_cap=float(cfg["weight-cap"]),
-        expected_examples=int(cfg["expected-examples"]),
-        screen_distance=float(cfg["screen-distance"]),
-        malicious_sites=int(cfg["malicious-sites"]),
-        trim_fraction=float(cfg["trim-fraction"]),
-        secure_aggregation=bool(cfg.get("secure-aggregation", False)),
-    )
-
-
-def build_strategy(cfg, settings: Aggregation, layout: Layout, state: dict, round_config: dict):
+def build_strategy(run: RunSettings, layout: Layout, state: dict, round_config: dict):
     """The plain path's checked FedAvg (or robust aggregator), or SecAgg+'s legacy FedAvg. After the
     start, a round needs only min-clients sites: a site that drops out does not stall the run."""
-    least = int(cfg["min-clients"])
+    least, settings = run.min_clients, run.aggregation_settings()
     if settings.secure_aggregation:
         return SecureFedAvg(
             layout,
@@ -185,72 +172,60 @@ def wait_for_sites(grid: Grid, expected: int, timeout: float) -> list[int]:
     return nodes
 
 
-def initial_state(cfg, preset) -> tuple[dict, dict]:
+def initial_state(run: RunSettings, preset) -> tuple[dict, dict]:
     """(the weights round 1 starts from, where their ViT came from): the checkpoint a resumed run
     continues from, else a new model (with the pretrained ViT when one was given)."""
-    from shared.checkpoint import load_checkpoint
-    from shared.nerf.run import build_model
+    from shared.engine.checkpoint import load_checkpoint
+    from shared.nerf.build import build_model
     from shared.nerf.vit import PROVENANCE_KEYS, weights_provenance
 
-    resume_from = str(cfg["resume-from"])
-    if resume_from:
-        state, sidecar = load_checkpoint(Path(resume_from))
+    if run.resume_from:
+        state, sidecar = load_checkpoint(Path(run.resume_from))
         return state, {k: sidecar.get(k) for k in PROVENANCE_KEYS}
-    vit_weights = str(cfg.get("vit-weights", ""))
-    model, report = build_model(preset, Path(vit_weights) if vit_weights else None, int(cfg["seed"]))
+    model, report = build_model(preset, Path(run.vit_weights) if run.vit_weights else None, run.seed)
     return model.state_dict(), weights_provenance(report)
 
 
 @app.main()
 def main(grid: Grid, context: Context) -> None:
     from server.round_log import RoundLog
-    from shared.files import atomic_write_json
-    from shared.presets import get_preset
+    from shared.base.files import atomic_write_json
+    from shared.config.presets import get_preset
 
     # Flower's SuperExec starts this process; a hard-killed `server` takes the SuperLink and the
     # SuperExec with it, and without this the ServerApp would be left running on its own
     die_with_parent()
-    cfg = context.run_config
-    run_dir = Path(str(cfg["run-dir"]))
-    preset = get_preset(str(cfg["preset"]))
-    offset = int(cfg["round-offset"])
-    rounds = int(cfg["rounds"])
-    state, provenance = initial_state(cfg, preset)
+    run = RunSettings.from_config(dict(context.run_config))
+    run_dir, preset, offset = Path(run.run_dir), get_preset(run.preset), run.round_offset
+    state, provenance = initial_state(run, preset)
     layout = Layout.of(state)
     # a reply with more objects than the packed model's chunks is not fetched (server/grid.py); SecAgg+'s
     # masked update is one record, so the same cap holds there
     cap = objects_for(layout.pack(state))
-    nodes = wait_for_sites(grid, int(cfg["clients"]), float(cfg["round-timeout"]))
-    settings = aggregation_settings(cfg)
-    round_config: dict[str, int | str] = {
-        "preset": preset.name,
-        "rounds": rounds,
-        "round-offset": offset,
-        "views": int(cfg["views"]),
-        "seed": int(cfg["seed"]),
-    }
-    strategy = build_strategy(cfg, settings, layout, state, round_config)
+    nodes = wait_for_sites(grid, run.clients, run.round_timeout)
+    round_config = RoundSettings(preset.name, run.rounds, offset, run.views, run.seed).shared_config()
+    strategy = build_strategy(run, layout, state, round_config)
     strategy.site_indices = {node: i for i, node in enumerate(sorted(nodes))}
     book = RoundLog(
         run_dir,
         preset,
         offset,
         strategy,
-        eval_every=int(cfg["eval-every"]),
-        eval_data=[Path(p) for p in str(cfg["eval-data"]).split(",") if p],
-        views=int(cfg["views"]),
+        eval_every=run.eval_every,
+        eval_data=[Path(p) for p in run.eval_data],
+        views=run.views,
         provenance=provenance,
     )
     if isinstance(strategy, SecureFedAvg):
         strategy.after_round = book.after_round
-        run_secure(PollingGrid(grid, max_objects=cap), context, strategy, rounds - offset, float(cfg["round-timeout"]))
+        run_secure(PollingGrid(grid, max_objects=cap), context, strategy, run.rounds - offset, run.round_timeout)
     else:
         strategy.start(
             grid=PollingGrid(grid, max_objects=cap),
             initial_arrays=array_record(layout, state),
-            num_rounds=rounds - offset,
-            timeout=float(cfg["round-timeout"]),
+            num_rounds=run.rounds - offset,
+            timeout=run.round_timeout,
             train_config=ConfigRecord(dict(round_config)),
             evaluate_fn=book.after_round,
         )
-    atomic_write_json(run_dir / "finished.json", {"rounds": rounds})
+    atomic_write_json(run_dir / "finished.json", {"rounds": run.rounds})

@@ -3,30 +3,22 @@ submit the federated mVNeRF run, wait for it to finish."""
 
 from __future__ import annotations
 
-import json
-import re
-import subprocess
 import sys
-import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from server.private_link import ISOLATE_CHOICES, open_private_link
-from server.proxy import MAX_BODY, check_proxy, secure_body_limit, start_proxy
-from server.superlink import check_port_free, flwr_env, list_runs, register_sites, start_superlink
-from shared.cli import ArgumentParser, port_number, positive_int, run_command, vit_weights_arg
-from shared.errors import UserError
-from shared.files import atomic_write_text
-from shared.private_net import entering
-from shared.processes import exit_on_hangup, stop_group, tied_to_parent
-from shared.transport import ServerTLS, dial_host, require_secure, spare_loopback_port
+from server.federated_run import LOOPBACK, Listening, serve_federation
+from server.private_link import ISOLATE_CHOICES
+from server.superlink import check_port_free
+from shared.base.cli import ArgumentParser, port_number, positive_int, run_command, vit_weights_arg
+from shared.base.errors import UserError
+from shared.base.files import atomic_write_text
+from shared.base.processes import exit_on_hangup
+from shared.federation.settings import RunSettings
+from shared.federation.transport import ServerTLS, require_secure
 
 if TYPE_CHECKING:
     from server.site_keys import SiteKey
-
-STARTED = re.compile(r"Successfully started run (\d+)")  # what `flwr run` prints
-APP_DIR = Path(__file__).resolve().parents[1]  # the repository: pyproject.toml names the apps
-LOOPBACK = "127.0.0.1"  # where the SuperLink listens, for the proxy and the server's own tools
 
 
 def build_parser() -> ArgumentParser:
@@ -128,17 +120,17 @@ def resumed_at(run_dir: Path) -> tuple[int, Path | None]:
     return point.round, point.checkpoint
 
 
-def resumed_settings(args) -> tuple[Path, dict]:
+def resumed_settings(args) -> tuple[Path, RunSettings]:
     """The run directory and settings of the run `--resume` names."""
     saved = args.resume / "federation.json"
     if not saved.is_file():
         raise UserError(f"--resume: {args.resume} holds no federated run (no federation.json)")
-    return args.resume, json.loads(saved.read_text())
+    return args.resume, RunSettings.from_json(saved.read_text())
 
 
-def new_settings(args) -> tuple[Path, dict]:
+def new_settings(args) -> tuple[Path, RunSettings]:
     """The run directory and settings of a new run from `--federation` and the options."""
-    from shared.federation import load_federation
+    from shared.federation.file import load_federation
 
     if args.federation is None:
         raise UserError("give --federation FILE (or --resume DIR)")
@@ -146,149 +138,32 @@ def new_settings(args) -> tuple[Path, dict]:
     if (args.run_dir / "federation.json").exists():
         raise UserError(f"{args.run_dir} already holds a federated run; use --resume {args.run_dir} or a new --run-dir")
     if args.vit_weights is not None:  # fail here, not later inside the ServerApp
-        from shared.nerf.run import check_vit_weights
-        from shared.presets import get_preset
+        from shared.config.presets import get_preset
+        from shared.nerf.build import check_vit_weights
 
         check_vit_weights(get_preset(fed.preset), args.vit_weights)
-    return args.run_dir, {
-        "name": fed.name,
-        "preset": fed.preset,
-        "rounds": fed.rounds,
-        "clients": fed.clients,
-        "min-clients": fed.min_clients,
-        "round-timeout": float(fed.round_timeout),
-        "eval-every": fed.eval_every,
-        "eval-data": ",".join(str(p.resolve()) for p in args.eval_data),
-        "views": args.views,
-        "seed": args.seed,
-        "vit-weights": str(args.vit_weights.resolve()) if args.vit_weights else "",
-        "aggregation": fed.aggregation.method,
-        "weight-cap": float(fed.aggregation.weight_cap),
-        "expected-examples": fed.aggregation.expected_examples,
-        "screen-distance": float(fed.aggregation.screen_distance),
-        "malicious-sites": fed.aggregation.malicious_sites,
-        "trim-fraction": float(fed.aggregation.trim_fraction),
-        "secure-aggregation": fed.aggregation.secure_aggregation,
-    }
-
-
-def app_dir(run_dir: Path) -> Path:
-    """What `flwr run` packs into the FAB: the project's pyproject.toml alone (it names the apps and
-    their config). The apps' code is the fedgrasp installed beside each process, so the sites run
-    their own ClientApp, not a copy the server sent; and packing takes milliseconds, where walking the
-    checkout (its .venv included) took 3.4 s."""
-    folder = run_dir / "flwr-app"
-    folder.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(folder / "pyproject.toml", (APP_DIR / "pyproject.toml").read_text())
-    return folder
-
-
-def submit_and_wait(
-    env: dict[str, str], run_config: dict, run_dir: Path, inside: int | None = None
-) -> tuple[str | None, int]:
-    """Submit the run to the SuperLink (`flwr run`, its log relayed; in the private network of process
-    `inside`) and wait for it to end: its final status ("finished:completed" once the ServerApp wrote
-    finished.json; else as the SuperLink has it)."""
-    (run_dir / "finished.json").unlink(missing_ok=True)
-    overrides = " ".join(f"{k}={json.dumps(v)}" for k, v in run_config.items())
-    flwr = Path(sys.executable).parent / "flwr"
-    command = [str(flwr), "run", str(app_dir(run_dir)), "local", "--stream", "--run-config", overrides]
-    run_id, code = relay_run(command, env, inside)
-    if code == 0 and (run_dir / "finished.json").is_file():
-        return "finished:completed", code
-    status, deadline = None, time.monotonic() + 60
-    while run_id is not None and time.monotonic() < deadline:
-        status = list_runs(env, inside).get(run_id)
-        if status is not None and status.startswith("finished"):
-            break
-        time.sleep(1)
-    return status, code
-
-
-def relay_run(command: list[str], env: dict[str, str], inside: int | None = None) -> tuple[str | None, int]:
-    """Run `flwr run`, copying its output to ours: (the run id it started, its exit code). Whatever
-    ends the relay (SIGTERM's SystemExit included) stops the child first: `Popen.__exit__` would wait
-    for a child that only ends with the run."""
-    run_id = None
-    proc = subprocess.Popen(
-        command,
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-        start_new_session=True,
-        **tied_to_parent(entering(inside) if inside is not None else None),
+    return args.run_dir, RunSettings.of(
+        fed,
+        eval_data=tuple(str(p.resolve()) for p in args.eval_data),
+        views=args.views,
+        seed=args.seed,
+        vit_weights=str(args.vit_weights.resolve()) if args.vit_weights else "",
     )
-    try:
-        assert proc.stdout is not None
-        for line in proc.stdout:
-            sys.stdout.write(line)
-            sys.stdout.flush()
-            found = STARTED.search(line)
-            run_id = run_id or (found.group(1) if found else None)
-        proc.wait()
-    finally:
-        stop_group(proc, grace=5.0)
-        if proc.stdout is not None:
-            proc.stdout.close()
-    return run_id, proc.returncode
-
-
-def body_limit(settings: dict) -> str:
-    """The proxy's body cap: a 5 MiB chunk's, or under SecAgg+ the masked update's (one record)."""
-    if not settings.get("secure-aggregation"):
-        return MAX_BODY
-    from shared.nerf.run import build_model
-    from shared.presets import get_preset
-
-    model, _ = build_model(get_preset(str(settings["preset"])), None, 0)
-    return secure_body_limit(sum(p.numel() for p in model.state_dict().values() if p.is_floating_point()))
 
 
 def serve(args) -> int:
     run_dir, settings = resumed_settings(args) if args.resume is not None else new_settings(args)
-    tls, keys = transport(args, run_dir, int(settings["clients"]))  # checked before anything is written
+    tls, keys = transport(args, run_dir, settings.clients)  # checked before anything is written
     check_port_free(args.host, args.port)
     if args.resume is None:
         run_dir.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(run_dir / "federation.json", json.dumps(settings, indent=2))
+        atomic_write_text(run_dir / "federation.json", settings.to_json())
     offset, checkpoint = resumed_at(run_dir) if args.resume is not None else (0, None)
-    if offset >= settings["rounds"]:
+    if offset >= settings.rounds:
         print(f"server: {run_dir} already finished {offset} rounds", file=sys.stderr)
         return 0
-    run_config = {k: v for k, v in settings.items() if k != "name"}
-    run_config.update(
-        {
-            "run-dir": str(run_dir.resolve()),
-            "round-offset": offset,
-            "resume-from": str(checkpoint.resolve()) if checkpoint else "",
-        }
-    )
-    # the SuperLink on a loopback port (of a private network where the system allows one); the
-    # sites' port is the proxy's, opened once the keys are in
-    link_port = spare_loopback_port()
-    env = flwr_env(run_dir, LOOPBACK, link_port, tls)
-    private = open_private_link(run_dir, link_port, args.isolate)
-    inside = private.pid if private else None
-    children: list[subprocess.Popen] = []
-    try:
-        children.append(start_superlink(run_dir, LOOPBACK, link_port, tls, env, inside))
-        if tls is not None:
-            register_sites(run_dir, keys, env, inside)
-        upstream = private.socket if private else link_port
-        children.append(start_proxy(run_dir, args.host, args.port, upstream, tls, body_limit(settings)))
-        check_proxy(dial_host(args.host), args.port, tls)
-        status, code = submit_and_wait(env, run_config, run_dir, inside)
-        if status != "finished:completed":
-            print(f"server: the run ended as {status!r} (flwr run exited {code})", file=sys.stderr)
-            return 1
-        print(f"server: {settings['rounds']} rounds completed; checkpoints in {run_dir / 'rounds'}", file=sys.stderr)
-        return 0
-    finally:
-        for child in reversed(children):
-            stop_group(child)
-        if private:
-            private.close()
+    submitted = settings.submission(str(run_dir.resolve()), offset, str(checkpoint.resolve()) if checkpoint else "")
+    return serve_federation(run_dir, submitted, Listening(args.host, args.port, tls, keys, args.isolate))
 
 
 def main(argv: list[str] | None = None) -> int:

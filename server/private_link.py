@@ -1,4 +1,4 @@
-"""The SuperLink in a private network (shared/private_net.py): nginx reaches its Fleet API through a
+"""The SuperLink in a private network (shared/base/private_net.py): nginx reaches its Fleet API through a
 Unix socket, the server's own Flower tools enter the network, and nobody else reaches it at all.
 
 Where the kernel does not let this user create the network (e.g. a container without user
@@ -18,9 +18,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from server.proxy import worker_user
-from shared.errors import UserError
-from shared.private_net import Unavailable, start_relay
-from shared.processes import stop_group, tied_to_parent
+from shared.base.errors import UserError
+from shared.base.private_net import Unavailable, start_relay
+from shared.base.processes import stop_group, tied_to_parent
 
 ISOLATE_CHOICES = ("auto", "yes", "no")
 

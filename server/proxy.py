@@ -28,10 +28,10 @@ import sys
 import time
 from pathlib import Path
 
-from shared.errors import UserError
-from shared.files import atomic_write_text
-from shared.processes import owns_listener, stop_group, tied_to_parent
-from shared.transport import ServerTLS, cert_names, dial_host, load_certificate
+from shared.base.errors import UserError
+from shared.base.files import atomic_write_text
+from shared.base.processes import owns_listener, stop_group, tied_to_parent
+from shared.federation.transport import ServerTLS, cert_names, dial_host, load_certificate
 
 UPSTREAM_HOST = "127.0.0.1"
 DENIED = "X-Fedgrasp-Proxy"  # the header nginx adds to its own refusals (never on the SuperLink's replies)

@@ -17,8 +17,8 @@ import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from shared.errors import UserError
-from shared.files import atomic_write_text
+from shared.base.errors import UserError
+from shared.base.files import atomic_write_text
 
 log = logging.getLogger("fedgrasp.server")
 
@@ -36,7 +36,7 @@ def checkpoint_problem(sidecar: Path) -> str | None:
     """Why the checkpoint of `sidecar` (round-NNNN.json) cannot be resumed from (None if it can)."""
     import torch
 
-    from shared.checkpoint import load_checkpoint
+    from shared.engine.checkpoint import load_checkpoint
 
     try:
         tensors, meta = load_checkpoint(sidecar.with_suffix(".safetensors"))

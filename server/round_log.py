@@ -10,9 +10,9 @@ from pathlib import Path
 
 from flwr.app import ArrayRecord, MetricRecord
 
-from shared.checkpoint import save_checkpoint
-from shared.events import EventLog
-from shared.presets import Preset
+from shared.config.presets import Preset
+from shared.engine.checkpoint import save_checkpoint
+from shared.engine.events import EventLog
 
 log = logging.getLogger("fedgrasp.server")
 

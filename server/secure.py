@@ -33,7 +33,7 @@ from flwr.common import FitIns, Parameters, ndarrays_to_parameters, parameters_t
 from flwr.server.strategy import FedAvg as LegacyFedAvg
 
 from server.validation import metrics_problem, short, site_metrics
-from shared.weights import Layout, packed_record
+from shared.federation.packing import Layout, packed_record
 
 log = logging.getLogger(__name__)
 CLIP_RANGE = (

@@ -16,8 +16,8 @@ from pathlib import Path
 
 from cryptography.hazmat.primitives import serialization
 
-from shared.errors import UserError
-from shared.transport import load_site_public_key
+from shared.base.errors import UserError
+from shared.federation.transport import load_site_public_key
 
 
 @dataclass(frozen=True)

@@ -13,10 +13,10 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from shared.errors import UserError
-from shared.private_net import entering
-from shared.processes import owns_listener, stop_group, tied_to_parent
-from shared.transport import FLOWER_POLLING, ServerTLS, dial_host
+from shared.base.errors import UserError
+from shared.base.private_net import entering
+from shared.base.processes import owns_listener, stop_group, tied_to_parent
+from shared.federation.transport import FLOWER_POLLING, ServerTLS, dial_host
 
 if TYPE_CHECKING:
     from server.site_keys import SiteKey
@@ -74,7 +74,7 @@ def flwr_env(run_dir: Path, dial: str, port: int, tls: ServerTLS | None) -> dict
 
 def list_runs(env: dict[str, str], inside: int | None = None) -> dict[str, str]:
     """Run id -> status of every run the SuperLink knows (its database outlives restarts); `inside`:
-    the process whose private network the SuperLink is in (shared/private_net.py)."""
+    the process whose private network the SuperLink is in (shared/base/private_net.py)."""
     out = subprocess.run(
         [str(Path(sys.executable).with_name("flwr")), "ls", "local", "--format", "json"],
         capture_output=True,

@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 if TYPE_CHECKING:
-    from shared.weights import Layout
+    from shared.federation.packing import Layout
 
 REQUIRED_METRICS = ("num-examples", "loss")
 # what a site's reply may report (client/round.py, client/app.py); the round log keeps these alone,

@@ -10,7 +10,7 @@ import json
 import re
 from pathlib import Path
 
-from shared.scenario_names import SCENARIOS
+from shared.config.scenario_names import SCENARIOS
 from shared.studies.reference import TABLES
 
 NVS = {"psnr": 2, "ssim": 3, "lpips": 3}

@@ -50,3 +50,16 @@ def test_the_checker_sees_a_long_function(tmp_path):
     path.write_text(f"def f():\n{body}\n")
     (fn,) = _functions(path)
     assert fn.end_lineno - fn.lineno + 1 > MAX_FUNCTION_LINES
+
+
+def test_every_module_of_shared_lives_in_a_folder_the_layers_name():
+    """A module directly in shared/ would fall under no contract; a folder not in the layers list neither."""
+    import tomllib
+
+    contracts = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["importlinter"]["contracts"]
+    (layers,) = [c for c in contracts if c["type"] == "layers"]
+    named = {m.strip() for row in layers["layers"] for m in row.replace("|", ":").split(":")}
+    assert sorted(p.name for p in (ROOT / "shared").glob("*.py")) == ["__init__.py"]
+    folders = {f"shared.{p.parent.name}" for p in (ROOT / "shared").glob("*/__init__.py")}
+    assert folders <= named, sorted(folders - named)
+    assert {"scenarios", "server", "client", "deploy"} <= named

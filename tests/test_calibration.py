@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from shared.errors import UserError
+from shared.base.errors import UserError
 from shared.geometry.camera import CameraIntrinsics, look_at
 from shared.grasp.calibration import (
     CameraCalibration,

@@ -7,7 +7,7 @@ import pytest
 import torch
 from tiny_clip import write_tiny_clip
 
-from shared.errors import UserError
+from shared.base.errors import UserError
 from shared.language.clip import GRID, load_clip, patch_centres, sample_grid, tile
 
 

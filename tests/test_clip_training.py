@@ -13,13 +13,13 @@ from safetensors.numpy import load_file
 from tiny_clip import write_tiny_clip
 
 from shared.commands import main as fedgrasp
+from shared.config.presets import get_preset
 from shared.grasp.data import MAX_OTHERS, GraspSampleDataset
 from shared.grasp.language import LanguageInputs, project, tcp_image_vectors
 from shared.grasp.model import load_grasp_model
 from shared.language.clip import load_clip
 from shared.nerf.checkpoints import save_backbone
 from shared.nerf.model import MVNeRF
-from shared.presets import get_preset
 
 
 @pytest.fixture(scope="module")

@@ -9,8 +9,8 @@ from report_check import check_intervals, check_report
 from timm_checkpoint import write_timm_checkpoint
 
 from shared.commands import main as fedgrasp
-from shared.scenario_names import SCENARIOS
-from shared.studies.federated_report import BASELINE_LABELS
+from shared.config.scenario_names import SCENARIOS
+from shared.studies.comparison.compare_report import BASELINE_LABELS
 from shared.studies.reference import BACKBONES, TABLES
 
 

@@ -10,16 +10,16 @@ from pathlib import Path
 import pytest
 import torch
 
-from shared import compilation
+from shared.base.host_memory import ENV_OFF, keep_freed_memory
 from shared.config.policy import PolicyConfig
+from shared.config.presets import get_preset
+from shared.engine import compilation
 from shared.geometry.workspace import Workspace
 from shared.grasp.model import GraspValueModel, observation_value_fn
 from shared.grasp.policy import optimise
 from shared.grasp.poses import uniform_poses
-from shared.host_memory import ENV_OFF, keep_freed_memory
 from shared.nerf.activations import EAGER, FROM_OUTPUTS, activations_of, use_activations
 from shared.nerf.model import MVNeRF
-from shared.presets import get_preset
 
 
 def test_activation_forms_agree():
@@ -86,7 +86,7 @@ def test_keep_freed_memory(monkeypatch):
 
 def test_resolve_modes(monkeypatch, caplog):
     assert compilation.resolve("off", "cpu") is False
-    assert compilation.resolve("auto", "cpu") is False  # measured no faster on CPU (shared.compilation)
+    assert compilation.resolve("auto", "cpu") is False  # measured no faster on CPU (shared.engine.compilation)
     assert compilation.resolve("off", "cuda") is False
     if compilation.missing_toolchain() is None:
         assert compilation.resolve("on", "cpu") is True

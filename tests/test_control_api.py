@@ -15,9 +15,9 @@ import pytest
 
 from server.proxy import DENIED, SIGNED, check_proxy, fleet_routes, nginx_conf, post, start_proxy
 from server.superlink import flwr_env, start_superlink
-from shared.errors import UserError
-from shared.processes import listening_inodes, owns_listener, stop_group
-from shared.transport import ServerTLS, spare_loopback_port
+from shared.base.errors import UserError
+from shared.base.processes import listening_inodes, owns_listener, stop_group
+from shared.federation.transport import ServerTLS, spare_loopback_port
 
 REPO = Path(__file__).resolve().parents[1]
 CONTROL = ["/v1/control/list-runs", "/v1/control/start-run"]
@@ -189,16 +189,17 @@ def test_control_api_missing_nginx_is_one_line(monkeypatch, tmp_path):
 
 
 def test_control_api_body_cap_fits_a_chunk_or_under_secagg_the_masked_update():
-    from server.cli import body_limit
+    from server.federated_run import body_limit
     from server.proxy import MAX_BODY, secure_body_limit
+    from shared.federation.settings import RunSettings
 
     assert MAX_BODY == "11m" and secure_body_limit(1000) == MAX_BODY  # one 5 MiB chunk, twice, and slack
     assert secure_body_limit(87_300_000) == f"{-(-(8 * 87_300_000 + 2 * 2**20) // 2**20)}m"  # paper: ~668 MiB
-    assert body_limit({"secure-aggregation": False}) == MAX_BODY
-    from shared.nerf.run import build_model
-    from shared.presets import get_preset
+    assert body_limit(RunSettings(secure_aggregation=False)) == MAX_BODY
+    from shared.config.presets import get_preset
+    from shared.nerf.build import build_model
 
     model, _ = build_model(get_preset("tiny"), None, 0)
     floats = sum(p.numel() for p in model.state_dict().values() if p.is_floating_point())
-    assert body_limit({"secure-aggregation": True, "preset": "tiny"}) == secure_body_limit(floats)
+    assert body_limit(RunSettings(preset="tiny", secure_aggregation=True)) == secure_body_limit(floats)
     assert "client_max_body_size 700m;" in nginx_conf(Path("/srv/p"), "0.0.0.0", 9092, 40000, None, "700m")

@@ -2,7 +2,7 @@
 
 import pytest
 
-from shared.studies.curves import checkpoint_at
+from shared.studies.comparison.learning_curves import checkpoint_at
 
 
 def test_the_checkpoint_nearest_a_fraction_of_the_last_step(tmp_path):

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
+from shared.base.errors import UserError
 from shared.dataset import (
     CameraView,
     DatasetReader,
@@ -16,7 +17,6 @@ from shared.dataset import (
 )
 from shared.dataset import format as fmt
 from shared.dataset.writer import encode_scene
-from shared.errors import UserError
 from shared.geometry import CameraIntrinsics, Pose, spherical_camera_pose
 from shared.geometry.transforms import random_quaternion
 

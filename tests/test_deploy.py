@@ -15,8 +15,8 @@ from cryptography.hazmat.primitives.asymmetric import ec
 
 from client.supernode import NOT_ACTIVATED, refusal
 from server.site_keys import load_site_keys
-from shared.errors import UserError
-from shared.transport import (
+from shared.base.errors import UserError
+from shared.federation.transport import (
     ClientTLS,
     ServerTLS,
     is_loopback,
@@ -251,7 +251,7 @@ def test_an_untrusted_certificate_is_not_retried(tmp_path):
 def test_a_private_key_readable_by_others_warns(tls, tmp_path, capsys):
     import shutil
 
-    from shared.transport import load_site_private_key
+    from shared.federation.transport import load_site_private_key
 
     key = tmp_path / "lab-a.key"
     shutil.copy(tls / "sites" / "lab-a.key", key)
@@ -266,7 +266,7 @@ def test_a_private_key_readable_by_others_warns(tls, tmp_path, capsys):
 def test_an_expired_or_future_certificate_is_named_as_such(tls):
     import datetime
 
-    from shared.transport import load_certificate
+    from shared.federation.transport import load_certificate
 
     cert = load_certificate(tls / "server.pem", "--tls-cert")
     later = cert.not_valid_after_utc + datetime.timedelta(days=1)

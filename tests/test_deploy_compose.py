@@ -15,8 +15,8 @@ import yaml
 
 from client.cli import build_parser as client_parser
 from server.cli import build_parser as server_parser
-from shared.federation import SITE_SCENARIOS, load_federation
-from shared.transport import ClientTLS, ServerTLS, split_host_port
+from shared.federation.file import SITE_SCENARIOS, load_federation
+from shared.federation.transport import ClientTLS, ServerTLS, split_host_port
 
 REPO = Path(__file__).resolve().parents[1]
 DEPLOY = REPO / "deploy"

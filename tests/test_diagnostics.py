@@ -13,16 +13,20 @@ from test_episode import block_scene
 from scenarios.cli import main as scenarios_main
 from shared.commands import main as fedgrasp
 from shared.config.policy import PolicyConfig
-from shared.evaluation.diagnostics import DemonstrationStartPlanner, InspectingPlanner, distance_to_nearest_object
+from shared.config.presets import get_preset
 from shared.evaluation.episode import play_episode
+from shared.evaluation.inspecting_planner import (
+    DemonstrationStartPlanner,
+    InspectingPlanner,
+    distance_to_nearest_object,
+)
 from shared.geometry import Pose
 from shared.geometry.transforms import axis_angle_to_quat, quat_multiply
 from shared.geometry.workspace import Workspace
-from shared.grasp.diagnostics import _one_demonstration, grasp_angle
+from shared.grasp.held_out_value import _one_demonstration, grasp_angle
 from shared.grasp.model import GraspValueModel
 from shared.nerf.checkpoints import save_backbone
 from shared.nerf.model import MVNeRF
-from shared.presets import get_preset
 
 DEMO = Pose(np.array([0.05, -0.02, 0.06]), axis_angle_to_quat([1.0, 0.0, 0.0], math.pi))
 POLICY = PolicyConfig(candidates=1, batch=1, steps=60, lr_t=0.01, decay_t=0.97, lr_r=0.05, decay_r=0.97)

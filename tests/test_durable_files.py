@@ -6,7 +6,7 @@ import os
 
 import numpy as np
 
-from shared import files
+from shared.base import files
 
 
 def test_atomic_writes_sync_the_file_then_the_folder(tmp_path, monkeypatch):

@@ -8,11 +8,11 @@ import pytest
 from mcap.reader import make_reader
 
 from scenarios.demonstrations import prism_candidates
-from scenarios.generate import scene_rng
 from scenarios.grasping import GraspSettings
 from scenarios.prisms import PrismSpec, centred, shape_parts
-from scenarios.rendering import Light
+from scenarios.renderer import Light
 from scenarios.scenario import SCENARIOS, build_scene, get_scenario
+from scenarios.scene import scene_rng
 from scenarios.world import World
 from shared.evaluation import recording
 from shared.evaluation.episode import (
@@ -281,7 +281,7 @@ def test_a_failed_episode_leaves_no_recording(tmp_path):
 def test_planned_grasp_from_the_policy_ranking():
     import torch
 
-    from shared.evaluation.planner import planned_from_ranked
+    from shared.evaluation.model_planner import planned_from_ranked
     from shared.grasp.policy import RankedGrasps
 
     ranked = RankedGrasps(

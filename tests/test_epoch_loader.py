@@ -1,4 +1,4 @@
-"""The one DataLoader that serves every epoch (`shared.training.EpochLoader`): its worker processes
+"""The one DataLoader that serves every epoch (`shared.engine.training.EpochLoader`): its worker processes
 start once, and what it yields equals what a fresh single-process pass of each epoch yields."""
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ import os
 import numpy as np
 import torch
 
-from shared.training import EpochLoader, epoch_batches
+from shared.engine.training import EpochLoader, epoch_batches
 
 
 class Draws:

@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 from test_nerf_training import tiny
 
-import shared.nerf.run as run_module
+import shared.nerf.backbone_run as run_module
 from scenarios.cli import main as scenarios
 from server.round_log import round_events
+from shared.engine.events import EventLog, read_scalars
 from shared.evaluation.outcomes import ObjectOutcome, RunningRates, events_folder
-from shared.events import EventLog, read_scalars
-from shared.nerf.run import train_run
+from shared.nerf.backbone_run import train_run
 
 
 @pytest.fixture(scope="module")
@@ -99,9 +99,9 @@ def test_a_novel_view_evaluation_shows_its_first_render_beside_the_truth(tmp_pat
     import torch
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
+    from shared.config.presets import get_preset
     from shared.nerf.evaluate import evaluate_dataset
     from shared.nerf.model import MVNeRF
-    from shared.presets import get_preset
 
     data = tmp_path / "test.mcap"
     argv = ["render", "--scenario", "prism-simple", "--scenes", "1", "--test-views", "--no-demos", "--out", str(data)]

@@ -13,8 +13,8 @@ import pytest
 from test_control_api import nginx_or_skip
 
 from server.proxy import CHUNK, HEADER_TIMEOUT_S, PER_ADDRESS, SIGNED, fleet_routes, post, start_proxy
-from shared.processes import stop_group
-from shared.transport import spare_loopback_port
+from shared.base.processes import stop_group
+from shared.federation.transport import spare_loopback_port
 
 
 class Counting(http.server.BaseHTTPRequestHandler):

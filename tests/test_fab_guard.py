@@ -117,8 +117,8 @@ def main(grid: Grid, context: Context) -> None:
 @pytest.mark.timeout(600)
 def test_fab_a_servers_own_client_app_is_refused_in_a_real_federation(tmp_path):
     from server.superlink import flwr_env, start_superlink
-    from shared.processes import stop_group
-    from shared.transport import spare_loopback_port
+    from shared.base.processes import stop_group
+    from shared.federation.transport import spare_loopback_port
 
     marker, out = tmp_path / "pwned", tmp_path / "replies.json"
     app = tmp_path / "evil-app"

@@ -7,8 +7,8 @@ import pytest
 
 from server.aggregation import weighted_average
 from server.validation import update_problem
-from shared.errors import UserError
-from shared.federation import FIELDS, Aggregation, Federation, load_federation, save_federation
+from shared.base.errors import UserError
+from shared.federation.file import FIELDS, Aggregation, Federation, load_federation, save_federation
 
 FEDERATIONS = Path(__file__).resolve().parents[1] / "deploy" / "federations"
 

@@ -2,6 +2,7 @@
 
 import hashlib
 import json
+import os
 import subprocess
 import sys
 import time
@@ -14,18 +15,21 @@ from safetensors.numpy import load_file
 from timm_checkpoint import write_timm_checkpoint
 
 from client.threads import machine_cores
-from shared.federation import site_sampling_seed
-from shared.transport import spare_loopback_port
+from shared.federation.file import site_sampling_seed
+from shared.federation.packing import Layout
+from shared.federation.transport import spare_loopback_port
 
 BIN = Path(sys.executable).parent
 
 
-def start_clients(tmp_path, port, n=2, record=None, data_seeds=None, site_index=None, site_args=None):
+def start_clients(tmp_path, port, n=2, record=None, data_seeds=None, site_index=None, site_args=None, faults=None):
     """n prism-simple sites (data seeds 0..n-1 unless given) as real `client` processes; `record` keeps
     copies of their replies; `site_index` (one per site, None: the server's) goes to --site-index;
-    `site_args` (one list per site) are further options, e.g. a test-only --fault."""
-    extra = ["--record-updates", str(record)] if record else []
+    `site_args` (one list per site) are further options; `faults` (one per site) what client/faults.py
+    makes that site do."""
     site_args = site_args or [[]] * n
+    faults = faults or [""] * n
+    fault_env = [" ".join(w for w in (f, f"record={record}" if record else "") if w) for f in faults]
     data_seeds = data_seeds or list(range(n))
     site_index = site_index or [None] * n
     return [
@@ -43,9 +47,9 @@ def start_clients(tmp_path, port, n=2, record=None, data_seeds=None, site_index=
                 str(tmp_path / f"site{k}"),
                 "--port",
                 str(spare_loopback_port()),
-                *extra,
                 *site_args[k],
             ],
+            env={**os.environ, "FEDGRASP_TEST_FAULTS": fault_env[k]},
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
         )
@@ -133,15 +137,16 @@ def test_two_sites_two_rounds(tmp_path):
     for c in first:
         assert c["threads"] == max(1, machine_cores() // 2)
         assert 0 < c["step-seconds"] <= c["train-seconds"] <= c["client-seconds"]
-    round1 = [load_file(p) for p in sorted(record.glob("round-0001-*.safetensors"))]
     averaged = load_file(run_dir / "rounds" / "round-0001.safetensors")
+    layout = Layout.of(averaged)  # the replies as sent: packed (shared.federation.packing)
+    round1 = [layout.unpack(load_file(p)) for p in sorted(record.glob("round-0001-*.safetensors"))]
     floats = [k for k, v in averaged.items() if np.issubdtype(v.dtype, np.floating)]
     assert len(round1) == 2 and any(not np.array_equal(round1[0][k], round1[1][k]) for k in floats)
     for update in round1:
         assert any(not np.allclose(averaged[k], update[k], rtol=0, atol=1e-7) for k in floats)
     # the final weights are the example-weighted mean of what the two sites returned in round 2
     sent = [
-        (load_file(p), json.loads(p.with_suffix(".json").read_text())["num-examples"])
+        (layout.unpack(load_file(p)), json.loads(p.with_suffix(".json").read_text())["num-examples"])
         for p in sorted(record.glob("round-0002-*.safetensors"))
     ]
     assert len(sent) == 2
@@ -238,8 +243,7 @@ def test_nan_update_rejected_and_silent_site_dropped_at_the_round_timeout(tmp_pa
     port = spare_loopback_port()
     fed = tmp_path / "three.toml"
     fed.write_text('preset = "tiny"\nrounds = 1\nclients = 3\nmin_clients = 1\nround_timeout = 45\neval_every = 0\n')
-    faults = [[], ["--fault", "nan"], ["--fault", "hang"]]
-    clients = start_clients(tmp_path, port, n=3, data_seeds=[0, 0, 0], site_args=faults)
+    clients = start_clients(tmp_path, port, n=3, data_seeds=[0, 0, 0], faults=["", "nan", "hang"])
     try:
         start = time.monotonic()
         server = subprocess.run(

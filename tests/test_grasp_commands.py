@@ -9,9 +9,9 @@ from calibrated_views import calibrated_views
 
 from shared.commands import main as fedgrasp
 from shared.config.policy import load_policy_config
+from shared.config.presets import get_preset
 from shared.nerf.checkpoints import save_backbone
 from shared.nerf.model import MVNeRF
-from shared.presets import get_preset
 
 FAST_POLICY = "candidates = 16\nsteps = 2\nbatch = 16\n"
 

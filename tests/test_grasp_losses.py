@@ -7,6 +7,7 @@ import torch
 import torch.nn.functional as F
 from synthetic import tiny_scene
 
+from shared.config.presets import get_preset
 from shared.geometry.workspace import Workspace
 from shared.grasp.embedding import support_embeddings
 from shared.grasp.gradients import (
@@ -30,7 +31,6 @@ from shared.grasp.poses import (
 from shared.grasp.readout import GraspValueReadout, ReadoutConfig
 from shared.grasp.spd import decompose
 from shared.nerf.model import MVNeRF
-from shared.presets import get_preset
 
 DT = torch.float64
 BOX = Workspace()

@@ -6,13 +6,13 @@ from synthetic import tiny_scene
 from torch import nn
 from torch.overrides import TorchFunctionMode
 
+from shared.config.presets import get_preset
 from shared.geometry.workspace import Workspace
 from shared.grasp.embedding import support_embeddings
 from shared.grasp.poses import uniform_poses
 from shared.grasp.readout import GraspValueReadout, ReadoutConfig
 from shared.grasp.spd import decompose
 from shared.nerf.model import MVNeRF
-from shared.presets import get_preset
 
 DT = torch.float64
 

@@ -8,11 +8,11 @@ import torch
 from safetensors.numpy import load_file
 
 from shared.commands import main as fedgrasp
+from shared.config.presets import get_preset
 from shared.grasp.data import GraspSampleDataset, trajectory_window
 from shared.grasp.model import load_grasp_model
 from shared.nerf.checkpoints import save_backbone
 from shared.nerf.model import MVNeRF
-from shared.presets import get_preset
 
 
 @pytest.fixture(scope="module")
@@ -186,7 +186,7 @@ def test_base_variant_trains_backbone_and_readout_jointly_with_three_views(datas
     )
     model, sidecar = load_grasp_model(run / "model.safetensors")
     assert sidecar["variant"] == "base" and model.views == 3 and sidecar["backbone"] is None
-    from shared.nerf.run import build_model
+    from shared.nerf.build import build_model
 
     init, _ = build_model(get_preset("tiny"), None, 0)
     moved = [

@@ -48,7 +48,7 @@ def reply(node: int, arrays: dict[str, np.ndarray], to: str):
     from flwr.app import MetricRecord, RecordDict
     from flwr.app.metadata import Metadata
 
-    from shared.weights import packed_record
+    from shared.federation.packing import packed_record
 
     content = RecordDict({"arrays": packed_record(arrays), "metrics": MetricRecord({"loss": 1.0})})
     metadata = Metadata(

@@ -8,7 +8,7 @@ import pytest
 
 from server.aggregation import weighted_average
 from server.validation import metrics_problem, reply_problem
-from shared.weights import Layout
+from shared.federation.packing import Layout
 
 GLOBAL = {"w": np.zeros((2, 3), np.float32), "n": np.zeros((), np.int64)}
 LAYOUT = Layout.of(GLOBAL)
@@ -83,8 +83,8 @@ def in_a_run(monkeypatch):
 def strategy(**settings):
     from server.aggregation import Aggregator
     from server.app import CheckedFedAvg
-    from shared.federation import Aggregation
-    from shared.weights import array_record
+    from shared.federation.file import Aggregation
+    from shared.federation.packing import array_record
 
     s = CheckedFedAvg(LAYOUT, Aggregator(Aggregation(**settings)), min_train_nodes=1, min_available_nodes=1)
     s.global_arrays = array_record(LAYOUT, GLOBAL)
@@ -94,7 +94,7 @@ def strategy(**settings):
 def reply(node: int, w, metrics: dict):
     from flwr.app import Message, MetricRecord, RecordDict
 
-    from shared.weights import packed_record
+    from shared.federation.packing import packed_record
 
     sent = Message(content=RecordDict({}), dst_node_id=node, message_type="train")
     state = {"w": np.asarray(w, np.float32) * np.ones((2, 3), np.float32), "n": np.array(3)}

@@ -9,9 +9,9 @@ import pytest
 import torch
 
 from scenarios.cli import main as scenarios
+from shared.config.presets import get_preset
 from shared.nerf.checkpoints import save_backbone
 from shared.nerf.model import MVNeRF
-from shared.presets import get_preset
 
 FEDGRASP = [sys.executable, "-m", "shared.commands"]
 ALEXNET_SHAPES = {

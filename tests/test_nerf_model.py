@@ -3,8 +3,8 @@
 import pytest
 import torch
 
+from shared.config.presets import get_preset
 from shared.nerf.model import MVNeRF
-from shared.presets import get_preset
 
 
 @pytest.fixture(scope="module")

@@ -6,7 +6,7 @@ import numpy as np
 import torch
 
 from shared.geometry import CameraIntrinsics, project_points, spherical_camera_pose
-from shared.nerf.encoding import encoded_size, positional_encoding
+from shared.nerf.positional_encoding import encoded_size, positional_encoding
 from shared.nerf.rays import pixel_grid, pixel_rays
 from shared.nerf.renderer import volume_render
 from shared.nerf.sampler import importance_samples, stratified_samples

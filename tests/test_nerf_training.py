@@ -8,18 +8,18 @@ import sys
 import pytest
 import torch
 
-import shared.nerf.run as run_module
+import shared.nerf.backbone_run as run_module
 from scenarios.cli import main as scenarios
+from shared.base.errors import UserError
 from shared.config.nerf import TrainConfig
-from shared.errors import UserError
+from shared.config.presets import get_preset
 from shared.metrics import psnr
+from shared.nerf.backbone_run import train_run
 from shared.nerf.checkpoints import load_backbone, save_backbone
 from shared.nerf.data import ViewSampleDataset, view_tensors
 from shared.nerf.evaluate import render_view
 from shared.nerf.model import MVNeRF
-from shared.nerf.run import train_run
 from shared.nerf.schedule import lr_factor
-from shared.presets import get_preset
 
 FEDGRASP = [sys.executable, "-m", "shared.commands"]
 

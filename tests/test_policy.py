@@ -8,8 +8,8 @@ import os
 import pytest
 import torch
 
+from shared.base.errors import UserError
 from shared.config.policy import PolicyConfig, load_policy_config, save_policy_config
-from shared.errors import UserError
 from shared.geometry.workspace import Workspace
 from shared.grasp.policy import PolicyStep, RankedGrasps, fuse_views, optimise
 from shared.grasp.poses import axis_angle_to_quat, uniform_poses

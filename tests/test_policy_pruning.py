@@ -10,8 +10,8 @@ import pytest
 import torch
 from test_policy import BOX, P_STAR, Q_STAR, angle_deg, gen, peak
 
+from shared.base.errors import UserError
 from shared.config.policy import PolicyConfig, load_policy_config
-from shared.errors import UserError
 from shared.grasp.policy import PolicyStep, optimise, segments
 
 

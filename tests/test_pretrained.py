@@ -1,4 +1,4 @@
-"""Pretrained weights by name (`shared.pretrained`, `fedgrasp weights`), against a stand-in hub and
+"""Pretrained weights by name (`shared.base.pretrained`, `fedgrasp weights`), against a stand-in hub and
 URL on 127.0.0.1 serving small files the test writes; never the internet."""
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import pytest
 from hub_server import serve_hub
 from timm_checkpoint import write_timm_checkpoint
 
-from shared.pretrained import KNOWN, VIT_HUB_ID, is_hub_id
+from shared.base.pretrained import KNOWN, VIT_HUB_ID, is_hub_id
 
 ALEXNET = b"not really alexnet, but the bytes the published hash names"
 
@@ -65,7 +65,7 @@ def test_weights_command_lists_fetches_then_works_offline(hub, tmp_path):
     assert lines == {"vit": "present", "lpips-alexnet": "present", "clip": "missing"}
     # a study's default start is now the thesis's ViT where it fits (paper), found without the network
     study = (
-        "from shared.commands.study import default_vit_weights as d; from shared.presets import get_preset as p; "
+        "from shared.commands.study import default_vit_weights as d; from shared.config.presets import get_preset as p; "
         "print(d(p('paper'))); print(d(p('tiny')))"
     )
     out = _run(study, {**hub.env, "HF_HUB_OFFLINE": "1"})
@@ -74,8 +74,8 @@ def test_weights_command_lists_fetches_then_works_offline(hub, tmp_path):
 
 def test_vit_weights_takes_a_hub_id_and_the_file_loads(hub):
     code = (
-        "from shared.cli import vit_weights_arg; from shared.nerf.run import build_model; "
-        "from shared.presets import get_preset; p = vit_weights_arg('me/tiny-vit'); "
+        "from shared.base.cli import vit_weights_arg; from shared.nerf.backbone_run import build_model; "
+        "from shared.config.presets import get_preset; p = vit_weights_arg('me/tiny-vit'); "
         "_, report = build_model(get_preset('tiny'), p); print(p); print(report['sha256'])"
     )
     out = _run(code, hub.env)

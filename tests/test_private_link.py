@@ -1,4 +1,4 @@
-"""Flower's local APIs live in a private network (shared/private_net.py) that another user of the
+"""Flower's local APIs live in a private network (shared/base/private_net.py) that another user of the
 machine cannot reach: checked from a second uid, against a baseline where the same probe does
 reach a loopback listener (so the probe can fail)."""
 
@@ -15,8 +15,8 @@ from pathlib import Path
 import pytest
 from process_table import descendants
 
-from shared.private_net import entering, start_relay
-from shared.transport import spare_loopback_port
+from shared.base.private_net import entering, start_relay
+from shared.federation.transport import spare_loopback_port
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -133,7 +133,7 @@ def test_unprivileged_the_same_network_can_be_made(tmp_path):
     os.chown(tmp_path, NOBODY, NOBODY)
     code = (
         "import os,sys; sys.path.insert(0, sys.argv[1]);"
-        "from shared.private_net import make_private; make_private(); import socket;"
+        "from shared.base.private_net import make_private; make_private(); import socket;"
         "s=socket.create_server(('127.0.0.1',0)); socket.create_connection(s.getsockname()).close(); print(os.getuid())"
     )
     out = subprocess.run(
@@ -178,7 +178,7 @@ def _serving(tmp_path: Path, isolate: str) -> tuple[subprocess.Popen, int, int]:
 def test_another_user_cannot_reach_the_superlink(tmp_path):
     server, link, port = _serving(tmp_path / "private", "yes")
     try:
-        relay = next(p for p, c in descendants(server.pid).items() if b"shared.private_net" in c)
+        relay = next(p for p, c in descendants(server.pid).items() if b"shared.base.private_net" in c)
         conf = (tmp_path / "private" / "run" / "proxy" / "nginx.conf").read_text()
         sock = conf.split("http://unix:", 1)[1].split(":/", 1)[0]  # where nginx reaches the SuperLink
         assert Path(sock).is_socket()
@@ -201,7 +201,7 @@ def test_another_user_cannot_reach_the_superlink(tmp_path):
 
 def _supernode(client: subprocess.Popen, port: int, timeout: float = 120) -> int:
     """The client's flower-supernode, once its Runtime API listens on `port` (in its own network)."""
-    from shared.processes import owns_listener
+    from shared.base.processes import owns_listener
 
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:

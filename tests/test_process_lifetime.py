@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 from process_table import alive, descendants, port_free, servers_children
 
-from shared.transport import spare_loopback_port
+from shared.federation.transport import spare_loopback_port
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -34,7 +34,7 @@ def _server_and_its_children(tmp_path: Path) -> tuple[subprocess.Popen, dict[int
     time.sleep(1.0)  # past its start: the SuperLink is serving, the run submitted, waiting for sites
     children = {**servers_children(run), **descendants(server.pid)}
     assert any(b"flower-superlink" in c for c in children.values()) and any(b"nginx" in c for c in children.values())
-    assert any(b"shared.private_net" in c for c in children.values())  # the relay into the SuperLink's network
+    assert any(b"shared.base.private_net" in c for c in children.values())  # the relay into the SuperLink's network
     return server, children, port
 
 

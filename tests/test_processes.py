@@ -4,7 +4,7 @@ import subprocess
 import sys
 import time
 
-from shared.processes import detached_helpers, stop_group
+from shared.base.processes import detached_helpers, stop_group
 
 SLEEP = [sys.executable, "-c", "import time; time.sleep(60)"]
 

@@ -13,9 +13,9 @@ from scenarios.cameras import (
     real_robot_views,
 )
 from scenarios.prisms import PrismSpec, centred, shape_parts
-from scenarios.rendering import Light, Renderer
+from scenarios.renderer import Light, Renderer
 from scenarios.world import TABLE_ID, World
-from shared.errors import UserError
+from shared.base.errors import UserError
 from shared.geometry import CameraIntrinsics, Pose, look_at, project_points
 
 LIGHT = Light(direction=(0.3, 0.2, 0.93))

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from report_check import check_report
 
-from shared.scenario_names import SCENARIOS
+from shared.config.scenario_names import SCENARIOS
 from shared.studies import report
 
 

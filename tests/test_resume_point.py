@@ -8,7 +8,7 @@ import json
 import torch
 
 from server.resume import resume_point
-from shared.checkpoint import save_checkpoint
+from shared.engine.checkpoint import save_checkpoint
 
 
 def run_with_rounds(tmp_path, rounds: int):

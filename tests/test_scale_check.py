@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from shared import commands
-from shared.presets import get_preset
+from shared.config.presets import get_preset
 from shared.studies.scale_check import check_steps
 
 

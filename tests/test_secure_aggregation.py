@@ -12,9 +12,9 @@ import pytest
 from safetensors.numpy import load_file
 from test_federation_e2e import start_clients, stop
 
-from shared.errors import UserError
-from shared.federation import load_federation
-from shared.transport import spare_loopback_port
+from shared.base.errors import UserError
+from shared.federation.file import load_federation
+from shared.federation.transport import spare_loopback_port
 
 BIN = sys.executable.rsplit("/", 1)[0]
 QUANTUM = 16 / 2**22  # SecAgg+: [-8, 8] in 2**22 levels
@@ -80,7 +80,7 @@ def test_secure_aggregation_refuses_robust_aggregators(tmp_path):
 
 def secure_strategy():
     from server.secure import SecureFedAvg
-    from shared.weights import Layout
+    from shared.federation.packing import Layout
 
     state = {"w": np.zeros((2, 3), np.float32), "n": np.zeros((), np.int64)}
     layout = Layout.of(state)

@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 from server.cli import main as server_main
-from shared.processes import owns_listener
+from shared.base.processes import owns_listener
 
 FEDERATION = Path(__file__).resolve().parents[1] / "deploy" / "federations" / "pool-fed.toml"
 

@@ -3,8 +3,8 @@
 import pytest
 
 from scenarios.site_data import site_datasets
+from shared.config.presets import get_preset
 from shared.dataset import DatasetReader
-from shared.presets import get_preset
 
 
 @pytest.mark.slow

@@ -19,9 +19,9 @@ from client.worker import KEY, SOCKET, call_worker, site_worker
 
 
 def global_weights(seed: int = 0) -> dict[str, np.ndarray]:
-    from shared.nerf.run import build_model
-    from shared.presets import get_preset
-    from shared.weights import Layout
+    from shared.config.presets import get_preset
+    from shared.federation.packing import Layout
+    from shared.nerf.build import build_model
 
     model, _ = build_model(get_preset("tiny"), None, seed)
     state = model.state_dict()
@@ -29,8 +29,9 @@ def global_weights(seed: int = 0) -> dict[str, np.ndarray]:
 
 
 def request(tmp_path: Path, packed, server_round: int, **node) -> RoundRequest:
-    return RoundRequest(
-        node={
+    """A round request as the ClientApp makes it from Flower's records (keys as Flower has them)."""
+    return RoundRequest.of(
+        {
             "scenario": "prism-simple",
             "data-dir": str(tmp_path / "site"),
             "seed": 3,
@@ -39,7 +40,7 @@ def request(tmp_path: Path, packed, server_round: int, **node) -> RoundRequest:
             "allow-views": "1",
             **node,
         },
-        config={
+        {
             "preset": "tiny",
             "rounds": 3,
             "round-offset": 0,
@@ -48,8 +49,8 @@ def request(tmp_path: Path, packed, server_round: int, **node) -> RoundRequest:
             "site-index": 1,
             "server-round": server_round,
         },
-        packed=packed,
-        node_id=42,
+        packed,
+        42,
     )
 
 
@@ -98,8 +99,14 @@ def test_only_callers_with_the_key_reach_the_worker_and_it_cleans_up(tmp_path):
         assert stat.S_IMODE((path / KEY).stat().st_mode) == 0o600
         with pytest.raises(AuthenticationError):
             Client(str(path / SOCKET), family="AF_UNIX", authkey=b"not the key")
-        with pytest.raises(RuntimeError, match="KeyError"):  # still serving: a request without a preset
-            call_worker(folder, RoundRequest(node={}, config={}, packed={}))
+        bad = RoundRequest.of(
+            {"scenario": "prism-simple", "data-dir": str(tmp_path)},
+            {"preset": "huge", "rounds": 1, "round-offset": 0, "views": 1, "seed": 0},
+            {},
+            0,
+        )
+        with pytest.raises(RuntimeError, match="does not allow preset 'huge'"):  # still serving: a wrong request
+            call_worker(folder, bad)
     assert not path.exists()
 
 

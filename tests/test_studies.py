@@ -10,7 +10,7 @@ from timm_checkpoint import write_timm_checkpoint
 
 from shared.commands import main as fedgrasp
 from shared.config.policy import tuned_policy_name
-from shared.scenario_names import SCENARIOS
+from shared.config.scenario_names import SCENARIOS
 from shared.studies.reference import DEFAULT_POLICY, MODEL_NAMES, TUNED_POLICY, VIEWS
 
 

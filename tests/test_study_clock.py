@@ -11,7 +11,7 @@ import time
 
 import pytest
 
-from shared.errors import UserError
+from shared.base.errors import UserError
 from shared.studies import study
 from shared.studies.study import RUNNING, Study
 

@@ -10,10 +10,10 @@ import cv2
 import numpy as np
 import pytest
 
+from shared.base.errors import UserError
 from shared.commands import main as fedgrasp
 from shared.dataset import DatasetReader
 from shared.dataset.transforms_json import read_transforms
-from shared.errors import UserError
 
 TABLE_ID = 255
 

@@ -1,11 +1,11 @@
-"""Packing a model's weights into one flat array per dtype for the wire (shared.weights)."""
+"""Packing a model's weights into one flat array per dtype for the wire (shared.federation.packing)."""
 
 import numpy as np
 import torch
 
+from shared.config.presets import get_preset
+from shared.federation.packing import Layout
 from shared.nerf.model import MVNeRF
-from shared.presets import get_preset
-from shared.weights import Layout
 
 
 def test_pack_unpack_round_trip_is_exact_and_key_order_free():

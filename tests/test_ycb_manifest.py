@@ -12,7 +12,7 @@ from scenarios.cli import main as scenarios_main
 from scenarios.fetch import FetchError, fetch_ycb
 from scenarios.manifest import build_manifest, git_blob_id, load_manifest, verify_objects
 from scenarios.ycb import resolve_ycb_root
-from shared.errors import UserError
+from shared.base.errors import UserError
 
 MANIFEST = load_manifest()
 

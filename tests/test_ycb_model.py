@@ -8,7 +8,7 @@ import shutil
 import pytest
 
 from scenarios.ycb import read_model, read_texture
-from shared.errors import UserError
+from shared.base.errors import UserError
 
 
 @pytest.fixture

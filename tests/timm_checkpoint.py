@@ -58,6 +58,6 @@ def save(state: dict[str, torch.Tensor], path: Path) -> Path:
 
 def write_timm_checkpoint(path: Path, preset: str = "tiny", seed: int = 0) -> Path:
     """A random timm-format checkpoint that fits `preset`'s ViT."""
-    from shared.presets import get_preset
+    from shared.config.presets import get_preset
 
     return save(timm_state(get_preset(preset).nerf.encoder.vit, seed), path)

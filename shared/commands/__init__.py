@@ -8,7 +8,7 @@ import signal
 import sys
 import threading
 
-from shared.cli import ArgumentParser, add_offline, run_command
+from shared.base.cli import ArgumentParser, add_offline, run_command
 from shared.commands import (
     compare,
     demo,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from shared.cli import output_file, positive_int
+from shared.base.cli import output_file, positive_int
 from shared.commands.eval_grasp import scenario_list
 
 HELD_OUT_SCENE_SEED = 1000  # episode scenes for diagnosis: not the test scenes (seed 0)
@@ -45,13 +45,13 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
+    from shared.base.errors import UserError
+    from shared.base.files import atomic_write_json
     from shared.config.policy import load_policy_config
-    from shared.errors import UserError
-    from shared.files import atomic_write_json
-    from shared.grasp.diagnostics import demonstration_diagnostics
+    from shared.config.presets import get_preset
+    from shared.grasp.held_out_value import demonstration_diagnostics
     from shared.grasp.model import load_grasp_model
-    from shared.nerf.run import default_device
-    from shared.presets import get_preset
+    from shared.nerf.build import default_device
 
     if not 0 <= args.near <= args.negatives:
         raise UserError(f"--near must be between 0 and --negatives ({args.negatives}), got {args.near}")
@@ -84,7 +84,7 @@ def run(args) -> int:
 
 
 def _policy_diagnostics(model, cfg, preset, args) -> dict:
-    from shared.evaluation.diagnostics import policy_diagnostics
+    from shared.evaluation.inspecting_planner import policy_diagnostics
 
     return policy_diagnostics(
         model,

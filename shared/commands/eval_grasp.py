@@ -5,10 +5,10 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from shared.cli import add_compile, output_file, positive_int
+from shared.base.cli import add_compile, output_file, positive_int
 from shared.config.policy import EXTRA_POLICIES, THESIS_POLICIES
+from shared.config.scenario_names import SCENARIOS as SCENARIO_NAMES
 from shared.evaluation.baselines import BASELINES
-from shared.scenario_names import SCENARIOS as SCENARIO_NAMES
 
 
 def scenario_list(text: str) -> list[str]:
@@ -72,7 +72,7 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    from shared.errors import UserError
+    from shared.base.errors import UserError
     from shared.evaluation.episode import evaluate_scenarios
     from shared.evaluation.outcomes import RunningRates, save_evaluation
 
@@ -115,12 +115,12 @@ def run(args) -> int:
 
 
 def _model_planner(args):
-    from shared.compilation import resolve
     from shared.config.policy import load_policy_config, policy_path
-    from shared.evaluation.planner import model_planner_factory
+    from shared.config.presets import get_preset
+    from shared.engine.compilation import resolve
+    from shared.evaluation.model_planner import model_planner_factory
     from shared.grasp.model import load_grasp_model
-    from shared.nerf.run import default_device
-    from shared.presets import get_preset
+    from shared.nerf.build import default_device
 
     model, sidecar = load_grasp_model(args.grasp_model, default_device())
     preset = get_preset(args.preset or sidecar.get("preset", "tiny"))
@@ -138,9 +138,9 @@ def _model_planner(args):
 
 
 def _baseline_planner(args):
-    from shared.errors import UserError
+    from shared.base.errors import UserError
+    from shared.config.presets import get_preset
     from shared.evaluation.baselines import baseline_factory
-    from shared.presets import get_preset
 
     if args.policy_config:
         raise UserError("--policy-config is for the policy on a grasp model; a baseline has none")
@@ -149,55 +149,25 @@ def _baseline_planner(args):
 
 def _language(args) -> int:
     """Table 5.7: the clip model and the random baseline on the same scenes and repeats."""
-    from shared.config.policy import load_policy_config
-    from shared.errors import UserError
-    from shared.evaluation.language import confusion_figure, evaluate_language
-    from shared.evaluation.planner import prompt_planner_factory
-    from shared.files import atomic_write_json
-    from shared.grasp.model import load_grasp_model
-    from shared.language.clip import load_clip
-    from shared.nerf.run import default_device
-    from shared.plots import save_figure
-    from shared.presets import get_preset
+    from shared.base.errors import UserError
+    from shared.studies.language import language_comparison
 
     if args.grasp_model is None or args.baseline is not None:
         raise UserError("--language evaluates a clip --grasp-model (the random baseline comes with it)")
-    model, sidecar = load_grasp_model(args.grasp_model, default_device())
-    if sidecar.get("variant") != "clip":
-        raise UserError(f"--language needs a clip grasp model; {args.grasp_model} is {sidecar.get('variant')!r}")
-    clip = load_clip(args.clip_model or sidecar.get("clip_model") or "", default_device())
-    preset = get_preset(args.preset or sidecar.get("preset", "tiny"))
-    cfg = load_policy_config(args.policy_config, preset.policy) if args.policy_config else preset.policy
-    size = {"width": preset.render.width, "height": preset.render.height, "renderer": args.renderer}
-    from shared.compilation import resolve
-
-    planner = prompt_planner_factory(model, clip, cfg, compile=resolve(args.compile, default_device()))
-    ours = evaluate_language(planner, args.scenes, args.repeats, args.seed, **size)
-    random = evaluate_language(None, args.scenes, args.repeats, args.seed, **size)
-    result = {
-        "clip": ours,
-        "random": random,
-        "settings": {
-            "grasp_model": str(args.grasp_model),
-            "clip_model": clip.source,
-            "policy": cfg.to_dict(),
-            "preset": preset.name,
-            "scenes": args.scenes,
-            "repeats": args.repeats,
-            "seed": args.seed,
-        },
-    }
-    atomic_write_json(args.out, result)
-    from shared.files import atomic_write_text
-    from shared.studies.report import language_table
-
-    table = language_table(result, args.out.name)
-    atomic_write_text(args.out.with_suffix(".md"), table + "\n")
+    result, table = language_comparison(
+        args.grasp_model,
+        args.out,
+        clip_model=args.clip_model,
+        policy_config=args.policy_config,
+        preset=args.preset,
+        scenes=args.scenes,
+        repeats=args.repeats,
+        seed=args.seed,
+        renderer=args.renderer,
+        compile=args.compile,
+    )
     print(table)
-    for who, res in (("clip", ours), ("random", random)):
-        for attribute in ("shape", "colour"):
-            fig = confusion_figure(res, attribute, f"{who}: {attribute}")
-            save_figure(fig, args.out.with_name(f"{args.out.stem}-{who}-{attribute}.png"))
+    ours, random = result["clip"], result["random"]
     line = ", ".join(f"{m} {ours[m]['mean']:.2f}" for m in ("success", "colour", "shape", "both"))
     print(
         f"eval-grasp --language: {line} (random: colour {random['colour']['mean']:.2f}, shape "

@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from shared.cli import output_file
+from shared.base.cli import output_file
 
 
 def add_parser(sub) -> None:
@@ -40,12 +40,12 @@ def add_parser(sub) -> None:
 def run(args) -> int:
     import torch
 
-    from shared.errors import UserError
-    from shared.files import atomic_write_json
+    from shared.base.errors import UserError
+    from shared.base.files import atomic_write_json
     from shared.metrics.lpips import LpipsUnavailable, load_lpips
+    from shared.nerf.build import default_device
     from shared.nerf.checkpoints import load_backbone
     from shared.nerf.evaluate import evaluate_dataset, summarise
-    from shared.nerf.run import default_device
 
     for path in args.data:
         if not path.is_file():

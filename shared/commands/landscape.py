@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from shared.cli import positive_int
+from shared.base.cli import positive_int
 
 
 def add_parser(sub) -> None:
@@ -27,13 +27,13 @@ def add_parser(sub) -> None:
 def run(args) -> int:
     import torch
 
+    from shared.base.errors import UserError
+    from shared.base.files import atomic_write_json
     from shared.dataset import DatasetReader
-    from shared.errors import UserError
-    from shared.files import atomic_write_json
     from shared.grasp.landscape import landscapes, save_landscapes
     from shared.grasp.model import load_grasp_model, observation_value_fn
+    from shared.nerf.build import default_device
     from shared.nerf.data import view_tensors
-    from shared.nerf.run import default_device
 
     reader = DatasetReader(args.data)
     if not 0 <= args.scene < len(reader):

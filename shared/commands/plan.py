@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from shared.cli import add_compile, output_file, positive_int
+from shared.base.cli import add_compile, output_file, positive_int
 from shared.config.policy import EXTRA_POLICIES, THESIS_POLICIES
 
 
@@ -55,14 +55,14 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
+    from shared.base.errors import UserError
+    from shared.base.files import atomic_write_json
     from shared.config.policy import load_policy_config, policy_path
-    from shared.errors import UserError
-    from shared.files import atomic_write_json
+    from shared.config.presets import get_preset
     from shared.grasp.calibration import load_observation, load_transforms_observation
     from shared.grasp.model import load_grasp_model
     from shared.grasp.planning import grasps_json, plan_grasps
-    from shared.nerf.run import default_device
-    from shared.presets import get_preset
+    from shared.nerf.build import default_device
 
     base = get_preset(args.preset).policy
     cfg = load_policy_config(args.policy_config, base) if args.policy_config else base
@@ -76,7 +76,7 @@ def run(args) -> int:
         raise UserError("the views: --image (repeatable) with --calibration, or --transforms transforms.json")
     model, sidecar = load_grasp_model(args.grasp_model, default_device())
     language = _language(args, sidecar, observation)
-    from shared.compilation import resolve
+    from shared.engine.compilation import resolve
 
     compile = resolve(args.compile, default_device())
     ranked = plan_grasps(
@@ -110,7 +110,7 @@ def run(args) -> int:
 
 def _language(args, sidecar: dict, observation):
     """The prompt's inputs for a clip model (None for the others); a prompt without one is an error."""
-    from shared.errors import UserError
+    from shared.base.errors import UserError
 
     clip_model = sidecar.get("variant") == "clip"
     if clip_model != (args.prompt is not None):
@@ -124,7 +124,7 @@ def _language(args, sidecar: dict, observation):
     from shared.grasp.language import observation_language
     from shared.language.clip import load_clip
     from shared.language.prompts import strip_article
-    from shared.nerf.run import default_device
+    from shared.nerf.build import default_device
 
     clip = load_clip(args.clip_model or sidecar.get("clip_model") or "", default_device())
     images, K, cfw = observation.images, observation.K, observation.camera_from_world

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import sys
 
-from shared.cli import add_compile, output_file, positive_int
+from shared.base.cli import add_compile, output_file, positive_int
 
 
 def add_parser(sub) -> None:
@@ -31,11 +31,11 @@ def run(args) -> int:
 
     import torch
 
-    from shared.compilation import resolve
-    from shared.errors import UserError
-    from shared.files import atomic_write_json
-    from shared.nerf.run import default_device
-    from shared.presets import get_preset
+    from shared.base.errors import UserError
+    from shared.base.files import atomic_write_json
+    from shared.config.presets import get_preset
+    from shared.engine.compilation import resolve
+    from shared.nerf.build import default_device
     from shared.studies.scale_check import check_steps
 
     preset = get_preset(args.preset)

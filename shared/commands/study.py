@@ -7,7 +7,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from shared.cli import vit_weights_arg
+from shared.base.cli import vit_weights_arg
 
 STUDIES = {
     "views": "1-view vs 3-view mVNeRF trained on prism-simple: novel views in the four scenarios (table 3.3)",
@@ -88,8 +88,8 @@ def study_args(argv: list[str]) -> argparse.Namespace:
 
 def run(args) -> int:
     from scenarios.ycb import resolve_ycb_root
-    from shared.errors import UserError
-    from shared.presets import get_preset
+    from shared.base.errors import UserError
+    from shared.config.presets import get_preset
     from shared.studies.report import tables_text
     from shared.studies.stages import Setup
 
@@ -108,7 +108,7 @@ def run(args) -> int:
     if not hasattr(args, "vit_weights"):
         args.vit_weights = default_vit_weights(preset)
     if args.vit_weights is not None:
-        from shared.nerf.run import check_vit_weights
+        from shared.nerf.build import check_vit_weights
 
         check_vit_weights(preset, args.vit_weights)
         print(f"study: every backbone starts from the ViT weights {args.vit_weights}", file=sys.stderr)
@@ -126,8 +126,8 @@ def default_vit_weights(preset) -> Path | None:
     (paper); else None (random initialisation), said on stderr."""
     from dataclasses import replace
 
+    from shared.base.pretrained import cached_vit_weights
     from shared.config.nerf import ViTConfig
-    from shared.pretrained import cached_vit_weights
 
     cached, vit = cached_vit_weights(), preset.nerf.encoder.vit
     fits = replace(vit, image_size=ViTConfig().image_size) == ViTConfig()  # a ViT-B/16 at any input size
@@ -154,7 +154,7 @@ def run_study(args, setup) -> Path:
         from shared.studies.convergence import run_convergence
 
         return run_convergence(args.run_dir, setup, args.resume, args.data_from, args.views or 1)
-    from shared.studies.federated import run_comparison
+    from shared.studies.comparison.compare import run_comparison
     from shared.studies.reference import BACKBONES
 
     return run_comparison(args.run_dir, setup, args.only or BACKBONES, args.resume, args.views or 1, args.policy_config)

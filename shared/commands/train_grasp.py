@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from shared.cli import positive_int, vit_weights_arg
+from shared.base.cli import positive_int, vit_weights_arg
 
 
 def add_parser(sub) -> None:
@@ -58,9 +58,9 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    from shared.errors import UserError
-    from shared.grasp.run import train_grasp_run
-    from shared.presets import get_preset
+    from shared.base.errors import UserError
+    from shared.config.presets import get_preset
+    from shared.grasp.readout_run import train_grasp_run
 
     preset = get_preset(args.preset)
     for path in [

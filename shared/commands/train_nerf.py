@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from shared.cli import positive_int, vit_weights_arg
+from shared.base.cli import positive_int, vit_weights_arg
 
 
 def add_parser(sub) -> None:
@@ -35,9 +35,9 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    from shared.errors import UserError
-    from shared.nerf.run import train_run
-    from shared.presets import get_preset
+    from shared.base.errors import UserError
+    from shared.config.presets import get_preset
+    from shared.nerf.backbone_run import train_run
 
     preset = get_preset(args.preset)
     for path in args.data:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from shared.cli import add_compile, output_file, positive_int
+from shared.base.cli import add_compile, output_file, positive_int
 
 
 def add_parser(sub) -> None:
@@ -37,14 +37,14 @@ def add_parser(sub) -> None:
 def run(args) -> int:
     from tqdm import tqdm
 
-    from shared.compilation import resolve
+    from shared.base.errors import UserError
     from shared.config.policy import save_policy_config
-    from shared.errors import UserError
-    from shared.evaluation.planner import model_planner_factory
+    from shared.config.presets import get_preset
+    from shared.engine.compilation import resolve
+    from shared.evaluation.model_planner import model_planner_factory
     from shared.evaluation.tuning import held_out_records, plot_history, suggest, tune
     from shared.grasp.model import load_grasp_model
-    from shared.nerf.run import default_device
-    from shared.presets import get_preset
+    from shared.nerf.build import default_device
 
     model, sidecar = load_grasp_model(args.grasp_model, default_device())
     compile = resolve(args.compile, default_device())
@@ -83,8 +83,8 @@ def run(args) -> int:
 
 
 def save_history(path: Path, args, study, best, scenes: int) -> None:
+    from shared.base.files import atomic_write_json
     from shared.evaluation.tuning import history
-    from shared.files import atomic_write_json
 
     atomic_write_json(path, {
         "grasp_model": str(args.grasp_model), "data": str(args.data), "scenes": scenes, "repeats": args.repeats,

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from shared.pretrained import KNOWN
+from shared.base.pretrained import KNOWN
 
 
 def add_parser(sub) -> None:
@@ -21,9 +21,9 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    from shared.errors import UserError
-    from shared.network import offline
-    from shared.pretrained import cached, fetch, source_text
+    from shared.base.errors import UserError
+    from shared.base.network import offline
+    from shared.base.pretrained import cached, fetch, source_text
 
     unknown = [n for n in args.names if n not in KNOWN]
     if unknown:

@@ -2,5 +2,5 @@
 
 `render` (dataset images), `nerf` (the mVNeRF backbone and its training), `grasp` (grasp-value
 training), `policy` (the implicit policy and its TOML file), `compare` (the comparison's size).
-`shared.presets` composes them into the `tiny` / `small` / `paper` presets.
+`shared.config.presets` composes them into the `tiny` / `small` / `paper` presets.
 """

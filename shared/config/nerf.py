@@ -1,5 +1,5 @@
 """Typed configuration of the mVNeRF backbone (its ViT, encoder, field, sampling) and its training
-(values per preset: shared.presets)."""
+(values per preset: shared.config.presets)."""
 
 from __future__ import annotations
 

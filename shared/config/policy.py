@@ -15,8 +15,8 @@ from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
-from shared.errors import UserError
-from shared.files import atomic_write_bytes, read_user_file
+from shared.base.errors import UserError
+from shared.base.files import atomic_write_bytes, read_user_file
 
 
 @dataclass(frozen=True)

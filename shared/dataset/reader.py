@@ -16,11 +16,11 @@ from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from zstandard import ZstdError
 
+from shared.base.errors import UserError
 from shared.dataset import codec
 from shared.dataset import format as fmt
 from shared.dataset.scene import CameraView, Demonstration, SceneData
 from shared.dataset.writer import PROTO_TOPICS
-from shared.errors import UserError
 
 
 class DatasetReader:

@@ -26,9 +26,9 @@ from typing import Any
 
 import numpy as np
 
+from shared.base.errors import UserError
+from shared.base.files import read_user_file
 from shared.dataset.format import DEPTH_SCALE
-from shared.errors import UserError
-from shared.files import read_user_file
 
 GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])  # flips y and z: its own inverse
 PIXEL_CENTRE = 0.5  # nerfstudio's pixel centres sit half a pixel from ours

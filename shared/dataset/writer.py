@@ -10,10 +10,10 @@ from typing import IO, TYPE_CHECKING, Any
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 
+from shared.base.files import close_atomically, open_atomically
 from shared.dataset import codec
 from shared.dataset import format as fmt
 from shared.dataset.scene import SceneData
-from shared.files import close_atomically, open_atomically
 
 if TYPE_CHECKING:
     from google.protobuf.message import Message

@@ -25,10 +25,10 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from scenarios.cameras import ViewSpec, test_views
-from scenarios.generate import scene_rng
 from scenarios.grasping import execute_grasp
-from scenarios.rendering import Light, Renderer, sample_light
+from scenarios.renderer import Light, Renderer, sample_light
 from scenarios.scenario import build_scene, get_scenario
+from scenarios.scene import scene_rng
 from scenarios.world import World
 from scenarios.ycb import YcbLibrary, resolve_ycb_root
 from shared.dataset.scene import CameraView
@@ -390,7 +390,7 @@ def _shared_ycb(names: list[str], ycb_root: str | None) -> YcbLibrary | None:
     """One YCB library for all episodes (it reports each object's fallbacks once)."""
     if not any(get_scenario(s).object_set == "ycb" for s in names):
         return None
-    from scenarios.generate import prepare_ycb
+    from scenarios.scene import prepare_ycb
 
     return prepare_ycb(resolve_ycb_root(ycb_root))
 

@@ -20,9 +20,9 @@ from typing import Any
 
 import numpy as np
 
-from scenarios.generate import scene_rng
 from scenarios.grasping import execute_grasp
 from scenarios.scenario import build_scene, get_scenario
+from scenarios.scene import scene_rng
 from scenarios.world import World
 from shared.evaluation.episode import EpisodeScene
 from shared.geometry import CameraIntrinsics, Pose
@@ -69,7 +69,7 @@ def language_scenes(seed: int, count: int, width: int, height: int, renderer: st
             world.close()
             index += 1
             continue
-        from scenarios.rendering import sample_light
+        from scenarios.renderer import sample_light
 
         light = sample_light(rng)
         objects = {r["index"]: r for r in records}

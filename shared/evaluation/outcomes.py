@@ -22,9 +22,9 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from shared.errors import UserError
+from shared.base.errors import UserError
+from shared.base.files import atomic_path, atomic_write_json
 from shared.evaluation.scoring import Attempt, EpisodeScore, score_episode
-from shared.files import atomic_path, atomic_write_json
 
 Key = tuple[str, int, int]  # (scenario, scene index, repeat)
 
@@ -229,7 +229,7 @@ class RunningRates:
     for one repeat). Every episode counts once: the folder's earlier events are purged."""
 
     def __init__(self, out: Path) -> None:
-        from shared.events import EventLog
+        from shared.engine.events import EventLog
 
         self.events = EventLog(events_folder(out))
         self.seen: dict[str, list[int]] = {}  # scenario -> [episodes, objects, strict, with recovery]

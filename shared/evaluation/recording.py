@@ -25,11 +25,11 @@ from typing import IO, TYPE_CHECKING, Any
 
 from mcap.writer import CompressionType, Writer
 
+from shared.base.files import close_atomically, open_atomically
 from shared.dataset import codec
 from shared.dataset import format as fmt
 from shared.dataset.scene import CameraView, SceneData
 from shared.dataset.writer import PROTO_TOPICS, encode_scene, register_protobuf_channels
-from shared.files import close_atomically, open_atomically
 
 if TYPE_CHECKING:
     from shared.evaluation.episode_types import AttemptRecord, PlannedGrasp

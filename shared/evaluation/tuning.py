@@ -13,7 +13,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from scenarios.rendering import Light
+from scenarios.renderer import Light
 from scenarios.scenario import get_scenario, rebuild_scene
 from scenarios.world import World
 from scenarios.ycb import YcbLibrary
@@ -101,7 +101,7 @@ def tune(
 
     ycb = None
     if any(get_scenario(r["scenario"]).object_set == "ycb" for r in records):
-        from scenarios.generate import prepare_ycb
+        from scenarios.scene import prepare_ycb
         from scenarios.ycb import resolve_ycb_root
 
         ycb = prepare_ycb(resolve_ycb_root(ycb_root))
@@ -128,7 +128,7 @@ def plot_history(study, path: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from shared.plots import save_figure
+    from shared.engine.plots import save_figure
 
     values = [t.value for t in study.trials if t.value is not None]
     best = [max(values[: i + 1]) for i in range(len(values))]

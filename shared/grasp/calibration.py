@@ -36,8 +36,8 @@ import cv2
 import numpy as np
 import torch
 
-from shared.errors import UserError
-from shared.files import atomic_write_bytes, read_user_file
+from shared.base.errors import UserError
+from shared.base.files import atomic_write_bytes, read_user_file
 from shared.geometry.camera import CameraIntrinsics
 from shared.geometry.transforms import Pose
 

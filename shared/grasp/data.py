@@ -20,8 +20,8 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from shared.base.errors import UserError
 from shared.dataset import DatasetReader
-from shared.errors import UserError
 from shared.language.clip import Clip
 from shared.language.prompts import Prompt, demonstration_prompts
 from shared.nerf.data import view_tensors

@@ -77,7 +77,7 @@ def save_landscapes(result: dict[tuple[str, str], dict], out_dir: Path, title: s
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from shared.plots import save_figure
+    from shared.engine.plots import save_figure
 
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = []

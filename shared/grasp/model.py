@@ -15,10 +15,10 @@ from typing import Any
 import torch
 from torch import nn
 
-from shared.checkpoint import load_checkpoint, save_checkpoint
-from shared.compilation import compiled
+from shared.base.errors import UserError
 from shared.config.nerf import NerfConfig
-from shared.errors import UserError
+from shared.engine.checkpoint import load_checkpoint, save_checkpoint
+from shared.engine.compilation import compiled
 from shared.grasp.clip_readout import ClipGraspValueReadout, ClipReadoutConfig
 from shared.grasp.embedding import support_embeddings
 from shared.grasp.language import LanguageInputs, tcp_image_vectors
@@ -165,7 +165,7 @@ def observation_value_fn(
     needs the prompt's `language` inputs, one row per view (shared.grasp.language.observation_language).
 
     compile: the value (and so its backward, the pose gradients) runs under torch.compile
-    (`shared.compilation`), one compiled function per process for every model and observation;
+    (`shared.engine.compilation`), one compiled function per process for every model and observation;
     while it runs, the model's nonlinearities are `shared.nerf.activations.FROM_OUTPUTS` (equal
     values; gradients equal to rounding), and the model's own are back when it returns.
     """

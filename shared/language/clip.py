@@ -13,7 +13,7 @@ vector only means something where the two were trained to align, which is the jo
 Both vectors are L2-normalised, as CLIP compares them.
 
 `load_clip` takes a local Hugging Face directory (a `CLIPModel` and its tokenizer, as
-`save_pretrained` writes them) or a hub id (fetched into the cache when online; shared.pretrained).
+`save_pretrained` writes them) or a hub id (fetched into the cache when online; shared.base.pretrained).
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 
-from shared.errors import UserError
+from shared.base.errors import UserError
 
 GRID = 7  # patches per side (thesis)
 # the normalisation CLIP's image encoder was trained with (OpenAI's)
@@ -99,7 +99,7 @@ def load_clip(source: str | Path, device: torch.device | str = "cpu") -> Clip:
     """CLIPModel and tokenizer from a local directory, or a hub id (cached; fetched when online)."""
     from transformers import AutoTokenizer, CLIPModel
 
-    from shared.network import offline
+    from shared.base.network import offline
 
     name = str(source)
     local = Path(name).is_dir()

@@ -27,7 +27,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from shared.pretrained import torch_hub_path
+from shared.base.pretrained import torch_hub_path
 
 ALEXNET_FILE = "alexnet-owt-7be5be79.pth"
 MIN_SIDE = 32

@@ -7,9 +7,9 @@ from typing import Any
 
 import torch
 
-from shared.checkpoint import load_checkpoint, save_checkpoint
+from shared.base.errors import UserError
 from shared.config.nerf import NerfConfig
-from shared.errors import UserError
+from shared.engine.checkpoint import load_checkpoint, save_checkpoint
 from shared.nerf.model import MVNeRF
 
 KIND = "mvnerf"

@@ -8,8 +8,8 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from shared.base.errors import UserError
 from shared.dataset import CameraView, DatasetReader
-from shared.errors import UserError
 
 
 def view_tensors(views: list[CameraView]) -> dict[str, torch.Tensor]:

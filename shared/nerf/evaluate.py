@@ -15,8 +15,8 @@ import cv2
 import numpy as np
 import torch
 
+from shared.base.errors import UserError
 from shared.dataset import DatasetReader, SceneData
-from shared.errors import UserError
 from shared.metrics import psnr, ssim
 from shared.nerf.data import view_tensors
 from shared.nerf.model import MVNeRF

@@ -17,7 +17,7 @@ from torch import nn
 
 from shared.config.nerf import FieldConfig
 from shared.nerf.activations import EAGER
-from shared.nerf.encoding import encoded_size, positional_encoding
+from shared.nerf.positional_encoding import encoded_size, positional_encoding
 
 
 @dataclass

@@ -8,10 +8,10 @@ import torch
 from torch import nn
 
 from shared.config.nerf import NerfConfig
-from shared.nerf.encoder import VisualEmbedding
 from shared.nerf.field import FieldActivations, FieldOutput, MultiViewField, SourceViews
 from shared.nerf.renderer import RenderResult, volume_render
 from shared.nerf.sampler import importance_samples, stratified_samples
+from shared.nerf.visual_embedding import VisualEmbedding
 
 
 @dataclass

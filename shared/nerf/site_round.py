@@ -1,6 +1,6 @@
 """A federated site's rounds: the global backbone's weights in, one local epoch, new weights out.
 
-The weights travel packed as one flat array per dtype (`shared.weights.Layout`); the images
+The weights travel packed as one flat array per dtype (`shared.federation.packing.Layout`); the images
 never leave the site. A `SiteRounds` keeps the site's model and dataset between the rounds it
 runs (the site worker runs every round of a federation in one process; see client/worker.py),
 so a round costs its training steps and a weight copy, not a model build, a data open and
@@ -18,13 +18,13 @@ import numpy as np
 import torch
 
 from shared.config.nerf import TrainConfig
+from shared.config.presets import Preset
+from shared.engine.training import EpochLoader, EpochResult
+from shared.federation.packing import Layout
+from shared.nerf.build import default_device
 from shared.nerf.data import ViewSampleDataset
 from shared.nerf.model import MVNeRF
-from shared.nerf.run import default_device
 from shared.nerf.train import epoch_loader, epoch_steps, make_optimizer, train_epoch
-from shared.presets import Preset
-from shared.training import EpochLoader, EpochResult
-from shared.weights import Layout
 
 
 @dataclass

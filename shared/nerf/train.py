@@ -1,5 +1,5 @@
 """One optimisation step and one epoch of mVNeRF training (what `pool` and every federated
-client run); no files, no Flower: the run loop (shared.training) or the ClientApp owns the rest."""
+client run); no files, no Flower: the run loop (shared.engine.training) or the ClientApp owns the rest."""
 
 from __future__ import annotations
 
@@ -10,11 +10,11 @@ import torch
 import torch.nn.functional as F
 
 from shared.config.nerf import TrainConfig
+from shared.engine.training import EpochLoader, EpochResult, StepFn, run_epoch, step_generator, steps_per_epoch
 from shared.nerf.data import ViewSampleDataset
 from shared.nerf.model import MVNeRF
 from shared.nerf.rays import pixel_rays
 from shared.nerf.schedule import lr_factor
-from shared.training import EpochLoader, EpochResult, StepFn, run_epoch, step_generator, steps_per_epoch
 
 
 def make_optimizer(model: MVNeRF, cfg: TrainConfig) -> torch.optim.Adam:

@@ -16,8 +16,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from shared.base.errors import UserError
 from shared.config.nerf import ViTConfig
-from shared.errors import UserError
 
 IGNORED_PREFIXES = ("head.", "fc_norm.")  # classifier parts of a timm checkpoint the taps never use
 

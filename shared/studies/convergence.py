@@ -30,9 +30,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar
 
-from shared.errors import UserError
-from shared.files import atomic_write_json
-from shared.scenario_names import SCENARIOS
+from shared.base.errors import UserError
+from shared.base.files import atomic_write_json
+from shared.config.scenario_names import SCENARIOS
 from shared.studies.reference import BACKBONES
 from shared.studies.stages import (
     DEMO_SEED,
@@ -128,8 +128,8 @@ def train(c: Convergence, name: str, manifest: dict) -> dict:
             last,
             epoch_checkpoints=True,
         )
-    from shared.studies.federate import run_federation
-    from shared.studies.federated import FEDERATIONS
+    from shared.studies.comparison.compare import FEDERATIONS
+    from shared.studies.comparison.federation_processes import run_federation
 
     sites_dir = Path(next(iter(manifest["sites"].values()))).parent
     c.path("runs").mkdir(parents=True, exist_ok=True)
@@ -188,10 +188,10 @@ def evaluate_probe(setup: Setup, grasp_model: Path, policy: str, out: Path) -> d
     from shared.config.policy import load_policy_config
     from shared.evaluation.episode import evaluate_scenarios
     from shared.evaluation.journal import EpisodeJournal
+    from shared.evaluation.model_planner import model_planner_factory
     from shared.evaluation.outcomes import save_evaluation
-    from shared.evaluation.planner import model_planner_factory
     from shared.grasp.model import load_grasp_model
-    from shared.nerf.run import default_device
+    from shared.nerf.build import default_device
 
     p = setup.preset
     model, _ = load_grasp_model(grasp_model, default_device())

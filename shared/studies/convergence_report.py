@@ -9,10 +9,10 @@ from pathlib import Path
 
 import numpy as np
 
+from shared.base.files import atomic_write_json
+from shared.config.presets import Preset
 from shared.evaluation import paired
 from shared.evaluation.outcomes import load_episodes
-from shared.files import atomic_write_json
-from shared.presets import Preset
 from shared.studies import report
 from shared.studies.paired_report import interval, size
 from shared.studies.reference import BACKBONES
@@ -126,7 +126,7 @@ def figure(run_dir: Path, result: dict) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from shared.plots import save_figure
+    from shared.engine.plots import save_figure
 
     fig, axes = plt.subplots(2, 2, figsize=(8, 6), sharey="row")
     for name, rows in result["points"].items():

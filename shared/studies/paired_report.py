@@ -15,10 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
-from shared.errors import UserError
+from shared.base.errors import UserError
+from shared.config.scenario_names import SCENARIOS
 from shared.evaluation import paired
 from shared.evaluation.outcomes import EpisodeOutcome, load_episodes, outcomes_path
-from shared.scenario_names import SCENARIOS
 
 TITLES = {"strict_success": "strict success", "lifted_with_recovery": "lifted with recovery"}
 ALL = "all"

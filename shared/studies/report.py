@@ -7,8 +7,8 @@ import json
 from collections.abc import Sequence
 from pathlib import Path
 
-from shared.presets import Preset
-from shared.scenario_names import SCENARIOS
+from shared.config.presets import Preset
+from shared.config.scenario_names import SCENARIOS
 
 NVS = ("psnr", "ssim", "lpips")
 GRASP = ("strict_success", "lifted_with_recovery")
@@ -207,7 +207,7 @@ def wall_time(timings: dict[str, float]) -> list[str]:
 
 
 def save_report(run_dir: Path, lines: list[str]) -> Path:
-    from shared.files import atomic_write_bytes
+    from shared.base.files import atomic_write_bytes
 
     lines = [*lines, *wall_time(load(run_dir / "timings.json") or {})]
     path = run_dir / "report.md"

@@ -34,6 +34,7 @@ from dataclasses import dataclass
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
+from shared.config.presets import Preset
 from shared.evaluation.episode import EpisodeConfig, open_scene
 from shared.geometry.workspace import Workspace
 from shared.grasp.model import GraspValueModel, observation_value_fn
@@ -44,7 +45,6 @@ from shared.nerf.data import view_tensors
 from shared.nerf.model import MVNeRF
 from shared.nerf.train import make_optimizer as nerf_optimizer
 from shared.nerf.train import training_step as nerf_step
-from shared.presets import Preset
 
 STEPS = ("backbone", "readout", "policy")
 

@@ -11,9 +11,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from shared.files import atomic_write_json
-from shared.presets import Preset
-from shared.scenario_names import SCENARIOS
+from shared.base.files import atomic_write_json
+from shared.config.presets import Preset
+from shared.config.scenario_names import SCENARIOS
 
 TEST_SEED, DEMO_SEED = 1, 2  # training data uses seed 0; test scenes and demonstrations are other scenes
 
@@ -33,7 +33,7 @@ class Setup:
 
 def render_test_sets(setup: Setup, data: Path) -> dict[str, str]:
     """Per scenario, the novel-view test scenes (thesis table 3.2's 3 source and 6 target views)."""
-    from scenarios.render import RenderJob, render_dataset
+    from scenarios.dataset import RenderJob, render_dataset
 
     p, tests = setup.preset, {}
     data.mkdir(parents=True, exist_ok=True)
@@ -52,7 +52,7 @@ def render_test_sets(setup: Setup, data: Path) -> dict[str, str]:
 
 def render_demonstrations(setup: Setup, path: Path, seed: int) -> str:
     """prism-simple training scenes with grasp demonstrations (what the grasp models learn from)."""
-    from scenarios.render import RenderJob, render_dataset
+    from scenarios.dataset import RenderJob, render_dataset
 
     if not path.exists():
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -73,7 +73,7 @@ def train_local_backbone(
     """An mVNeRF backbone trained on one machine, for `epochs` passes over `data` (the comparison's
     pool: as many as the federations have rounds, the thesis matches global epochs) or else for the
     preset's steps (`train-nerf`'s default; thesis 3.3.1: 500k steps); its description goes to `out`."""
-    from shared.nerf.run import train_run
+    from shared.nerf.backbone_run import train_run
 
     run.mkdir(parents=True, exist_ok=True)
     final = train_run(
@@ -97,9 +97,9 @@ def evaluate_nvs(backbone: dict, tests: dict[str, str], views: int, out: Path, r
     import torch
 
     from shared.metrics.lpips import LpipsUnavailable, load_lpips
+    from shared.nerf.build import default_device
     from shared.nerf.checkpoints import load_backbone
     from shared.nerf.evaluate import evaluate_dataset, summarise
-    from shared.nerf.run import default_device
 
     device = default_device()
     model, _ = load_backbone(Path(backbone["checkpoint"]), device)
@@ -128,7 +128,7 @@ def evaluate_nvs(backbone: dict, tests: dict[str, str], views: int, out: Path, r
 def train_grasp_model(setup: Setup, data: Path, variant: str, views: int, backbone: dict | None, run: Path) -> Path:
     """A grasp value model (shared.config.grasp.VARIANTS) on the demonstrations in `data`; the base
     variant trains its own backbone from the setup's ViT weights, the others freeze `backbone`."""
-    from shared.grasp.run import train_grasp_run
+    from shared.grasp.readout_run import train_grasp_run
 
     run.mkdir(parents=True, exist_ok=True)
     return train_grasp_run(
@@ -147,9 +147,9 @@ def evaluate_grasping(setup: Setup, grasp_model: Path, policy: str, repeats: int
     """Strict success and lifted-with-recovery in the four scenarios (the preset's scene counts),
     with `policy` (a thesis table 4.2 name or a file) over the preset's candidate count."""
     from shared.config.policy import load_policy_config, policy_path
-    from shared.evaluation.planner import model_planner_factory
+    from shared.evaluation.model_planner import model_planner_factory
     from shared.grasp.model import load_grasp_model
-    from shared.nerf.run import default_device
+    from shared.nerf.build import default_device
 
     model, _ = load_grasp_model(grasp_model, default_device())
     cfg = load_policy_config(policy, setup.preset.policy)

@@ -20,8 +20,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
-from shared.errors import UserError
-from shared.files import atomic_write_json
+from shared.base.errors import UserError
+from shared.base.files import atomic_write_json
 
 log = logging.getLogger(__name__)
 HEARTBEAT_S = 10.0  # how often a running stage's seconds so far are saved

@@ -17,7 +17,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import ClassVar
 
-from shared.files import atomic_write_json
+from shared.base.files import atomic_write_json
 from shared.studies import paired_report, report
 from shared.studies.reference import DEFAULT_POLICY, MODEL_NAMES, TUNED_POLICY
 from shared.studies.stages import (

@@ -14,7 +14,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import ClassVar
 
-from shared.files import atomic_write_json
+from shared.base.files import atomic_write_json
 from shared.studies import report
 from shared.studies.reference import VIEWS
 from shared.studies.stages import Setup, evaluate_nvs, render_test_sets, train_local_backbone

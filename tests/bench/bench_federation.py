@@ -46,7 +46,7 @@ def federate(tmp: Path, preset: str, rounds: int, extra: str = "") -> list[dict]
                 str(BIN / "python"),
                 "-c",
                 "import sys; from scenarios.site_data import site_datasets; "
-                "from shared.presets import get_preset; "
+                "from shared.config.presets import get_preset; "
                 f"site_datasets('prism-simple', get_preset('{preset}'), {k}, '{site}')",
             ],
             check=True,
@@ -66,6 +66,7 @@ def federate(tmp: Path, preset: str, rounds: int, extra: str = "") -> list[dict]
                 "--port",
                 str(free_port()),
             ],
+            env={**os.environ, "FEDGRASP_TEST_FAULTS": "stamps"},  # client/faults.py: the reply's wall-clock stamps
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
         )
@@ -161,7 +162,7 @@ def step_rate(tmp: Path, preset: str, lines: list[dict]) -> str:
     """A site's seconds per training step inside a round (rounds after the first) beside what the
     machine allows: as many `train-nerf` runs at once as there are sites, on the same data with
     the same thread count, their own per-step time (log lines after the first). Target: <= 1.3x."""
-    from shared.presets import get_preset
+    from shared.config.presets import get_preset
 
     steps = max(24, 3 * get_preset(preset).nerf_train.log_every)  # a few logged windows after the first
     later = [c["metrics"] for ln in lines[1:] for c in ln["clients"]] or [

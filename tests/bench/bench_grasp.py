@@ -57,11 +57,11 @@ from benchkit import (
     threads_row_note,
 )
 
+from shared.config.presets import get_preset
 from shared.geometry.workspace import Workspace
 from shared.grasp.model import GraspValueModel
 from shared.grasp.poses import axis_angle_to_quat, quat_multiply, uniform_poses
 from shared.grasp.train import make_optimizer, training_step
-from shared.presets import get_preset
 
 SEED = 0
 SUPPORT_POSES = 42

@@ -60,6 +60,8 @@ from torch import nn
 from torch.utils.data import default_collate
 
 from scenarios.cli import main as scenarios_main
+from shared.config.presets import get_preset
+from shared.engine.training import step_generator
 from shared.nerf.data import ViewSampleDataset
 from shared.nerf.field import MultiViewField, SourceViews, sample_views, split_linear
 from shared.nerf.model import MVNeRF
@@ -70,8 +72,6 @@ from shared.nerf.train import (
     sample_target_rays,
     train_epoch,
 )
-from shared.presets import get_preset
-from shared.training import step_generator
 
 SEED = 0
 SOURCE_VIEWS = 3

@@ -25,10 +25,10 @@ import torch
 from benchkit import fresh_backbone
 
 from scenarios.cli import main as scenarios_main
+from shared.config.presets import get_preset
 from shared.dataset import DatasetReader
 from shared.nerf.data import view_tensors
 from shared.nerf.evaluate import evaluate_dataset, nearest_source, ray_chunk, render_view, split_views
-from shared.presets import get_preset
 
 SEED = 0
 PRESETS = ("tiny", "small")

@@ -25,7 +25,7 @@ the same way, repeated to a bounded number of FLOPs, best of its repeats, in the
 
 Part 1a (compiled): one value step of the small preset's batch eager and under `--compile on` in this
 process (compile time cold and from the cache as rows of their own), and the eager step in two child
-processes with glibc's default allocator and with `shared.host_memory.keep_freed_memory`.
+processes with glibc's default allocator and with `shared.base.host_memory.keep_freed_memory`.
 
 Part 2 (simulated attempts): `shared.evaluation.episode.run_episode` on the same test scenes at the tiny image
 size (80x60, tiny renderer), with a trivial planner that always returns one fixed top-down pose and with
@@ -60,15 +60,15 @@ from benchkit import (
 )
 
 from shared.config.policy import load_policy_config
+from shared.config.presets import get_preset
 from shared.evaluation.episode import EpisodeConfig, PlannedGrasp, run_episode
-from shared.evaluation.planner import model_planner_factory
+from shared.evaluation.model_planner import model_planner_factory
 from shared.geometry import Pose
 from shared.geometry.workspace import Workspace
 from shared.grasp.model import GraspValueModel, observation_value_fn
 from shared.grasp.policy import PolicyStep, optimise
 from shared.grasp.poses import uniform_poses
 from shared.nerf.model import MVNeRF
-from shared.presets import get_preset
 
 SEED = 0
 SUPPORT_POSES = 42
@@ -248,14 +248,14 @@ def test_policy_throughput(report, threads):
 
 # --- part 1a: compiled against eager, and glibc's freed blocks kept ---------------------------------
 # One value step (values + gradients to the poses) of the small preset's batch on a 1-view model, 3 views
-# summed: eager, then `--compile on` (shared.compilation) in the same process; compile time cold (a fresh
+# summed: eager, then `--compile on` (shared.engine.compilation) in the same process; compile time cold (a fresh
 # cache folder) and from the cache (dynamo reset, the same folder). Then the eager step in two child
-# processes, glibc's default allocator against `shared.host_memory.keep_freed_memory`, side by side.
+# processes, glibc's default allocator against `shared.base.host_memory.keep_freed_memory`, side by side.
 COMPILED_PRESET, COMPILED_STEPS = "small", 5
 ALLOCATOR_CHILD = """
 import sys, time, torch
 sys.path[:0] = [{bench!r}, {repo!r}]
-from shared.host_memory import keep_freed_memory
+from shared.base.host_memory import keep_freed_memory
 if sys.argv[1] == "kept":
     assert keep_freed_memory()
 import benchkit
@@ -300,7 +300,7 @@ def test_compiled_value_step(report, threads, tmp_path, monkeypatch):
     import sys
     from pathlib import Path
 
-    from shared import compilation
+    from shared.engine import compilation
 
     preset = get_preset(COMPILED_PRESET)
     batch = preset.policy.batch
@@ -367,7 +367,7 @@ def test_compiled_value_step(report, threads, tmp_path, monkeypatch):
         f"One value step (values + gradients to the poses) of {batch} candidates at `{COMPILED_PRESET}`, 1-view model, 3 views",
         f"summed; best and median of {COMPILED_STEPS} after a warm-up. *compile s*: the first call of the compiled step,",
         "cold (an empty cache folder) and from the cache (dynamo reset, the same folder). The last two rows run the eager",
-        "step in child processes, with glibc's default allocator and with `shared.host_memory.keep_freed_memory` (which every",
+        "step in child processes, with glibc's default allocator and with `shared.base.host_memory.keep_freed_memory` (which every",
         "command calls); the rows above run in this process, whose allocator is glibc's default.",
         "",
         "| step | best ms | median ms | speed-up (best) | compile s (cold) | compile s (cached) | threads |",

@@ -48,8 +48,8 @@ def requests_per_second(port: int) -> float:
 def test_proxy_throughput_and_superlink_memory_under_slow_connections(tmp_path):
     from server.proxy import find_nginx, start_proxy
     from server.superlink import flwr_env, start_superlink
-    from shared.processes import stop_group
-    from shared.transport import spare_loopback_port
+    from shared.base.processes import stop_group
+    from shared.federation.transport import spare_loopback_port
 
     find_nginx()
     link_port, port = spare_loopback_port(), spare_loopback_port()

@@ -41,17 +41,17 @@ from benchkit import REPO
 from scenarios.bullet import BulletClient, pybullet
 from scenarios.cameras import random_views
 from scenarios.cli import dataset_summary
-from scenarios.generate import prepare_ycb, scene_rng
-from scenarios.rendering import Renderer, sample_light
+from scenarios.renderer import Renderer, sample_light
 from scenarios.scenario import build_scene, get_scenario
+from scenarios.scene import prepare_ycb, scene_rng
 from scenarios.world import World
 from scenarios.ycb import YcbLibrary
+from shared.base.errors import UserError
+from shared.config.presets import get_preset
 from shared.dataset import format as fmt
 from shared.dataset.scene import CameraView, SceneData
 from shared.dataset.writer import DatasetWriter, encode_scene
-from shared.errors import UserError
 from shared.geometry.camera import CameraIntrinsics
-from shared.presets import get_preset
 
 YCB_ROOT = Path(
     os.environ.get("FEDGRASP_TEST_YCB_ROOT") or Path(__file__).resolve().parents[3] / "shared" / "assets" / "ycb"
@@ -376,7 +376,7 @@ def bare_same_scenes(cmd: Command, ycb_root: Path | None, repeats: int = 2) -> f
 
 
 def startup_seconds(repeats: int = 3) -> float:
-    code = "import scenarios.cli, scenarios.generate, shared.dataset.writer"
+    code = "import scenarios.cli, scenarios.scene, shared.dataset.writer"
     best = float("inf")
     for _ in range(repeats):
         t = time.perf_counter()

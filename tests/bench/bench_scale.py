@@ -14,7 +14,7 @@ from __future__ import annotations
 import benchkit
 import torch
 
-from shared.presets import get_preset
+from shared.config.presets import get_preset
 from shared.studies.scale_check import check_steps
 
 GPU_FLOPS = 25e12  # sustained FP32 FLOP/s assumed for one H100-class GPU (~37 % of an H100 SXM's 67 TFLOP/s)

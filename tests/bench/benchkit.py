@@ -28,11 +28,11 @@ import pytest
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
+from shared.config.presets import get_preset
 from shared.evaluation.episode import EpisodeConfig, open_scene
 from shared.grasp.model import GraspValueModel
 from shared.nerf.data import view_tensors
 from shared.nerf.model import MVNeRF
-from shared.presets import get_preset
 
 REPO = Path(__file__).resolve().parents[2]
 CONTENDED_FACTOR = 4.0  # probe: N-thread elementwise op this much slower than 1-thread -> cores are busy

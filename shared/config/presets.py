@@ -1,0 +1,135 @@
+"""The three scales fedgrasp runs at: `tiny` (CI, demo), `small` (CPU hours), `paper` (thesis, GPU).
+
+A preset only changes numbers; every code path is the same. Later parts of the pipeline add
+their own sections here (NeRF, grasp, policy) next to the rendering one.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+from shared.base.errors import UserError
+from shared.config.compare import CompareConfig
+from shared.config.grasp import GraspTrainConfig
+from shared.config.nerf import (
+    EncoderConfig,
+    FieldConfig,
+    NerfConfig,
+    SamplingConfig,
+    TrainConfig,
+    ViTConfig,
+)
+from shared.config.policy import PolicyConfig
+from shared.config.render import RenderPreset
+
+
+@dataclass(frozen=True)
+class Preset:
+    name: str
+    render: RenderPreset
+    nerf: NerfConfig = field(default_factory=NerfConfig)
+    nerf_train: TrainConfig = field(default_factory=TrainConfig)
+    grasp: GraspTrainConfig = field(default_factory=GraspTrainConfig)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    compare: CompareConfig = field(default_factory=CompareConfig)
+
+
+TINY_NERF = NerfConfig(
+    EncoderConfig(
+        cnn_channels=16,
+        vit=ViTConfig(image_size=32, patch_size=8, dim=48, depth=4, heads=3),
+        vit_channels=(8, 8, 16, 16),
+        feature_channels=32,
+    ),
+    FieldConfig(width=32, position_frequencies=6, direction_frequencies=2),
+    SamplingConfig(coarse=16, fine=16),
+)
+TINY_TRAIN = TrainConfig(
+    batch_size=2,
+    rays_per_sample=128,
+    steps=200,
+    lr_field=1e-3,
+    lr_encoder=1e-4,
+    log_every=10,
+    checkpoint_every=100,
+    workers=0,
+)
+TINY_GRASP = GraspTrainConfig(
+    batch_size=2,
+    steps=40,
+    lr_readout=1e-3,
+    lr_field=1e-3,
+    lr_encoder=1e-4,
+    negatives=63,
+    near_negatives=8,
+    perturbations=8,
+    log_every=5,
+    checkpoint_every=20,
+)
+PRESETS: dict[str, Preset] = {
+    "tiny": Preset(
+        "tiny",
+        RenderPreset(width=80, height=60, views_per_scene=6, train_scenes=4, test_scenes=1),
+        TINY_NERF,
+        TINY_TRAIN,
+        TINY_GRASP,
+        PolicyConfig(candidates=64, steps=8, batch=64),
+        CompareConfig(
+            rounds=2,
+            grasp_scenes=1,
+            grasp_repeats=1,
+            default_policy_repeats=1,
+            round_timeout=900.0,
+            diagnosis_data_scenes=2,
+            diagnosis_episodes=1,
+            readout_curve=(0.5,),
+            convergence_rounds=(1, 2),
+            probe_scenes=1,
+        ),
+    ),
+    # small: the largest scale at which the whole comparison runs on 2 CPU cores in about 3 hours and
+    # grasping works: tiny's networks, which already grasp (docs/results/small), at 160x120
+    # on 160 scenes per scenario, 10 rounds (= pool epochs, ~3,200 steps), tiny's readout settings for
+    # 3,000 steps and 512 policy candidates (the evaluations were 55 % of the wall with 1,024). The
+    # candidate count was compared on held-out scenes (seeds 1000 and 2000 of the evaluation stream),
+    # never the test scenes; that comparison's files were not kept, so this comment states no figure
+    # from it, and a choice made again must be made on held-out scenes (`fedgrasp tune`).
+    "small": Preset(
+        "small",
+        RenderPreset(width=160, height=120, views_per_scene=6, train_scenes=160, test_scenes=4),
+        TINY_NERF,
+        replace(TINY_TRAIN, steps=3_000, log_every=50, checkpoint_every=250),
+        replace(TINY_GRASP, steps=3_000, log_every=50, checkpoint_every=250),
+        PolicyConfig(candidates=512, steps=32, batch=512),
+        CompareConfig(
+            rounds=10,
+            # sized to decide (shared/evaluation/paired.py): 120 prism-simple scenes are ~306 objects
+            # (2.55 per scene), enough for a paired difference of 0.10 at power 0.8 when the models
+            # disagree on 25 % of objects (194 pairs; 291 with a design effect of 1.5 from objects that
+            # share a scene); 30 scenes in each other scenario; one repeat, since repeats of the same
+            # scenes add little (their outcomes agree closely) while new scenes are new evidence
+            grasp_scenes=120,
+            other_grasp_scenes=30,
+            grasp_repeats=1,
+            default_policy_repeats=2,
+            round_timeout=3600.0,
+            diagnosis_data_scenes=20,
+            diagnosis_episodes=4,
+            convergence_rounds=(10, 20, 40),
+            probe_scenes=20,
+        ),
+    ),
+    "paper": Preset(
+        "paper",
+        RenderPreset(width=640, height=480, views_per_scene=50, train_scenes=626, test_scenes=80),
+        NerfConfig(),
+        TrainConfig(),
+    ),
+}
+
+
+def get_preset(name: str) -> Preset:
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise UserError(f"unknown preset {name!r}; valid presets: {', '.join(PRESETS)}") from None

@@ -1,0 +1,2 @@
+"""The torch engine under every model: the one training loop, run directories, checkpoints,
+TensorBoard events, plots and `--compile`."""

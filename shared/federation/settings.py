@@ -1,0 +1,191 @@
+"""The settings that cross a federation's processes, typed: one place declares every key.
+
+Three records travel, each a frozen dataclass with `to_config` / `from_config` for Flower's
+flat `{kebab-key: bool | int | float | str}` form:
+
+- `RunSettings`: what `server` submits with `flwr run --run-config` and the ServerApp reads from
+  `context.run_config`; also the run directory's `federation.json` (without the three submission
+  fields, which `--resume` sets anew). `pyproject.toml`'s `[tool.flwr.app.config]` declares the
+  same keys for Flower (`tests/test_federation_settings.py` checks they agree).
+- `RoundSettings`: the `ConfigRecord` the ServerApp sends each site each round (Flower adds
+  `server-round`; the server adds the site's `site-index`).
+- `NodeSettings`: what `client` gives its SuperNode as `--node-config`, which the ClientApp reads
+  from `context.node_config`.
+
+`config_args` writes a record as Flower's `key=value ...` argument, the one form both CLIs use.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field, fields
+from typing import Any, ClassVar
+
+from shared.base.errors import UserError
+from shared.federation.file import Aggregation, Federation
+
+Value = bool | int | float | str  # what Flower's config records hold
+
+
+def _kebab(name: str) -> str:
+    return name.replace("_", "-")
+
+
+def _flat(record: Any, renames: dict[str, str]) -> dict[str, Value]:
+    out: dict[str, Value] = {}
+    for f in fields(record):
+        value = getattr(record, f.name)
+        if isinstance(value, tuple):
+            value = ",".join(str(v) for v in value)
+        out[renames.get(f.name, _kebab(f.name))] = value
+    return out
+
+
+def _typed(cls: type, config: dict[str, Any], renames: dict[str, str]) -> dict[str, Any]:
+    """`config`'s values for `cls`'s fields, converted to the fields' types (absent keys: defaults)."""
+    kwargs: dict[str, Any] = {}
+    for f in fields(cls):
+        key = renames.get(f.name, _kebab(f.name))
+        if key not in config:
+            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+                raise ValueError(f"settings: {key!r} missing")
+            continue
+        value, kind = config[key], str(f.type)
+        if kind.startswith("tuple"):
+            kwargs[f.name] = tuple(v for v in str(value).split(",") if v)
+        elif kind == "bool":
+            kwargs[f.name] = value if isinstance(value, bool) else str(value).lower() == "true"
+        elif kind in ("int", "float", "str"):
+            kwargs[f.name] = {"int": int, "float": float, "str": str}[kind](value)
+        else:
+            raise TypeError(f"settings: field {f.name} of type {kind} has no config form")
+    return kwargs
+
+
+@dataclass(frozen=True)
+class RunSettings:
+    """One federated run, as the server submits it and the ServerApp reads it."""
+
+    name: str = ""
+    preset: str = "tiny"
+    rounds: int = 2
+    clients: int = 2
+    min_clients: int = 2
+    round_timeout: float = 1800.0
+    eval_every: int = 0
+    eval_data: tuple[str, ...] = ()  # absolute paths of the novel-view evaluation's datasets
+    views: int = 1
+    seed: int = 0
+    vit_weights: str = ""  # absolute path, "" for a randomly initialised ViT
+    aggregation: str = "fedavg"
+    weight_cap: float = 3.0
+    expected_examples: int = 0
+    screen_distance: float = 10.0
+    malicious_sites: int = 0
+    trim_fraction: float = 0.2
+    secure_aggregation: bool = False
+    # set per submission (a resumed run submits again from its last round)
+    run_dir: str = ""
+    round_offset: int = 0
+    resume_from: str = ""  # the checkpoint the first round starts from ("" for fresh weights)
+
+    SUBMISSION: ClassVar[tuple[str, ...]] = ("run-dir", "round-offset", "resume-from")
+
+    @staticmethod
+    def of(fed: Federation, *, eval_data: tuple[str, ...], views: int, seed: int, vit_weights: str) -> RunSettings:
+        a = fed.aggregation
+        return RunSettings(
+            fed.name, fed.preset, fed.rounds, fed.clients, fed.min_clients, float(fed.round_timeout), fed.eval_every,
+            eval_data, views, seed, vit_weights, a.method, float(a.weight_cap), a.expected_examples,
+            float(a.screen_distance), a.malicious_sites, float(a.trim_fraction), a.secure_aggregation,
+        )  # fmt: skip
+
+    def aggregation_settings(self) -> Aggregation:
+        return Aggregation(
+            self.aggregation, self.weight_cap, self.expected_examples, self.screen_distance,
+            self.malicious_sites, self.trim_fraction, self.secure_aggregation,
+        )  # fmt: skip
+
+    def to_config(self) -> dict[str, Value]:
+        return _flat(self, {})
+
+    @staticmethod
+    def from_config(config: dict[str, Any]) -> RunSettings:
+        return RunSettings(**_typed(RunSettings, config, {}))
+
+    def to_json(self) -> str:
+        """`federation.json`: the run's settings without the submission's."""
+        return json.dumps({k: v for k, v in self.to_config().items() if k not in self.SUBMISSION}, indent=2)
+
+    @staticmethod
+    def from_json(text: str) -> RunSettings:
+        try:
+            saved = json.loads(text)
+            return RunSettings.from_config({k: v for k, v in saved.items() if k not in RunSettings.SUBMISSION})
+        except (ValueError, TypeError) as e:
+            raise UserError(f"federation.json: not the settings of a federated run ({e})") from None
+
+    def submission(self, run_dir: str, round_offset: int, resume_from: str) -> RunSettings:
+        return dataclasses.replace(self, run_dir=run_dir, round_offset=round_offset, resume_from=resume_from)
+
+
+@dataclass(frozen=True)
+class RoundSettings:
+    """What every site is told each round; `site_index` is the server's numbering of the site."""
+
+    preset: str
+    rounds: int
+    round_offset: int
+    views: int
+    seed: int
+    site_index: int = -1
+    server_round: int = 0  # Flower's, 1-based within this submission
+
+    def to_config(self) -> dict[str, Value]:
+        return _flat(self, {})
+
+    def shared_config(self) -> dict[str, Value]:
+        """What every site gets alike: the server adds `site-index` per site, Flower `server-round`."""
+        return {k: v for k, v in self.to_config().items() if k not in ("site-index", "server-round")}
+
+    @staticmethod
+    def from_config(config: dict[str, Any]) -> RoundSettings:
+        return RoundSettings(**_typed(RoundSettings, config, {}))
+
+    @property
+    def global_round(self) -> int:
+        """The round's number in the whole run (1-based), across resumes."""
+        return self.server_round + self.round_offset
+
+
+@dataclass(frozen=True)
+class NodeSettings:
+    """One site's SuperNode: its scenario and data, and what its operator allows."""
+
+    scenario: str
+    data_dir: str
+    seed: int = 0
+    ycb_root: str = ""
+    allow_preset: tuple[str, ...] = ("tiny", "small")
+    allow_views: tuple[str, ...] = ("1", "3")
+    threads: int = 0  # torch threads for this site's training; 0: the machine's cores shared by its sites
+    site_index: int = -1  # `client --site-index`; -1: the server numbers the sites
+    worker: str = field(default="", compare=False)  # the site worker's socket in `client` ("" : train in the ClientApp)
+
+    def to_config(self) -> dict[str, Value]:
+        return _flat(self, {})
+
+    @staticmethod
+    def from_config(config: dict[str, Any]) -> NodeSettings:
+        return NodeSettings(**_typed(NodeSettings, config, {}))
+
+
+def config_args(config: dict[str, Value]) -> str:
+    """Flower's `key=value ...` form (`--run-config`, `--node-config`): strings double-quoted."""
+    parts = []
+    for key, value in config.items():
+        if isinstance(value, str) and ('"' in value or "\\" in value or "\n" in value):
+            raise UserError(f"{key}: {value[:60]!r} cannot be passed to Flower (a quote, backslash or newline)")
+        parts.append(f"{key}={json.dumps(value)}")
+    return " ".join(parts)

@@ -1,0 +1,2 @@
+"""The comparison of backbones (`fedgrasp compare`): its stages, federations run as processes,
+diagnoses, learning curves and report."""

@@ -1,0 +1,84 @@
+"""Running one federation of the comparison as real processes on 127.0.0.1.
+
+Exactly what a user would start by hand: one `server` process and one `client` process per
+site, each its own OS process talking through Flower's SuperLink and SuperNodes.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+from shared.base.errors import UserError
+from shared.federation.file import Federation, save_federation
+from shared.federation.transport import spare_loopback_port
+from shared.studies.stages import Setup
+
+
+def run_federation(
+    setup: Setup,
+    name: str,
+    sites: list[str],
+    views: int,
+    data_dir: Path,
+    run_dir: Path,
+    log_path: Path,
+    rounds: int | None = None,
+) -> Path:
+    """Run (or resume) the federation for `rounds` (default: the preset's comparison rounds);
+    returns the final round's checkpoint (every round's is kept in `run_dir/rounds`).
+    Site k is started with `--site-index k`, so its sampling seed is fixed by the federation, not
+    by the order in which the sites happen to connect."""
+    bindir = Path(sys.executable).parent
+    cc = setup.preset.compare
+    rounds = rounds or cc.rounds
+    final = run_dir / "rounds" / f"round-{rounds:04d}.safetensors"
+    if final.exists() and final.with_suffix(".json").exists():
+        return final
+    fed = save_federation(
+        Federation(name, setup.preset.name, rounds, len(sites), len(sites), cc.round_timeout, 0, tuple(sites)),
+        run_dir.parent / f"{name}.toml",
+    )
+    port = spare_loopback_port()
+    resume = (run_dir / "rounds").is_dir() and any((run_dir / "rounds").glob("round-*.json"))
+    server_cmd = [str(bindir / "server"), "--port", str(port)]
+    if resume:
+        server_cmd += ["--resume", str(run_dir)]
+    else:
+        server_cmd += ["--federation", str(fed), "--run-dir", str(run_dir), "--views", str(views)]
+        server_cmd += ["--vit-weights", str(setup.vit_weights)] if setup.vit_weights else []
+    extra = ["--ycb-root", setup.ycb_root] if setup.ycb_root else []
+    extra += ["--allow-preset", setup.preset.name, "--allow-views", str(views)]  # what this study asks of its sites
+    with open(log_path, "ab") as log:
+        server = subprocess.Popen(server_cmd, stdout=log, stderr=subprocess.STDOUT)
+        clients = [
+            subprocess.Popen(
+                _client_command(bindir, site, k, port, data_dir, extra), stdout=log, stderr=subprocess.STDOUT
+            )
+            for k, site in enumerate(sites)
+        ]
+        try:
+            code = server.wait()
+        finally:
+            _stop_all([server, *clients])
+    if code != 0 or not final.exists():
+        raise UserError(f"the {name} federation did not complete (server exit code {code}); see {log_path}")
+    return final
+
+
+def _client_command(bindir: Path, site: str, index: int, port: int, data_dir: Path, extra: list[str]) -> list[str]:
+    return [str(bindir / "client"), "--scenario", site, "--seed", "0", "--site-index", str(index),
+            "--superlink", f"127.0.0.1:{port}", "--data-dir", str(data_dir), "--port", str(spare_loopback_port()),
+            *extra]  # fmt: skip
+
+
+def _stop_all(procs: list[subprocess.Popen]) -> None:
+    for proc in procs:
+        if proc.poll() is None:
+            proc.terminate()
+    for proc in procs:
+        try:
+            proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            proc.kill()
