@@ -10,7 +10,7 @@ import tempfile
 from dataclasses import replace
 from pathlib import Path
 
-from client.fab_guard import guard_folder
+from client.pinned_flower import SUPERNODE, guard_folder
 from client.private_node import ISOLATE_CHOICES, open_private_node
 from client.supernode import join
 from client.worker import site_worker
@@ -141,12 +141,13 @@ def serve(args) -> int:
     )
     bindir = Path(sys.executable).parent
     guard = Path(tempfile.mkdtemp(prefix="fedgrasp-fab-guard-"))
-    # our flwr-clientapp first: it checks each FAB the server sends before Flower installs it (client/fab_guard.py)
+    # our flwr-clientapp first: it checks each FAB the server sends before Flower installs it (client/pinned_flower.py)
     path = os.pathsep.join([str(guard_folder(guard)), str(bindir), os.environ.get("PATH", "")])
     env = {**os.environ, **FLOWER_POLLING, "PATH": path}
     security = tls.supernode_args() if tls else ["--insecure"]
     argv = [
-        str(bindir / "flower-supernode"),
+        sys.executable,
+        str(guard / SUPERNODE),  # Flower's SuperNode, its idle pause shortened (client/pinned_flower.py)
         *security,
         "--superlink",
         args.superlink,

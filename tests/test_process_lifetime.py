@@ -85,8 +85,10 @@ def test_sigterm_mid_round_ends_a_site_and_then_the_server_within_10_s(tmp_path)
     clients = start_clients(tmp_path, port)
     try:
         deadline = time.monotonic() + 300
-        # its round runs: Flower's ClientApp process (through the site's FAB guard, client/fab_guard.py)
-        while not any(b"flwr-clientapp" in c or b"client.fab_guard" in c for c in descendants(clients[0].pid).values()):
+        # its round runs: Flower's ClientApp process (through the site's FAB guard, client/pinned_flower.py)
+        while not any(
+            b"flwr-clientapp" in c or b"client.pinned_flower" in c for c in descendants(clients[0].pid).values()
+        ):
             assert time.monotonic() < deadline and server.poll() is None, "no site ever started a round"
             time.sleep(0.2)
         below = descendants(clients[0].pid)

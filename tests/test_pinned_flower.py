@@ -1,5 +1,5 @@
 """A site runs only its own installed ClientApp: a FAB with code of the server's is refused before
-Flower installs it (client/fab_guard.py), in a real federation and on crafted FABs; the Flower
+Flower installs it (client/pinned_flower.py), in a real federation and on crafted FABs; the Flower
 code it wraps is pinned."""
 
 from __future__ import annotations
@@ -11,12 +11,13 @@ import json
 import subprocess
 import sys
 import time
+import types
 import zipfile
 from pathlib import Path
 
 import pytest
 
-from client.fab_guard import CLIENT_APP, COMMAND, checked, fab_problem, guard_folder
+from client.pinned_flower import CLIENT_APP, COMMAND, checked, fab_problem, guard_folder
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -55,6 +56,8 @@ def test_fab_a_refused_fab_is_never_handed_to_the_installer():
 PINNED = {
     "flwr.cli.install.install_from_fab": "481bd04cde582322",
     "flwr.supernode.runtime.run_clientapp.run_clientapp": "6ce09559f3a2f5dc",
+    "flwr.supernode.start_client_internal.start_client_internal": "9e89a6eb68fbec68",  # the idle pause's loop
+    "flwr.supernode.cli.flower_supernode.flower_supernode": "e263e10452076b00",
 }
 
 
@@ -163,4 +166,31 @@ def test_fab_guard_folder_holds_an_executable_flwr_clientapp(tmp_path):
     folder = guard_folder(tmp_path / "g")
     shim = folder / COMMAND
     assert shim.stat().st_mode & 0o777 == 0o700 and shim.read_text().startswith("#!/bin/sh\n")
-    assert sys.executable in shim.read_text() and "from client.fab_guard import main" in shim.read_text()
+    assert sys.executable in shim.read_text() and "from client.pinned_flower import main" in shim.read_text()
+
+
+def test_the_supernodes_idle_pause_is_the_one_flower_hard_codes_and_ours_replaces_only_it():
+    from flwr.supernode import start_client_internal
+
+    from client.pinned_flower import FLOWER_IDLE_PAUSE, POLL_SECONDS, _ShortIdlePause
+
+    source = inspect.getsource(start_client_internal)
+    assert source.count(f"time.sleep({FLOWER_IDLE_PAUSE})") == 1 and start_client_internal.time is time
+    slept = []
+    fake = types.SimpleNamespace(sleep=slept.append, monotonic=lambda: 42.0)
+    pause = _ShortIdlePause(fake)
+    pause.sleep(FLOWER_IDLE_PAUSE)
+    pause.sleep(0.5)  # Flower's other pauses stay
+    assert slept == [POLL_SECONDS, 0.5] and pause.monotonic() == 42.0
+
+
+def test_the_launcher_runs_flowers_supernode_by_the_name_sites_are_counted_by(tmp_path):
+    from client.pinned_flower import SUPERNODE
+    from client.threads import SUPERNODE as COUNTED
+
+    folder = guard_folder(tmp_path / "guard")
+    run = subprocess.run(
+        [sys.executable, str(folder / SUPERNODE), "--help"], capture_output=True, text=True, timeout=120
+    )
+    assert run.returncode == 0 and "--superlink" in run.stdout, run.stderr[-2000:]
+    assert SUPERNODE == COUNTED
