@@ -103,6 +103,7 @@ def test_variants_study_end_to_end(tmp_path, ycb_root, capsys):
     [
         (["views", "--views", "3"], ["--views", "federated study only"]),
         (["variants", "--policy-config", "default"], ["--policy-config", "federated study only"]),
+        (["convergence", "--brief"], ["--brief", "federated study only"]),
         (["federated", "--policy-config", "nope.toml"], ["nope.toml", "not found"]),
         (["federated", "--vit-weights", "missing.safetensors"], ["--vit-weights", "not found"]),
         (["views", "--preset", "huge"], ["huge", "tiny", "paper"]),

@@ -1,5 +1,7 @@
-"""`fedgrasp demo`: the tiny pool / pool-fed / fed comparison (`compare --preset tiny`), resumable,
-printing the report's tables at the end. The numbers at this scale are not meaningful science."""
+"""`fedgrasp demo`: the tiny pool / pool-fed / fed comparison (`compare --preset tiny --brief`: every
+backbone, both federations, every evaluation and baseline; only pool's diagnosis, no learning
+curves), resumable, printing the report's tables at the end. The numbers at this scale are not
+meaningful science; `compare --preset tiny` runs the whole comparison."""
 
 from __future__ import annotations
 
@@ -20,5 +22,5 @@ def run(args) -> int:
 
     ycb = ["--ycb-root", args.ycb_root] if args.ycb_root else []
     return study.run(
-        study.study_args(["federated", "--preset", "tiny", "--run-dir", str(args.run_dir), "--resume", *ycb])
+        study.study_args(["federated", "--preset", "tiny", "--brief", "--run-dir", str(args.run_dir), "--resume", *ycb])
     )

@@ -60,6 +60,13 @@ def add_options(p: argparse.ArgumentParser) -> None:
     )
     fed.add_argument("--only", type=backbone_list, help="e.g. pool,fed (default: all three)")
     fed.add_argument(
+        "--brief",
+        action="store_true",
+        default=None,
+        help="the demo's extent: every backbone, federation, evaluation and baseline, but only pool's diagnosis "
+        "and no learning curves",
+    )
+    fed.add_argument(
         "--policy-config",
         metavar="NAME|FILE",
         help="grasp stage's policy: a table 4.2 row or a TOML file (default: mvnerf-dgrasp-<views>v)",
@@ -95,7 +102,9 @@ def run(args) -> int:
 
     preset = get_preset(args.preset)
     args.run_dir = args.run_dir.expanduser().resolve()  # its manifest's paths then hold from any folder
-    given = [f"--{k.replace('_', '-')}" for k in ("only", "policy_config") if getattr(args, k) is not None]
+    given = [
+        f"--{k.replace('_', '-')}" for k in ("only", "policy_config", "brief") if getattr(args, k, None) is not None
+    ]
     given += ["--views"] if args.views is not None and args.name not in ("federated", "convergence") else []
     if args.name != "federated" and given:
         raise UserError(f"{', '.join(given)}: an option of the federated study only")
@@ -157,4 +166,6 @@ def run_study(args, setup) -> Path:
     from shared.studies.comparison.compare import run_comparison
     from shared.studies.reference import BACKBONES
 
-    return run_comparison(args.run_dir, setup, args.only or BACKBONES, args.resume, args.views or 1, args.policy_config)
+    return run_comparison(
+        args.run_dir, setup, args.only or BACKBONES, args.resume, args.views or 1, args.policy_config, bool(args.brief)
+    )

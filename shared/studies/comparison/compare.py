@@ -60,19 +60,27 @@ class Comparison(Study):
     policy: str = "mvnerf-dgrasp-1v"
     base_policy: str = "base-grasp-1v"  # the base model's: the table 4.2 row tuned for it, unless a policy is given
     only: tuple[str, ...] = BACKBONES
+    brief: bool = False  # the demo's extent: only pool is diagnosed, no learning curves
 
 
 def run_comparison(
-    run_dir: Path, setup: Setup, only: tuple[str, ...], resume: bool, views: int = 1, policy: str | None = None
+    run_dir: Path,
+    setup: Setup,
+    only: tuple[str, ...],
+    resume: bool,
+    views: int = 1,
+    policy: str | None = None,
+    brief: bool = False,
 ) -> Path:
     """The comparison's stages in order (each skipped when its result exists); returns report.md.
-    `policy`: a table 4.2 name or a policy file (default: the row tuned for dGrasp with `views`)."""
+    `policy`: a table 4.2 name or a policy file (default: the row tuned for dGrasp with `views`);
+    `brief`: only pool's diagnosis and no learning curves (what `fedgrasp demo` runs)."""
     from shared.config.policy import tuned_policy_name
 
     base_policy = policy or tuned_policy_name("base", views)
     policy = policy or tuned_policy_name("dgrasp", views)
     open_study(run_dir, "compare.json", {**setup.settings(), "views": views, "policy": policy}, resume)
-    c = Comparison(run_dir, setup=setup, views=views, policy=policy, base_policy=base_policy, only=only)
+    c = Comparison(run_dir, setup=setup, views=views, policy=policy, base_policy=base_policy, only=only, brief=brief)
     manifest = c.stage("data", c.path("data", "manifest.json"), lambda: render_data(c))
     held_out = c.path("data", "diagnosis-prism-simple.mcap")  # (a run begun before diagnoses renders it now)
     held_out = Path(manifest.get("diagnosis") or render_diagnosis_data(setup, held_out))
@@ -80,7 +88,8 @@ def run_comparison(
     repeats, demos = setup.preset.compare.grasp_repeats, Path(manifest["grasp"])
     for name, backbone in backbones.items():
         readout_stages(c, name, backbone, manifest, held_out)
-    if "pool" in backbones and (setup.preset.compare.readout_curve or setup.preset.compare.backbone_curve):
+    curves = setup.preset.compare.readout_curve or setup.preset.compare.backbone_curve
+    if "pool" in backbones and curves and not brief:
         out = c.path("grasp", "pool-curves.json")
         c.stage(
             "pool: learning curves",
@@ -133,11 +142,12 @@ def readout_stages(c: Comparison, name: str, backbone: dict, manifest: dict, hel
         c.path("grasp", f"{name}-eval.json"),
         lambda: evaluate_grasping(setup, model, policy, repeats, c.path("grasp", f"{name}-eval.json")),
     )
-    c.stage(
-        f"{name}: diagnosis",
-        c.path("grasp", f"{name}-diagnosis.json"),
-        lambda: diagnose(setup, model, policy, held_out, c.path("grasp", f"{name}-diagnosis.json")),
-    )
+    if name == "pool" or not c.brief:
+        c.stage(
+            f"{name}: diagnosis",
+            c.path("grasp", f"{name}-diagnosis.json"),
+            lambda: diagnose(setup, model, policy, held_out, c.path("grasp", f"{name}-diagnosis.json")),
+        )
     c.stage(
         f"{name}: landscape",
         c.path("grasp", f"{name}-landscape", "landscapes.png"),
