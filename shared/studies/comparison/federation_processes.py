@@ -41,13 +41,7 @@ def run_federation(
         run_dir.parent / f"{name}.toml",
     )
     port = spare_loopback_port()
-    resume = (run_dir / "rounds").is_dir() and any((run_dir / "rounds").glob("round-*.json"))
-    server_cmd = [str(bindir / "server"), "--port", str(port)]
-    if resume:
-        server_cmd += ["--resume", str(run_dir)]
-    else:
-        server_cmd += ["--federation", str(fed), "--run-dir", str(run_dir), "--views", str(views)]
-        server_cmd += ["--vit-weights", str(setup.vit_weights)] if setup.vit_weights else []
+    server_cmd = server_command(bindir, run_dir, fed, port, views, setup.vit_weights)
     extra = ["--ycb-root", setup.ycb_root] if setup.ycb_root else []
     extra += ["--allow-preset", setup.preset.name, "--allow-views", str(views)]  # what this study asks of its sites
     with open(log_path, "ab") as log:
@@ -65,6 +59,18 @@ def run_federation(
     if code != 0 or not final.exists():
         raise UserError(f"the {name} federation did not complete (server exit code {code}); see {log_path}")
     return final
+
+
+def server_command(
+    bindir: Path, run_dir: Path, fed: Path, port: int, views: int, vit_weights: Path | None
+) -> list[str]:
+    """`server` for this federation: a new run, or `--resume` of the one `run_dir` holds. A run
+    directory `server` has started holds federation.json, even when it was stopped before its first
+    round ended; `server --resume` then starts from fresh weights (server/resume.py)."""
+    if (run_dir / "federation.json").is_file():
+        return [str(bindir / "server"), "--port", str(port), "--resume", str(run_dir)]
+    cmd = [str(bindir / "server"), "--port", str(port), "--federation", str(fed), "--run-dir", str(run_dir)]
+    return cmd + ["--views", str(views)] + (["--vit-weights", str(vit_weights)] if vit_weights else [])
 
 
 def _client_command(bindir: Path, site: str, index: int, port: int, data_dir: Path, extra: list[str]) -> list[str]:
