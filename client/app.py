@@ -15,12 +15,13 @@ from typing import cast
 from flwr.app import ArrayRecord, ConfigRecord, Context, Message, MetricRecord, RecordDict
 from flwr.clientapp import ClientApp
 
-from client.faults import requested_mods
+from client.faults import faulty_reply, requested, requested_mods
 from client.round import RoundRequest, Site
 from client.secure import is_secure, secure_aggregation_mod, secure_train
 from shared.federation.packing import packed_record
 
 app = ClientApp(mods=[*requested_mods(), secure_aggregation_mod])  # the first: tests' faults only (client/faults.py)
+FAULTS = requested()  # {} but in the tests (client/faults.py)
 
 
 @app.train()
@@ -43,7 +44,7 @@ def train(msg: Message, context: Context) -> Message:
 
 def run_round(request: RoundRequest) -> tuple[dict, dict]:
     """The site's round (in its worker, or here): (its new packed weights, the metrics of its reply)."""
-    start = time.perf_counter()
+    entered, start = time.time(), time.perf_counter()
     worker = request.node.worker
     if worker:
         from client.worker import call_worker
@@ -52,4 +53,6 @@ def run_round(request: RoundRequest) -> tuple[dict, dict]:
     else:
         reply = Site().run(request)
     metrics = {**reply.metrics, "worker": int(bool(worker)), "client-seconds": time.perf_counter() - start}
+    if FAULTS:
+        return faulty_reply(FAULTS, request.round.global_round, request.node_id, reply.packed, metrics, entered)
     return reply.packed, metrics

@@ -1,13 +1,16 @@
-"""Misbehaving sites and round-trip stamps for the tests and the benchmarks: one Flower mod around
-the ClientApp, installed only when `client`'s environment sets `FEDGRASP_TEST_FAULTS` (the
-ClientApp's process inherits it through the SuperNode), so the product's round reads as what it is.
+"""Misbehaving sites and round-trip stamps for the tests and the benchmarks, switched on only by
+`client`'s environment variable `FEDGRASP_TEST_FAULTS` (the ClientApp's process inherits it
+through the SuperNode), so the product's round reads as what it is: a Flower mod for a site that
+never answers, and `faulty_reply` for the rest, applied to the packed weights that both the plain
+and the secure-aggregation path send.
 
 `FEDGRASP_TEST_FAULTS` holds space-separated words:
 
 - `hang`: the site never answers (the server's round timeout must drop it);
 - `nan`: the reply's floating-point weights are all NaN (the server must reject it);
-- `record=DIR`: a copy of every reply's packed weights, `DIR/round-NNNN-NODE.safetensors` and a
-  `.json` with the round and `num-examples` (tests check the server's average against them);
+- `record=DIR` (an absolute path): a copy of every reply's packed weights (one array per dtype,
+  `shared.federation.packing`), `DIR/round-NNNN-NODE.safetensors` and a `.json` with the round and
+  `num-examples` (tests check the server's average against them);
 - `stamps`: the reply's metrics gain wall-clock stamps (`process-started-at`, `entered-at`,
   `left-at`) for the round-overhead breakdown of `tests/bench/bench_federation.py`.
 """
@@ -19,10 +22,9 @@ import os
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import cast
 
 import numpy as np
-from flwr.app import Array, ArrayRecord, ConfigRecord, Context, Message, MetricRecord
+from flwr.app import Context, Message
 
 ENV = "FEDGRASP_TEST_FAULTS"
 FAULTS = ("hang", "nan", "record", "stamps")
@@ -39,49 +41,52 @@ def parse(text: str) -> dict[str, str]:
     return words
 
 
+def requested() -> dict[str, str]:
+    """What this process's environment asks for ({} in the product)."""
+    return parse(os.environ.get(ENV, ""))
+
+
 def requested_mods() -> list[Callable[[Message, Context, Next], Message]]:
-    """The mods this process's environment asks for: none, or the one mod below."""
-    text = os.environ.get(ENV, "")
-    return [faults_mod(parse(text))] if text.strip() else []
+    """The ClientApp's test mods: a site that never answers, when asked for."""
+    return [hang_mod] if "hang" in requested() else []
 
 
-def faults_mod(faults: dict[str, str]) -> Callable[[Message, Context, Next], Message]:
-    def mod(msg: Message, context: Context, call_next: Next) -> Message:
-        entered = time.time()
-        if "hang" in faults:
-            time.sleep(10**6)
-        reply = call_next(msg, context)
-        if not reply.has_content() or "arrays" not in reply.content.array_records:
-            return reply
-        arrays = cast(ArrayRecord, reply.content["arrays"])
-        if "nan" in faults:
-            arrays = ArrayRecord({k: Array(_nan(v.numpy())) for k, v in arrays.items()})
-            reply.content["arrays"] = arrays
-        if faults.get("record"):
-            _record(Path(faults["record"]), msg, context, arrays, cast(MetricRecord, reply.content["metrics"]))
-        if "stamps" in faults:
-            metrics = cast(MetricRecord, reply.content["metrics"])
-            reply.content["metrics"] = MetricRecord(
-                {**metrics, "process-started-at": process_started_at(), "entered-at": entered, "left-at": time.time()}
-            )
-        return reply
+def hang_mod(msg: Message, context: Context, call_next: Next) -> Message:
+    """A site that never answers: the server's round timeout must drop it."""
+    time.sleep(10**6)
+    return call_next(msg, context)
 
-    return mod
+
+def faulty_reply(
+    faults: dict[str, str],
+    global_round: int,
+    node_id: int,
+    packed: dict[str, np.ndarray],
+    metrics: dict,
+    entered: float,
+) -> tuple[dict[str, np.ndarray], dict]:
+    """The round's reply as `faults` make it (the reply itself when there are none). It acts on the
+    packed weights both the plain and the secure-aggregation path send (client/app.py's run_round)."""
+    if "nan" in faults:
+        packed = {k: _nan(v) for k, v in packed.items()}
+    if faults.get("record"):
+        _record(Path(faults["record"]), global_round, node_id, packed, int(metrics["num-examples"]))
+    if "stamps" in faults:
+        metrics = {**metrics, "process-started-at": process_started_at(), "entered-at": entered, "left-at": time.time()}
+    return packed, metrics
 
 
 def _nan(a: np.ndarray) -> np.ndarray:
     return np.full_like(a, np.nan) if np.issubdtype(a.dtype, np.floating) else a
 
 
-def _record(folder: Path, msg: Message, context: Context, arrays: ArrayRecord, metrics: MetricRecord) -> None:
+def _record(folder: Path, global_round: int, node_id: int, packed: dict[str, np.ndarray], examples: int) -> None:
     from safetensors.numpy import save_file
 
-    config = dict(cast(ConfigRecord, msg.content["config"]))
-    global_round = int(str(config["server-round"])) + int(str(config.get("round-offset", 0)))
     folder.mkdir(parents=True, exist_ok=True)
-    stem = folder / f"round-{global_round:04d}-{context.node_id}"
-    save_file({k: np.ascontiguousarray(v.numpy()) for k, v in arrays.items()}, str(stem) + ".safetensors")
-    stem.with_suffix(".json").write_text(json.dumps({"round": global_round, "num-examples": metrics["num-examples"]}))
+    stem = folder / f"round-{global_round:04d}-{node_id}"
+    save_file({k: np.ascontiguousarray(v) for k, v in packed.items()}, str(stem) + ".safetensors")
+    stem.with_suffix(".json").write_text(json.dumps({"round": global_round, "num-examples": examples}))
 
 
 def process_started_at() -> float:

@@ -13,7 +13,7 @@ Flower 1.42's SuperNode runs each task as a `flwr-clientapp` process, found by n
 (`flwr.supercore.constant.TASK_TYPE_TO_COMMAND`), which pulls the run's FAB, installs it with
 `flwr.cli.install.install_from_fab` and imports the ClientApp the FAB names with the FAB's folder
 first on `sys.path` (flwr `supernode/runtime/run_clientapp.py`). An honest server of ours sends a
-FAB of one `pyproject.toml` naming `client.app:app` (server/cli.py: `app_dir`), so the ClientApp
+FAB of one `pyproject.toml` naming `client.app:app` (server/federated_run.py: `app_dir`), so the ClientApp
 that runs is the one installed at the site. A compromised server could send its own `client/app.py`.
 
 `client` therefore puts a folder first on the SuperNode's PATH whose `flwr-clientapp` is this

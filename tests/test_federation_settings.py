@@ -24,7 +24,9 @@ def test_flowers_app_table_declares_exactly_the_run_settings_with_their_defaults
 
 def test_run_settings_survive_flowers_parser_and_federation_json():
     fed = load_federation(ROOT / "deploy" / "federations" / "fed.toml")
-    run = RunSettings.of(fed, eval_data=("/data/a b.mcap", "/data/c.mcap"), views=3, seed=5, vit_weights="/w/vit.st")
+    run = RunSettings.of(
+        fed, eval_data=("/data/a b.mcap", "/data/c.mcap"), views=3, seed=5, vit_weights="/w/ü\\😀 'v'.st"
+    )
     submitted = run.submission("/runs/x y", 4, "/runs/x y/rounds/round-0004.safetensors")
     parsed = parse_config_args([config_args(submitted.to_config())])  # what `flwr run --run-config` hands over
     assert RunSettings.from_config(parsed) == submitted
@@ -49,5 +51,8 @@ def test_a_missing_key_or_a_value_flower_cannot_carry_is_refused():
         RoundSettings.from_config({"rounds": 1})
     with pytest.raises(UserError, match="cannot be passed to Flower"):
         config_args({"data-dir": 'a"b'})
-    with pytest.raises(UserError, match="not the settings of a federated run"):
-        RunSettings.from_json('{"rounds": "many"}')
+    for text in ('{"preset": "tiny", "rounds": "many", "clients": 2}', "[]", "{}"):
+        with pytest.raises(UserError, match="not the settings of a federated run"):
+            RunSettings.from_json(text)
+    with pytest.raises(UserError, match="must be true or false"):
+        RunSettings.from_json('{"preset": "tiny", "rounds": 2, "clients": 2, "secure-aggregation": 1}')

@@ -106,7 +106,7 @@ def test_dgrasp_training_lowers_both_losses_and_keeps_the_backbone_bit_identical
 
 
 @pytest.mark.slow
-def test_resume_continues_exactly(datasets, backbone, tmp_path):
+def test_resume_continues_exactly(datasets, backbone, tmp_path, monkeypatch):
     args = [
         "train-grasp",
         "--data",
@@ -129,6 +129,19 @@ def test_resume_continues_exactly(datasets, backbone, tmp_path):
     a, b = load_file(whole / "model.safetensors"), load_file(part / "model.safetensors")
     assert all(np.array_equal(a[k], b[k]) for k in a)
     assert [ln["loss"] for ln in metrics(whole)] == [ln["loss"] for ln in metrics(part)]
+    # TensorBoard shows the value landscape at each checkpoint, and drawing it changes nothing trained
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    import shared.grasp.readout_run as readout_run
+
+    shown = EventAccumulator(str(whole), size_guidance={"images": 0})
+    shown.Reload()
+    assert sorted(shown.Tags()["images"]) == ["landscape/r_x-r_y", "landscape/t_x-t_y"]
+    assert [e.step for e in shown.Images("landscape/t_x-t_y")] == [20, 25]
+    monkeypatch.setattr(readout_run, "_landscape_pictures", lambda model, data: {})
+    assert fedgrasp([*args, "--steps", "25", "--run-dir", str(tmp_path / "blind")]) == 0
+    c = load_file(tmp_path / "blind" / "model.safetensors")
+    assert all(np.array_equal(a[k], c[k]) for k in a)
 
 
 def test_bad_inputs(datasets, backbone, tmp_path, capsys):

@@ -14,6 +14,7 @@ from test_federation_e2e import start_clients, stop
 
 from shared.base.errors import UserError
 from shared.federation.file import load_federation
+from shared.federation.packing import Layout
 from shared.federation.transport import spare_loopback_port
 
 BIN = sys.executable.rsplit("/", 1)[0]
@@ -50,8 +51,9 @@ def test_secure_aggregation_two_sites_the_server_sees_only_the_sum(tmp_path):
         assert [c["status"] for c in ln["clients"]] == ["accepted", "accepted"]
         assert all(c["metrics"]["secure"] == 1 and c["weight"] == 1 for c in ln["clients"])
     start = load_file(run_dir / "rounds" / "round-0000.safetensors")
+    layout = Layout.of(start)  # the replies as recorded: packed (shared.federation.packing)
     for r in (1, 2):
-        sent = [load_file(p) for p in sorted(record.glob(f"round-{r:04d}-*.safetensors"))]
+        sent = [layout.unpack(load_file(p)) for p in sorted(record.glob(f"round-{r:04d}-*.safetensors"))]
         got = load_file(run_dir / "rounds" / f"round-{r:04d}.safetensors")
         assert len(sent) == 2
         for key, value in got.items():

@@ -25,36 +25,15 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    import torch
-
-    from shared.base.errors import UserError
     from shared.base.files import atomic_write_json
     from shared.dataset import DatasetReader
-    from shared.grasp.landscape import landscapes, save_landscapes
-    from shared.grasp.model import load_grasp_model, observation_value_fn
+    from shared.grasp.landscape import save_landscapes, scene_landscapes
+    from shared.grasp.model import load_grasp_model
     from shared.nerf.build import default_device
-    from shared.nerf.data import view_tensors
 
     reader = DatasetReader(args.data)
-    if not 0 <= args.scene < len(reader):
-        raise UserError(f"--scene {args.scene}: {args.data} has scenes 0..{len(reader) - 1}")
-    device = default_device()
-    model, sidecar = load_grasp_model(args.grasp_model, device)
-    roles = [v.get("label") for v in next(r for i, r in enumerate(reader.records()) if i == args.scene)["views"]]
-    sources = [i for i, role in enumerate(roles) if role == "source"] or list(range(min(3, len(roles))))
-    scene = reader.scene(args.scene, views=sources)
-    demos = [d for d in scene.demos if args.object is None or d.object_index == args.object]
-    if not demos:
-        have = sorted({d.object_index for d in scene.demos})
-        raise UserError(f"scene {args.scene} has no demonstration of object {args.object}; demonstrated: {have}")
-    demo = demos[0]
-    views = {k: v.to(device) for k, v in view_tensors(scene.views).items()}
-    if model.views == 3 and len(scene.views) != 3:
-        raise UserError(f"a 3-view model needs 3 views; scene {args.scene} has {len(scene.views)}")
-    value_fn = observation_value_fn(model, views["images"], views["K"], views["camera_from_world"])
-    pos = torch.tensor(demo.grasp.position, dtype=torch.float32, device=device)
-    quat = torch.tensor(demo.grasp.quaternion, dtype=torch.float32, device=device)
-    result = landscapes(value_fn, pos, quat, resolution=args.resolution)
+    model, sidecar = load_grasp_model(args.grasp_model, default_device())
+    result, demo, views = scene_landscapes(model, reader, args.scene, args.object, resolution=args.resolution)
     title = f"{sidecar['variant']} {model.views}v, scene {args.scene}, object {demo.object_index}"
     paths = save_landscapes(result, args.out, title)
     centre = args.resolution // 2
@@ -66,7 +45,7 @@ def run(args) -> int:
             "scene": args.scene,
             "object": demo.object_index,
             "grasp": demo.grasp.as_array().tolist(),
-            "views": len(scene.views),
+            "views": views,
             "resolution": args.resolution,
             "pairs": {
                 f"{a}/{b}": {

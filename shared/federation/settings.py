@@ -55,7 +55,9 @@ def _typed(cls: type, config: dict[str, Any], renames: dict[str, str]) -> dict[s
         if kind.startswith("tuple"):
             kwargs[f.name] = tuple(v for v in str(value).split(",") if v)
         elif kind == "bool":
-            kwargs[f.name] = value if isinstance(value, bool) else str(value).lower() == "true"
+            if not isinstance(value, bool):  # a hand-edited 1 or "yes" must not silently turn a switch off
+                raise ValueError(f"settings: {key!r} must be true or false, got {value!r}")
+            kwargs[f.name] = value
         elif kind in ("int", "float", "str"):
             kwargs[f.name] = {"int": int, "float": float, "str": str}[kind](value)
         else:
@@ -122,6 +124,8 @@ class RunSettings:
     def from_json(text: str) -> RunSettings:
         try:
             saved = json.loads(text)
+            if not isinstance(saved, dict) or not {"preset", "rounds", "clients"} <= set(saved):
+                raise ValueError("no preset, rounds and clients")
             return RunSettings.from_config({k: v for k, v in saved.items() if k not in RunSettings.SUBMISSION})
         except (ValueError, TypeError) as e:
             raise UserError(f"federation.json: not the settings of a federated run ({e})") from None
@@ -182,10 +186,13 @@ class NodeSettings:
 
 
 def config_args(config: dict[str, Value]) -> str:
-    """Flower's `key=value ...` form (`--run-config`, `--node-config`): strings double-quoted."""
+    """Flower's `key=value ...` form (`--run-config`, `--node-config`): strings as TOML basic strings
+    (JSON's escapes are TOML's; non-ASCII kept as it is, which TOML reads, where JSON's surrogate
+    pairs it would not). Flower splits the argument with a pattern that ends a string at its next
+    double quote, so a value holding one cannot travel."""
     parts = []
     for key, value in config.items():
-        if isinstance(value, str) and ('"' in value or "\\" in value or "\n" in value):
-            raise UserError(f"{key}: {value[:60]!r} cannot be passed to Flower (a quote, backslash or newline)")
-        parts.append(f"{key}={json.dumps(value)}")
+        if isinstance(value, str) and '"' in value:
+            raise UserError(f"{key}: {value[:60]!r} cannot be passed to Flower (it holds a double quote)")
+        parts.append(f"{key}={json.dumps(value, ensure_ascii=False)}")
     return " ".join(parts)

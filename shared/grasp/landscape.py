@@ -11,10 +11,12 @@ import itertools
 import math
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 
+from shared.base.errors import UserError
 from shared.grasp.poses import axis_angle_to_quat, quat_multiply, quat_to_matrix
 
 AXES = ("t_x", "t_y", "t_z", "r_x", "r_y", "r_z")
@@ -68,6 +70,60 @@ def landscapes(
                 "b": rb,
             }
     return out
+
+
+def scene_landscapes(
+    model,
+    reader,
+    scene: int,
+    object_index: int | None = None,
+    pairs=PAIRS,
+    resolution: int = 21,
+) -> tuple[dict[tuple[str, str], dict], Any, int]:
+    """The landscapes of a grasp model (shared.grasp.model.GraspValueModel) around a scene's first
+    demonstration (of `object_index`, if given), seen from the scene's source views (its first
+    three when none is labelled): (the landscapes, the demonstration, the views used).
+    `reader` is a shared.dataset.DatasetReader; UserError for a scene or object it does not hold."""
+    from shared.grasp.model import observation_value_fn
+    from shared.nerf.data import view_tensors
+
+    if not 0 <= scene < len(reader):
+        raise UserError(f"--scene {scene}: {reader.path} has scenes 0..{len(reader) - 1}")
+    device = next(model.parameters()).device
+    roles = [v.get("label") for v in next(r for i, r in enumerate(reader.records()) if i == scene)["views"]]
+    sources = [i for i, role in enumerate(roles) if role == "source"] or list(range(min(3, len(roles))))
+    data = reader.scene(scene, views=sources)
+    demos = [d for d in data.demos if object_index is None or d.object_index == object_index]
+    if not demos:
+        have = sorted({d.object_index for d in data.demos})
+        raise UserError(f"scene {scene} has no demonstration of object {object_index}; demonstrated: {have}")
+    if model.views == 3 and len(data.views) != 3:
+        raise UserError(f"a 3-view model needs 3 views; scene {scene} has {len(data.views)}")
+    views = {k: v.to(device) for k, v in view_tensors(data.views).items()}
+    modes = [(m, m.training) for m in model.modules()]  # a frozen backbone stays in eval mode after
+    model.eval()  # batch norm's running statistics stay the training's
+    try:
+        with torch.no_grad():  # the image features too: a trainable backbone builds no graph here
+            value_fn = observation_value_fn(model, views["images"], views["K"], views["camera_from_world"])
+            pos = torch.tensor(demos[0].grasp.position, dtype=torch.float32, device=device)
+            quat = torch.tensor(demos[0].grasp.quaternion, dtype=torch.float32, device=device)
+            return landscapes(value_fn, pos, quat, pairs, resolution), demos[0], len(data.views)
+    finally:
+        for module, training in modes:
+            module.training = training
+
+
+def landscape_image(grid: dict, scale: int = 8) -> np.ndarray:
+    """One landscape as an RGB picture (uint8, HxWx3; viridis over its own range, the grasp at the
+    centre marked red, each cell `scale` pixels; row 0 at the top is the largest b offset)."""
+    from matplotlib import colormaps
+
+    values = np.asarray(grid["values"], dtype=np.float64)[::-1]
+    span = float(values.max() - values.min())
+    rgb = colormaps["viridis"]((values - values.min()) / span if span > 0 else np.zeros_like(values))[..., :3]
+    centre = values.shape[0] // 2, values.shape[1] // 2
+    rgb[centre] = (1.0, 0.0, 0.0)
+    return np.kron((rgb * 255).round().astype(np.uint8), np.ones((scale, scale, 1), dtype=np.uint8))
 
 
 def save_landscapes(result: dict[tuple[str, str], dict], out_dir: Path, title: str) -> list[Path]:

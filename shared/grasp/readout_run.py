@@ -8,7 +8,7 @@ logging step), `checkpoints/step-NNNNNNN.{safetensors,json}` plus `.optimizer.sa
 from __future__ import annotations
 
 import logging
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
@@ -128,7 +128,10 @@ def train_grasp_run(
         model, {"preset": preset.name, "total_steps": total, "data_fingerprints": fingerprints, **info}, device
     )
     per_epoch = steps_per_epoch(len(dataset), cfg.batch_size, drop_last=True)  # whole batches only
-    run = TrainingRun(run_dir, _loop_config(cfg, total, per_epoch, variant), optimizer, checkpoints)
+    loop = _loop_config(cfg, total, per_epoch, variant)
+    if variant != "clip":  # (the clip variant's value needs a prompt)
+        loop = replace(loop, pictures=lambda: _landscape_pictures(model, data[0]))
+    run = TrainingRun(run_dir, loop, optimizer, checkpoints)
     if resume:
         run.resume()
     step_fn = lambda batch, step: training_step(  # noqa: E731
@@ -136,6 +139,22 @@ def train_grasp_run(
     )
     step = run.run(EpochLoader(dataset, cfg.batch_size, cfg.workers, seed, drop_last=True).epoch, step_fn)
     return checkpoints.save(run_dir / "model", step)
+
+
+def _landscape_pictures(model: GraspValueModel, data: Path) -> dict:
+    """The value around the first training scene's first demonstration, in the gripper's x-y plane
+    and about its x and y axes: the pictures TensorBoard shows at each checkpoint."""
+    from shared.dataset import DatasetReader
+    from shared.grasp.landscape import landscape_image, scene_landscapes
+
+    reader = DatasetReader(data)
+    try:
+        result, _, _ = scene_landscapes(model, reader, 0, pairs=(("t_x", "t_y"), ("r_x", "r_y")))
+    except UserError:  # its first scene has no demonstration: no picture
+        return {}
+    finally:
+        reader.close()
+    return {f"landscape/{a}-{b}": landscape_image(grid) for (a, b), grid in result.items()}
 
 
 def _run_settings(
