@@ -64,6 +64,15 @@ def round_line(at, loss):
 
 
 def test_server_rounds_as_scalars_and_a_resumed_server_replaces_the_rounds_it_redoes(tmp_path):
+    # whatever writers this process opened before: the two here get consecutive counters, and
+    # the resumed one's must still be read last (a counter of 10 sorts before 9 as text)
+    from torch.utils.tensorboard import SummaryWriter
+
+    for k in range(1000):
+        SummaryWriter(str(tmp_path / f"scratch{k}")).close()
+        counter = int(next((tmp_path / f"scratch{k}").glob("events.out.tfevents.*")).name.split(".")[-1])
+        if len(str(counter + 2)) > len(str(counter + 1)):
+            break  # the next two writers get e.g. 9 and 10
     events = EventLog(tmp_path)
     for at in range(4):
         round_events(events, round_line(at, 1.0 + at))

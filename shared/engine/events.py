@@ -7,12 +7,17 @@ the same dict here, so the two cannot disagree.
 Resuming: a run resumed at step S drops its metrics lines after S, and the events it wrote
 after S must not count twice either. Event files are append-only, so the writer is opened with
 `purge_step = S + 1`: TensorBoard then hides every earlier event at a step >= S + 1 (its
-documented purge), and the resumed run's points replace them.
+documented purge), and the resumed run's points replace them. That holds only if TensorBoard reads
+the resumed run's file after the earlier ones. It reads a run's files in name order, and a name is
+`events.out.tfevents.SECONDS.HOST.PID.N` with N a per-process counter compared as text (`.10`
+sorts before `.9`). So a new writer starts in a later second than every file already there
+(`_after_existing`; at most a second's wait, only when one was started in this second).
 """
 
 from __future__ import annotations
 
 import math
+import time
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +32,7 @@ class EventLog:
     def __init__(self, log_dir: Path, resumed_at: int = 0) -> None:
         from torch.utils.tensorboard import SummaryWriter
 
+        _after_existing(Path(log_dir))
         self.writer = SummaryWriter(str(log_dir), purge_step=resumed_at + 1, flush_secs=FLUSH_SECONDS)
 
     def scalars(self, step: int, values: dict[str, Any], prefix: str = "", skip: tuple[str, ...] = ()) -> None:
@@ -49,6 +55,17 @@ class EventLog:
 
     def close(self) -> None:
         self.writer.close()
+
+
+def _after_existing(log_dir: Path) -> None:
+    """Return once the wall-clock second is later than that of every event file in `log_dir`."""
+    seconds = []
+    for path in log_dir.glob("events.out.tfevents.*"):
+        field = path.name.split(".")[3]
+        if field.isdigit():
+            seconds.append(int(field))
+    while seconds and int(time.time()) <= max(seconds):
+        time.sleep(0.05)
 
 
 def read_scalars(log_dir: Path) -> dict[str, list[tuple[int, float]]]:
