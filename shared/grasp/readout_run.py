@@ -8,7 +8,7 @@ logging step), `checkpoints/step-NNNNNNN.{safetensors,json}` plus `.optimizer.sa
 from __future__ import annotations
 
 import logging
-from dataclasses import asdict, replace
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -128,10 +128,8 @@ def train_grasp_run(
         model, {"preset": preset.name, "total_steps": total, "data_fingerprints": fingerprints, **info}, device
     )
     per_epoch = steps_per_epoch(len(dataset), cfg.batch_size, drop_last=True)  # whole batches only
-    loop = _loop_config(cfg, total, per_epoch, variant)
-    if variant != "clip":  # (the clip variant's value needs a prompt)
-        loop = replace(loop, pictures=lambda: _landscape_pictures(model, data[0]))
-    run = TrainingRun(run_dir, loop, optimizer, checkpoints)
+    pictures = None if variant == "clip" else lambda: _landscape_pictures(model, data[0])  # clip's needs a prompt
+    run = TrainingRun(run_dir, _loop_config(cfg, total, per_epoch, variant, pictures), optimizer, checkpoints)
     if resume:
         run.resume()
     step_fn = lambda batch, step: training_step(  # noqa: E731
@@ -183,7 +181,13 @@ def _run_settings(
     }
 
 
-def _loop_config(cfg: GraspTrainConfig, total: int, per_epoch: int, variant: str) -> LoopConfig:
+def _loop_config(cfg: GraspTrainConfig, total: int, per_epoch: int, variant: str, pictures=None) -> LoopConfig:
     return LoopConfig(
-        total, per_epoch, cfg.log_every, cfg.checkpoint_every, f"train-grasp {variant}", postfix=(("loss", ".3f"),)
+        total,
+        per_epoch,
+        cfg.log_every,
+        cfg.checkpoint_every,
+        f"train-grasp {variant}",
+        postfix=(("loss", ".3f"),),
+        pictures=pictures,
     )
