@@ -20,7 +20,7 @@ from __future__ import annotations
 import dataclasses
 import json
 from dataclasses import dataclass, field, fields
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Self
 
 from shared.base.errors import UserError
 from shared.federation.file import Aggregation, Federation
@@ -32,41 +32,44 @@ def _kebab(name: str) -> str:
     return name.replace("_", "-")
 
 
-def _flat(record: Any, renames: dict[str, str]) -> dict[str, Value]:
-    out: dict[str, Value] = {}
-    for f in fields(record):
-        value = getattr(record, f.name)
-        if isinstance(value, tuple):
-            value = ",".join(str(v) for v in value)
-        out[renames.get(f.name, _kebab(f.name))] = value
-    return out
+class ConfigForm:
+    """Flower's flat form of a settings dataclass: one kebab-case key per field, tuples joined by
+    commas; read back with each field's type (absent keys keep their defaults)."""
+
+    def to_config(self) -> dict[str, Value]:
+        out: dict[str, Value] = {}
+        for f in fields(self):  # type: ignore[arg-type]
+            value = getattr(self, f.name)
+            out[_kebab(f.name)] = ",".join(str(v) for v in value) if isinstance(value, tuple) else value
+        return out
+
+    @classmethod
+    def from_config(cls, config: dict[str, Any]) -> Self:
+        kwargs: dict[str, Any] = {}
+        for f in fields(cls):  # type: ignore[arg-type]
+            key = _kebab(f.name)
+            if key not in config:
+                if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+                    raise ValueError(f"settings: {key!r} missing")
+                continue
+            kwargs[f.name] = _typed(key, str(f.type), config[key])
+        return cls(**kwargs)
 
 
-def _typed(cls: type, config: dict[str, Any], renames: dict[str, str]) -> dict[str, Any]:
-    """`config`'s values for `cls`'s fields, converted to the fields' types (absent keys: defaults)."""
-    kwargs: dict[str, Any] = {}
-    for f in fields(cls):
-        key = renames.get(f.name, _kebab(f.name))
-        if key not in config:
-            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
-                raise ValueError(f"settings: {key!r} missing")
-            continue
-        value, kind = config[key], str(f.type)
-        if kind.startswith("tuple"):
-            kwargs[f.name] = tuple(v for v in str(value).split(",") if v)
-        elif kind == "bool":
-            if not isinstance(value, bool):  # a hand-edited 1 or "yes" must not silently turn a switch off
-                raise ValueError(f"settings: {key!r} must be true or false, got {value!r}")
-            kwargs[f.name] = value
-        elif kind in ("int", "float", "str"):
-            kwargs[f.name] = {"int": int, "float": float, "str": str}[kind](value)
-        else:
-            raise TypeError(f"settings: field {f.name} of type {kind} has no config form")
-    return kwargs
+def _typed(key: str, kind: str, value: Any) -> Any:
+    if kind.startswith("tuple"):
+        return tuple(v for v in str(value).split(",") if v)
+    if kind == "bool":
+        if not isinstance(value, bool):  # a hand-edited 1 or "yes" must not silently turn a switch off
+            raise ValueError(f"settings: {key!r} must be true or false, got {value!r}")
+        return value
+    if kind in ("int", "float", "str"):
+        return {"int": int, "float": float, "str": str}[kind](value)
+    raise TypeError(f"settings: {key!r} of type {kind} has no config form")
 
 
 @dataclass(frozen=True)
-class RunSettings:
+class RunSettings(ConfigForm):
     """One federated run, as the server submits it and the ServerApp reads it."""
 
     name: str = ""
@@ -109,13 +112,6 @@ class RunSettings:
             self.malicious_sites, self.trim_fraction, self.secure_aggregation,
         )  # fmt: skip
 
-    def to_config(self) -> dict[str, Value]:
-        return _flat(self, {})
-
-    @staticmethod
-    def from_config(config: dict[str, Any]) -> RunSettings:
-        return RunSettings(**_typed(RunSettings, config, {}))
-
     def to_json(self) -> str:
         """`federation.json`: the run's settings without the submission's."""
         return json.dumps({k: v for k, v in self.to_config().items() if k not in self.SUBMISSION}, indent=2)
@@ -135,7 +131,7 @@ class RunSettings:
 
 
 @dataclass(frozen=True)
-class RoundSettings:
+class RoundSettings(ConfigForm):
     """What every site is told each round; `site_index` is the server's numbering of the site."""
 
     preset: str
@@ -146,16 +142,9 @@ class RoundSettings:
     site_index: int = -1
     server_round: int = 0  # Flower's, 1-based within this submission
 
-    def to_config(self) -> dict[str, Value]:
-        return _flat(self, {})
-
     def shared_config(self) -> dict[str, Value]:
         """What every site gets alike: the server adds `site-index` per site, Flower `server-round`."""
         return {k: v for k, v in self.to_config().items() if k not in ("site-index", "server-round")}
-
-    @staticmethod
-    def from_config(config: dict[str, Any]) -> RoundSettings:
-        return RoundSettings(**_typed(RoundSettings, config, {}))
 
     @property
     def global_round(self) -> int:
@@ -164,7 +153,7 @@ class RoundSettings:
 
 
 @dataclass(frozen=True)
-class NodeSettings:
+class NodeSettings(ConfigForm):
     """One site's SuperNode: its scenario and data, and what its operator allows."""
 
     scenario: str
@@ -176,13 +165,6 @@ class NodeSettings:
     threads: int = 0  # torch threads for this site's training; 0: the machine's cores shared by its sites
     site_index: int = -1  # `client --site-index`; -1: the server numbers the sites
     worker: str = field(default="", compare=False)  # the site worker's socket in `client` ("" : train in the ClientApp)
-
-    def to_config(self) -> dict[str, Value]:
-        return _flat(self, {})
-
-    @staticmethod
-    def from_config(config: dict[str, Any]) -> NodeSettings:
-        return NodeSettings(**_typed(NodeSettings, config, {}))
 
 
 def config_args(config: dict[str, Value]) -> str:
