@@ -157,7 +157,7 @@ def summarise(scores: list[ImageScore], lpips_reason: str | None) -> dict:
         per[name] = {
             "psnr": float(np.mean([g.psnr for g in group])),
             "ssim": float(np.mean([g.ssim for g in group])),
-            "lpips": None if lpips_reason else float(np.mean([g.lpips for g in group])),
+            "lpips": None if lpips_reason else float(np.mean([g.lpips for g in group if g.lpips is not None])),
             "images": len(group),
         }
     keys = ("psnr", "ssim", "lpips")
