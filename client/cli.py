@@ -12,7 +12,7 @@ from pathlib import Path
 
 from client.pinned_flower import SUPERNODE, guard_folder
 from client.private_node import ISOLATE_CHOICES, open_private_node
-from client.supernode import join
+from client.supernode import join, wait_for_server
 from client.worker import site_worker
 from shared.base.cli import ArgumentParser, add_offline, non_negative_int, port_number, positive_int, run_command
 from shared.base.processes import exit_on_hangup
@@ -163,6 +163,7 @@ def serve(args) -> int:
             env = private.environment(env, args.port)
         with site_worker() as worker:  # trains the rounds here, in this process (client/worker.py)
             argv[argv.index("--node-config") + 1] = config_args(replace(node, worker=worker).to_config())
+            wait_for_server(*split_host_port(args.superlink))  # this process's own way out, not the SuperNode's
             return join(argv, env, args.superlink, args.rejoin_wait, private.inside.pid if private else None)
     finally:
         if private is not None:

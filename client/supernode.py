@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import os
+import socket
 import subprocess
 import sys
 import threading
 import time
+from collections.abc import Mapping
 from typing import IO
 
 from shared.base.errors import UserError
@@ -13,6 +16,14 @@ from shared.base.private_net import entering
 from shared.base.processes import stop_group, tied_to_parent
 
 REJOIN_PAUSE = 5.0  # seconds between tries while the server refuses to activate this site
+# Before the SuperNode starts: how often and for how long to look for the server's port. Flower's
+# own connection retries back off exponentially with jitter, so a site started a few seconds before
+# its server waited up to 17 s more for its first connection (the tiny demo's pool-fed log:
+# "Connection successful after 17.11 seconds and 6 tries"); a port that accepts means the SuperLink
+# behind it is up, as the server opens its proxy only after the SuperLink (server/federated_run.py).
+PORT_POLL = 0.2
+PORT_WAIT = 600.0  # then the SuperNode starts anyway and Flower's retries take over
+PROXY_VARIABLES = ("https_proxy", "http_proxy", "all_proxy", "grpc_proxy")
 NOT_ACTIVATED = (
     "the server refused this site: its key is not registered (`server --site-key NAME.pub`), or the server "
     "still counts this site as online from before a crash"
@@ -65,6 +76,33 @@ def run_supernode(argv: list[str], env: dict[str, str], inside: int | None = Non
     finally:
         stop_group(proc)
     return code, (refused[0] if refused else None)
+
+
+def reachable(host: str, port: int, timeout: float = 1.0) -> bool:
+    """Whether a TCP connection to host:port opens now."""
+    try:
+        with socket.create_connection((host, port), timeout=timeout):
+            return True
+    except OSError:
+        return False
+
+
+def wait_for_server(host: str, port: int, env: Mapping[str, str] = os.environ, wait: float = PORT_WAIT) -> bool:
+    """Wait until the server's port accepts a connection (True), or `wait` s have passed (False),
+    saying once that this site waits. Not when the SuperNode goes through a proxy (a variable of
+    PROXY_VARIABLES in `env`): this process may have no direct way to the server then."""
+    if any(env.get(name) or env.get(name.upper()) for name in PROXY_VARIABLES):
+        return True
+    deadline, said = time.monotonic() + wait, False
+    while not reachable(host, port):
+        if time.monotonic() >= deadline:
+            print(f"client: {host}:{port} still refuses; starting the SuperNode, which keeps trying", file=sys.stderr)
+            return False
+        if not said:
+            print(f"client: waiting for the server at {host}:{port} ...", file=sys.stderr, flush=True)
+            said = True
+        time.sleep(PORT_POLL)
+    return True
 
 
 def join(argv: list[str], env: dict[str, str], superlink: str, rejoin_wait: float, inside: int | None = None) -> int:
