@@ -36,7 +36,7 @@ def test_tiny_comparison_end_to_end(tmp_path, ycb_server, capsys, monkeypatch):
         assert (grasp["variant"], grasp["views"]) == ("dgrasp", 1)
         settings = json.loads((run / "grasp" / f"{b}-eval.json").read_text())["settings"]
         assert settings["policy_name"] == "mvnerf-dgrasp-1v" and settings["policy"]["steps"] == 29
-        assert settings["policy"]["candidates"] == 64 and settings["repeats"] == 1
+        assert settings["policy"]["candidates"] == 32 and settings["repeats"] == 1
     assert json.loads((run / "backbones" / "fed.json").read_text())["sites"] == 4
     # pool-fed: two sites with the same data, each its own sampling seed, so their round-1 updates differ
     round1 = [json.loads(s) for s in (run / "runs" / "pool-fed" / "metrics.jsonl").read_text().splitlines()][1]

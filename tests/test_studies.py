@@ -77,7 +77,7 @@ def test_variants_study_end_to_end(tmp_path, ycb_root, capsys):
         assert (run / "grasp" / f"{key}-landscape" / "landscapes.png").exists()
         tuned = json.loads((run / "grasp" / f"{key}-tuned.json").read_text())
         assert tuned["settings"]["policy_name"] == tuned_policy_name(variant, views)
-        assert tuned["settings"]["policy"]["candidates"] == 64  # the preset's count, the row's steps and rates
+        assert tuned["settings"]["policy"]["candidates"] == 32  # the preset's count, the row's steps and rates
         assert tuned["settings"]["policy_file"].endswith(f"{tuned_policy_name(variant, views)}.toml")
         for number, metric, policy, table in (
             ("3.5", "strict_success", "default", DEFAULT_POLICY),

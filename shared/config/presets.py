@@ -73,7 +73,12 @@ PRESETS: dict[str, Preset] = {
         TINY_NERF,
         TINY_TRAIN,
         TINY_GRASP,
-        PolicyConfig(candidates=64, steps=8, batch=64),
+        # 32 candidates: tiny's models grasp nothing (with 64, the demo's pool diagnosis on held-out
+        # episodes: strict success 0.00 from uniform candidates and from verified grasps), so the
+        # policy only has to run there; a plan costs about its candidate count
+        # (a tiny 1-view plan on 3 views, one thread: 1.88 s with 64, 0.87 s with 32), and tiny's
+        # evaluations are most of the demo's and the suite's time
+        PolicyConfig(candidates=32, steps=8, batch=32),
         CompareConfig(
             rounds=2,
             grasp_scenes=1,
