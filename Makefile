@@ -32,7 +32,7 @@ lint: install
 test: install
 	$(PY) -m pytest -q
 
-# The edit loop's tier: everything but the tests marked slow (about 5 minutes on 2 cores)
+# The edit loop's tier: everything but the tests marked slow (78 s on 2 idle cores)
 test-fast: install
 	$(PY) -m pytest -q -m "not slow"
 
