@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import socket
 import subprocess
 import sys
 import threading
@@ -14,6 +13,7 @@ from typing import IO
 from shared.base.errors import UserError
 from shared.base.private_net import entering
 from shared.base.processes import stop_group, tied_to_parent
+from shared.federation.transport import accepts_connections
 
 REJOIN_PAUSE = 5.0  # seconds between tries while the server refuses to activate this site
 # Before the SuperNode starts: how often and for how long to look for the server's port. Flower's
@@ -78,15 +78,6 @@ def run_supernode(argv: list[str], env: dict[str, str], inside: int | None = Non
     return code, (refused[0] if refused else None)
 
 
-def reachable(host: str, port: int, timeout: float = 1.0) -> bool:
-    """Whether a TCP connection to host:port opens now."""
-    try:
-        with socket.create_connection((host, port), timeout=timeout):
-            return True
-    except OSError:
-        return False
-
-
 def wait_for_server(host: str, port: int, env: Mapping[str, str] = os.environ, wait: float = PORT_WAIT) -> bool:
     """Wait until the server's port accepts a connection (True), or `wait` s have passed (False),
     saying once that this site waits. Not when the SuperNode goes through a proxy (a variable of
@@ -94,7 +85,7 @@ def wait_for_server(host: str, port: int, env: Mapping[str, str] = os.environ, w
     if any(env.get(name) or env.get(name.upper()) for name in PROXY_VARIABLES):
         return True
     deadline, said = time.monotonic() + wait, False
-    while not reachable(host, port):
+    while not accepts_connections(host, port, timeout=1.0):
         if time.monotonic() >= deadline:
             print(f"client: {host}:{port} still refuses; starting the SuperNode, which keeps trying", file=sys.stderr)
             return False

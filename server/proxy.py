@@ -16,12 +16,10 @@ refused and a Fleet API request reaches the SuperLink.
 
 from __future__ import annotations
 
-import contextlib
 import ipaddress
 import math
 import os
 import shutil
-import socket
 import ssl
 import subprocess
 import sys
@@ -31,7 +29,7 @@ from pathlib import Path
 from shared.base.errors import UserError
 from shared.base.files import atomic_write_text
 from shared.base.processes import owns_listener, stop_group, tied_to_parent
-from shared.federation.transport import ServerTLS, cert_names, dial_host, load_certificate
+from shared.federation.transport import ServerTLS, accepts_connections, cert_names, dial_host, load_certificate
 
 UPSTREAM_HOST = "127.0.0.1"
 DENIED = "X-Fedgrasp-Proxy"  # the header nginx adds to its own refusals (never on the SuperLink's replies)
@@ -258,7 +256,7 @@ def start_proxy(
         if proc.poll() is not None:
             log = (folder / "error.log").read_text(errors="replace").strip().splitlines()
             raise UserError(f"nginx exited with code {proc.returncode}: {log[-1] if log else 'see ' + str(folder)}")
-        with contextlib.suppress(OSError), socket.create_connection((dial_host(host), port), timeout=0.5):
+        if accepts_connections(dial_host(host), port):
             if owns_listener(proc.pid, port) is False:
                 stop_group(proc)
                 raise UserError(f"another process listens on port {port}: not the proxy this server started")

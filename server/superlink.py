@@ -3,7 +3,6 @@ environment (loopback only: the sites reach it through server/proxy.py), site ke
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import socket
@@ -16,7 +15,7 @@ from typing import TYPE_CHECKING
 from shared.base.errors import UserError
 from shared.base.private_net import entering
 from shared.base.processes import owns_listener, stop_group, tied_to_parent
-from shared.federation.transport import FLOWER_POLLING, ServerTLS, dial_host
+from shared.federation.transport import FLOWER_POLLING, ServerTLS, accepts_connections, dial_host
 
 if TYPE_CHECKING:
     from server.site_keys import SiteKey
@@ -34,7 +33,7 @@ def wait_for_port(host: str, port: int, timeout: float, proc: subprocess.Popen, 
                 return
             time.sleep(0.3)
             continue
-        with contextlib.suppress(OSError), socket.create_connection((dial_host(host), port), timeout=0.5):
+        if accepts_connections(dial_host(host), port):
             if owns_listener(proc.pid, port) is False:  # someone else answered: not our SuperLink
                 raise UserError(f"another process listens on port {port}: not the SuperLink this server started")
             return

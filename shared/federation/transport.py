@@ -226,6 +226,15 @@ def require_secure(prog: str, host: str, tls: object | None, insecure: bool, wha
         )
 
 
+def accepts_connections(host: str, port: int, timeout: float = 0.5) -> bool:
+    """Whether a TCP connection to host:port opens now (the server's and the site's wait for a listener)."""
+    try:
+        with socket.create_connection((host, port), timeout=timeout):
+            return True
+    except OSError:
+        return False
+
+
 def spare_loopback_port() -> int:
     """A TCP port on 127.0.0.1 that nothing listens on now."""
     with socket.socket() as s:
