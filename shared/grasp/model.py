@@ -24,6 +24,7 @@ from shared.grasp.embedding import support_embeddings
 from shared.grasp.language import LanguageInputs, tcp_image_vectors
 from shared.grasp.readout import GraspValueReadout, ReadoutConfig
 from shared.grasp.spd import SupportPoseGeometry
+from shared.grasp.value_gradient import PoseValue, supports
 from shared.nerf.activations import FROM_OUTPUTS, activations_of
 from shared.nerf.field import SourceViews
 from shared.nerf.model import MVNeRF
@@ -157,6 +158,7 @@ def observation_value_fn(
     chunk: int | None = None,
     language: LanguageInputs | None = None,
     compile: bool = False,
+    by_hand: bool = True,
 ):
     """Q(o, ·) for one observation of V calibrated views (V, 3, H, W): value_fn(pos (n,3), quat (n,4)) -> (n,).
 
@@ -178,6 +180,8 @@ def observation_value_fn(
         sources = model.encode(images[None], K[None], camera_from_world[None])
     else:
         raise UserError(f"this {model.views}-view grasp model needs {model.views} views, got {V}")
+    if by_hand and not compile and language is None and supports(model):
+        return PoseValue(model, sources)
 
     def value_fn(position: torch.Tensor, quaternion: torch.Tensor) -> torch.Tensor:
         if not compile:
