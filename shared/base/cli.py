@@ -72,7 +72,7 @@ def non_negative_int(text: str) -> int:
 COMPILE_MODES = ("auto", "on", "off")
 
 
-def add_compile(p: argparse.ArgumentParser, default: str = "off") -> None:
+def add_compile(p: argparse.ArgumentParser, default: str = "auto") -> None:
     """`--compile {auto,on,off}` (`shared.engine.compilation`)."""
     p.add_argument(
         "--compile",
@@ -80,6 +80,25 @@ def add_compile(p: argparse.ArgumentParser, default: str = "off") -> None:
         default=default,
         help="torch.compile the policy's value step: on, off (eager) or auto (on for CUDA, off on CPU, "
         f"where it measured no faster; default: {default})",
+    )
+
+
+def workers_arg(text: str) -> int | str:
+    """`--workers`: an integer >= 1, or `auto`."""
+    if text == "auto":
+        return text
+    return _int_at_least(text, 1)
+
+
+def add_workers(p: argparse.ArgumentParser) -> None:
+    """`--workers N|auto` (`shared.evaluation.workers`)."""
+    p.add_argument(
+        "--workers",
+        type=workers_arg,
+        default="auto",
+        metavar="N|auto",
+        help="processes that play the simulated episodes, each on its share of the cores; the per-object "
+        "outcomes are the same for any N (default: auto, one per usable core)",
     )
 
 

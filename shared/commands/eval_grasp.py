@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from shared.base.cli import add_compile, output_file, positive_int
+from shared.base.cli import add_compile, add_workers, output_file, positive_int
 from shared.config.policy import EXTRA_POLICIES, THESIS_POLICIES
 from shared.config.scenario_names import SCENARIOS as SCENARIO_NAMES
 from shared.evaluation.baselines import BASELINES
@@ -67,7 +67,14 @@ def add_parser(sub) -> None:
     )
     p.add_argument("--clip-model", metavar="DIR|HUB_ID", help="--language: CLIP (default: the grasp model's own)")
     p.add_argument("--out", required=True, type=output_file, help="results JSON")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="keep the episodes a stopped run of the same evaluation finished (kept beside --out until it "
+        "completes); without it they are played again",
+    )
     add_compile(p)
+    add_workers(p)
     p.set_defaults(run=run)
 
 
@@ -75,6 +82,7 @@ def run(args) -> int:
     from shared.base.errors import UserError
     from shared.evaluation.episode import evaluate_scenarios
     from shared.evaluation.outcomes import RunningRates, save_evaluation
+    from shared.evaluation.workers import describe, resolve_workers
 
     if args.language:
         return _language(args)
@@ -82,6 +90,12 @@ def run(args) -> int:
         raise UserError("give either --grasp-model or --baseline")
     factory, preset, settings = _model_planner(args) if args.baseline is None else _baseline_planner(args)
     rates = RunningRates(args.out)
+    played = {**settings, "preset": preset.name, "scenes": args.scenes, "repeats": args.repeats}
+    played |= {"seed": args.seed, "renderer": args.renderer, "scenarios": args.scenarios}
+    journal = _journal(args.out, played, args.resume, args.record is not None)
+    workers = resolve_workers(args.workers, len(args.scenarios) * args.scenes * args.repeats)
+    if workers > 1:
+        print(f"eval-grasp: {describe(workers)}", file=sys.stderr)
     result = evaluate_scenarios(
         args.scenarios,
         args.scenes,
@@ -94,6 +108,8 @@ def run(args) -> int:
         ycb_root=args.ycb_root,
         record_dir=args.record,
         on_outcome=rates,
+        journal=journal,
+        workers=workers,
     )
     rates.close()
     result["settings"] = {
@@ -105,6 +121,8 @@ def run(args) -> int:
         "renderer": args.renderer,
     }
     episodes = save_evaluation(args.out, result)
+    if journal is not None:
+        journal.remove()
     m = result["mean"]
     print(
         f"eval-grasp: strict success {m['strict_success']['mean']:.2f}, lifted with recovery "
@@ -112,6 +130,25 @@ def run(args) -> int:
         file=sys.stderr,
     )
     return 0
+
+
+def _journal(out: Path, settings: dict, resume: bool, recording: bool):
+    """The finished episodes of this evaluation, beside `out` (None while recording: a resumed run would
+    lack the recordings of the episodes it does not play again)."""
+    from shared.base.errors import UserError
+    from shared.evaluation.journal import EpisodeJournal
+
+    path = out.with_name(out.name + ".episodes.jsonl")
+    if recording:
+        if resume:
+            raise UserError("--resume cannot be combined with --record (the kept episodes have no recordings)")
+        return None
+    if not resume:
+        path.unlink(missing_ok=True)
+    journal = EpisodeJournal(path, settings)
+    if resume and len(journal):
+        print(f"eval-grasp: resuming, {len(journal)} episode(s) kept from {path}", file=sys.stderr)
+    return journal
 
 
 def _model_planner(args):

@@ -7,7 +7,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from shared.base.cli import vit_weights_arg
+from shared.base.cli import add_workers, vit_weights_arg
 
 STUDIES = {
     "views": "1-view vs 3-view mVNeRF trained on prism-simple: novel views in the four scenarios (table 3.3)",
@@ -36,6 +36,7 @@ def add_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--run-dir", required=True, type=Path, help="everything the study writes")
     p.add_argument("--resume", action="store_true", help="continue the study in --run-dir (finished stages are kept)")
     p.add_argument("--ycb-root", help="YCB objects (default: $FEDGRASP_YCB_ROOT, else the per-user cache)")
+    add_workers(p)
     p.add_argument(
         "--vit-weights",
         type=vit_weights_arg,
@@ -122,7 +123,10 @@ def run(args) -> int:
         check_vit_weights(preset, args.vit_weights)
         print(f"study: every backbone starts from the ViT weights {args.vit_weights}", file=sys.stderr)
     setup = Setup(
-        preset, str(resolve_ycb_root(args.ycb_root)), args.vit_weights.resolve() if args.vit_weights else None
+        preset,
+        str(resolve_ycb_root(args.ycb_root)),
+        args.vit_weights.resolve() if args.vit_weights else None,
+        workers=args.workers,
     )
     report = run_study(args, setup)
     print(tables_text(args.run_dir))

@@ -41,6 +41,7 @@ from shared.evaluation.episode_types import (
     PlannerFactory,
     ScenePlanner,
 )
+from shared.evaluation.journal import MemoryJournal
 from shared.evaluation.outcomes import AttemptOutcome, EpisodeOutcome, episode_outcome, object_label
 from shared.evaluation.scoring import (
     METRICS,
@@ -271,42 +272,42 @@ def evaluate_scenarios(
     record_top: int = 32,
     progress: bool = True,
     on_episode: Callable[[int, EpisodeResult], None] | None = None,
-    journal: EpisodeJournal | None = None,
+    journal: EpisodeJournal | MemoryJournal | None = None,
     on_outcome: Callable[[EpisodeOutcome], None] | None = None,
+    workers: int = 1,
 ) -> dict[str, Any]:
-    """Evaluate a planner on `scenes` test scenes per scenario (or `scenes[scenario]`), `repeats` times.
-
-    Repeat r plans with `planner_factory(seed + r)` (a fresh planner per episode); the scenes are
-    the same in every repeat (scene seed `scene_seed`, default `seed`). Returns
-    `{"scenarios": {S: {"strict_success": {"mean", "std"}, "lifted_with_recovery": {...},
-    "percent_cleared": {...}, "objects": n, "attempts": n}}, "mean": {...}, "episodes": [...]}`:
-    rates pooled over a repeat's scenes, mean and population std over repeats (`scoring.aggregate`);
-    "objects" and "attempts" are totals over all scenes and repeats; "mean" combines the scenarios
-    with `scoring.mean_over_scenarios`; "episodes" holds every episode's per-object outcome record
-    (`outcomes.EpisodeOutcome.to_record`), from which the rates were computed. `on_episode(repeat,
-    result)` sees every episode played, `on_outcome` every outcome (journalled too); a `journal`'s
-    episodes are not played again, and those played are added to it."""
+    """Evaluate a planner on `scenes` test scenes per scenario (or `scenes[scenario]`), `repeats` times:
+    repeat r plans with `planner_factory(seed + r)`, a fresh planner per episode, on the same scenes
+    (scene seed `scene_seed`, default `seed`). Returns {"scenarios": {S: {"strict_success": {"mean",
+    "std"}, "lifted_with_recovery", "percent_cleared", "objects", "attempts"}}, "mean", "episodes"}:
+    rates pooled over a repeat's scenes, mean and population std over repeats (`scoring.aggregate`), totals,
+    the scenarios combined, every episode's per-object record (`EpisodeOutcome.to_record`). `on_episode(repeat,
+    result)` sees every episode played here, `on_outcome` every outcome; a `journal`'s episodes are not
+    played again, those played are added. `workers` > 1 plays them in forked processes
+    (`shared.evaluation.workers`) with the outcomes of one."""
     from tqdm import tqdm
 
-    names = list(dict.fromkeys(scenarios))
-    count = {s: scenes if isinstance(scenes, int) else scenes[s] for s in names}
-    _checked(names, min(count.values(), default=0), repeats)
     shared = (seed if scene_seed is None else scene_seed, width, height, renderer, ycb_root)
-    configs = {s: [EpisodeConfig(s, i, *shared) for i in range(count[s])] for s in names}
-    ycb = _shared_ycb(names, ycb_root)
+    configs = _episode_configs(scenarios, scenes, repeats, shared)
+    ycb = _shared_ycb(list(configs), ycb_root)
     if record_dir is not None:
         Path(record_dir).mkdir(parents=True, exist_ok=True)
-    total, off = sum(count.values()) * repeats, None if progress else True
-    bar = tqdm(total=total, desc="grasp episodes", unit="episode", disable=off)
+    total = sum(len(c) for c in configs.values()) * repeats
+    bar = tqdm(total=total, desc="grasp episodes", unit="episode", disable=None if progress else True)
+    ahead: set[tuple[str, int, int]] = set()  # played by the workers, counted on the bar as they arrived
 
     def episode(cfg: EpisodeConfig, r: int) -> EpisodeResult:
         return _one_episode(cfg, planner_factory(seed + r), ycb, record_dir, r, seed + r, record_top)
 
     def played(cfg: EpisodeConfig, r: int) -> EpisodeOutcome:
-        bar.update(1)
+        if (cfg.scenario, cfg.scene_index, r) not in ahead:
+            bar.update(1)
         return _outcome(cfg, r, seed + r, episode, journal, on_episode, on_outcome)
 
     try:
+        if workers > 1:
+            journal = journal if journal is not None else MemoryJournal()
+            ahead |= _play_in_workers(configs, repeats, seed, episode, journal, workers, bar)
         per_scenario, episodes = _scenarios(configs, repeats, played)
     finally:
         bar.close()
@@ -315,6 +316,43 @@ def evaluate_scenarios(
         "mean": _public(mean_over_scenarios(list(per_scenario.values()))),
         "episodes": [e.to_record() for e in episodes],
     }
+
+
+def _episode_configs(
+    scenarios: Sequence[str], scenes: int | Mapping[str, int], repeats: int, shared: tuple
+) -> dict[str, list[EpisodeConfig]]:
+    names = list(dict.fromkeys(scenarios))
+    count = {s: scenes if isinstance(scenes, int) else scenes[s] for s in names}
+    _checked(names, min(count.values(), default=0), repeats)
+    return {s: [EpisodeConfig(s, i, *shared) for i in range(count[s])] for s in names}
+
+
+def _play_in_workers(configs, repeats, seed, episode, journal, workers, bar) -> set[tuple[str, int, int]]:
+    """The episodes not in the journal, played in `workers` processes and journalled as they arrive;
+    returns their keys."""
+    from shared.evaluation.workers import play_spread
+
+    todo = [
+        (cfg, r)
+        for scenario_configs in configs.values()
+        for cfg in scenario_configs
+        for r in range(repeats)
+        if (cfg.scenario, cfg.scene_index, r) not in journal
+    ]
+
+    def play(item: tuple[EpisodeConfig, int]) -> dict:
+        cfg, r = item
+        return outcome_of(episode(cfg, r), cfg, r, seed + r).to_record()
+
+    def done(item: tuple[EpisodeConfig, int], record: dict) -> None:
+        journal.add(EpisodeOutcome.from_record(record))
+        bar.update(1)
+
+    def name(item: tuple[EpisodeConfig, int]) -> str:
+        return f"{item[0].scenario} scene {item[0].scene_index} repeat {item[1]}"
+
+    play_spread(todo, play, workers, done, name)
+    return {(cfg.scenario, cfg.scene_index, r) for cfg, r in todo}
 
 
 def _scenarios(
@@ -357,7 +395,7 @@ def _outcome(
     repeat: int,
     planner_seed: int,
     play: Callable[[EpisodeConfig, int], EpisodeResult],
-    journal: EpisodeJournal | None,
+    journal: EpisodeJournal | MemoryJournal | None,
     on_episode: Callable[[int, EpisodeResult], None] | None,
     on_outcome: Callable[[EpisodeOutcome], None] | None = None,
 ) -> EpisodeOutcome:

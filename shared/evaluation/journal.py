@@ -85,3 +85,20 @@ class EpisodeJournal:
             f.write(text)
             f.flush()
             os.fsync(f.fileno())
+
+
+class MemoryJournal:
+    """An evaluation's finished episodes kept in memory only: what the worker processes sent, for an
+    evaluation that keeps no journal on disk."""
+
+    def __init__(self) -> None:
+        self.outcomes: dict[Key, EpisodeOutcome] = {}
+
+    def __contains__(self, key: Key) -> bool:
+        return key in self.outcomes
+
+    def __len__(self) -> int:
+        return len(self.outcomes)
+
+    def add(self, outcome: EpisodeOutcome) -> None:
+        self.outcomes[outcome.key] = outcome

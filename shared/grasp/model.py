@@ -7,7 +7,9 @@ the support-pose geometry, the variant and the number of source views.
 
 from __future__ import annotations
 
+import contextlib
 import functools
+from collections.abc import Iterator
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -172,14 +174,16 @@ def observation_value_fn(
     values; gradients equal to rounding), and the model's own are back when it returns.
     """
     V = images.shape[0]
-    if model.views == 1:
-        sources = model.encode(
-            images[:, None], K[:, None], camera_from_world[:, None]
-        )  # batch of V one-view observations
-    elif model.views == V:
-        sources = model.encode(images[None], K[None], camera_from_world[None])
-    else:
+    if model.views not in (1, V):
         raise UserError(f"this {model.views}-view grasp model needs {model.views} views, got {V}")
+    # oneDNN's convolutions block their work by the thread count, so their features (and every plan
+    # after them) would round differently on 1 and 2 threads; ATen's own are the same bits on any
+    # count, which `--workers` relies on (tests/test_workers.py). It costs ~25 ms per observation at small.
+    with _without_onednn():
+        if model.views == 1:
+            sources = model.encode(images[:, None], K[:, None], camera_from_world[:, None])  # V one-view observations
+        else:
+            sources = model.encode(images[None], K[None], camera_from_world[None])
     if by_hand and not compile and language is None and supports(model):
         return PoseValue(model, sources)
 
@@ -190,6 +194,17 @@ def observation_value_fn(
             return _compiled_summed_values()(model, sources, position, quaternion, chunk, language)
 
     return value_fn
+
+
+@contextlib.contextmanager
+def _without_onednn() -> Iterator[None]:
+    """ATen's own CPU kernels for the block (not `torch.backends.mkldnn.flags`: it also sets TF32, with a warning)."""
+    before = torch.backends.mkldnn.enabled
+    torch.backends.mkldnn.enabled = False  # type: ignore[assignment]
+    try:
+        yield
+    finally:
+        torch.backends.mkldnn.enabled = before
 
 
 def summed_values(

@@ -32,12 +32,13 @@ from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
+from torch.profiler import record_function
 
 from shared.grasp.poses import quat_to_matrix
 from shared.grasp.readout import GraspValueReadout
 from shared.nerf.field import MultiViewField, ResBlock, SourceViews
 
-ROWS_PER_CHUNK = 4096  # field rows (views x candidates x 42 queries) per chunk: ~0.5 MB per width-32 activation
+ROWS_PER_CHUNK = 8192  # field rows (views x candidates x 42 queries) per chunk: 1 MB per width-32 activation
 
 
 def supports(model) -> bool:
@@ -173,7 +174,8 @@ class PoseValue:
             q = quat.detach().requires_grad_(backward)
             R = quat_to_matrix(q)  # (m, 3, 3): the only part left to autograd
         with torch.no_grad():
-            geo = self._geometry(pos.detach(), R.detach())
+            with record_function("value: geometry"):
+                geo = self._geometry(pos.detach(), R.detach())
             m, P = pos.shape[0], self.P
             g_inp = torch.empty_like(geo.inp) if backward else None
             values = []
@@ -183,7 +185,8 @@ class PoseValue:
             values_t = torch.cat(values)
             if g_inp is None:
                 return None, None, values_t
-            g_points, g_dirs = self._geometry_backward(geo, g_inp)
+            with record_function("value: geometry backward"):
+                g_points, g_dirs = self._geometry_backward(geo, g_inp)
         g_points, g_dirs = g_points.view(m, P, 3), g_dirs.view(m, P, 3)
         g_pos = g_points.sum(1)
         g_R = torch.einsum("cki,kj->cij", g_points, self.offsets) + torch.einsum("cki,kj->cij", g_dirs, self.axes)
@@ -264,13 +267,26 @@ class PoseValue:
     def _networks(self, inp: torch.Tensor, g_inp: torch.Tensor | None) -> torch.Tensor:
         """Field trunk and readout on one chunk's inputs (BV, c P, in) -> values (c,), summed over
         the batch; with `g_inp`, d(sum of values)/d(input) written into it."""
+        with record_function("value: field"):
+            acts, f1_saved, f2_saved = self._field_forward(inp)
+        with record_function("value: readout"):
+            values, saved = self._readout_forward(acts, inp.shape[1] // self.P)
+        if g_inp is None:
+            return values
+        with record_function("value: readout backward"):
+            gA = self._readout_backward(*saved)
+        with record_function("value: field backward"):
+            self._field_backward(gA, acts, f2_saved, f1_saved, g_inp)
+        return values
+
+    def _field_forward(self, inp: torch.Tensor):
+        """The trunk on (BV, n, in) -> the readout's activations (A, B n, W): f1's view-mean, then
+        each f2 block's output, in one buffer; and what the backward reads."""
         BV, n = inp.shape[:2]
-        P, B = self.P, self.B
-        c = n // P
+        B = self.B
         # a batched matmul over the cameras reads the chunk's rows where they are (no copy)
         h = torch.baddbmm(self.b_in, inp, self.w_in_t.expand(BV, -1, -1)).view(BV * n, -1)
         Wd = h.shape[1]
-        # the readout's activations go into one (A, B n, W) buffer: f1's view-mean, then each f2 block's output
         acts = torch.empty(self.num_activations, B * n, Wd, dtype=h.dtype, device=h.device)
         f1_saved = []
         for i, blk in enumerate(self.f1):
@@ -284,6 +300,11 @@ class PoseValue:
         for i, blk in enumerate(self.f2):
             _, r1 = _relu_block_forward(blk, acts[i], out=acts[i + 1])
             f2_saved.append(r1)
+        return acts, f1_saved, f2_saved
+
+    def _readout_forward(self, acts: torch.Tensor, c: int):
+        """Values (c,) summed over the batch from the activations (A, B c P, W); what the backward reads."""
+        B, P = self.B, self.P
         E = torch.baddbmm(self.l_b, acts, self.l_wt)  # (A, B n, pose_width)
         F.elu(E, inplace=True)
         X = torch.addmm(self.fuse_b, E[0], self.fuse_parts_t[0])
@@ -294,17 +315,23 @@ class PoseValue:
         Hr, res_saved = _elu_block_forward(self.res, self.res_short, Hs)
         Zh = F.elu(Hr)
         values = torch.addmm(self.head_b, Zh, self.head_w.t()).view(B, c).sum(0)
-        if g_inp is None:
-            return values
-        # backward: d(sum of values)/d(input)
+        return values, (Zh, res_saved, scale_saved, E)
+
+    def _readout_backward(self, Zh, res_saved, scale_saved, E) -> torch.Tensor:
+        """d(sum of values)/d(the 4 activations) (A, B n, W)."""
         g = _elu_grad(self.head_w.expand_as(Zh), Zh)
         g = _elu_block_backward(self.res, self.res_short, res_saved, g)
-        gX = _elu_block_backward(self.scale, self.scale_short, scale_saved, g).view(B * n, self.pose_width)
+        gX = _elu_block_backward(self.scale, self.scale_short, scale_saved, g).view(-1, self.pose_width)
         gE = torch.empty_like(E)
         for a in range(self.num_activations):
             torch.mm(gX, self.fuse_parts[a], out=gE[a])
         gE = _elu_grad(gE, E)
-        gA = torch.bmm(gE, self.l_w)  # (A, B n, W)
+        return torch.bmm(gE, self.l_w)  # (A, B n, W)
+
+    def _field_backward(self, gA, acts, f2_saved, f1_saved, g_inp: torch.Tensor) -> None:
+        """d(sum of values)/d(field input), written into g_inp (BV, n, in)."""
+        BV, n = g_inp.shape[:2]
+        B, Wd = self.B, acts.shape[-1]
         gh = gA[-1]
         for i in range(len(self.f2) - 1, -1, -1):
             gh = _relu_block_backward(self.f2[i], acts[i], f2_saved[i], gh).add_(gA[i])
@@ -313,7 +340,6 @@ class PoseValue:
         for (hin, r1), blk in zip(reversed(f1_saved), reversed(self.f1), strict=True):
             gh = _relu_block_backward(blk, hin, r1, gh)
         g_inp.copy_((gh @ self.w_in).view(BV, n, -1))
-        return values
 
 
 class _ValueWithGradient(torch.autograd.Function):

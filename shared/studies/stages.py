@@ -8,6 +8,7 @@ ones whose result exists.
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -25,6 +26,9 @@ class Setup:
     preset: Preset
     ycb_root: str | None = None
     vit_weights: Path | None = None  # timm-format ViT (shared.nerf.vit); None: random initialisation
+    # processes that play an evaluation's episodes (`shared.evaluation.workers`); not a setting a
+    # resumed study must match: the outcomes are the same for any number
+    workers: int | str = 1
 
     def settings(self) -> dict:
         """What a resumed study must match (kept in its marker file)."""
@@ -175,6 +179,7 @@ def _evaluate(setup: Setup, factory, repeats: int, out: Path, settings: dict) ->
     from shared.evaluation.episode import evaluate_scenarios
     from shared.evaluation.journal import EpisodeJournal
     from shared.evaluation.outcomes import RunningRates, save_evaluation
+    from shared.evaluation.workers import describe, resolve_workers
 
     p = setup.preset
     scenes = {s: p.compare.scenes(s) for s in SCENARIOS}
@@ -184,6 +189,9 @@ def _evaluate(setup: Setup, factory, repeats: int, out: Path, settings: dict) ->
     played = {**settings, "width": width, "height": height, "seed": 0}
     journal = EpisodeJournal(out.with_name(out.name + ".episodes.jsonl"), played)
     rates = RunningRates(out)  # TensorBoard, as it goes
+    workers = resolve_workers(setup.workers, sum(scenes.values()) * repeats - len(journal))
+    if workers > 1:
+        print(f"evaluation {out.name}: {describe(workers)}", file=sys.stderr)
     result = evaluate_scenarios(
         list(SCENARIOS),
         scenes,
@@ -195,6 +203,7 @@ def _evaluate(setup: Setup, factory, repeats: int, out: Path, settings: dict) ->
         ycb_root=setup.ycb_root,
         journal=journal,
         on_outcome=rates,
+        workers=workers,
     )
     rates.close()
     result["settings"] = settings
