@@ -124,7 +124,7 @@ def test_diagnose_writes_value_and_policy_diagnoses(tiny_grasp_model, tmp_path, 
     for start in ("uniform_start", "demonstration_start"):
         entry = result["policy"][start]
         assert entry["scenarios"]["prism-simple"]["objects"] >= 1 and entry["per_attempt"]["attempts"] >= 1
-    assert result["settings"]["scene_seed"] == 1000  # not the test scenes
+    assert result["settings"]["scene_seed"] == 4000  # neither the test nor the tuning scenes
     assert "demonstrations" in capsys.readouterr().err
 
 

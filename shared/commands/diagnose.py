@@ -7,8 +7,9 @@ from pathlib import Path
 
 from shared.base.cli import output_file, positive_int
 from shared.commands.eval_grasp import scenario_list
+from shared.evaluation import seed_streams
 
-HELD_OUT_SCENE_SEED = 1000  # episode scenes for diagnosis: not the test scenes (seed 0)
+HELD_OUT_SCENE_SEED = seed_streams.DIAGNOSIS  # episode scenes for diagnosis: neither test nor tuning scenes
 
 
 def add_parser(sub) -> None:

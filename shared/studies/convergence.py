@@ -33,6 +33,7 @@ from typing import ClassVar
 from shared.base.errors import UserError
 from shared.base.files import atomic_write_json
 from shared.config.scenario_names import SCENARIOS
+from shared.evaluation import seed_streams
 from shared.studies.reference import BACKBONES
 from shared.studies.stages import (
     DEMO_SEED,
@@ -45,7 +46,7 @@ from shared.studies.stages import (
 )
 from shared.studies.study import Study, open_study
 
-PROBE_SCENE_SEED = 3000  # the probe's scenes: not the tests' (0), the diagnosis' (1000) or tuning's (1000, 2000)
+PROBE_SCENE_SEED = seed_streams.PROBE  # the probe's scenes: a stream of their own (seed_streams)
 PROBE_SCENARIO = "prism-simple"
 MARKER = "convergence-study.json"
 

@@ -46,6 +46,7 @@ import dataclasses
 import math
 import resource
 import time
+from pathlib import Path
 
 import benchkit
 import numpy as np
@@ -78,7 +79,7 @@ SCENE = ("prism-clutter", 0)
 # timed runs (best kept), encoder repeats). Every run is one batch of at most the preset's batch size.
 POLICY_PLAN = {
     "tiny": ((1, 3), None, None, 3, 3),
-    "small": ((1, 3), 1000, 2, 1, 2),
+    "small": ((1, 3), None, 2, 1, 2),  # one batch of the preset's 512
     "paper": ((3, 1), 2048, 2, 1, 1),
 }
 # Part 2: the counted episodes (scenario, scene index), and the warm-up episode's.
@@ -95,7 +96,7 @@ matmul_rate = benchkit.MatmulReference(SEED).rate
 report = benchkit.report_fixture(
     "policy.md",
     "# Implicit grasp policy and simulated attempts (`tests/bench/bench_policy.py`)",
-    ("machine", "policy", "split", "compiled", "pruning", "episodes", "notes"),
+    ("machine", "value step", "profile", "policy", "split", "compiled", "pruning", "episodes", "notes"),
 )
 threads = benchkit.threads_fixture()
 
@@ -107,6 +108,127 @@ def grasp_model(backbone: MVNeRF, views: int) -> GraspValueModel:
 
 def model_label(views: int) -> str:
     return "1-view model, 3 views summed" if views == 1 else f"{views}-view model"
+
+
+# --- part 0: the value step by hand against autograd, in processes of their own -------------------------
+CHILD = Path(__file__).resolve().parent / "value_step_child.py"
+PROFILE_ROWS = 10
+
+
+def _child(*args: object) -> dict:
+    import json
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, str(CHILD), *map(str, args)], capture_output=True, text=True, check=True)
+    return json.loads(out.stdout.splitlines()[-1])
+
+
+def _plans_at_once(runs: list[tuple], sync: Path) -> tuple[float, list[dict]]:
+    """Plans in child processes side by side, their timed plans started together once all are warm:
+    (the longest child's seconds, their outputs)."""
+    import json
+    import subprocess
+    import sys
+
+    sync.mkdir(parents=True, exist_ok=True)
+    args = [[sys.executable, str(CHILD), *map(str, a), str(sync), str(len(runs))] for a in runs]
+    procs = [subprocess.Popen(a, stdout=subprocess.PIPE, text=True) for a in args]
+    outs = [json.loads(p.communicate()[0].splitlines()[-1]) for p in procs]
+    assert all(p.returncode == 0 for p in procs)
+    return max(o["seconds"] for o in outs), outs
+
+
+def _profile_table(label: str, step: dict) -> list[str]:
+    total = step["profiled_s"] * 1e3
+    ops = sorted((r for r in step["profile"] if r["name"].startswith("aten::")), key=lambda r: -r["self_ms"])
+    lines = [f"{label}: {total:,.0f} ms per profiled step (the profiler's own cost included)", ""]
+    lines += ["| operator | self ms per step | share of the step | calls per step |", "|---|---:|---:|---:|"]
+    lines += [
+        f"| `{r['name']}` | {r['self_ms']:,.1f} | {100 * r['self_ms'] / total:.1f}% | {r['calls']:,.0f} |"
+        for r in ops[:PROFILE_ROWS]
+    ]
+    phases = [r for r in step["profile"] if r["name"].startswith("value: ")]
+    if phases:  # the by-hand step's parts (record_function ranges in shared/grasp/value_gradient.py)
+        lines += ["", "| part (by hand) | ms per step (self + children) |", "|---|---:|"]
+        lines += [f"| {r['name'][7:]} | {r['total_ms']:,.1f} |" for r in phases]
+    return [*lines, ""]
+
+
+def test_value_step_by_hand_against_autograd(report, threads, tmp_path):
+    """Before (autograd through the model, today's reference) and after (`PoseValue`), each measured
+    in a fresh process with the allocator settings every command uses."""
+    cores = benchkit.usable_cores()
+    smoke = benchkit.SMOKE
+    recheck_threads(report)
+    steps = {by_hand: _child("step", cores, int(by_hand)) for by_hand in (False, True)}
+    rows = []
+    for by_hand, st in steps.items():
+        rate = st["flops"] / st["best_s"]
+        rows.append(
+            f"| {'by hand' if by_hand else 'autograd (before)'} | {st['candidates']} | {1e3 * st['best_s']:,.0f} | "
+            f"{1e3 * st['median_s']:,.0f} | **{steps[False]['best_s'] / st['best_s']:.2f}** | "
+            f"{st['flops'] / st['candidates'] / 1e6:.1f} | {rate / 1e9:.1f} | {st['matmul_rate'] / 1e9:.1f} | "
+            f"**{rate / st['matmul_rate']:.2f}** | {st['threads']} |"
+        )
+    plans_n, scenes = (1, 1) if smoke else (4, 5)
+    plan_rows = []
+    for by_hand in (False, True):
+        one = _child("plans", cores, int(by_hand), plans_n)
+        wall, outs = _plans_at_once([("plans", max(1, cores // 2), int(by_hand), plans_n)] * 2, tmp_path / str(by_hand))
+        for label, seconds, count, per in (
+            ("1 process", one["seconds"], one["plans"], one["threads"]),
+            ("2 processes at once", wall, sum(o["plans"] for o in outs), outs[0]["threads"]),
+        ):
+            plan_rows.append(
+                f"| {'by hand' if by_hand else 'autograd (before)'} | {label} | {per} | {count} | {seconds:.1f} | "
+                f"**{count * 3600 / seconds:,.0f}** | {seconds / count:.2f} |"
+            )
+    attempt_rows = []
+    for by_hand, workers in ((False, 1), (True, 1), (True, 2)):
+        a = _child("attempts", cores, int(by_hand), scenes, workers)
+        attempt_rows.append(
+            f"| {'by hand' if by_hand else 'autograd (before)'} | {workers} | {a['scenes']} | {a['attempts']} | "
+            f"{a['seconds']:.1f} | **{a['seconds'] / a['attempts']:.2f}** |"
+        )
+    policy = "the preset's" if smoke else "`small-dgrasp-1v-pruned`, the comparison's"
+    report["value step"] = [
+        "## The value step by hand (`shared/grasp/value_gradient.py`) against autograd",
+        "",
+        f"One value step (values + gradients to the poses) of the preset's batch at `{'tiny' if smoke else 'small'}`, 1-view",
+        "model on 3 views, random weights; best and median of 7 after a warm-up, each configuration in a fresh process",
+        "with `keep_freed_memory` (as every command). MFLOP and GFLOP/s counted as in the policy table; *of GEMM* =",
+        "GFLOP/s over the same-shape matmul's (M = batch x 42 x 3, W = field width), measured in the same child.",
+        "",
+        "| value step | candidates | best ms | median ms | speed-up (best) | MFLOP per candidate | GFLOP/s | "
+        "same-shape matmul GFLOP/s | of GEMM | threads |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        *rows,
+        "",
+        f"Plans with {policy} policy on the same observation, {plans_n} per process after one warm-up plan: one",
+        f"process on all {cores} cores, or two processes at once on half each (what `--workers 2` runs). *plans/h* counts",
+        "every process's plans over the wall time (two processes: the longer one's, timed plans started together once",
+        "both were warm); *s per plan* is machine time (wall / plans).",
+        "",
+        "| value step | processes | threads each | plans | wall s | plans/h | machine s per plan |",
+        "|---|---|---:|---:|---:|---:|---:|",
+        *plan_rows,
+        "",
+        f"A small evaluation: {scenes} prism-simple scenes of a held-out seed stream (5000, verification: not test,",
+        f"tuning, probe or diagnosis), {policy} policy on a random-weight model, scene build, rendering and physics included.",
+        "",
+        "| value step | workers | scenes | attempts | wall s | s per attempt |",
+        "|---|---:|---:|---:|---:|---:|",
+        *attempt_rows,
+        "",
+    ]
+    report["profile"] = [
+        "## Profile of one value step (`torch.profiler`, by operator)",
+        "",
+        *_profile_table("autograd (before)", steps[False]),
+        *_profile_table("by hand", steps[True]),
+    ]
+    assert all(st["best_s"] > 0 and st["flops"] > 0 for st in steps.values())
 
 
 # --- part 1: the policy -----------------------------------------------------------------------------
@@ -137,7 +259,7 @@ def timed_optimise(value_fn, box: Workspace, cfg) -> PolicyRun:
 def test_policy_throughput(report, threads):
     box = Workspace()
     rows, split_rows = [], []
-    for name, (view_counts, candidates, steps, runs, encoder_repeats) in POLICY_PLAN.items():
+    for name, (view_counts, candidates, steps, runs, encoder_repeats) in benchkit.presets(POLICY_PLAN).items():
         preset = get_preset(name)
         full, width = preset.policy, preset.nerf.field.width
         cfg = dataclasses.replace(full, candidates=candidates or full.candidates, steps=steps or full.steps)
@@ -295,6 +417,7 @@ def _step_seconds(value_fn, pos0, quat0, steps: int) -> tuple[float, float]:
     return min(times), sorted(times)[len(times) // 2]
 
 
+@benchkit.not_in_smoke
 def test_compiled_value_step(report, threads, tmp_path, monkeypatch):
     import subprocess
     import sys
@@ -403,7 +526,7 @@ def cheap_value(p: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
 
 def test_candidate_pruning(report, threads):
     rows = []
-    for name, candidates in PRUNE_PLAN.items():
+    for name, candidates in benchkit.presets(PRUNE_PLAN).items():
         preset = get_preset(name)
         base = dataclasses.replace(preset.policy, candidates=candidates or preset.policy.candidates)
         base = dataclasses.replace(base, batch=min(base.batch, base.candidates))

@@ -38,6 +38,10 @@ REPO = Path(__file__).resolve().parents[2]
 CONTENDED_FACTOR = 4.0  # probe: N-thread elementwise op this much slower than 1-thread -> cores are busy
 REF_FLOPS = 2e9  # the reference matmul is repeated to about this many FLOPs per timing (at least once)
 REF_REPEATS = 7  # best of this many timings of the reference (each ~10-50 ms), after one warm-up
+# `make test-fast` runs every bench once at tiny (tests/test_bench_smoke.py): no timing is asserted, it
+# only shows that each still runs; sections that exist only beyond tiny are skipped
+SMOKE = os.environ.get("FEDGRASP_BENCH_SMOKE") == "1"
+not_in_smoke = pytest.mark.skipif(SMOKE, reason="beyond tiny only (smoke run)")
 LATE_NOTE_ROWS = "the rows from there on use 1 thread (*threads* column)"
 
 
@@ -48,6 +52,11 @@ def logger(name: str) -> Callable[[str], None]:
         print(f"[{name}] {message}", file=sys.stderr, flush=True)
 
     return log
+
+
+def presets(plan: dict) -> dict:
+    """A bench's per-preset plan, only its tiny entry in a smoke run."""
+    return {k: v for k, v in plan.items() if k == "tiny"} if SMOKE else plan
 
 
 def best_of(run: Callable[[], object], repeats: int = 3, warm: bool = True) -> float:

@@ -7,11 +7,12 @@ from __future__ import annotations
 from pathlib import Path
 
 from shared.base.files import atomic_write_json
+from shared.evaluation import seed_streams
 from shared.studies.stages import Setup
 
 DIAGNOSIS_SEED = 3  # held-out demonstration scenes: not training's (0), the tests' (1), the demonstrations' (2)
 POLICY_STARTS = ("uniform_start", "demonstration_start")
-DIAGNOSIS_SCENE_SEED = 1000  # the episodes' scenes: the evaluation stream at another seed than the tests' (0)
+DIAGNOSIS_SCENE_SEED = seed_streams.DIAGNOSIS  # the episodes' scenes: a stream of their own (seed_streams)
 
 
 def render_diagnosis_data(setup: Setup, path: Path) -> str:
