@@ -7,7 +7,7 @@ TORCH_VERSION := 2.13.0
 # Developer checkouts have the YCB test objects beside them; users fetch theirs (scenarios fetch-ycb).
 YCB_ROOT ?= $(firstword $(FEDGRASP_YCB_ROOT) $(wildcard ../shared/assets/ycb))
 
-.PHONY: install nginx lint test test-fast demo bench paper-check clean
+.PHONY: install nginx lint test test-fast demo bench paper-check small clean
 
 install: $(STAMP) nginx
 
@@ -42,6 +42,18 @@ test-fast: install
 demo: install
 	$(VENV)/bin/fedgrasp weights lpips-alexnet || echo "demo: going on without LPIPS's AlexNet"
 	$(VENV)/bin/fedgrasp demo --run-dir runs/demo $(if $(YCB_ROOT),--ycb-root $(YCB_ROOT))
+
+# The sized small comparison (README "Results"), run inside the repository across sessions: its run
+# directory is $(SMALL_RUN); this resumes what is committed there (a fresh clone renders the datasets
+# again and checks them against the run's hashes), runs in the background, and commits the run
+# directory every 15 minutes and at each stage's end (`fedgrasp long-run`). Progress: git log -- $(SMALL_RUN).
+SMALL_RUN := docs/results/small/comparison
+small: install
+	mkdir -p runs
+	nohup $(VENV)/bin/fedgrasp long-run --run-dir $(SMALL_RUN) --label "small comparison" -- \
+		compare --preset small --run-dir $(SMALL_RUN) --resume --policy-config small-dgrasp-1v-pruned \
+		$(if $(YCB_ROOT),--ycb-root $(YCB_ROOT)) > runs/small-comparison.log 2>&1 &
+	@echo "small: running in the background (log: runs/small-comparison.log, the study's own: $(SMALL_RUN)/run.log)"
 
 bench: install
 	$(PY) -m pytest -q -s tests/bench -o python_files='bench_*.py'

@@ -140,3 +140,27 @@ def fingerprint(path: str | Path) -> dict[str, Any]:
         f.seek(max(0, size - (1 << 20)))
         h.update(f.read(1 << 20))
     return {"name": path.name, "size": size, "sha256_head_tail": h.hexdigest()[:16]}
+
+
+def scene_hashes(path: str | Path) -> list[str]:
+    """A content hash of every scene of a dataset file, in order: SHA-256 over its messages' topics,
+    log times and payloads (images as encoded, the scene record as written). Equal hashes mean equal
+    scenes whatever the file's other bytes (chunking, compression, metadata); a re-rendered file is
+    checked scene by scene against the hashes of the one it replaces."""
+    import hashlib
+
+    reader = DatasetReader(path)
+    try:
+        hashes = [hashlib.sha256() for _ in range(len(reader))]
+        for _, channel, msg in reader._open().iter_messages(log_time_order=True):
+            index = msg.log_time // fmt.NS_PER_SCENE
+            if not 0 <= index < len(hashes):
+                raise UserError(f"{path}: a message at log time {msg.log_time} lies outside its {len(hashes)} scenes")
+            h = hashes[index]
+            h.update(channel.topic.encode())
+            h.update(int(msg.log_time).to_bytes(8, "little"))
+            h.update(len(msg.data).to_bytes(8, "little"))
+            h.update(msg.data)
+        return [h.hexdigest()[:20] for h in hashes]
+    finally:
+        reader.close()

@@ -26,6 +26,28 @@ from shared.base.files import atomic_write_json
 log = logging.getLogger(__name__)
 HEARTBEAT_S = 10.0  # how often a running stage's seconds so far are saved
 RUNNING = "timings-running.json"  # seconds of stages begun and not finished (earlier segments)
+COMMITS = "commits.json"  # the code's commit at each stage's start (every segment) and end
+CODE = ("shared", "server", "client", "scenarios", "deploy", "pyproject.toml")  # what a stage's results depend on
+
+
+def code_commit() -> str:
+    """The commit of the code this process runs (`+changes` when its code differs from that commit;
+    `unknown` outside a git checkout)."""
+    import subprocess
+
+    root = Path(__file__).resolve().parents[2]
+    try:
+        head = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "--short=12", "HEAD"], capture_output=True, text=True
+        )
+        dirty = subprocess.run(
+            ["git", "-C", str(root), "status", "--porcelain", "--", *CODE], capture_output=True, text=True
+        )
+    except OSError:
+        return "unknown"
+    if head.returncode != 0:
+        return "unknown"
+    return head.stdout.strip() + ("+changes" if dirty.stdout.strip() else "")
 
 
 def open_study(run_dir: Path, marker_name: str, settings: dict[str, Any], resume: bool) -> None:
@@ -57,6 +79,7 @@ class Study:
             log.info("stage %s: done before (%s)", name, result)
             return json.loads(result.read_text()) if result.suffix == ".json" else result
         print(f"{self.label}: stage {name} ...", flush=True)
+        self._record_commit(name, "started")
         with _StageClock(self.path(RUNNING), name) as clock:
             try:
                 out = fn()
@@ -67,10 +90,23 @@ class Study:
                     f"stage {name} failed: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
                 ) from e
             self.timings[name] = round(clock.finish(), 1)
+        self._record_commit(name, "finished")
         timings_path = self.path("timings.json")
         saved = json.loads(timings_path.read_text()) if timings_path.exists() else {}
         atomic_write_json(timings_path, {**saved, **self.timings})
         return out
+
+    def _record_commit(self, name: str, when: str) -> None:
+        """The code's commit when a stage started (each segment of it) and when it finished, in
+        commits.json: a run resumed at a later commit shows which stages ran at which."""
+        path = self.path(COMMITS)
+        commits = json.loads(path.read_text()) if path.exists() else {}
+        entry = commits.setdefault(name, {})
+        if when == "started":
+            entry.setdefault("started", []).append(code_commit())
+        else:
+            entry["finished"] = code_commit()
+        atomic_write_json(path, commits)
 
 
 class _StageClock:

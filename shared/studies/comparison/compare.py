@@ -35,6 +35,7 @@ from shared.studies.comparison.compare_report import write_report
 from shared.studies.comparison.diagnosis import diagnose, render_diagnosis_data
 from shared.studies.comparison.learning_curves import learning_curves
 from shared.studies.reference import BACKBONES
+from shared.studies.repository_run import check_data, prepare
 from shared.studies.stages import (
     DEMO_SEED,
     Setup,
@@ -80,16 +81,17 @@ def run_comparison(
     base_policy = policy or tuned_policy_name("base", views)
     policy = policy or tuned_policy_name("dgrasp", views)
     open_study(run_dir, "compare.json", {**setup.settings(), "views": views, "policy": policy}, resume)
+    prepare(run_dir)  # a run directory cloned elsewhere (a run kept in the repository) is relocated first
     c = Comparison(run_dir, setup=setup, views=views, policy=policy, base_policy=base_policy, only=only, brief=brief)
     manifest = c.stage("data", c.path("data", "manifest.json"), lambda: render_data(c))
+    check_data(run_dir, manifest, lambda: render_data(c))  # datasets are not kept in git: rendered again, checked
     held_out = c.path("data", "diagnosis-prism-simple.mcap")  # (a run begun before diagnoses renders it now)
     held_out = Path(manifest.get("diagnosis") or render_diagnosis_data(setup, held_out))
     backbones = {name: train_backbone(c, name, manifest) for name in only}
     repeats, demos = setup.preset.compare.grasp_repeats, Path(manifest["grasp"])
     for name, backbone in backbones.items():
         readout_stages(c, name, backbone, manifest, held_out)
-    curves = setup.preset.compare.readout_curve or setup.preset.compare.backbone_curve
-    if "pool" in backbones and curves and not brief:
+    if "pool" in backbones and curves_wanted(c):
         out = c.path("grasp", "pool-curves.json")
         c.stage(
             "pool: learning curves",
@@ -137,6 +139,8 @@ def readout_stages(c: Comparison, name: str, backbone: dict, manifest: dict, hel
         c.path("grasp", name, "model.safetensors"),
         lambda: train_grasp_model(setup, demos, "dgrasp", views, backbone, c.path("grasp", name)),
     )
+    if name == "pool" and curves_wanted(c):
+        keep_curve_checkpoints(c)
     c.stage(
         f"{name}: grasp evaluation",
         c.path("grasp", f"{name}-eval.json"),
@@ -152,6 +156,27 @@ def readout_stages(c: Comparison, name: str, backbone: dict, manifest: dict, hel
         f"{name}: landscape",
         c.path("grasp", f"{name}-landscape", "landscapes.png"),
         lambda: draw_landscape(model, demos, c.path("grasp", f"{name}-landscape"), f"{name} dGrasp {views}v"),
+    )
+
+
+def curves_wanted(c: Comparison) -> bool:
+    curves = c.setup.preset.compare.readout_curve or c.setup.preset.compare.backbone_curve
+    return bool(curves) and not c.brief
+
+
+def keep_curve_checkpoints(c: Comparison) -> None:
+    """Name the pool runs' checkpoints the learning curves will read (and each run's last, which
+    `checkpoint_at` measures fractions by) in grasp/pool-curve-checkpoints.json: a run kept in the
+    repository commits the checkpoints a result names (shared/studies/repository_run.py), so a
+    fresh clone still has them when the curves stage runs."""
+    from shared.studies.comparison.learning_curves import checkpoint_at
+
+    cfg, kept = c.setup.preset.compare, set()
+    for run, fractions in ((c.path("grasp", "pool"), cfg.readout_curve), (c.path("runs", "pool"), cfg.backbone_curve)):
+        for fraction in (*fractions, 1.0):
+            kept.add(str(checkpoint_at(run, fraction)[0]))
+    atomic_write_json(
+        c.path("grasp", "pool-curve-checkpoints.json"), {"for": "pool: learning curves", "checkpoints": sorted(kept)}
     )
 
 
