@@ -126,6 +126,7 @@ def test_resume_continues_exactly(datasets, backbone, tmp_path, monkeypatch):
         p.unlink()
     (part / "model.safetensors").unlink()
     assert fedgrasp([*args, "--steps", "25", "--run-dir", str(part), "--resume"]) == 0
+    assert fedgrasp([*args, "--steps", "30", "--run-dir", str(part), "--resume"]) == 2  # not its length: refused
     a, b = load_file(whole / "model.safetensors"), load_file(part / "model.safetensors")
     assert all(np.array_equal(a[k], b[k]) for k in a)
     assert [ln["loss"] for ln in metrics(whole)] == [ln["loss"] for ln in metrics(part)]

@@ -127,6 +127,12 @@ def test_resume_continues_exactly(scene_file, tmp_path, monkeypatch):
     with pytest.raises(UserError, match="--resume"):
         train_run([scene_file], 1, preset, tmp_path / "b", steps=6, seed=3)
     resumed = train_run([scene_file], 1, preset, tmp_path / "b", resume=True, seed=3)
+    # a resume never trains to another length or seed than the run's own, and says so (it once exited 0)
+    with pytest.raises(UserError, match=r"^--resume: --steps 12 differs from the run's 6 in .*leave --steps out"):
+        train_run([scene_file], 1, preset, tmp_path / "b", resume=True, steps=12)
+    with pytest.raises(UserError, match=r"^--resume: --seed 4 differs from the run's 3"):
+        train_run([scene_file], 1, preset, tmp_path / "b", resume=True, seed=4)
+    assert train_run([scene_file], 1, preset, tmp_path / "b", resume=True, steps=6) == resumed  # the same: fine
 
     a, _ = load_backbone(straight)
     b, _ = load_backbone(resumed)

@@ -34,7 +34,9 @@ def add_parser(sub) -> None:
     p.add_argument("--steps", type=positive_int, help="optimisation steps (default: the preset's)")
     p.add_argument("--run-dir", required=True, type=Path, help="run directory (config, metrics.jsonl, checkpoints)")
     p.add_argument("--resume", action="store_true", help="continue the run in --run-dir from its last checkpoint")
-    p.add_argument("--seed", type=int, default=0, help="seed of sample, negative and perturbation draws (default: 0)")
+    p.add_argument(
+        "--seed", type=int, default=None, help="seed of sample, negative and perturbation draws (default: 0)"
+    )
     p.add_argument(
         "--vit-weights",
         type=vit_weights_arg,

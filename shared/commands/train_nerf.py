@@ -24,7 +24,7 @@ def add_parser(sub) -> None:
     length.add_argument("--epochs", type=positive_int, help="passes over the scenes instead of --steps")
     p.add_argument("--run-dir", required=True, type=Path, help="run directory (config, metrics.jsonl, checkpoints)")
     p.add_argument("--resume", action="store_true", help="continue the run in --run-dir from its last checkpoint")
-    p.add_argument("--seed", type=int, default=0, help="seed of view, ray and sample draws (default: 0)")
+    p.add_argument("--seed", type=int, default=None, help="seed of view, ray and sample draws (default: 0)")
     p.add_argument(
         "--vit-weights",
         type=vit_weights_arg,

@@ -13,10 +13,18 @@ from shared.base.files import atomic_write_bytes, atomic_write_json
 
 
 def start_or_resume(
-    run_dir: Path, resume: bool, fresh: dict[str, Any], must_match: tuple[str, ...], what: str
+    run_dir: Path,
+    resume: bool,
+    fresh: dict[str, Any],
+    must_match: tuple[str, ...],
+    what: str,
+    given: dict[str, tuple[str, Any]] | None = None,
 ) -> dict[str, Any]:
     """The run's config: on resume the stored one (its `must_match` entries must equal `fresh`'s;
-    `what` names them for the user), otherwise `fresh`, written to a new run directory."""
+    `what` names them for the user), otherwise `fresh`, written to a new run directory. `given`:
+    config key -> (the option, the value the user gave, None when not given); a resumed run keeps
+    its own values (its schedule and draws depend on them), so a given value that differs is refused
+    in one line naming the option, never silently replaced by the stored one."""
     path = run_dir / "config.json"
     if resume:
         if not path.is_file():
@@ -24,6 +32,13 @@ def start_or_resume(
         config = json.loads(path.read_text())
         if any(config.get(k) != fresh[k] for k in must_match):
             raise UserError(f"--resume: {what} differ from the run in {run_dir}")
+        for key, (option, value) in (given or {}).items():
+            if value is not None and config.get(key) != value:
+                raise UserError(
+                    f"--resume: {option} {value} differs from the run's {config.get(key)} in {run_dir}; a run keeps "
+                    f"the {option} it started with (its schedule and draws depend on it): leave {option} out to "
+                    "resume it, or start a new --run-dir"
+                )
         return config
     if path.exists():
         raise UserError(f"{run_dir} already holds a run; pass --resume to continue it or choose a new --run-dir")

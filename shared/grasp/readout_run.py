@@ -87,7 +87,7 @@ def train_grasp_run(
     backbone: Path | None = None,
     steps: int | None = None,
     resume: bool = False,
-    seed: int = 0,
+    seed: int | None = None,
     vit_weights: Path | None = None,
     clip_model: str | None = None,
     other_objects: str = "negatives",
@@ -100,6 +100,7 @@ def train_grasp_run(
     if (variant == "clip") != (clip_model is not None):
         raise UserError("--clip-model goes with --variant clip, and --variant clip needs it")
     device = device or default_device()
+    seed_given, seed = seed is not None, seed or 0
     cfg = preset.grasp
     clip = None
     if clip_model is not None:
@@ -112,7 +113,8 @@ def train_grasp_run(
     fresh["clip_model"] = clip.source if clip else None
     fresh["other_objects"] = other_objects if clip else None
     matching = ("data_fingerprints", "views", "preset", "variant", "clip_model", "other_objects")
-    config = start_or_resume(run_dir, resume, fresh, matching, "data, --views, --preset or --variant")
+    given = {"total_steps": ("--steps", steps), "seed": ("--seed", seed if seed_given else None)}
+    config = start_or_resume(run_dir, resume, fresh, matching, "data, --views, --preset or --variant", given)
     total, seed = config["total_steps"], config["seed"]
     dataset.seed = seed
     stored = {k: Path(config[k]) if config[k] else None for k in ("backbone", "vit_weights")}

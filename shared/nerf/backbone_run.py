@@ -50,7 +50,7 @@ def train_run(
     steps: int | None = None,
     epochs: int | None = None,
     resume: bool = False,
-    seed: int = 0,
+    seed: int | None = None,
     vit_weights: Path | None = None,
     device: torch.device | None = None,
     epoch_checkpoints: bool = False,
@@ -59,6 +59,7 @@ def train_run(
     a checkpoint at the end of every epoch (`checkpoints/step-S` with S a multiple of the epoch's
     steps) instead of every `checkpoint_every` steps, so epoch e's model can be read back."""
     device = device or default_device()
+    seed_given, seed = seed is not None, seed or 0
     cfg = preset.nerf_train
     dataset = ViewSampleDataset(data, num_sources=views, seed=seed)
     per_epoch = epoch_steps(dataset, cfg)
@@ -70,8 +71,13 @@ def train_run(
         "steps_per_epoch": per_epoch,
         "epoch_checkpoints": epoch_checkpoints,
     }
+    length = "--steps" if steps is not None else "--epochs (in steps)"
+    given = {
+        "total_steps": (length, total if steps is not None or epochs is not None else None),
+        "seed": ("--seed", seed if seed_given else None),
+    }
     config = start_or_resume(
-        run_dir, resume, fresh, ("data_fingerprints", "views", "preset"), "data, --views or --preset"
+        run_dir, resume, fresh, ("data_fingerprints", "views", "preset"), "data, --views or --preset", given
     )
     total, seed = config["total_steps"], config["seed"]  # a resumed run keeps its own seed and length
     dataset.seed = seed
