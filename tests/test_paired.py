@@ -44,13 +44,64 @@ def clustered(rng, scenes: int, p: float, shift: float = 0.0, spread: float = 1.
     return u < pa, u < pb, pa, pb
 
 
-def test_identical_models_cover_zero_and_are_not_distinguishable():
+def test_identical_models_cover_zero_and_are_equivalent():
     lifted = np.random.default_rng(0).random((20, 2, 3)) < 0.5
     a = b = episodes(lifted)
     (c,) = correct([compare("a", "b", match(a, b, "strict_success"), "strict_success", "all")])
     assert c.difference == 0 and c.low <= 0 <= c.high and c.p == 1.0 and c.p_holm == 1.0
     assert c.a_only == c.b_only == 0 and c.objects == 20 * 2 * 3 and c.scenes == 20
-    assert not c.distinguishable and c.decision() == "not distinguishable at this size"
+    assert not c.distinguishable and c.equivalent and c.decision() == "equivalent within ±0.10"
+
+
+def test_the_three_answers():
+    rng = np.random.default_rng(11)
+    # equivalent: two models of equal skill that disagree on a few objects, many scenes
+    base = rng.random((150, 1, 3)) < 0.5
+    flip = rng.random(base.shape) < 0.06
+    (eq,) = correct(
+        [compare("a", "b", match(episodes(base), episodes(base ^ flip), "strict_success"), "strict_success", "x")]
+    )
+    assert -0.10 < eq.low90 <= eq.high90 < 0.10 and not eq.distinguishable
+    assert eq.decision() == "equivalent within ±0.10"
+    # undecided: the same kind of models on a handful of scenes: the interval reaches past the margin
+    few = rng.random((6, 1, 3)) < 0.5
+    other = few ^ (rng.random(few.shape) < 0.4)
+    (un,) = correct([compare("a", "b", match(episodes(few), episodes(other), "strict_success"), "strict_success", "x")])
+    assert not un.distinguishable and not un.equivalent and un.decision() == "undecided"
+    assert not un.detectable < 0.10  # a handful of scenes cannot detect 0.10 (nan or more)
+    # distinguishable: one model lifts everything the other does and 40 % more
+    weak = rng.random((60, 1, 3)) < 0.3
+    strong = weak | (rng.random(weak.shape) < 0.6)
+    (di,) = correct(
+        [compare("s", "w", match(episodes(strong), episodes(weak), "strict_success"), "strict_success", "x")]
+    )
+    assert di.decision() == "distinguishable" and di.low > 0.10 and di.detectable < di.difference
+
+
+def test_exact_power_matches_simulated_paired_draws():
+    """Independent truth: draw paired outcomes, run exact McNemar, count rejections."""
+    from shared.evaluation.paired import exact_power
+
+    rng = np.random.default_rng(12)
+    for pairs, psi, delta in ((194, 0.25, 0.10), (60, 0.4, 0.2), (300, 0.2, 0.0)):
+        u = rng.random((4000, pairs))
+        a_only = (u < (psi + delta) / 2).sum(1)
+        b_only = ((u >= (psi + delta) / 2) & (u < psi)).sum(1)
+        simulated = np.mean([mcnemar_exact(int(x), int(y)) < 0.05 for x, y in zip(a_only, b_only)])
+        assert exact_power(pairs, psi, delta) == pytest.approx(simulated, abs=0.025)
+    # the sizing the small preset was chosen by: 194 pairs at 25 % disagreement has power 0.77, not 0.80
+    assert 0.76 < exact_power(194, 0.25, 0.10) < 0.78
+
+
+def test_a_rate_of_zero_or_one_gets_an_exact_interval():
+    from shared.evaluation.paired import rate_interval
+
+    none = np.zeros(60, dtype=bool)
+    low, high = rate_interval(Pairs(none, none, np.repeat(np.arange(20), 3)), np.random.default_rng(0))
+    assert low == 0.0 and high == pytest.approx(1 - 0.025 ** (1 / 60))  # Clopper-Pearson with no success
+    every = np.ones(60, dtype=bool)
+    low, high = rate_interval(Pairs(every, every, np.repeat(np.arange(20), 3)), np.random.default_rng(0))
+    assert high == 1.0 and low == pytest.approx(0.025 ** (1 / 60))
 
 
 def test_under_no_difference_the_mcnemar_p_is_not_anticonservative():
@@ -118,12 +169,17 @@ def test_holm_matches_a_worked_example():
     assert holm([0.9, 0.8]) == [1.0, 1.0] and holm([]) == []
 
 
-def test_sample_size_matches_the_mcnemar_formula():
-    # Connor (1987): 0.10 at 20 % and 30 % disagreement, alpha .05 two-sided, power .8
-    assert pairs_needed(0.10, 0.20) == 155
-    assert pairs_needed(0.10, 0.30) == 234
+def test_sample_size_is_exact_power_not_the_normal_approximation():
+    from shared.evaluation.paired import exact_power
+
+    # Connor (1987)'s formula gives 155 and 234 pairs for 0.10 at 20 % and 30 % disagreement; exact
+    # McNemar needs more, and from there on its power stays at 0.8
+    for psi, connor in ((0.20, 155), (0.30, 234)):
+        n = pairs_needed(0.10, psi)
+        assert n > connor and exact_power(connor, psi, 0.10) < 0.8
+        assert all(exact_power(n + k, psi, 0.10) >= 0.8 for k in range(0, 20, 3))
     assert pairs_needed(0.05, 0.20) > 4 * 150
-    assert pairs_needed(0.10, 0.20, design_effect=2.0) == 310  # 2 x 154.6
+    assert pairs_needed(0.10, 0.20, design_effect=2.0) == 2 * pairs_needed(0.10, 0.20)
     with pytest.raises(ValueError):
         pairs_needed(0.3, 0.2)
 
@@ -166,7 +222,7 @@ def test_report_section_decides_on_synthetic_evaluations(tmp_path):
     assert "absent" not in text  # never evaluated: no row, no complaint
     pairs = {ln.split(" | ")[0].strip("| "): ln for ln in text.splitlines() if " - " in ln and "| prism-simple |" in ln}
     assert "| distinguishable |" in pairs["strong - weak"] and "| distinguishable |" in pairs["strong - twin"]
-    assert "not distinguishable at this size" in pairs["weak - twin"] and "+0.00 [+0.00, +0.00]" in pairs["weak - twin"]
+    assert "equivalent within ±0.10" in pairs["weak - twin"] and "+0.00 [+0.00, +0.00]" in pairs["weak - twin"]
     assert check_intervals(tmp_path, "### Intervals and paired comparisons\n" + text.split("\n", 1)[1]) == 2 * 3 + 2 * 3
 
 

@@ -36,8 +36,20 @@ def test_small_report_matches_its_json():
                 assert f"| {name} | {p['round']} | {p['site_steps']:.0f} | {p['psnr']:.2f} |" in convergence.read_text()
 
 
+def _tracked_bytes(folder: Path) -> int:
+    import subprocess
+
+    files = subprocess.run(["git", "-C", str(REPO), "ls-files", "--", str(folder)], capture_output=True, text=True)
+    return sum((REPO / f).stat().st_size for f in files.stdout.split() if (REPO / f).is_file())
+
+
 def test_results_folder_stays_small():
-    assert sum(p.stat().st_size for p in SMALL.rglob("*") if p.is_file()) < 5 * 2**20
+    """What git keeps of the results: the finished results under 5 MB; the run kept in the repository
+    (docs/results/small/comparison: models, the checkpoints a resume needs, journals) under 100 MB in
+    its current tree (its history's growth is the closing notes' `git count-objects`)."""
+    run = SMALL / "comparison"
+    assert _tracked_bytes(SMALL) - _tracked_bytes(run) < 5 * 2**20
+    assert _tracked_bytes(run) < 100 * 2**20
 
 
 def test_language_table_matches_its_json():

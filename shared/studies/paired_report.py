@@ -106,11 +106,15 @@ def section(
         "seeds): the difference A - B with its bootstrap interval, the exact McNemar test on the objects only "
         "one of them lifted (A only / B only), and Holm's correction across the pairs of each scenario row ('all': every scenario's objects pooled, "
         "not the tables' unweighted mean over scenarios). "
-        f"A pair is *distinguishable* when Holm's p < {paired.ALPHA} and the interval excludes 0; *detectable* "
-        f"is the smallest difference this evaluation would find with power {paired.POWER} at Holm's strictest "
-        "level. With a few scenes an interval is itself uncertain: read those rows as sizes, not decisions. "
-        "n/a: one scene leaves the bootstrap nothing to resample; an interval of one value (every scene alike) "
-        "has no error to size a detectable difference by.",
+        f"Each pair gets one of three answers: *distinguishable* when Holm's p < {paired.ALPHA} and the 95 % "
+        f"interval excludes 0; *equivalent within ±{paired.MARGIN:.2f}* when two one-sided tests at "
+        f"{paired.ALPHA} reject a difference of {paired.MARGIN:.2f} or more (the 90 % interval of the same "
+        f"bootstrap lies inside ±{paired.MARGIN:.2f}); else *undecided*. *detectable* is the smallest "
+        f"difference this evaluation finds with power {paired.POWER}: exact McNemar power (conditional "
+        "binomial) at Holm's strictest level on the objects divided by the design effect, at the measured "
+        "disagreement. A rate of 0 or 1 gets the exact Clopper-Pearson interval of its objects. With a few "
+        "scenes an interval is itself uncertain: read those rows as sizes, not decisions. n/a: one scene "
+        "leaves the bootstrap nothing to resample, or no difference this size can detect.",
         "",
     ]
     sources = [f"`{outcomes_path(source)}`" for label, source in models if label in episodes]
@@ -127,7 +131,7 @@ SIZED_DIFFERENCE = 0.10  # the difference an evaluation is sized for (the compar
 def sizing(strict: list[paired.Comparison], scope: str | None) -> list[str]:
     """What this evaluation says about its own size: the pairs' disagreement on the first scenario's
     objects, the design effect the bootstrap measured, and the paired objects a difference of 0.10
-    would need at power 0.8 (McNemar, Connor 1987) against the objects it had."""
+    would need at power 0.8 (exact McNemar power, `paired.pairs_needed`) against the objects it had."""
     found = [c for c in strict if c.scope == scope and c.standard_error > 0]
     if not found:
         return []
