@@ -109,10 +109,14 @@ PRESETS: dict[str, Preset] = {
         CompareConfig(
             rounds=10,
             # sized to decide (shared/evaluation/paired.py): 120 prism-simple scenes are ~306 objects
-            # (2.55 per scene), enough for a paired difference of 0.10 at power 0.8 when the models
-            # disagree on 25 % of objects (194 pairs; 291 with a design effect of 1.5 from objects that
-            # share a scene); 30 scenes in each other scenario; one repeat, since repeats of the same
-            # scenes add little (their outcomes agree closely) while new scenes are new evidence
+            # (2.55 per scene). ASSUMED, not measured: the models disagree on 25 % of objects and
+            # objects sharing a scene give a design effect of 1.5; then a paired difference of 0.10
+            # at power 0.8 needs 207 pairs by exact McNemar power (194 by the normal approximation
+            # this was first sized with), 311 with the design effect: 120 scenes are at the edge. The
+            # running comparison (docs/results/small/comparison) measures both; where they show too
+            # few scenes, its evaluations are extended with new scenes. 30 scenes in each other
+            # scenario; one repeat, since repeats of the same scenes add little (their outcomes agree
+            # closely) while new scenes are new evidence
             grasp_scenes=120,
             other_grasp_scenes=30,
             grasp_repeats=1,
