@@ -95,10 +95,7 @@ def train_grasp_run(
 ) -> Path:
     """Train (or resume) a grasp value model; returns the final model file. The clip variant needs
     `clip_model` (a CLIPModel directory or hub id: shared.language.clip.load_clip)."""
-    if variant not in VARIANTS:
-        raise UserError(f"unknown variant {variant!r}; valid: {', '.join(VARIANTS)}")
-    if (variant == "clip") != (clip_model is not None):
-        raise UserError("--clip-model goes with --variant clip, and --variant clip needs it")
+    _check_variant(variant, clip_model)
     device = device or default_device()
     seed_given, seed = seed is not None, seed or 0
     cfg = preset.grasp
@@ -139,6 +136,13 @@ def train_grasp_run(
     )
     step = run.run(EpochLoader(dataset, cfg.batch_size, cfg.workers, seed, drop_last=True).epoch, step_fn)
     return checkpoints.save(run_dir / "model", step)
+
+
+def _check_variant(variant: str, clip_model: str | None) -> None:
+    if variant not in VARIANTS:
+        raise UserError(f"unknown variant {variant!r}; valid: {', '.join(VARIANTS)}")
+    if (variant == "clip") != (clip_model is not None):
+        raise UserError("--clip-model goes with --variant clip, and --variant clip needs it")
 
 
 def _landscape_pictures(model: GraspValueModel, data: Path) -> dict:

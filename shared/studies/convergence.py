@@ -191,6 +191,7 @@ def evaluate_probe(setup: Setup, grasp_model: Path, policy: str, out: Path) -> d
     from shared.evaluation.journal import EpisodeJournal
     from shared.evaluation.model_planner import model_planner_factory
     from shared.evaluation.outcomes import save_evaluation
+    from shared.evaluation.workers import resolve_workers
     from shared.grasp.model import load_grasp_model
     from shared.nerf.build import default_device
 
@@ -219,6 +220,7 @@ def evaluate_probe(setup: Setup, grasp_model: Path, policy: str, out: Path) -> d
         ycb_root=setup.ycb_root,
         scene_seed=PROBE_SCENE_SEED,
         journal=journal,
+        workers=resolve_workers(setup.workers, p.compare.probe_scenes - len(journal)),
     )
     result["settings"] = settings
     save_evaluation(out, result)

@@ -173,7 +173,7 @@ def test_value_step_by_hand_against_autograd(report, threads, tmp_path):
         )
     plans_n, scenes = (1, 1) if smoke else (4, 5)
     plan_rows = []
-    for by_hand in (False, True):
+    for by_hand in (True,) if smoke else (False, True):  # a smoke run only shows that each part still runs
         one = _child("plans", cores, int(by_hand), plans_n)
         wall, outs = _plans_at_once([("plans", max(1, cores // 2), int(by_hand), plans_n)] * 2, tmp_path / str(by_hand))
         for label, seconds, count, per in (
@@ -185,7 +185,7 @@ def test_value_step_by_hand_against_autograd(report, threads, tmp_path):
                 f"**{count * 3600 / seconds:,.0f}** | {seconds / count:.2f} |"
             )
     attempt_rows = []
-    for by_hand, workers in ((False, 1), (True, 1), (True, 2)):
+    for by_hand, workers in ((True, 2),) if smoke else ((False, 1), (True, 1), (True, 2)):
         a = _child("attempts", cores, int(by_hand), scenes, workers)
         attempt_rows.append(
             f"| {'by hand' if by_hand else 'autograd (before)'} | {workers} | {a['scenes']} | {a['attempts']} | "
@@ -587,15 +587,16 @@ def test_simulated_attempts(report, threads):
             grasp_model(backbone, views), tiny.policy
         )
     rows, base = [], None
+    episodes = EPISODES[:1] if benchkit.SMOKE else EPISODES
     for label, factory in planners.items():
         recheck_threads(report)
-        log(f"episodes: {label}: 1 warm-up episode + {len(EPISODES)} counted")
+        log(f"episodes: {label}: 1 warm-up episode + {len(episodes)} counted")
         run_episode(EpisodeConfig(*WARM_EPISODE, seed=SEED, width=width, height=height), factory(SEED))
         attempts, wall = 0, 0.0
         parts = dict(build=0.0, render=0.0, planner=0.0, simulation=0.0)
         stages: collections.Counter[str] = collections.Counter()
         lifted = 0
-        for k, (scenario, index) in enumerate(EPISODES):
+        for k, (scenario, index) in enumerate(episodes):
             t = time.perf_counter()
             result = run_episode(
                 EpisodeConfig(scenario, index, seed=SEED, width=width, height=height), factory(SEED + k)
@@ -618,10 +619,10 @@ def test_simulated_attempts(report, threads):
         ms = " / ".join(f"{1e3 * parts[k] / attempts:.1f}" for k in ("build", "render", "planner", "simulation"))
         outcome = ", ".join(f"{s} {n}" for s, n in stages.most_common())
         rows.append(
-            f"| {label} | {len(EPISODES)} | {attempts} | {lifted} | {wall:.2f} | **{rate:.2f}** | "
+            f"| {label} | {len(episodes)} | {attempts} | {lifted} | {wall:.2f} | **{rate:.2f}** | "
             f"{rate / base:.3f} | {ms} | {outcome} | {torch.get_num_threads()} |"
         )
-    scenes = ", ".join(f"{s} {i}" for s, i in EPISODES)
+    scenes = ", ".join(f"{s} {i}" for s, i in episodes)
     report["episodes"] = [
         "## Simulated grasp attempts per second (`run_episode`)",
         "",
