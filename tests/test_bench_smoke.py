@@ -13,7 +13,14 @@ from pathlib import Path
 import pytest
 
 BENCH = Path(__file__).resolve().parent / "bench"
-SMOKED = ("bench_policy.py",)  # the benches with a smoke mode (benchkit.SMOKE)
+# the benches with a smoke mode (benchkit.SMOKE): the policy's in the fast tier (~30 s on 2 idle cores),
+# the grasp and NeRF benches' (a minute or two each at tiny) with the slow tests
+SMOKED = (
+    "bench_policy.py",
+    pytest.param("bench_grasp.py", marks=pytest.mark.slow),
+    pytest.param("bench_nerf.py", marks=pytest.mark.slow),
+)
+CHECKS = {"bench_policy.py": "| by hand |", "bench_grasp.py": "| tiny |", "bench_nerf.py": "| tiny |"}
 
 
 @pytest.mark.parametrize("name", SMOKED)
@@ -23,4 +30,4 @@ def test_bench_runs_at_tiny(name, tmp_path):
     out = subprocess.run([*argv, "-o", "python_files=bench_*.py"], env=env, capture_output=True, text=True)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     report = next(tmp_path.glob("*.md")).read_text()
-    assert "| by hand |" in report and "nan" not in report
+    assert CHECKS[name] in report and "| nan" not in report

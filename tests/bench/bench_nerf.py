@@ -80,8 +80,8 @@ FLOP_GOALS = {64: 0.45, 128: 0.55}  # field width -> goal of field / matmul, for
 DATA_GOAL = 0.05
 # Per preset: (warm-up steps, timed steps) of the run with the preset's workers, and of the comparison
 # run with the other workers setting.
-STEP_PLAN = {"tiny": ((3, 20), (2, 10)), "small": ((2, 8), (1, 5))}
-REPEATS = 3  # micro-timings (part 2): best of this many, after one warm-up run
+STEP_PLAN = benchkit.presets({"tiny": ((3, 20), (2, 10)), "small": ((2, 8), (1, 5))})
+REPEATS = 1 if benchkit.SMOKE else 3  # micro-timings (part 2): best of this many, after one warm-up run
 LATE_NOTE = "the tables from there on use 1 thread"  # what a late drop to 1 thread applies to
 
 
