@@ -7,7 +7,7 @@ TORCH_VERSION := 2.13.0
 # Developer checkouts have the YCB test objects beside them; users fetch theirs (scenarios fetch-ycb).
 YCB_ROOT ?= $(firstword $(FEDGRASP_YCB_ROOT) $(wildcard ../shared/assets/ycb))
 
-.PHONY: install nginx lint test test-fast demo bench paper-check small clean
+.PHONY: install nginx lint test test-fast demo bench bench-smoke paper-check small clean
 
 install: $(STAMP) nginx
 
@@ -57,6 +57,10 @@ small: install
 
 bench: install
 	$(PY) -m pytest -q -s tests/bench -o python_files='bench_*.py'
+
+# Every bench with a smoke mode once at tiny (no timing asserted): the policy bench's also runs in make test-fast
+bench-smoke: install
+	FEDGRASP_BENCH_SMOKE_ALL=1 $(PY) -m pytest -q tests/test_bench_smoke.py
 
 # One backbone, readout and policy step of the paper preset on CUDA, measured (a few minutes on a GPU):
 # seconds, peak memory, FLOPs per step, and whether each moved its weights (README "Scale").

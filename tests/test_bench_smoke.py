@@ -13,12 +13,12 @@ from pathlib import Path
 import pytest
 
 BENCH = Path(__file__).resolve().parent / "bench"
-# the benches with a smoke mode (benchkit.SMOKE): the policy's in the fast tier (~30 s on 2 idle cores),
-# the grasp and NeRF benches' (a minute or two each at tiny) with the slow tests
+# the benches with a smoke mode (benchkit.SMOKE). The policy bench's runs here (~30 s on 2 idle cores);
+# the grasp and NeRF benches' take a minute or two each at tiny, more than the suite's time budget has
+# left, so they run with `make bench-smoke` (FEDGRASP_BENCH_SMOKE_ALL=1), not in CI
 SMOKED = (
     "bench_policy.py",
-    pytest.param("bench_grasp.py", marks=pytest.mark.slow),
-    pytest.param("bench_nerf.py", marks=pytest.mark.slow),
+    *(("bench_grasp.py", "bench_nerf.py") if os.environ.get("FEDGRASP_BENCH_SMOKE_ALL") else ()),
 )
 CHECKS = {"bench_policy.py": "| by hand |", "bench_grasp.py": "| tiny |", "bench_nerf.py": "| tiny |"}
 

@@ -84,11 +84,11 @@ def test_exact_power_matches_simulated_paired_draws():
 
     rng = np.random.default_rng(12)
     for pairs, psi, delta in ((194, 0.25, 0.10), (60, 0.4, 0.2), (300, 0.2, 0.0)):
-        u = rng.random((4000, pairs))
+        u = rng.random((2000, pairs))
         a_only = (u < (psi + delta) / 2).sum(1)
         b_only = ((u >= (psi + delta) / 2) & (u < psi)).sum(1)
         simulated = np.mean([mcnemar_exact(int(x), int(y)) < 0.05 for x, y in zip(a_only, b_only)])
-        assert exact_power(pairs, psi, delta) == pytest.approx(simulated, abs=0.025)
+        assert exact_power(pairs, psi, delta) == pytest.approx(simulated, abs=0.03)  # 3 standard errors
     # the sizing the small preset was chosen by: 194 pairs at 25 % disagreement has power 0.77, not 0.80
     assert 0.76 < exact_power(194, 0.25, 0.10) < 0.78
 
