@@ -116,7 +116,7 @@ def test_diagnose_writes_value_and_policy_diagnoses(tiny_grasp_model, tmp_path, 
     policy.write_text("candidates = 8\nbatch = 8\nsteps = 2\n")
     out = tmp_path / "diag.json"
     args = ["diagnose", "--grasp-model", str(model), "--data", str(data), "--scenes", "1", "--negatives", "15"]
-    assert fedgrasp([*args, "--near", "5", "--policy-config", str(policy), "--out", str(out)]) == 0
+    assert fedgrasp([*args, "--near", "5", "--policy-config", str(policy), "--workers", "2", "--out", str(out)]) == 0
     result = json.loads(out.read_text())
     value = result["value"]
     assert value["demonstrations"] == len(value["per_demonstration"]) >= 1

@@ -110,3 +110,54 @@ def test_worker_counts():
             resolve_workers(bad, 10)
     with pytest.raises(SystemExit):
         fedgrasp(["eval-grasp", "--baseline", "random", "--workers", "0", "--out", "x.json"])
+
+
+@pytest.fixture(scope="module")
+def held_out(tmp_path_factory):
+    from scenarios.cli import main as scenarios_main
+    from shared.evaluation.tuning import held_out_records
+
+    data = tmp_path_factory.mktemp("held") / "held.mcap"
+    argv = ["render", "--scenario", "prism-simple", "--scenes", "2", "--seed", "7", "--no-demos", "--out", str(data)]
+    assert scenarios_main(argv) == 0
+    return held_out_records(data)
+
+
+def _scripted_or_random(cfg, seed: int):
+    """Scripted with even seeds (lifts objects), random with odd ones: a mixed-up repeat shows."""
+    return baseline_factory("scripted" if seed % 2 == 0 else "random")(seed)
+
+
+def test_a_tuning_trial_scores_the_same_in_two_workers_as_played_by_hand(held_out):
+    from shared.evaluation.episode import play_episode
+    from shared.evaluation.scoring import aggregate
+    from shared.evaluation.tuning import recorded_scene, strict_success
+
+    cfg = get_preset("tiny").policy
+    by_hand = []
+    for r in range(2):
+        scores = []
+        for record in held_out:
+            scene = recorded_scene(record, 80, 60)
+            try:
+                scores.append(play_episode(scene, _scripted_or_random(cfg, 4 + r)).score)
+            finally:
+                scene.close()
+        by_hand.append(scores)
+    expected = float(aggregate(by_hand)["strict_success"]["mean"])
+    assert expected > 0  # the scripted repeat lifts something: a score that can differ
+    for workers in (1, 2):
+        assert strict_success(held_out, _scripted_or_random, cfg, 2, 4, 80, 60, None, workers) == expected
+
+
+def test_diagnosis_is_the_same_for_any_worker_count():
+    """The inspecting planners' logs travel back from the workers with the outcomes."""
+    from shared.evaluation.inspecting_planner import policy_diagnostics
+
+    cfg = dataclasses.replace(get_preset("tiny").policy, candidates=16, batch=16, steps=2)
+    args = (_model(), cfg, ["prism-simple"], 2, 0)
+    one, two = (policy_diagnostics(*args, width=80, height=60, scene_seed=4000, workers=n) for n in (1, 2))
+    assert json.dumps(one, sort_keys=True) == json.dumps(two, sort_keys=True)
+    for start in ("uniform_start", "demonstration_start"):
+        logged = one[start]["per_attempt"]["attempts"]
+        assert logged == sum(len(e["attempts"]) for e in one[start]["episodes"]) >= 2

@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from shared.base.cli import output_file, positive_int
+from shared.base.cli import add_workers, output_file, positive_int
 from shared.commands.eval_grasp import scenario_list
 from shared.evaluation import seed_streams
 
@@ -42,6 +42,7 @@ def add_parser(sub) -> None:
         help=f"seed of the episodes' scenes (default: {HELD_OUT_SCENE_SEED}; 0 would be eval-grasp's test scenes)",
     )
     p.add_argument("--out", required=True, type=output_file, help="results JSON")
+    add_workers(p)
     p.set_defaults(run=run)
 
 
@@ -86,7 +87,11 @@ def run(args) -> int:
 
 def _policy_diagnostics(model, cfg, preset, args) -> dict:
     from shared.evaluation.inspecting_planner import policy_diagnostics
+    from shared.evaluation.workers import describe, resolve_workers
 
+    workers = resolve_workers(args.workers, len(args.scenarios) * args.scenes)
+    if workers > 1:
+        print(f"diagnose: {describe(workers)}", file=sys.stderr)
     return policy_diagnostics(
         model,
         cfg,
@@ -97,6 +102,7 @@ def _policy_diagnostics(model, cfg, preset, args) -> dict:
         height=preset.render.height,
         scene_seed=args.scene_seed,
         ycb_root=args.ycb_root,
+        workers=workers,
     )
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from shared.base.cli import add_compile, output_file, positive_int
+from shared.base.cli import add_compile, add_workers, output_file, positive_int
 
 
 def add_parser(sub) -> None:
@@ -31,6 +31,7 @@ def add_parser(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the sampler and the policy (default: 0)")
     p.add_argument("--out", required=True, type=output_file, help="best policy TOML; the history goes beside it")
     add_compile(p)
+    add_workers(p)
     p.set_defaults(run=run)
 
 
@@ -43,6 +44,7 @@ def run(args) -> int:
     from shared.engine.compilation import resolve
     from shared.evaluation.model_planner import model_planner_factory
     from shared.evaluation.tuning import held_out_records, plot_history, suggest, tune
+    from shared.evaluation.workers import describe, resolve_workers
     from shared.grasp.model import load_grasp_model
     from shared.nerf.build import default_device
 
@@ -52,6 +54,9 @@ def run(args) -> int:
     records = held_out_records(args.data)[: args.scenes]
     if not records:
         raise UserError(f"{args.data} holds no scenes with objects")
+    workers = resolve_workers(args.workers, len(records) * args.repeats)
+    if workers > 1:
+        print(f"tune: {describe(workers)}", file=sys.stderr)
     bar = tqdm(total=args.trials, desc="tune", unit="trial", disable=None)
 
     def progress(study, trial):
@@ -70,6 +75,7 @@ def run(args) -> int:
             preset.render.height,
             args.ycb_root,
             progress,
+            workers,
         )
     finally:
         bar.close()

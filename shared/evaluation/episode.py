@@ -275,39 +275,39 @@ def evaluate_scenarios(
     journal: EpisodeJournal | MemoryJournal | None = None,
     on_outcome: Callable[[EpisodeOutcome], None] | None = None,
     workers: int = 1,
+    on_planner_log: Callable[[tuple[str, int, int], list], None] | None = None,
 ) -> dict[str, Any]:
     """Evaluate a planner on `scenes` test scenes per scenario (or `scenes[scenario]`), `repeats` times:
     repeat r plans with `planner_factory(seed + r)`, a fresh planner per episode, on the same scenes
     (scene seed `scene_seed`, default `seed`). Returns {"scenarios": {S: {"strict_success": {"mean",
-    "std"}, "lifted_with_recovery", "percent_cleared", "objects", "attempts"}}, "mean", "episodes"}:
-    rates pooled over a repeat's scenes, mean and population std over repeats (`scoring.aggregate`), totals,
-    the scenarios combined, every episode's per-object record (`EpisodeOutcome.to_record`). `on_episode(repeat,
-    result)` sees every episode played here, `on_outcome` every outcome; a `journal`'s episodes are not
-    played again, those played are added. `workers` > 1 plays them in forked processes
-    (`shared.evaluation.workers`) with the outcomes of one."""
+    "std"}, ..., "objects", "attempts"}}, "mean", "episodes"}: rates pooled over a repeat's scenes,
+    mean and population std over repeats (`scoring.aggregate`), every episode's per-object record.
+    `on_episode(repeat, result)` sees every episode played here, `on_outcome` every outcome,
+    `on_planner_log(key, rows)` the `log` of planners that keep one (from workers too); a `journal`'s
+    episodes are not played again. `workers` > 1: forked processes, the outcomes of one."""
     from tqdm import tqdm
 
     shared = (seed if scene_seed is None else scene_seed, width, height, renderer, ycb_root)
     configs = _episode_configs(scenarios, scenes, repeats, shared)
     ycb = _shared_ycb(list(configs), ycb_root)
-    if record_dir is not None:
-        Path(record_dir).mkdir(parents=True, exist_ok=True)
+    episode, logs = _episode_player(planner_factory, ycb, record_dir, seed, record_top)
     total = sum(len(c) for c in configs.values()) * repeats
     bar = tqdm(total=total, desc="grasp episodes", unit="episode", disable=None if progress else True)
     ahead: set[tuple[str, int, int]] = set()  # played by the workers, counted on the bar as they arrived
 
-    def episode(cfg: EpisodeConfig, r: int) -> EpisodeResult:
-        return _one_episode(cfg, planner_factory(seed + r), ycb, record_dir, r, seed + r, record_top)
-
     def played(cfg: EpisodeConfig, r: int) -> EpisodeOutcome:
-        if (cfg.scenario, cfg.scene_index, r) not in ahead:
+        key = (cfg.scenario, cfg.scene_index, r)
+        if key not in ahead:
             bar.update(1)
-        return _outcome(cfg, r, seed + r, episode, journal, on_episode, on_outcome)
+        outcome = _outcome(cfg, r, seed + r, episode, journal, on_episode, on_outcome)
+        if key in logs and on_planner_log is not None:
+            on_planner_log(key, logs.pop(key))
+        return outcome
 
     try:
         if workers > 1:
             journal = journal if journal is not None else MemoryJournal()
-            ahead |= _play_in_workers(configs, repeats, seed, episode, journal, workers, bar)
+            ahead |= _play_in_workers(configs, repeats, seed, (episode, logs), journal, workers, bar, on_planner_log)
         per_scenario, episodes = _scenarios(configs, repeats, played)
     finally:
         bar.close()
@@ -316,6 +316,24 @@ def evaluate_scenarios(
         "mean": _public(mean_over_scenarios(list(per_scenario.values()))),
         "episodes": [e.to_record() for e in episodes],
     }
+
+
+def _episode_player(
+    planner_factory: PlannerFactory, ycb: YcbLibrary | None, record_dir: Path | None, seed: int, record_top: int
+) -> tuple[Callable[[EpisodeConfig, int], EpisodeResult], dict[tuple[str, int, int], list]]:
+    """episode(cfg, r): the episode played by a fresh planner seeded seed + r (recorded under
+    `record_dir` if given), and the dict it fills with each episode's planner log (`log`, if it keeps one)."""
+    if record_dir is not None:
+        Path(record_dir).mkdir(parents=True, exist_ok=True)
+    logs: dict[tuple[str, int, int], list] = {}
+
+    def episode(cfg: EpisodeConfig, r: int) -> EpisodeResult:
+        planner = planner_factory(seed + r)
+        result = _one_episode(cfg, planner, ycb, record_dir, r, seed + r, record_top)
+        logs[(cfg.scenario, cfg.scene_index, r)] = list(getattr(planner, "log", ()))
+        return result
+
+    return episode, logs
 
 
 def _episode_configs(
@@ -327,10 +345,13 @@ def _episode_configs(
     return {s: [EpisodeConfig(s, i, *shared) for i in range(count[s])] for s in names}
 
 
-def _play_in_workers(configs, repeats, seed, episode, journal, workers, bar) -> set[tuple[str, int, int]]:
-    """The episodes not in the journal, played in `workers` processes and journalled as they arrive;
-    returns their keys."""
+def _play_in_workers(configs, repeats, seed, played, journal, workers, bar, on_log) -> set[tuple[str, int, int]]:
+    """The episodes not in the journal, played in `workers` processes and journalled as they arrive
+    (`played`: the episode function and the planner logs it fills; each log travels back with its
+    outcome to `on_log`); returns their keys."""
     from shared.evaluation.workers import play_spread
+
+    episode, logs = played
 
     todo = [
         (cfg, r)
@@ -342,10 +363,13 @@ def _play_in_workers(configs, repeats, seed, episode, journal, workers, bar) -> 
 
     def play(item: tuple[EpisodeConfig, int]) -> dict:
         cfg, r = item
-        return outcome_of(episode(cfg, r), cfg, r, seed + r).to_record()
+        outcome = outcome_of(episode(cfg, r), cfg, r, seed + r).to_record()
+        return {"outcome": outcome, "log": logs.pop((cfg.scenario, cfg.scene_index, r))}
 
-    def done(item: tuple[EpisodeConfig, int], record: dict) -> None:
-        journal.add(EpisodeOutcome.from_record(record))
+    def done(item: tuple[EpisodeConfig, int], payload: dict) -> None:
+        journal.add(EpisodeOutcome.from_record(payload["outcome"]))
+        if on_log is not None:
+            on_log((item[0].scenario, item[0].scene_index, item[1]), payload["log"])
         bar.update(1)
 
     def name(item: tuple[EpisodeConfig, int]) -> str:

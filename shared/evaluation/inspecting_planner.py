@@ -10,9 +10,12 @@
   uniformly. If it succeeds where the policy fails, the policy does not find the value's good
   peaks; if it fails too, the value leads away from grasps that work.
 
-Both are `ScenePlanner`s (they read the live scene); their `log` holds one row per attempt.
-`policy_diagnostics` plays both on the same scenes: the evaluation stream's at a seed of the
-caller's, which should not be the test scenes' (seed 0).
+Both are `ScenePlanner`s (they read the live scene); their `log` holds one row per attempt of
+their episode, and attempt k plans with seed + k, so an episode's rows depend on nothing but its
+scene and seed. `policy_diagnostics` plays both on the same scenes (the evaluation stream's at a
+seed of the caller's, which should not be the test scenes', seed 0), in `workers` processes if
+asked: each episode's rows travel back with its outcome and are summarised in episode order, so
+the result is the same for any number of workers (`tests/test_diagnostics.py`).
 """
 
 from __future__ import annotations
@@ -119,9 +122,11 @@ def policy_diagnostics(
     scene_seed: int,
     ycb_root: str | None = None,
     starts: tuple[str, ...] = ("uniform_start", "demonstration_start"),
+    workers: int = 1,
 ) -> dict[str, Any]:
     """The policy from uniform candidates and from verified grasps (`starts`) on the same
-    episodes: each one's evaluation result (`evaluate_scenarios`) with `per_attempt` means of its log."""
+    episodes: each one's evaluation result (`evaluate_scenarios`) with `per_attempt` means of its
+    planners' logs, gathered in episode order."""
     from shared.evaluation.episode import evaluate_scenarios
 
     out = {}
@@ -130,10 +135,10 @@ def policy_diagnostics(
         "demonstration_start": DemonstrationStartPlanner,
     }
     for name, kind in ((n, kinds[n]) for n in starts):
-        log: list[dict[str, float]] = []
+        logs: dict[tuple[str, int, int], list] = {}
 
-        def factory(s: int, kind: type[InspectingPlanner] = kind, log: list = log) -> InspectingPlanner:
-            return kind(model, cfg, s, log)
+        def factory(s: int, kind: type[InspectingPlanner] = kind) -> InspectingPlanner:
+            return kind(model, cfg, s)
 
         result = evaluate_scenarios(
             scenarios,
@@ -145,6 +150,9 @@ def policy_diagnostics(
             height=height,
             ycb_root=ycb_root,
             scene_seed=scene_seed,
+            workers=workers,
+            on_planner_log=logs.__setitem__,
         )
-        out[name] = {**result, "per_attempt": attempt_summary(log)}
+        order = [(e["scenario"], e["scene"], e["repeat"]) for e in result["episodes"]]
+        out[name] = {**result, "per_attempt": attempt_summary([row for key in order for row in logs.get(key, [])])}
     return out

@@ -3,13 +3,15 @@
 optuna's Gaussian-process sampler searches steps 8-32, lr_t 0-0.4, decay_t 0-1, lr_r 0-1.57 and
 decay_r 0-1; the objective is the strict success rate on held-out scenes, i.e. scenes recorded
 in a dataset file (prism-simple in the thesis) and rebuilt object for object in simulation. The
-number of candidates stays the preset's. Every trial plays the same scenes with the same seeds.
+number of candidates stays the preset's. Every trial plays the same scenes with the same seeds;
+with `workers` > 1 a trial's episodes are dealt to forked processes (`shared.evaluation.workers`)
+and their scores gathered in scene order, so every trial's value is that of one worker.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import replace
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
@@ -20,7 +22,7 @@ from scenarios.ycb import YcbLibrary
 from shared.config.policy import PolicyConfig
 from shared.dataset import DatasetReader
 from shared.evaluation.episode import EpisodeScene, play_episode
-from shared.evaluation.scoring import aggregate
+from shared.evaluation.scoring import EpisodeScore, aggregate
 from shared.geometry import CameraIntrinsics
 
 SPACE = {"steps": (8, 32), "lr_t": (0.0, 0.4), "decay_t": (0.0, 1.0), "lr_r": (0.0, math.pi / 2), "decay_r": (0.0, 1.0)}
@@ -70,18 +72,32 @@ def strict_success(
     width: int,
     height: int,
     ycb: YcbLibrary | None,
+    workers: int = 1,
 ) -> float:
-    scores = []
-    for r in range(repeats):
-        per_repeat = []
-        for record in records:
-            scene = recorded_scene(record, width, height, ycb=ycb)
-            try:
-                per_repeat.append(play_episode(scene, planner_factory(cfg, seed + r)).score)
-            finally:
-                scene.close()
-        scores.append(per_repeat)
-    return float(aggregate(scores)["strict_success"]["mean"])
+    """The strict success rate of `cfg` over `records` and `repeats` policy seeds (seed + r)."""
+    from shared.evaluation.workers import play_spread
+
+    todo = [(r, i) for r in range(repeats) for i in range(len(records))]
+    scores: dict[tuple[int, int], EpisodeScore] = {}
+
+    def play(item: tuple[int, int]) -> dict:
+        r, i = item
+        scene = recorded_scene(records[i], width, height, ycb=ycb)
+        try:
+            return asdict(play_episode(scene, planner_factory(cfg, seed + r)).score)
+        finally:
+            scene.close()
+
+    def done(item: tuple[int, int], record: dict) -> None:
+        scores[item] = EpisodeScore(**record)
+
+    def name(item: tuple[int, int]) -> str:
+        record = records[item[1]]
+        return f"{record['scenario']} scene {record['scene_index']} repeat {item[0]}"
+
+    play_spread(todo, play, workers, done, name)
+    ordered = [[scores[(r, i)] for i in range(len(records))] for r in range(repeats)]
+    return float(aggregate(ordered)["strict_success"]["mean"])
 
 
 def tune(
@@ -95,8 +111,10 @@ def tune(
     height: int,
     ycb_root: str | None = None,
     progress=None,
+    workers: int = 1,
 ):
-    """Run the study; planner_factory(cfg, seed) -> planner. Returns the optuna study."""
+    """Run the study; planner_factory(cfg, seed) -> planner; each trial's episodes in `workers`
+    processes. Returns the optuna study."""
     import optuna
 
     ycb = None
@@ -110,7 +128,7 @@ def tune(
 
     def objective(trial) -> float:
         cfg = suggest(trial, base)
-        return strict_success(records, planner_factory, cfg, repeats, seed, width, height, ycb)
+        return strict_success(records, planner_factory, cfg, repeats, seed, width, height, ycb, workers)
 
     callbacks = [lambda study, trial: progress(study, trial)] if progress else []
     study.optimize(objective, n_trials=trials, callbacks=callbacks)
