@@ -34,6 +34,7 @@ def diagnose_model(
     """The value's diagnosis on `data` and, with the preset's diagnosis episodes, the policy's from `starts`."""
     from shared.config.policy import load_policy_config
     from shared.evaluation.inspecting_planner import policy_diagnostics
+    from shared.evaluation.workers import resolve_workers
     from shared.grasp.held_out_value import demonstration_diagnostics
     from shared.grasp.model import load_grasp_model
     from shared.nerf.build import default_device
@@ -55,6 +56,7 @@ def diagnose_model(
             scene_seed=DIAGNOSIS_SCENE_SEED,
             ycb_root=setup.ycb_root,
             starts=starts,
+            workers=resolve_workers(setup.workers, episodes),
         )
         if episodes
         else None,
