@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from server.federated_run import LOOPBACK, Listening, serve_federation
-from server.private_link import ISOLATE_CHOICES
+from server.private_link import ISOLATE_CHOICES, require_private_network
 from server.superlink import check_port_free
 from shared.base.cli import ArgumentParser, port_number, positive_int, run_command, vit_weights_arg
 from shared.base.errors import UserError
@@ -40,7 +40,8 @@ def build_parser() -> ArgumentParser:
         choices=ISOLATE_CHOICES,
         default="auto",
         help="run the SuperLink in a private network that no other user of this machine can reach "
-        "(auto: where the system allows it, else warn; default: auto)",
+        "(auto, yes: refuse to start where the system cannot make one; no: the host's loopback, "
+        "e.g. in a container; default: auto)",
     )
     p.add_argument(
         "--tls-ca", type=Path, metavar="CA.crt", help="the federation's CA certificate (python -m deploy.certs)"
@@ -155,6 +156,7 @@ def serve(args) -> int:
     run_dir, settings = resumed_settings(args) if args.resume is not None else new_settings(args)
     tls, keys = transport(args, run_dir, settings.clients)  # checked before anything is written
     check_port_free(args.host, args.port)
+    require_private_network(args.isolate)
     if args.resume is None:
         run_dir.mkdir(parents=True, exist_ok=True)
         atomic_write_text(run_dir / "federation.json", settings.to_json())

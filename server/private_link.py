@@ -1,10 +1,10 @@
 """The SuperLink in a private network (shared/base/private_net.py): nginx reaches its Fleet API through a
 Unix socket, the server's own Flower tools enter the network, and nobody else reaches it at all.
 
-Where the kernel does not let this user create the network (e.g. a container without user
-namespaces: there the container's own network already keeps other users of the host out),
-`--isolate auto` warns and serves the SuperLink on the host's loopback as before, `--isolate yes`
-refuses to start, `--isolate no` does not try.
+Where the kernel does not let this user create the network, `--isolate auto` (the default) and
+`--isolate yes` refuse to start, before anything is written: a SuperLink on the host's loopback is
+open to every user of the machine. `--isolate no` does not try; it is for a container without user
+namespaces, whose own network already keeps other users of the host out (deploy/compose.yaml).
 """
 
 from __future__ import annotations
@@ -12,14 +12,13 @@ from __future__ import annotations
 import os
 import shutil
 import subprocess
-import sys
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 from server.proxy import worker_user
 from shared.base.errors import UserError
-from shared.base.private_net import Unavailable, start_relay
+from shared.base.private_net import Unavailable, can_make_private, start_relay
 from shared.base.processes import stop_group, tied_to_parent
 
 ISOLATE_CHOICES = ("auto", "yes", "no")
@@ -55,8 +54,23 @@ def socket_folder() -> Path:
     return folder
 
 
+def refusal(isolate: str, reason: str) -> UserError:
+    """The one line `server` ends with where `isolate` asks for a private network that cannot be made."""
+    return UserError(
+        f"--isolate {isolate}: this system gives no private network ({reason}), and on the host's loopback "
+        "the SuperLink's APIs are open to every user of this machine; give --isolate no to serve there anyway "
+        "(e.g. in a container, whose own network keeps the host's users out)"
+    )
+
+
+def require_private_network(isolate: str) -> None:
+    """Fail now, before the run directory is written, where `isolate` needs what this system cannot make."""
+    if isolate != "no" and (reason := can_make_private()) is not None:
+        raise refusal(isolate, reason)
+
+
 def open_private_link(run_dir: Path, link_port: int, isolate: str) -> PrivateLink | None:
-    """The relay into a fresh private network, or None where `isolate` allows the host's loopback."""
+    """The relay into a fresh private network, or None with `--isolate no` (the host's loopback)."""
     if isolate == "no":
         return None
     folder = socket_folder()
@@ -69,14 +83,7 @@ def open_private_link(run_dir: Path, link_port: int, isolate: str) -> PrivateLin
         )
     except Unavailable as e:
         shutil.rmtree(folder, ignore_errors=True)
-        if isolate == "yes":
-            raise UserError(f"--isolate yes: this system gives no private network ({e.strerror})") from None
-        print(
-            f"server: WARNING: no private network here ({e.strerror}): the SuperLink's APIs listen on "
-            f"127.0.0.1:{link_port}, where every user of this machine can reach them (see --isolate)",
-            file=sys.stderr,
-        )
-        return None
+        raise refusal(isolate, e.strerror or str(e)) from None
     except OSError as e:
         shutil.rmtree(folder, ignore_errors=True)
         raise UserError(f"the SuperLink's private network did not start: {e.strerror or e}") from None

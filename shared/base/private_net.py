@@ -16,6 +16,7 @@ then relays between a Unix socket and a TCP address, inside to outside or outsid
     python -m shared.base.private_net --listen-tcp 127.0.0.1:PORT --to-unix SOCKET    # SuperNode -> out
 
 With `--outside` it creates no namespace (the relay back out, run by the site in its own network).
+With `--probe` it creates the namespace and exits: 0 where this system allows it, else `UNAVAILABLE`.
 `--connect-only HOST:PORT` makes a relay an HTTP proxy for that one address: it answers a
 `CONNECT` to it (and only to it) and passes anything else through to it unchanged.
 """
@@ -41,6 +42,7 @@ SIOCGIFFLAGS, SIOCSIFFLAGS, IFF_UP = 0x8913, 0x8914, 0x1  # linux/sockios.h, lin
 CHUNK = 1 << 16
 READY = "ready"  # the line the relay prints once it listens
 UNAVAILABLE = 3  # its exit code when it cannot create the namespace
+NO_NAMESPACE = "private_net: cannot create a private network here"  # its message then, before the reason
 
 
 class Unavailable(OSError):
@@ -112,6 +114,18 @@ def start_relay(args: list[str], log: Path, **popen) -> subprocess.Popen:
     if code == UNAVAILABLE:
         raise Unavailable(0, message)
     raise OSError(0, message)
+
+
+def can_make_private() -> str | None:
+    """None where this user may create the namespace here; else why not (tried in a child process:
+    `unshare` would move the caller itself, and refuses a process with threads)."""
+    out = subprocess.run(
+        [sys.executable, "-m", "shared.base.private_net", "--probe"], capture_output=True, text=True, timeout=60
+    )
+    if out.returncode == 0:
+        return None
+    lines = out.stderr.strip().splitlines()
+    return lines[-1].removeprefix(f"{NO_NAMESPACE}: ") if lines else f"the probe exited with code {out.returncode}"
 
 
 def address(text: str) -> tuple[str, int]:
@@ -208,10 +222,11 @@ def _remove(socket_path: str | None) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m shared.base.private_net", description=__doc__.split("\n\n")[0])
-    side = p.add_mutually_exclusive_group(required=True)
+    side = p.add_mutually_exclusive_group()
+    side.add_argument("--probe", action="store_true", help="create the namespace and exit (0: this system allows it)")
     side.add_argument("--listen-unix", metavar="SOCKET", help="accept on this Unix socket")
     side.add_argument("--listen-tcp", metavar="HOST:PORT", type=address, help="accept on this TCP address")
-    to = p.add_mutually_exclusive_group(required=True)
+    to = p.add_mutually_exclusive_group()
     to.add_argument("--to-tcp", metavar="HOST:PORT", type=address, help="connect each caller to this TCP address")
     to.add_argument("--to-unix", metavar="SOCKET", help="connect each caller to this Unix socket")
     p.add_argument("--connect-only", metavar="HOST:PORT", type=address, help="be an HTTP proxy for this address only")
@@ -220,7 +235,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not args.probe and (not (args.listen_unix or args.listen_tcp) or not (args.to_tcp or args.to_unix)):
+        parser.error("give --probe, or one of --listen-unix/--listen-tcp and one of --to-tcp/--to-unix")
 
     def stop(*_) -> None:  # at once: open connections end with the process (there is nothing to flush)
         _remove(args.listen_unix)
@@ -231,8 +249,10 @@ def main(argv: list[str] | None = None) -> int:
         try:
             make_private()
         except Unavailable as e:
-            print(f"private_net: cannot create a private network here: {e.strerror}", file=sys.stderr)
+            print(f"{NO_NAMESPACE}: {e.strerror}", file=sys.stderr)
             return UNAVAILABLE
+    if args.probe:
+        return 0
     try:
         asyncio.run(serve(args))
     except OSError as e:
