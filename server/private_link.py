@@ -1,6 +1,11 @@
 """The SuperLink in a private network (shared/base/private_net.py): nginx reaches its Fleet API through a
 Unix socket, the server's own Flower tools enter the network, and nobody else reaches it at all.
 
+The socket's folder and the socket admit this user and, as root, the group of nginx's workers
+(nobody's). Anything else that runs as nobody would pass those permissions too, so the relay also
+checks each caller's process (`--peers-of`): only the children of the nginx master whose pid file
+the proxy writes (server/proxy.py: `PID_FILE`) get through.
+
 Where the kernel does not let this user create the network, `--isolate auto` (the default) and
 `--isolate yes` refuse to start, before anything is written: a SuperLink on the host's loopback is
 open to every user of the machine. `--isolate no` does not try; it is for a container without user
@@ -16,7 +21,7 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
-from server.proxy import worker_user
+from server.proxy import proxy_pid_file, worker_user
 from shared.base.errors import UserError
 from shared.base.private_net import Unavailable, can_make_private, start_relay
 from shared.base.processes import stop_group, tied_to_parent
@@ -77,7 +82,14 @@ def open_private_link(run_dir: Path, link_port: int, isolate: str) -> PrivateLin
     path = folder / "fleet.sock"
     try:
         relay = start_relay(
-            ["--listen-unix", str(path), "--to-tcp", f"127.0.0.1:{link_port}"],
+            [
+                "--listen-unix",
+                str(path),
+                "--to-tcp",
+                f"127.0.0.1:{link_port}",
+                "--peers-of",
+                str(proxy_pid_file(run_dir)),
+            ],
             run_dir / "private-link.log",
             **tied_to_parent(),
         )

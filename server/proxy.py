@@ -138,7 +138,7 @@ def nginx_conf(
     return f"""# written by fedgrasp's server (server/proxy.py) for this run; rewritten at every start
 {user}worker_processes 1;
 worker_rlimit_nofile {2 * WORKER_CONNECTIONS + 64};
-pid {quoted(folder / "nginx.pid")};
+pid {quoted(folder / PID_FILE)};
 error_log {quoted(folder / "error.log")} warn;
 events {{ worker_connections {WORKER_CONNECTIONS}; }}
 http {{
@@ -178,6 +178,12 @@ http {{
 
 
 TEMP_KINDS = ("client_body", "proxy", "fastcgi", "uwsgi", "scgi")
+PID_FILE = "nginx.pid"  # the master's pid: the SuperLink's socket admits its children only (server/private_link.py)
+
+
+def proxy_pid_file(run_dir: Path) -> Path:
+    """Where the proxy of the run in `run_dir` writes its master's pid."""
+    return (run_dir / "proxy").resolve() / PID_FILE
 
 
 def temp_folder(folder: Path) -> Path:
@@ -236,6 +242,7 @@ def start_proxy(
     folder.chmod(0o700)
     conf = folder / "nginx.conf"
     atomic_write_text(conf, nginx_conf(folder, host, port, upstream, tls, max_body))
+    (folder / PID_FILE).unlink(missing_ok=True)  # a dead master's pid: its number may be another's by now
     temp = temp_folder(folder)
     for kind in TEMP_KINDS:  # bodies past BODY_BUFFER are written here by the workers
         (temp / kind).mkdir(mode=0o700, exist_ok=True)

@@ -97,3 +97,61 @@ def test_isolate_no_serves_on_the_loopback_where_no_private_network_can_be_made(
     finally:
         server.terminate()
         server.wait(timeout=60)
+
+
+NOBODY = 65534  # the user and group nginx's workers run as when the server is root (server/proxy.py)
+
+
+def _ask(sock: str, uid: int, out) -> None:
+    """In a forked child, as `uid` (user and group): an HTTP request on the socket, and what came back."""
+    import socket
+
+    os.setgroups([])
+    os.setgid(uid)
+    os.setuid(uid)
+    try:
+        with socket.socket(socket.AF_UNIX) as s:
+            s.settimeout(10)
+            s.connect(sock)
+            s.sendall(b"GET /v1/control/list-runs HTTP/1.1\r\nHost: localhost\r\nConnection: close\r\n\r\n")
+            out.put(s.recv(200))
+    except OSError as e:
+        out.put(type(e).__name__)
+
+
+def ask_as(uid: int, sock: str) -> bytes | str:
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("fork")
+    out = ctx.Queue()
+    child = ctx.Process(target=_ask, args=(sock, uid, out))
+    child.start()
+    child.join(timeout=30)
+    return out.get(timeout=5)
+
+
+@as_root
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_the_superlinks_socket_admits_the_proxys_workers_only(tmp_path):
+    """nobody is the workers' own user and group: the socket's permissions let it in, the relay does not."""
+    from test_private_link import _serving
+
+    server, _, _ = _serving(tmp_path, "yes")
+    try:
+        conf = (tmp_path / "run" / "proxy" / "nginx.conf").read_text()
+        sock = conf.split("http://unix:", 1)[1].split(":/", 1)[0]  # where nginx reaches the SuperLink
+        # closed unanswered (a reset where the request was still unread): the Control API is not reached
+        assert ask_as(NOBODY, sock) in (b"", "ConnectionResetError", "BrokenPipeError")
+        log = (tmp_path / "run" / "private-link.log").read_text()
+        assert f"(uid {NOBODY}): not a child of" in log
+        # the workers themselves still pass: the server checked its proxy reaches the Fleet API before
+        # submitting, and a Fleet request through the sites' port reaches the SuperLink again now
+        from server.proxy import DENIED, fleet_routes, post
+
+        port = int(server.args[server.args.index("--port") + 1])
+        status, headers = post(f"http://127.0.0.1:{port}{fleet_routes()[0]}", None)
+        assert DENIED.lower() not in headers and status not in (502, 503, 504)
+    finally:
+        server.terminate()
+        assert server.wait(timeout=30) == 143

@@ -15,6 +15,10 @@ then relays between a Unix socket and a TCP address, inside to outside or outsid
     python -m shared.base.private_net --listen-unix SOCKET --to-tcp 127.0.0.1:PORT    # nginx -> SuperLink
     python -m shared.base.private_net --listen-tcp 127.0.0.1:PORT --to-unix SOCKET    # SuperNode -> out
 
+`--peers-of PIDFILE` lets a Unix socket's caller through only when it is a child of the process whose
+pid the file holds, and that process is this user's: nginx's workers, whose master writes the file.
+The socket's permissions alone cannot tell them apart from anything else that runs as their user
+(nobody, when the server runs as root).
 With `--outside` it creates no namespace (the relay back out, run by the site in its own network).
 With `--probe` it creates the namespace and exits: 0 where this system allows it, else `UNAVAILABLE`.
 `--connect-only HOST:PORT` makes a relay an HTTP proxy for that one address: it answers a
@@ -156,15 +160,53 @@ async def _first_request(reader: asyncio.StreamReader) -> bytes:
         return await reader.read(CHUNK)
 
 
+def parent_pid(pid: int) -> int:
+    """The parent of process `pid` (/proc/PID/stat's fourth field; the name in parentheses may hold spaces)."""
+    return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+
+
+def child_of_master(peer: int, pidfile: Path) -> bool:
+    """Whether process `peer` is a child of the process named in `pidfile`, which runs as this user."""
+    try:
+        master = int(pidfile.read_text().strip())
+        return parent_pid(peer) == master and os.stat(f"/proc/{master}").st_uid == os.geteuid()
+    except (OSError, ValueError, IndexError):
+        return False
+
+
+PEERCRED = struct.Struct("3i")  # struct ucred: pid, uid, gid (linux/socket.h)
+LOGGED_REFUSALS = 10  # a flood of refused callers must not fill the log
+
+
 class Relay:
     """Accept on one side, connect to the other, pass bytes both ways until either side closes."""
 
-    def __init__(self, connect: Callable, connect_only: tuple[str, int] | None = None) -> None:
+    def __init__(
+        self, connect: Callable, connect_only: tuple[str, int] | None = None, peers_of: Path | None = None
+    ) -> None:
         self.connect = connect
         self.connect_only = connect_only
+        self.peers_of = peers_of
+        self.refused = 0
+
+    def admits(self, writer: asyncio.StreamWriter) -> bool:
+        """Whether the caller on this Unix socket may pass (`--peers-of`): closed unanswered otherwise."""
+        if self.peers_of is None:
+            return True
+        sock = writer.get_extra_info("socket")
+        pid, uid, _ = PEERCRED.unpack(sock.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED, PEERCRED.size))
+        if child_of_master(pid, self.peers_of):
+            return True
+        self.refused += 1
+        if self.refused <= LOGGED_REFUSALS:
+            print(f"private_net: refused process {pid} (uid {uid}): not a child of {self.peers_of}", file=sys.stderr)
+        writer.close()
+        return False
 
     async def handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         head, tunnel = b"", False
+        if not self.admits(writer):
+            return
         try:
             if self.connect_only is not None:
                 head = await _first_request(reader)
@@ -197,7 +239,7 @@ async def serve(args: argparse.Namespace) -> None:
         connect = lambda: asyncio.open_connection(host, port)  # noqa: E731
     else:
         connect = lambda: asyncio.open_unix_connection(args.to_unix)  # noqa: E731
-    relay = Relay(connect, args.connect_only)
+    relay = Relay(connect, args.connect_only, Path(args.peers_of) if args.peers_of else None)
     if args.listen_unix:
         old = os.umask(0o117)  # the socket: its owner and group (nginx's workers, as root) may connect
         try:
@@ -230,6 +272,9 @@ def build_parser() -> argparse.ArgumentParser:
     to.add_argument("--to-tcp", metavar="HOST:PORT", type=address, help="connect each caller to this TCP address")
     to.add_argument("--to-unix", metavar="SOCKET", help="connect each caller to this Unix socket")
     p.add_argument("--connect-only", metavar="HOST:PORT", type=address, help="be an HTTP proxy for this address only")
+    p.add_argument(
+        "--peers-of", metavar="PIDFILE", help="on a Unix socket, admit only children of the process PIDFILE names"
+    )
     p.add_argument("--outside", action="store_true", help="stay in this network (create no namespace)")
     return p
 
