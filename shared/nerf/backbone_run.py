@@ -22,6 +22,7 @@ from shared.nerf.build import build_model, default_device
 from shared.nerf.checkpoints import load_backbone, save_backbone
 from shared.nerf.data import ViewSampleDataset
 from shared.nerf.model import MVNeRF
+from shared.nerf.schedule import EpochSchedule, Schedule
 from shared.nerf.train import epoch_loader, epoch_steps, make_optimizer, step_function
 from shared.nerf.vit import weights_provenance
 
@@ -54,10 +55,11 @@ def train_run(
     vit_weights: Path | None = None,
     device: torch.device | None = None,
     epoch_checkpoints: bool = False,
+    schedule: EpochSchedule | None = None,
 ) -> Path:
-    """Train (or resume) a backbone; returns the final model checkpoint. `epoch_checkpoints`: keep
-    a checkpoint at the end of every epoch (`checkpoints/step-S` with S a multiple of the epoch's
-    steps) instead of every `checkpoint_every` steps, so epoch e's model can be read back."""
+    """Train (or resume) a backbone; returns the final model checkpoint. `epoch_checkpoints`: a
+    checkpoint at every epoch's end, so epoch e's model can be read back. `schedule`: warm-up and
+    drop as in runs of other lengths (`shared.studies.budgets`); default the plain one of this run."""
     device = device or default_device()
     seed_given, seed = seed is not None, seed or 0
     cfg = preset.nerf_train
@@ -65,42 +67,50 @@ def train_run(
     per_epoch = epoch_steps(dataset, cfg)
     fingerprints = [fingerprint(p) for p in data]
     total = steps if steps is not None else (epochs * per_epoch if epochs is not None else cfg.steps)
+    steps_schedule = (schedule.in_steps(per_epoch) if schedule else Schedule.plain(total)).to_dict()
     fresh = {
         **_run_settings(preset, views, seed, data, fingerprints, vit_weights),
         "total_steps": total,
         "steps_per_epoch": per_epoch,
         "epoch_checkpoints": epoch_checkpoints,
+        "schedule": steps_schedule,
     }
-    length = "--steps" if steps is not None else "--epochs (in steps)"
     given = {
-        "total_steps": (length, total if steps is not None or epochs is not None else None),
-        "seed": ("--seed", seed if seed_given else None),
+        "total_steps": (
+            "--steps" if steps is not None else "--epochs (in steps)",
+            steps is not None or epochs is not None,
+        ),
+        "seed": ("--seed", seed_given),
+        "schedule": ("the schedule", schedule is not None),
     }
-    config = start_or_resume(
-        run_dir, resume, fresh, ("data_fingerprints", "views", "preset"), "data, --views or --preset", given
-    )
+    config = _start(run_dir, resume, fresh, given)
     total, seed = config["total_steps"], config["seed"]  # a resumed run keeps its own seed and length
     dataset.seed = seed
 
     model, vit_report = build_model(preset, Path(config["vit_weights"]) if config["vit_weights"] else None, seed)
     model.to(device)
     optimizer = make_optimizer(model, cfg)
-    sidecar = {
-        "preset": preset.name,
-        "views": views,
-        "total_steps": total,
-        "data_fingerprints": fingerprints,
-        **weights_provenance(vit_report),
-    }
+    sidecar = {"preset": preset.name, "views": views, "total_steps": total, "data_fingerprints": fingerprints}
+    sidecar |= weights_provenance(vit_report)
     checkpoints = _BackboneCheckpoints(model, sidecar, per_epoch, device)
     every = per_epoch if config.get("epoch_checkpoints") else cfg.checkpoint_every
     loop = replace(_loop_config(cfg, total, per_epoch, every), pictures=lambda: _first_view(model, data[0], views))
     run = TrainingRun(run_dir, loop, optimizer, checkpoints)
     if resume:
         run.resume()
-    step_fn = step_function(model, optimizer, cfg, seed=seed, total_steps=total, device=device)
+    run_schedule = Schedule.from_dict(config["schedule"]) if config.get("schedule") else Schedule.plain(total)
+    step_fn = step_function(model, optimizer, cfg, seed=seed, total_steps=total, device=device, schedule=run_schedule)
     step = run.run(epoch_loader(dataset, cfg, seed).epoch, step_fn)
     return checkpoints.save(run_dir / "model", step)
+
+
+def _start(run_dir: Path, resume: bool, fresh: dict, given: dict[str, tuple[str, bool]]) -> dict:
+    """The run's config (`start_or_resume`): `given` names, per setting, the option that set it and
+    whether it was given, so a resume refuses a given value that differs from the run's."""
+    values = {key: (option, fresh[key] if was_given else None) for key, (option, was_given) in given.items()}
+    return start_or_resume(
+        run_dir, resume, fresh, ("data_fingerprints", "views", "preset"), "data, --views or --preset", values
+    )
 
 
 def _run_settings(

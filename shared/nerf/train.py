@@ -14,7 +14,7 @@ from shared.engine.training import EpochLoader, EpochResult, StepFn, run_epoch, 
 from shared.nerf.data import ViewSampleDataset
 from shared.nerf.model import MVNeRF
 from shared.nerf.rays import pixel_rays
-from shared.nerf.schedule import lr_factor
+from shared.nerf.schedule import Schedule
 
 
 def make_optimizer(model: MVNeRF, cfg: TrainConfig) -> torch.optim.Adam:
@@ -78,13 +78,15 @@ def step_function(
     seed: int,
     total_steps: int,
     device: torch.device,
+    schedule: Schedule | None = None,
 ) -> StepFn:
-    """One step of the run's schedule: learning rates at the step's place in `total_steps`, then
-    `training_step` on the step's own random stream."""
+    """One step of the run's schedule (`schedule`, default the plain one of `total_steps`): learning
+    rates at the step's place in it, then `training_step` on the step's own random stream."""
+    schedule = schedule or Schedule.plain(total_steps)
 
     def step(batch: dict, global_step: int) -> dict[str, float]:
         batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
-        factor = lr_factor(global_step, total_steps, cfg)
+        factor = schedule.factor(global_step, cfg)
         set_learning_rates(optimizer, factor)
         stats = training_step(model, optimizer, batch, cfg, step_generator(seed, global_step, device))
         return {**stats, "lr_factor": factor}
@@ -114,8 +116,10 @@ def train_epoch(
     device: torch.device,
     max_steps: int | None = None,
     on_step: Callable[[int, dict[str, float]], None] | None = None,
+    schedule: Schedule | None = None,
 ) -> EpochResult:
     """One epoch of `loader`'s dataset (what a federated site trains per round), or its first
-    `max_steps`; learning rates follow the run's schedule at `global_step` of `total_steps`."""
-    step = step_function(model, optimizer, cfg, seed=seed, total_steps=total_steps, device=device)
+    `max_steps`; learning rates follow the run's schedule (`schedule`, default the plain one of
+    `total_steps`) at `global_step`."""
+    step = step_function(model, optimizer, cfg, seed=seed, total_steps=total_steps, device=device, schedule=schedule)
     return run_epoch(loader.epoch(epoch), step, global_step, max_steps, on_step)

@@ -1,0 +1,84 @@
+"""Budgets that are real runs, by branching: what a user with an R-round budget would get, for
+several R, from one trunk per backbone instead of one whole run per budget.
+
+The thesis's schedule drops the learning rates x finetune_factor at finetune_fraction of a run
+(`shared.nerf.schedule`), so round 10 of a 40-round run is not the model a 10-round run ends
+with: it never had the drop. A *trunk* runs the schedule without a drop (`EpochSchedule(W, None)`);
+the budget of R rounds *branches* from the trunk at the last round boundary before its drop
+(`branch_round`: 9 of 10, 18 of 20, 36 of 40) and runs the remaining rounds with
+`EpochSchedule(W, R)`. Up to that boundary the branch's schedule is the trunk's step for step,
+and every draw of a step depends only on the seed and the step (`shared.engine.training`), so the
+branch equals a plain run of R rounds whose warm-up is that of W rounds. The warm-up is a
+fraction of a run's length, so one trunk fixes it at one length, W: the comparison's round count,
+whose branch is then the comparison's own model (`tests/test_budgets.py`: equal weights). A longer
+budget's branch warms up over the same steps as W's run (0.02 x W rounds) instead of 0.02 x R
+rounds: shorter than a plain R-round run's, and past after a fraction of the first round either way.
+
+Local runs (pool) branch with their optimiser state (`branch_local_run`): the trunk keeps a
+checkpoint at every epoch's end with the Adam moments beside it. A federation's sites start
+their optimiser afresh every round (`shared.nerf.site_round`), so a federated branch needs only the
+global weights of its branch round.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+from shared.base.errors import UserError
+from shared.base.files import atomic_write_json
+from shared.config.nerf import TrainConfig
+from shared.engine.rundir import truncate_metrics
+from shared.nerf.schedule import EpochSchedule, Schedule
+
+
+def branch_round(budget: int, warmup: int, steps_per_round: list[int], cfg: TrainConfig) -> int:
+    """The last round boundary k <= `budget` before which the budget's schedule (`EpochSchedule(warmup,
+    budget)`) and the trunk's (`EpochSchedule(warmup, None)`) agree on every step, at every site
+    (`steps_per_round`: each site's steps per round; pool: one)."""
+    if budget < 1 or not steps_per_round:
+        raise UserError(f"a budget is a positive number of rounds with at least one site, got {budget}")
+    for k in range(budget, -1, -1):
+        if all(_agree(k * e, EpochSchedule(warmup, budget).in_steps(e), EpochSchedule(warmup, None).in_steps(e), cfg)
+               for e in steps_per_round):  # fmt: skip
+            return k
+    return 0  # unreachable: at k = 0 no step is shared
+
+
+def _agree(steps: int, a: Schedule, b: Schedule, cfg: TrainConfig) -> bool:
+    """The two schedules give the same rate at steps 0..steps-1 (they differ only from a drop on,
+    so the last shared step decides)."""
+    return steps == 0 or a.factor(steps - 1, cfg) == b.factor(steps - 1, cfg)
+
+
+def branch_local_run(trunk: Path, branch: Path, at_epoch: int, budget: int, warmup: int) -> Path:
+    """A run directory for the budget of `budget` epochs that resumes from the trunk's checkpoint at
+    the end of epoch `at_epoch` (weights and optimiser state) with `EpochSchedule(warmup, budget)`:
+    `backbone_run.train_run(..., epochs=budget, resume=True, epoch_checkpoints=True, schedule=...)`
+    then trains it to the end. An existing branch is left as it is (a resume goes on from its own
+    newest checkpoint). Returns `branch`."""
+    if (branch / "config.json").exists():
+        return branch
+    config = json.loads((trunk / "config.json").read_text())
+    per_epoch = int(config["steps_per_epoch"])
+    stem = f"step-{at_epoch * per_epoch:07d}"
+    parts = sorted((trunk / "checkpoints").glob(f"{stem}.*"))  # weights, optimiser state, their sidecars
+    if at_epoch > 0 and not {f"{stem}.json", f"{stem}.optimizer.json"} <= {p.name for p in parts}:
+        raise UserError(f"the trunk {trunk} has no whole checkpoint of epoch {at_epoch} ({stem})")
+    staging = branch.with_name(branch.name + ".partial")
+    shutil.rmtree(staging, ignore_errors=True)
+    (staging / "checkpoints").mkdir(parents=True)
+    for part in parts if at_epoch > 0 else []:
+        shutil.copy2(part, staging / "checkpoints" / part.name)
+    if (trunk / "metrics.jsonl").exists():
+        shutil.copy2(trunk / "metrics.jsonl", staging / "metrics.jsonl")
+        truncate_metrics(staging / "metrics.jsonl", at_epoch * per_epoch)
+    schedule = EpochSchedule(warmup, budget).in_steps(per_epoch)
+    branched = {"trunk": str(trunk), "at_epoch": at_epoch}
+    atomic_write_json(
+        staging / "config.json",
+        {**config, "total_steps": budget * per_epoch, "schedule": schedule.to_dict(), "branched_from": branched},
+    )
+    staging.rename(branch)  # the branch appears whole or not at all
+    return branch
