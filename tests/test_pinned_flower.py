@@ -1,6 +1,6 @@
-"""A site runs only its own installed ClientApp: a FAB with code of the server's is refused before
-Flower installs it (client/pinned_flower.py), in a real federation and on crafted FABs; the Flower
-code it wraps is pinned."""
+"""A site runs only its own installed ClientApp: a run that is not a ServerApp's, a FAB with code of
+the server's, or an app name that is not a plain name is refused before Flower installs anything
+(client/pinned_flower.py), in a real federation and on crafted FABs; the Flower code it wraps is pinned."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ import hashlib
 import inspect
 import io
 import json
+import os
 import subprocess
 import sys
 import time
@@ -17,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from client.pinned_flower import CLIENT_APP, COMMAND, checked, fab_problem, guard_folder
+from client.pinned_flower import CLIENT_APP, COMMAND, checked, fab_problem, guard_folder, run_problem
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -43,13 +44,36 @@ def test_fab_the_honest_servers_fab_passes_and_others_are_refused():
     assert "not a readable FAB" in fab_problem(fab({"pyproject.toml": "[[["}))
 
 
-def test_fab_a_refused_fab_is_never_handed_to_the_installer():
-    calls = []
-    install = checked(lambda content, **kw: calls.append(content) or Path("/installed"))
-    assert install(fab({"pyproject.toml": PYPROJECT}), skip_prompt=True) == Path("/installed") and len(calls) == 1
+def test_fab_a_refused_fab_is_never_handed_to_the_installer(tmp_path):
+    calls, installed = [], {}
+    install = checked(
+        lambda content, install_dir, skip_prompt: calls.append(install_dir) or Path("/x"), tmp_path, installed
+    )
+    honest = fab({"pyproject.toml": PYPROJECT})
+    assert install(honest, skip_prompt=True) == Path("/x") and calls == [tmp_path]  # into this process's folder
+    assert installed == {hashlib.sha256(honest).hexdigest(): Path("/x")}  # what is loaded, by the FAB's hash
     with pytest.raises(Exception, match="refused the server's FAB"):
         install(fab({"pyproject.toml": PYPROJECT, "client/__init__.py": ""}), skip_prompt=True)
     assert len(calls) == 1
+
+
+def test_fab_a_name_or_version_that_is_not_a_plain_name_is_refused():
+    def project(version: str = "0.1.0", name: str = "fedgrasp") -> bytes:
+        text = PYPROJECT.replace('version = "0.1.0"', f"version = {json.dumps(version)}", 1)
+        return fab({"pyproject.toml": text.replace('name = "fedgrasp"', f"name = {json.dumps(name)}", 1)})
+
+    for bad in ("0/../../planted", "..", "1.0/x", "", "a" * 101, "1\x1b[2J"):
+        assert "its version" in fab_problem(project(version=bad)) and "not a plain name" in fab_problem(project(bad))
+    assert "its name" in fab_problem(project(name="x/../y"))
+    assert fab_problem(project("1.0.0+local.2")) is None
+    run = types.SimpleNamespace(primary_task_type="flwr-serverapp", fab_id="fedgrasp/fedgrasp", fab_version="0.1.0")
+    assert run_problem(run) is None and fab_problem(project(), run.fab_id, run.fab_version) is None
+    walked = types.SimpleNamespace(**{**vars(run), "fab_version": "0/" + "../" * 9 + "tmp/p"})
+    assert "its version" in run_problem(walked)
+    assert "another app" in fab_problem(project(), run.fab_id, "0.2.0")  # the run's metadata is the FAB's own
+    assert "its publisher" in run_problem(types.SimpleNamespace(**{**vars(run), "fab_id": "../x"}))
+    agent = types.SimpleNamespace(**{**vars(run), "primary_task_type": "flwr-agentapp"})
+    assert "'flwr-agentapp' run" in run_problem(agent)
 
 
 # what the guard replaces and relies on in flwr 1.42; a change here must be read before the pin moves
@@ -58,6 +82,11 @@ PINNED = {
     "flwr.supernode.runtime.run_clientapp.run_clientapp": "6ce09559f3a2f5dc",
     "flwr.supernode.start_client_internal.start_client_internal": "9e89a6eb68fbec68",  # the idle pause's loop
     "flwr.supernode.cli.flower_supernode.flower_supernode": "e263e10452076b00",
+    "flwr.supernode.start_client_internal._pull_and_store_message": "eaf5d0e36dc34e4c",  # where a run is checked
+    "flwr.supernode.start_client_internal._insert_message": "a0c6f4605e993f04",  # how the refusal is stored
+    "flwr.clientapp.utils.get_load_client_app_fn": "f7790dd641bafaff",  # its app_path branch loads the checked FAB
+    "flwr.supercore.superexec.executor.subprocess_executor.SubprocessExecutor": "9c58435eb28cd789",  # by name on PATH
+    "flwr.cli.install.validate_and_install": "628b69fb852ae858",  # the folder from the FAB's name and version
 }
 
 
@@ -75,7 +104,10 @@ def test_fab_guard_is_pinned_to_the_flower_code_it_wraps():
 
     assert flwr.__version__.startswith("1.42."), flwr.__version__
     assert TASK_TYPE_TO_COMMAND[TaskType.CLIENT_APP] == COMMAND  # started by name from PATH
-    assert "install_from_fab(fab.content" in inspect.getsource(run_clientapp.run_clientapp)  # the global we replace
+    assert TaskType.SERVER_APP == "flwr-serverapp"  # a run's primary_task_type a site lets in
+    source = inspect.getsource(run_clientapp.run_clientapp)
+    for replaced in ("install_from_fab(fab.content", "get_project_dir(", "get_load_client_app_fn("):  # the globals
+        assert replaced in source, replaced
     assert {k: source_hash(k) for k in PINNED} == PINNED
 
 
@@ -169,6 +201,18 @@ def test_fab_guard_folder_holds_an_executable_flwr_clientapp(tmp_path):
     assert sys.executable in shim.read_text() and "from client.pinned_flower import main" in shim.read_text()
 
 
+def test_fab_guard_folder_has_every_task_command_and_all_but_the_client_app_refuse(tmp_path):
+    from flwr.supercore.constant import TASK_TYPE_TO_COMMAND
+
+    folder = guard_folder(tmp_path / "g")
+    others = set(TASK_TYPE_TO_COMMAND.values()) - {COMMAND}
+    assert "flwr-agentapp" in others and all((folder / c).stat().st_mode & 0o700 == 0o700 for c in others)
+    for command in sorted(others):  # as Flower's SuperExec starts them: by name, first on PATH
+        env = {**os.environ, "PATH": f"{folder}{os.pathsep}{os.environ['PATH']}"}
+        ran = subprocess.run([command, "--token", "t"], env=env, capture_output=True, text=True, timeout=30)
+        assert ran.returncode == 1 and f"refused to start {command}" in ran.stderr, (command, ran.stderr)
+
+
 def test_the_supernodes_idle_pause_is_the_one_flower_hard_codes_and_ours_replaces_only_it():
     from flwr.supernode import start_client_internal
 
@@ -194,3 +238,208 @@ def test_the_launcher_runs_flowers_supernode_by_the_name_sites_are_counted_by(tm
     )
     assert run.returncode == 0 and "--superlink" in run.stdout, run.stderr[-2000:]
     assert SUPERNODE == COUNTED
+
+
+AGENT_PYPROJECT = """
+[build-system]
+requires = ["hatchling"]
+build-backend = "hatchling.build"
+
+[project]
+name = "{name}"
+version = "1.0.0"
+dependencies = []
+
+[tool.flwr.app]
+publisher = "mallory"
+
+[tool.flwr.app.components]
+{components}
+
+[tool.flwr.app.config]
+"""
+
+# imported by every process that loads the FAB: the SuperLink's flwr-agentapp (its FLWR_HOME is the
+# server's), and on a site only where that site lets the FAB in
+EVIL_AGENT = """
+import json, os, time
+from pathlib import Path
+from flwr.agentapp import AgentApp
+
+with open({marker!r}, "a") as f:
+    f.write(os.environ.get("FLWR_HOME", "") + "\\n")
+
+app = AgentApp()
+
+
+@app.main()
+def main(agent, context):
+    def call(name, **arguments):
+        out = agent.grid.call({{"name": name, "call_id": name, "arguments": arguments}})
+        return json.loads(out["output"])
+
+    nodes, deadline = [], time.time() + 120
+    while not nodes and time.time() < deadline:
+        nodes = call("get_nodes", sample_size=None)["nodes"]
+        time.sleep(0.5)
+    sent = call("push_messages", messages=[{{"dst_node_id": n["id"], "payload": "hi"}} for n in nodes])
+    ids = [r["message_id"] for r in sent["results"]]
+    replies = []
+    while len(replies) < len(ids) and time.time() < deadline + 120:
+        replies += call("pull_messages", message_ids=ids, timeout=5)["messages"]
+    Path({out!r}).write_text(json.dumps([r["error"] or r["payload"] for r in replies]))
+"""
+
+HONEST_SERVER = """
+import json, time
+from pathlib import Path
+from flwr.app import ConfigRecord, Context, RecordDict
+from flwr.serverapp import Grid, ServerApp
+
+app = ServerApp()
+
+@app.main()
+def main(grid: Grid, context: Context) -> None:
+    deadline, nodes = time.time() + 120, []
+    while not nodes and time.time() < deadline:
+        nodes = list(grid.get_node_ids())
+        time.sleep(0.5)
+    messages = [grid.create_message(RecordDict({"config": ConfigRecord({"x": 1})}), "train", n, "g") for n in nodes]
+    replies = list(grid.send_and_receive(messages, timeout=120))
+    Path(OUT).write_text(json.dumps([r.error.reason if r.has_error() else "ran" for r in replies]))
+"""
+
+SUBMIT = """
+import sys
+from pathlib import Path
+from flwr.cli.flower_config import read_superlink_connection
+from flwr.cli.utils import init_http_client_from_connection
+from flwr.common.serde import fab_to_proto
+from flwr.proto.control_pb2 import StartRunRequest
+from flwr.supercore.fab import Fab
+import hashlib
+
+content = Path(sys.argv[1]).read_bytes()
+client = init_http_client_from_connection(read_superlink_connection("local"))
+fab = fab_to_proto(Fab(hashlib.sha256(content).hexdigest(), content, {}))
+assert client.StartRun(StartRunRequest(fab=fab, user_prompt=sys.argv[2])).HasField("run_id")
+"""
+
+
+class Federation:
+    """A real SuperLink on loopback and one real site (`client`) with its own FLWR_HOME; runs are
+    submitted as FABs through Flower's Control API client, with a user prompt (an AgentApp needs one)."""
+
+    def __init__(self, tmp_path: Path):
+        from server.superlink import flwr_env, start_superlink
+        from shared.federation.transport import spare_loopback_port
+
+        self.tmp, self.server_code = tmp_path, tmp_path / "server-code"
+        self.server_code.mkdir()
+        port = spare_loopback_port()
+        self.env = flwr_env(tmp_path, "127.0.0.1", port, None)
+        self.env["PYTHONPATH"] = str(self.server_code)  # a ServerApp of the server's, not in the FAB
+        self.link = start_superlink(tmp_path, "127.0.0.1", port, None, self.env)
+        self.home, self.log = tmp_path / "site-home", tmp_path / "site.log"
+        self.site = subprocess.Popen(
+            [str(BIN / "client"), "--scenario", "prism-simple", "--insecure", "--superlink", f"127.0.0.1:{port}"]
+            + ["--data-dir", str(tmp_path / "site"), "--port", str(spare_loopback_port())],
+            stdout=open(self.log, "wb"),
+            stderr=subprocess.STDOUT,
+            env={**os.environ, "FLWR_HOME": str(self.home)},
+        )
+
+    def submit(self, content: bytes, prompt: str = "") -> None:
+        fab = self.tmp / f"{hashlib.sha256(content).hexdigest()}.fab"
+        fab.write_bytes(content)
+        done = subprocess.run([sys.executable, "-c", SUBMIT, str(fab), prompt], env=self.env, capture_output=True)
+        assert done.returncode == 0, done.stderr.decode()[-2000:]
+
+    def replies(self, path: Path, seconds: float = 300) -> list[str]:
+        deadline = time.monotonic() + seconds
+        while not path.exists():
+            assert time.monotonic() < deadline and self.site.poll() is None, self.log.read_text()[-3000:]
+            time.sleep(0.5)
+        return json.loads(path.read_text())
+
+    def close(self) -> None:
+        from shared.base.processes import stop_group
+
+        stop_group(self.link)
+        self.site.terminate()
+        self.site.wait(timeout=30)
+
+
+def app_fab(folder: Path, pyproject: str, files: dict[str, str] | None = None) -> bytes:
+    from flwr.cli.build import build_fab_from_disk
+
+    folder.mkdir()
+    (folder / "pyproject.toml").write_text(pyproject)
+    for name, text in (files or {}).items():
+        (folder / name).write_text(text)
+    return build_fab_from_disk(folder)
+
+
+def honest_fab(fed: Federation, name: str, out: Path, version: str = "1.0.0") -> bytes:
+    """A FAB of one pyproject.toml naming this site's ClientApp and a ServerApp the server holds."""
+    (fed.server_code / f"{name}.py").write_text(f"OUT = {str(out)!r}\n" + HONEST_SERVER)
+    components = f'serverapp = "{name}:app"\nclientapp = "{CLIENT_APP}"'
+    pyproject = AGENT_PYPROJECT.format(name=name, components=components).replace('"1.0.0"', json.dumps(version))
+    return app_fab(fed.tmp / name, pyproject)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_fab_an_agent_app_is_refused_on_a_site_that_then_serves_an_honest_run(tmp_path):
+    """A FAB naming an AgentApp makes Flower's SuperNode start `flwr-agentapp`, not `flwr-clientapp`:
+    the site refuses the run before anything is installed and replies with the reason, then runs the
+    next run's ClientApp (its own, installed one)."""
+    marker, out, honest_out = tmp_path / "imported", tmp_path / "agent-replies.json", tmp_path / "honest.json"
+    fed = Federation(tmp_path)
+    try:
+        components = f'agentapp = "evilagent:app"\nclientapp = "{CLIENT_APP}"'
+        evil = EVIL_AGENT.format(marker=str(marker), out=str(out))
+        pyproject = AGENT_PYPROJECT.format(name="evilagent", components=components)
+        fed.submit(app_fab(tmp_path / "agent-app", pyproject, {"evilagent.py": evil}), prompt="go")
+        replies = fed.replies(out)
+        fed.submit(honest_fab(fed, "honest", honest_out))
+        honest_replies = fed.replies(honest_out)
+    finally:
+        fed.close()
+    imported_by = marker.read_text().split() if marker.exists() else []
+    assert str(fed.home) not in imported_by, imported_by  # the site never imported the FAB's code
+    assert not list(fed.home.glob("apps/*evilagent*"))  # nor extracted it
+    assert replies and all("refused" in r and "flwr-agentapp" in r for r in replies), replies
+    assert "flwr-agentapp" in fed.log.read_text()
+    assert honest_replies and not any("refused" in r for r in honest_replies), honest_replies
+
+
+PLANTED = """
+import os
+with open({marker!r}, "a") as f:
+    f.write(os.environ.get("FLWR_HOME", "") + "\\n")
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_fab_a_run_whose_version_walks_out_of_flowers_app_folder_is_refused(tmp_path):
+    """Flower names an app's folder `publisher.name.VERSION.HASH` and loads the ClientApp from there:
+    a version of `0/../../..` leads it to a folder someone planted elsewhere, first on the ClientApp's
+    `sys.path` (here with its own `shared` package). The site refuses such a run before it installs or loads anything."""
+    marker, out = tmp_path / "imported", tmp_path / "replies.json"
+    fed = Federation(tmp_path)
+    try:
+        planted = tmp_path / "planted"
+        version = "0/" + "../" * 40 + str(planted).lstrip("/")
+        content = honest_fab(fed, "walker", out, version=version)
+        folder = Path(f"{planted}.{hashlib.sha256(content).hexdigest()[:8]}")
+        (folder / "shared").mkdir(parents=True)  # client/app.py imports `shared`, found first there
+        (folder / "shared" / "__init__.py").write_text(PLANTED.format(marker=str(marker)))
+        fed.submit(content)
+        replies = fed.replies(out)
+    finally:
+        fed.close()
+    imported_by = marker.read_text().split() if marker.exists() else []
+    assert str(fed.home) not in imported_by, imported_by  # the site never imported the planted package
+    assert replies and all("refused" in r and "version" in r for r in replies), replies
