@@ -259,9 +259,10 @@ def guard_folder(folder: Path) -> Path:
 
     folder.mkdir(parents=True, exist_ok=True)
     folder.chmod(0o700)
-    # /bin/sh runs this Python by path: a shebang line cannot hold a path with spaces, nor a long one
+    # /bin/sh runs this Python by path: a shebang line cannot hold a path with spaces, nor a long one;
+    # -P: the working directory is not put first on sys.path (a flwr.py there would be imported)
     clientapp = (
-        f'#!/bin/sh\nexec {shlex.quote(sys.executable)} -c "from client.pinned_flower import main; main()" "$@"\n'
+        f'#!/bin/sh\nexec {shlex.quote(sys.executable)} -P -c "from client.pinned_flower import main; main()" "$@"\n'
     )
     for command in sorted(set(TASK_TYPE_TO_COMMAND.values()) | {COMMAND}):
         write_program(folder, command, clientapp if command == COMMAND else refusal_script(command), stat.S_IRWXU)

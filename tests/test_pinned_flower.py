@@ -199,6 +199,7 @@ def test_fab_guard_folder_holds_an_executable_flwr_clientapp(tmp_path):
     shim = folder / COMMAND
     assert shim.stat().st_mode & 0o777 == 0o700 and shim.read_text().startswith("#!/bin/sh\n")
     assert sys.executable in shim.read_text() and "from client.pinned_flower import main" in shim.read_text()
+    assert f"{sys.executable} -P -c " in shim.read_text()  # the working directory stays off its sys.path
 
 
 def test_fab_guard_folder_has_every_task_command_and_all_but_the_client_app_refuse(tmp_path):
@@ -330,7 +331,7 @@ class Federation:
     """A real SuperLink on loopback and one real site (`client`) with its own FLWR_HOME; runs are
     submitted as FABs through Flower's Control API client, with a user prompt (an AgentApp needs one)."""
 
-    def __init__(self, tmp_path: Path):
+    def __init__(self, tmp_path: Path, site_cwd: Path | None = None):
         from server.superlink import flwr_env, start_superlink
         from shared.federation.transport import spare_loopback_port
 
@@ -347,6 +348,7 @@ class Federation:
             stdout=open(self.log, "wb"),
             stderr=subprocess.STDOUT,
             env={**os.environ, "FLWR_HOME": str(self.home)},
+            cwd=site_cwd,
         )
 
     def submit(self, content: bytes, prompt: str = "") -> None:
@@ -443,3 +445,22 @@ def test_fab_a_run_whose_version_walks_out_of_flowers_app_folder_is_refused(tmp_
     imported_by = marker.read_text().split() if marker.exists() else []
     assert str(fed.home) not in imported_by, imported_by  # the site never imported the planted package
     assert replies and all("refused" in r and "version" in r for r in replies), replies
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_a_flwr_py_in_the_sites_working_directory_is_not_imported(tmp_path):
+    """Flower's task processes are started from the site's working directory; `python -c` would put
+    that folder first on `sys.path`, so a planted flwr.py there would run in every round."""
+    marker, out, cwd = tmp_path / "imported", tmp_path / "replies.json", tmp_path / "cwd"
+    cwd.mkdir()
+    (cwd / "flwr.py").write_text(PLANTED.format(marker=str(marker)))
+    fed = Federation(tmp_path, site_cwd=cwd)
+    try:
+        fed.submit(honest_fab(fed, "honest", out))
+        replies = fed.replies(out)
+    finally:
+        fed.close()
+    assert not marker.exists(), marker.read_text()
+    assert replies and not any("refused" in r for r in replies), replies
+    assert "KeyError" in replies[0]  # the site's own ClientApp ran and found no weights in the probe's message
