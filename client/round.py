@@ -57,6 +57,7 @@ class Site:
         from client.threads import site_threads
         from shared.config.presets import get_preset
         from shared.federation.file import site_sampling_seed
+        from shared.nerf.schedule import EpochSchedule
         from shared.nerf.site_round import SiteRounds
 
         node, config = request.node, request.round
@@ -80,6 +81,7 @@ class Site:
             seed=seed,
             global_round=config.global_round,
             rounds=config.rounds,
+            schedule=EpochSchedule(*config.schedule_rounds()),
         )
         trained, state, result = time.time(), update.state, update.result
         step_seconds = result.data_seconds + result.compute_seconds

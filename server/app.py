@@ -203,7 +203,15 @@ def main(grid: Grid, context: Context) -> None:
     # masked update is one record, so the same cap holds there
     cap = objects_for(layout.pack(state))
     nodes = wait_for_sites(grid, run.clients, run.round_timeout)
-    round_config = RoundSettings(preset.name, run.rounds, offset, run.views, run.seed).shared_config()
+    round_config = RoundSettings(
+        preset.name,
+        run.rounds,
+        offset,
+        run.views,
+        run.seed,
+        warmup_rounds=run.warmup_rounds,
+        decay_rounds=run.decay_rounds,
+    ).shared_config()
     strategy = build_strategy(run, layout, state, round_config)
     strategy.site_indices = {node: i for i, node in enumerate(sorted(nodes))}
     book = RoundLog(

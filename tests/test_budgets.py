@@ -4,16 +4,18 @@ a trunk that equals the plain run of its budget, weights and optimiser state inc
 import dataclasses
 import json
 
+import numpy as np
 import pytest
 import torch
 
 from scenarios.cli import main as scenarios
+from shared.base.errors import UserError
 from shared.config.nerf import TrainConfig
 from shared.config.presets import get_preset
 from shared.nerf.backbone_run import train_run
 from shared.nerf.checkpoints import load_backbone
 from shared.nerf.schedule import EpochSchedule, Schedule, lr_factor
-from shared.studies.budgets import branch_local_run, branch_round
+from shared.studies.budgets import branch_federated_run, branch_local_run, branch_round
 
 
 def test_the_branch_point_is_the_last_round_before_the_drop():
@@ -73,3 +75,62 @@ def test_a_branch_of_the_trunk_is_the_plain_run_of_its_budget(scene_file, tmp_pa
     factors = [x["lr_factor"] for x in plain_lines]
     assert [x["lr_factor"] for x in lines] == factors  # warm-up and drop where the plain run has them
     assert factors[0] < 1.0 and factors[-1] == train.finetune_factor
+
+
+def test_a_sites_branched_rounds_are_the_plain_federations_rounds(scene_file):
+    """A federation's sites start their optimiser afresh each round, so a branch needs only the global
+    weights of its branch round: one site (FedAvg of one is its update), 10 rounds, branched at 9."""
+    from shared.federation.packing import Layout
+    from shared.nerf.model import MVNeRF
+    from shared.nerf.site_round import SiteRounds
+
+    preset = get_preset("tiny")
+    torch.manual_seed(0)
+    start = MVNeRF(preset.nerf).state_dict()
+    packed0 = Layout.of(start).pack(start)
+    budget = 10
+
+    def rounds(packed, first, last, rounds_of_run, schedule):
+        site = SiteRounds(device=torch.device("cpu"))
+        for r in range(first, last + 1):
+            update = site.train(
+                packed, preset, [scene_file], views=1, seed=5, global_round=r, rounds=rounds_of_run, schedule=schedule
+            )
+            packed = update.layout.pack(update.state)
+        return packed, update.result.steps
+
+    plain, per_round = rounds(packed0, 1, budget, budget, None)
+    at = branch_round(budget, budget, [per_round], preset.nerf_train)
+    assert at == 9
+    trunk, _ = rounds(packed0, 1, at, budget + 5, EpochSchedule(budget, None))
+    branched, _ = rounds(trunk, at + 1, budget, budget, EpochSchedule(budget, budget))
+    undropped, _ = rounds(trunk, at + 1, budget, budget + 5, EpochSchedule(budget, None))
+    for k in plain:
+        assert np.array_equal(plain[k], branched[k]), k
+    assert not np.array_equal(plain["float32"], undropped["float32"])  # the drop made the difference
+
+
+def test_a_federated_branch_is_a_run_the_server_resumes_at_its_branch_round(tmp_path):
+    from server.resume import resume_point
+    from shared.engine.checkpoint import save_checkpoint
+    from shared.federation.settings import RunSettings
+
+    trunk = tmp_path / "trunk"
+    (trunk / "rounds").mkdir(parents=True)
+    settings = RunSettings(name="fed", rounds=12, warmup_rounds=10, decay_rounds=-1)
+    (trunk / "federation.json").write_text(settings.to_json())
+    lines = []
+    for r in range(13):
+        save_checkpoint(trunk / "rounds" / f"round-{r:04d}", {"w": torch.full((2,), float(r))}, {"round": r})
+        lines.append(json.dumps({"round": r, "loss": 1.0 / (r + 1)}))
+    (trunk / "metrics.jsonl").write_text("\n".join(lines) + "\n")
+    branch = tmp_path / "fed-b10"
+    assert branch_federated_run(trunk, branch, 9, 10) == branch
+    got = RunSettings.from_json((branch / "federation.json").read_text())
+    assert (got.rounds, got.warmup_rounds, got.decay_rounds) == (10, 10, 10)
+    point = resume_point(branch)
+    assert point.round == 9 and point.checkpoint == branch / "rounds" / "round-0009.safetensors"
+    assert [json.loads(x)["round"] for x in (branch / "metrics.jsonl").read_text().splitlines()] == list(range(10))
+    assert not (tmp_path / "fed-b10.partial").exists()
+    with pytest.raises(UserError, match="round 13"):
+        branch_federated_run(trunk, tmp_path / "fed-b14", 13, 14)

@@ -69,6 +69,10 @@ class Federation:
     eval_every: int  # rounds between novel-view evaluations on the server (0: never)
     sites: tuple[str, ...] = ()  # the scenario each expected site holds (documentation and deployment)
     aggregation: Aggregation = Aggregation()
+    # the learning-rate schedule's warm-up and drop as in a run of this many rounds (0: this run's
+    # rounds; decay_rounds -1: no drop, a trunk that budgets branch from: shared/studies/budgets.py)
+    warmup_rounds: int = 0
+    decay_rounds: int = 0
 
     def __post_init__(self) -> None:
         if self.rounds < 1 or self.clients < 1:
@@ -81,6 +85,8 @@ class Federation:
             raise UserError(f"federation {self.name}: unknown preset {self.preset!r}; valid: {', '.join(PRESETS)}")
         if problem := self.aggregation.problem(self.min_clients):
             raise UserError(f"federation {self.name}: {problem}")
+        if self.warmup_rounds < 0 or self.decay_rounds < -1:
+            raise UserError(f"federation {self.name}: warmup_rounds must be >= 0 and decay_rounds >= -1 (-1: no drop)")
         if self.sites and len(self.sites) != self.clients:
             raise UserError(f"federation {self.name}: {len(self.sites)} sites listed for {self.clients} clients")
         bad = [s for s in self.sites if s not in SITE_SCENARIOS]
@@ -91,7 +97,7 @@ class Federation:
 
 
 FIELDS = tuple(f.name for f in dataclasses.fields(Federation) if f.name not in ("name", "aggregation"))
-OPTIONAL = ("sites", *AGGREGATION_KEYS)
+OPTIONAL = ("sites", "warmup_rounds", "decay_rounds", *AGGREGATION_KEYS)
 
 
 def load_federation(path: Path, **overrides) -> Federation:
@@ -125,6 +131,8 @@ def load_federation(path: Path, **overrides) -> Federation:
         "screen_distance": numbers,
         "malicious_sites": int,
         "trim_fraction": numbers,
+        "warmup_rounds": int,
+        "decay_rounds": int,
     }
     if "secure_aggregation" in raw and not isinstance(raw["secure_aggregation"], bool):
         raise UserError(f"{path}: secure_aggregation must be true or false, got {raw['secure_aggregation']!r}")
@@ -132,8 +140,13 @@ def load_federation(path: Path, **overrides) -> Federation:
         if key in raw and (not isinstance(raw[key], kind) or isinstance(raw[key], bool)):
             raise UserError(f"{path}: {key} must be {getattr(kind, '__name__', 'a number')}, got {raw[key]!r}")
     aggregation = Aggregation(**{field: raw[key] for key, field in AGGREGATION_KEYS.items() if key in raw})
+    schedule = {k: raw[k] for k in ("warmup_rounds", "decay_rounds") if k in raw}
     return Federation(
-        name=path.stem, sites=tuple(raw.pop("sites", ())), aggregation=aggregation, **{k: raw[k] for k in types}
+        name=path.stem,
+        sites=tuple(raw.pop("sites", ())),
+        aggregation=aggregation,
+        **{k: raw[k] for k in types},
+        **schedule,
     )
 
 

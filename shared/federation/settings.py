@@ -90,6 +90,8 @@ class RunSettings(ConfigForm):
     malicious_sites: int = 0
     trim_fraction: float = 0.2
     secure_aggregation: bool = False
+    warmup_rounds: int = 0  # the schedule's warm-up as in a run of this many rounds (0: `rounds`)
+    decay_rounds: int = 0  # its drop as in a run of this many rounds (0: `rounds`; -1: none, a trunk)
     # set per submission (a resumed run submits again from its last round)
     run_dir: str = ""
     round_offset: int = 0
@@ -104,6 +106,7 @@ class RunSettings(ConfigForm):
             fed.name, fed.preset, fed.rounds, fed.clients, fed.min_clients, float(fed.round_timeout), fed.eval_every,
             eval_data, views, seed, vit_weights, a.method, float(a.weight_cap), a.expected_examples,
             float(a.screen_distance), a.malicious_sites, float(a.trim_fraction), a.secure_aggregation,
+            fed.warmup_rounds, fed.decay_rounds,
         )  # fmt: skip
 
     def aggregation_settings(self) -> Aggregation:
@@ -141,10 +144,19 @@ class RoundSettings(ConfigForm):
     seed: int
     site_index: int = -1
     server_round: int = 0  # Flower's, 1-based within this submission
+    warmup_rounds: int = 0  # RunSettings' (0: `rounds`)
+    decay_rounds: int = 0  # RunSettings' (0: `rounds`; -1: no drop)
 
     def shared_config(self) -> dict[str, Value]:
         """What every site gets alike: the server adds `site-index` per site, Flower `server-round`."""
         return {k: v for k, v in self.to_config().items() if k not in ("site-index", "server-round")}
+
+    def schedule_rounds(self) -> tuple[int, int | None]:
+        """The learning-rate schedule's warm-up and drop in rounds (`shared.nerf.schedule.EpochSchedule`'s
+        fields: a drop of None never comes)."""
+        return self.warmup_rounds or self.rounds, None if self.decay_rounds == -1 else (
+            self.decay_rounds or self.rounds
+        )
 
     @property
     def global_round(self) -> int:

@@ -24,6 +24,7 @@ from shared.federation.packing import Layout
 from shared.nerf.build import default_device
 from shared.nerf.data import ViewSampleDataset
 from shared.nerf.model import MVNeRF
+from shared.nerf.schedule import EpochSchedule
 from shared.nerf.train import epoch_loader, epoch_steps, make_optimizer, train_epoch
 
 
@@ -68,10 +69,12 @@ class SiteRounds:
         seed: int,
         global_round: int,
         rounds: int,
+        schedule: EpochSchedule | None = None,
     ) -> SiteUpdate:
         """Load the packed global weights, train one local epoch (round `global_round`, 1-based, of
-        `rounds`: the learning-rate schedule runs over the whole federation), return the result.
-        The optimiser starts afresh each round (FedAvg averages weights only)."""
+        `rounds`: the learning-rate schedule runs over the whole federation, `schedule` in rounds,
+        default the plain one of `rounds`), return the result. The optimiser starts afresh each
+        round (FedAvg averages weights only)."""
         dataset, loader = self.data(datasets, views, seed, preset.nerf_train)
         model, layout = self.model(preset)
         problem = layout.problem(packed)
@@ -93,6 +96,7 @@ class SiteRounds:
             total_steps=rounds * per_epoch,
             seed=seed,
             device=self.device,
+            schedule=(schedule or EpochSchedule(rounds, rounds)).in_steps(per_epoch),
         )
         state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
         return SiteUpdate(state, layout, result)

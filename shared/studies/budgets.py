@@ -22,12 +22,13 @@ global weights of its branch round.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 from pathlib import Path
 
 from shared.base.errors import UserError
-from shared.base.files import atomic_write_json
+from shared.base.files import atomic_write_json, atomic_write_text
 from shared.config.nerf import TrainConfig
 from shared.engine.rundir import truncate_metrics
 from shared.nerf.schedule import EpochSchedule, Schedule
@@ -81,4 +82,35 @@ def branch_local_run(trunk: Path, branch: Path, at_epoch: int, budget: int, warm
         {**config, "total_steps": budget * per_epoch, "schedule": schedule.to_dict(), "branched_from": branched},
     )
     staging.rename(branch)  # the branch appears whole or not at all
+    return branch
+
+
+def branch_federated_run(trunk: Path, branch: Path, at_round: int, budget: int) -> Path:
+    """A server run directory for the budget of `budget` rounds that `server --resume` continues
+    from the trunk's global weights of round `at_round`, with the drop where a `budget`-round run
+    has it (the trunk's warm-up kept): its federation.json and rounds 0..at_round. An existing
+    branch is left as it is. Returns `branch`."""
+    from shared.federation.settings import RunSettings
+
+    if (branch / "federation.json").exists():
+        return branch
+    settings = RunSettings.from_json((trunk / "federation.json").read_text())
+    warmup = settings.warmup_rounds or settings.rounds
+    rounds = [
+        trunk / "rounds" / f"round-{r:04d}{suffix}" for r in range(at_round + 1) for suffix in (".safetensors", ".json")
+    ]
+    missing = [p for p in rounds if not p.exists()]
+    if missing:
+        raise UserError(f"the trunk {trunk} has no checkpoint of round {at_round} ({missing[0].name})")
+    staging = branch.with_name(branch.name + ".partial")
+    shutil.rmtree(staging, ignore_errors=True)
+    (staging / "rounds").mkdir(parents=True)
+    for path in rounds:
+        shutil.copy2(path, staging / "rounds" / path.name)
+    if (trunk / "metrics.jsonl").exists():  # server --resume keeps the lines of the rounds it keeps
+        shutil.copy2(trunk / "metrics.jsonl", staging / "metrics.jsonl")
+    budget_settings = dataclasses.replace(settings, rounds=budget, warmup_rounds=warmup, decay_rounds=budget)
+    atomic_write_text(staging / "federation.json", budget_settings.to_json())
+    atomic_write_json(staging / "branched-from.json", {"trunk": str(trunk), "at_round": at_round})
+    staging.rename(branch)
     return branch
