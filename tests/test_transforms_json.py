@@ -113,3 +113,72 @@ def test_export_refuses_a_missing_scene_and_a_full_folder(datasets, tmp_path, ca
     assert scenarios(["export", str(datasets["prism-simple"]), "--out", str(tmp_path / "full")]) == 2
     assert (tmp_path / "full" / "keep.txt").read_text() == "mine" and len(list((tmp_path / "full").iterdir())) == 1
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no half-written folder left
+
+
+def png_claiming(width: int, height: int) -> bytes:
+    """A PNG whose header says width x height pixels, with one row of data: decoding it would first
+    allocate the whole image, reading its header costs nothing."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    header = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    row = zlib.compress(b"\0" + b"\0" * 3 * width)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", row) + chunk(b"IEND", b"")
+
+
+def leads_out(out, meta):
+    outside = out.parent / "outside.png"
+    outside.write_bytes((out / meta["frames"][0]["file_path"]).read_bytes())
+    return outside
+
+
+@pytest.mark.parametrize(
+    "case, words",
+    [
+        ("absolute", ["file_path", "is not inside the transforms.json's folder"]),
+        ("dotdot", ["file_path", "'../outside.png' is not inside"]),
+        ("symlink", ["file_path", "is not inside"]),
+        ("depth", ["depth_file_path", "is not inside"]),
+        ("many frames", ["257 frames; at most 256"]),
+        ("large frame", ["5000x5000 pixels; at most 16777216 a frame"]),
+        ("many pixels", ["more than 67108864 pixels in all"]),
+        ("header", ["is 8000x8000 pixels but its calibration entry says"]),
+    ],
+)
+def test_a_transforms_json_reads_only_its_own_folder_and_at_most_so_many_pixels(
+    datasets, tmp_path, capsys, case, words
+):
+    out, _ = export(datasets, tmp_path)
+    meta = json.loads((out / "transforms.json").read_text())
+    first = meta["frames"][0]
+    if case == "absolute":
+        first["file_path"] = str(leads_out(out, meta))
+    elif case == "dotdot":
+        leads_out(out, meta)
+        first["file_path"] = "../outside.png"
+    elif case == "symlink":
+        (out / "images" / "link.png").symlink_to(leads_out(out, meta))
+        first["file_path"] = "images/link.png"
+    elif case == "depth":
+        first["depth_file_path"] = "../../" + first["depth_file_path"]
+    elif case == "many frames":
+        meta["frames"] = [first] * 257
+    elif case == "large frame":
+        meta["w"] = meta["h"] = 5000
+    elif case == "many pixels":
+        meta["w"] = meta["h"] = 4096  # 2**24 a frame, 5 frames
+        meta["frames"] = [first] * 5
+    elif case == "header":
+        (out / first["file_path"]).write_bytes(png_claiming(8000, 8000))
+    (out / "transforms.json").write_text(json.dumps(meta))
+    capsys.readouterr()
+    code = fedgrasp(
+        ["plan", "--grasp-model", "m.safetensors", "--transforms", str(out / "transforms.json")]
+        + ["--out", str(tmp_path / "p.json")]
+    )
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1, err
+    assert all(w in err for w in words), err

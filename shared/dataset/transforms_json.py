@@ -14,6 +14,12 @@ The convention (nerfstudio's `nerfstudio-data` format, which instant-ngp shares)
   renderer and encoder assume a pinhole image.
 - Depth: `depth_file_path` per frame, 16-bit PNG, and `depth_unit_scale_factor` (metres per unit:
   1e-4 here, as in the MCAP format's depth images), z along the optical axis.
+
+Reading takes a file from anywhere (`fedgrasp plan --transforms`), so it reads only what lies in
+the transforms.json's own folder (a `file_path` that is absolute, or leads out with `..` or a
+symbolic link, is refused) and at most `MAX_FRAMES` frames of at most `MAX_FRAME_PIXELS` pixels,
+`MAX_PIXELS` in all: `plan` stacks every frame into one float32 tensor (12 bytes a pixel), so the
+caps bound that tensor at 768 MiB before any image is read.
 """
 
 from __future__ import annotations
@@ -36,6 +42,10 @@ PINHOLE_MODELS = ("PINHOLE", "SIMPLE_PINHOLE")
 DISTORTION = ("k1", "k2", "k3", "k4", "p1", "p2")
 INTRINSICS = ("fl_x", "fl_y", "cx", "cy", "w", "h")
 DEPTH_UNIT_M = DEPTH_SCALE  # metres per depth unit, as in the MCAP format
+MAX_FRAMES = 256  # views of one observation (the thesis's policies use 1 or 3)
+MAX_FRAME_PIXELS = 4096 * 4096  # one image's width x height
+MAX_PIXELS = 2**26  # all frames' pixels together: 768 MiB as plan's float32 RGB tensor
+MAX_JSON_BYTES = 64 * 2**20  # the transforms.json itself (MAX_FRAMES frames take a few hundred kB)
 
 
 @dataclass(frozen=True)
@@ -135,9 +145,21 @@ def _pose(value: Any, label: str) -> np.ndarray:
     return M
 
 
-def read_transforms(path: Path) -> list[Frame]:
-    """The frames of a transforms.json, in its order, in this project's conventions."""
-    path = Path(path)
+def inside(folder: Path, name: str, label: str) -> Path:
+    """`name` (a frame's file path) resolved in `folder`; a one-line UserError if it leads out of it."""
+    resolved = (folder / name).resolve()
+    if Path(name).is_absolute() or not resolved.is_relative_to(folder.resolve()):
+        raise UserError(f"{label}: {name[:200]!r} is not inside the transforms.json's folder {folder}")
+    return resolved
+
+
+def _read_meta(path: Path) -> dict:
+    try:
+        size = path.stat().st_size
+    except OSError:
+        size = 0  # read_user_file says why it cannot be read
+    if size > MAX_JSON_BYTES:
+        raise UserError(f"{path} is {size} bytes; a transforms.json of at most {MAX_JSON_BYTES} bytes is read")
     text = read_user_file(path, "transforms file")
     try:
         meta = json.loads(text)
@@ -145,22 +167,38 @@ def read_transforms(path: Path) -> list[Frame]:
         raise UserError(f"{path} is not valid JSON ({e.msg} at line {e.lineno} column {e.colno})") from None
     if not isinstance(meta, dict) or not isinstance(meta.get("frames"), list) or not meta["frames"]:
         raise UserError(f'{path}: expected an object with a non-empty list "frames" (nerfstudio transforms.json)')
-    frames = []
+    if len(meta["frames"]) > MAX_FRAMES:
+        raise UserError(f"{path} has {len(meta['frames'])} frames; at most {MAX_FRAMES} are read")
+    return meta
+
+
+def read_transforms(path: Path) -> list[Frame]:
+    """The frames of a transforms.json, in its order, in this project's conventions (within the
+    caps and the folder the module's docstring gives)."""
+    path = Path(path)
+    meta = _read_meta(path)
+    frames: list[Frame] = []
+    pixels = 0
     for i, frame in enumerate(meta["frames"]):
         label = f"{path}: frames[{i}]"
         if not isinstance(frame, dict) or not isinstance(frame.get("file_path"), str):
             raise UserError(f"{label}: each frame needs a file_path and a transform_matrix")
         K, w, h = _frame_intrinsics(meta, frame, label)
+        if w * h > MAX_FRAME_PIXELS:
+            raise UserError(f"{label}: {w}x{h} pixels; at most {MAX_FRAME_PIXELS} a frame are read")
+        pixels += w * h
+        if pixels > MAX_PIXELS:
+            raise UserError(f"{path}: its frames hold more than {MAX_PIXELS} pixels in all (read up to frames[{i}])")
         world_from_camera_cv = _pose(frame.get("transform_matrix"), label) @ GL_FROM_CV
         depth = frame.get("depth_file_path")
         frames.append(
             Frame(
-                image=(path.parent / frame["file_path"]),
+                image=inside(path.parent, frame["file_path"], f"{label} file_path"),
                 width=w,
                 height=h,
                 K=K,
                 world_to_camera=np.linalg.inv(world_from_camera_cv),
-                depth=path.parent / depth if isinstance(depth, str) else None,
+                depth=inside(path.parent, depth, f"{label} depth_file_path") if isinstance(depth, str) else None,
             )
         )
     return frames

@@ -177,9 +177,28 @@ def save_calibration(path: Path, cameras: Sequence[CameraCalibration]) -> None:
         raise UserError(f"cannot write calibration file {path}: {e}".splitlines()[0]) from None
 
 
-def _read_rgb(path: Path) -> np.ndarray:
+def _header_size(path: Path) -> tuple[int, int] | None:
+    """An image's (width, height) from its header, nothing decoded; None where Pillow (matplotlib's
+    image library) does not know the format, and OpenCV decides."""
+    from PIL import Image
+
+    try:
+        with Image.open(path) as image:
+            return image.size
+    except Image.DecompressionBombError as e:
+        raise UserError(f"image {path}: {e}".splitlines()[0]) from None
+    except (OSError, ValueError, SyntaxError):
+        return None
+
+
+def _read_rgb(path: Path, width: int, height: int) -> np.ndarray:
+    """The RGB image at `path`, which its calibration entry says is width x height pixels: a file
+    whose header says otherwise is refused before it is decoded (a small file can claim any size)."""
     if not path.is_file():
         raise UserError(f"image not found: {path}")
+    size = _header_size(path)
+    if size is not None and size != (width, height):
+        raise UserError(f"image {path} is {size[0]}x{size[1]} pixels but its calibration entry says {width}x{height}")
     bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if bgr is None:
         raise UserError(f"cannot read image {path} (not an image file OpenCV can decode)")
@@ -223,7 +242,7 @@ def observation_from(paths: Sequence[Path], entries: dict[str, CameraCalibration
         if entry is None:
             known = ", ".join(sorted(entries)) or "none"
             raise UserError(f"{source} has no camera entry for image {path.name} (entries: {known})")
-        rgb = _read_rgb(path)
+        rgb = _read_rgb(path, entry.width, entry.height)
         h, w = rgb.shape[:2]
         if (w, h) != (entry.width, entry.height):
             raise UserError(
