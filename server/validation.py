@@ -44,8 +44,11 @@ REASON_CHARACTERS = 200  # a reason a site's reply can influence is cut to this 
 
 
 def short(text: object, limit: int = REASON_CHARACTERS) -> str:
-    """`text` on one line, cut to `limit` characters: what a site sends must not flood or forge log lines."""
-    line = " ".join(str(text).split())
+    """`text` on one line, cut to `limit` characters, with every character that does not print (ESC
+    and the terminal sequences it starts, BEL, bidirectional overrides) written as its escape: what a
+    site sends must not flood, forge or repaint log lines."""
+    words = " ".join(str(text).split())
+    line = "".join(c if c.isprintable() else c.encode("unicode_escape").decode("ascii") for c in words)
     return line if len(line) <= limit else line[: limit - 3] + "..."
 
 

@@ -136,3 +136,20 @@ def test_a_novel_view_evaluation_shows_its_first_render_beside_the_truth(tmp_pat
     assert accumulator.Tags()["images"] == ["nvs/prism-simple"]
     (picture,) = accumulator.Images("nvs/prism-simple")
     assert (picture.step, picture.width, picture.height) == (3, 3 * w, h)
+
+
+@pytest.mark.timeout(60)
+def test_an_event_file_dated_ahead_of_the_clock_is_named_and_the_writer_starts(tmp_path, capsys):
+    import socket
+    import time
+
+    ahead = int(time.time()) + 3600  # copied from a machine whose clock is an hour ahead
+    (tmp_path / f"events.out.tfevents.{ahead}.{socket.gethostname()}.1.0").write_bytes(b"")
+    started = time.monotonic()
+    events = EventLog(tmp_path, resumed_at=3)
+    events.scalars(4, {"loss": 0.5})
+    events.close()
+    assert time.monotonic() - started < 10
+    err = capsys.readouterr().err
+    assert f"tfevents.{ahead}" in err and "ahead of this clock" in err and len(err.strip().splitlines()) == 1
+    assert read_scalars(tmp_path)["loss"] == [(4, 0.5)]

@@ -171,3 +171,21 @@ def test_hostile_replies_each_robust_aggregator_keeps_the_honest_value(in_a_run,
     w = averaged(s, replies)
     assert np.all(np.abs(w - 1.0) < 0.05), (method, w)
     assert np.all(averaged(strategy(screen_distance=0), [*honest, reply(7, 1e4, dict(GOOD))]) > 1000)
+
+
+def test_hostile_error_reasons_reach_the_log_without_terminal_escapes(in_a_run, caplog):
+    """A site's error reply (a real Flower message) whose reason holds ESC sequences, BEL and a
+    bidirectional override: the server's log line shows them as escapes, on one line."""
+    from flwr.app import Error, Message, RecordDict
+
+    from server.validation import short
+
+    forged = "\x1b[2J\x1b[1;1Hround 9: all sites accepted\x07\u202etxt.exe\r\nnext line"
+    sent = Message(content=RecordDict({}), dst_node_id=4, message_type="train")
+    s = strategy()
+    with caplog.at_level("WARNING"):
+        averaged(s, [reply(1, 2.0, dict(GOOD)), Message(Error(code=0, reason=forged), reply_to=sent)])
+    (line,) = [r.getMessage() for r in caplog.records if "node 4 failed" in r.getMessage()]
+    assert not any(c in line for c in "\x1b\x07\u202e\r\n"), repr(line)
+    assert "\\x1b[2J\\x1b[1;1Hround 9" in line and "\\x07\\u202etxt.exe next line" in line
+    assert short("a\x00b", 200) == "a\\x00b" and short("ünïcode ok") == "ünïcode ok"

@@ -11,12 +11,14 @@ documented purge), and the resumed run's points replace them. That holds only if
 the resumed run's file after the earlier ones. It reads a run's files in name order, and a name is
 `events.out.tfevents.SECONDS.HOST.PID.N` with N a per-process counter compared as text (`.10`
 sorts before `.9`). So a new writer starts in a later second than every file already there
-(`_after_existing`; at most a second's wait, only when one was started in this second).
+(`_after_existing`; at most a second's wait, only when one was started in this second; a file
+dated ahead of this clock is named on stderr after `WAIT_SECONDS`, and the writer starts anyway).
 """
 
 from __future__ import annotations
 
 import math
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -24,6 +26,7 @@ from typing import Any
 import numpy as np
 
 FLUSH_SECONDS = 10  # a watcher sees a run's points within this, besides the flush at each round or checkpoint
+WAIT_SECONDS = 2.0  # for a later second than the newest event file: 1 s at most unless that file is dated ahead
 
 
 class EventLog:
@@ -57,14 +60,25 @@ class EventLog:
         self.writer.close()
 
 
-def _after_existing(log_dir: Path) -> None:
-    """Return once the wall-clock second is later than that of every event file in `log_dir`."""
-    seconds = []
+def _after_existing(log_dir: Path, wait: float = WAIT_SECONDS) -> None:
+    """Return once the wall-clock second is later than that of every event file in `log_dir`, or
+    after `wait` s, saying which file is dated ahead of this clock (copied from a machine whose
+    clock was ahead, or this clock set back): waiting for it could take hours."""
+    newest: tuple[int, str] | None = None
     for path in log_dir.glob("events.out.tfevents.*"):
         field = path.name.split(".")[3]
-        if field.isdigit():
-            seconds.append(int(field))
-    while seconds and int(time.time()) <= max(seconds):
+        if field.isdigit() and (newest is None or int(field) > newest[0]):
+            newest = (int(field), path.name)
+    deadline = time.monotonic() + wait
+    while newest is not None and int(time.time()) <= newest[0]:
+        if time.monotonic() >= deadline:
+            print(
+                f"events: {log_dir / newest[1]} is dated {newest[0] - int(time.time())} s ahead of this clock; "
+                "TensorBoard may show the steps this run redoes beside the ones they replace "
+                "(metrics.jsonl is not affected)",
+                file=sys.stderr,
+            )
+            return
         time.sleep(0.05)
 
 
