@@ -15,10 +15,14 @@ import subprocess
 import sys
 from pathlib import Path
 
+import benchkit
 import pytest
 
 BIN = Path(sys.executable).parent
 OUT = Path(os.environ.get("FEDGRASP_BENCH_OUT", Path(__file__).resolve().parents[2] / "bench-results"))
+# (preset, rounds) of the overhead runs; a smoke run (benchkit.SMOKE): one tiny round, only to show it still runs
+ROUND_PLAN = [("tiny", 1)] if benchkit.SMOKE else [("tiny", 3), ("small", 2)]
+SECURE_ROUNDS = 2 if benchkit.SMOKE else 4  # the secure-aggregation runs' rounds (the first is not counted)
 
 
 def free_port() -> int:
@@ -96,7 +100,7 @@ def federate(tmp: Path, preset: str, rounds: int, extra: str = "") -> list[dict]
     return [json.loads(s) for s in (tmp / f"{preset}-run" / "metrics.jsonl").read_text().splitlines()][1:]
 
 
-@pytest.mark.parametrize("preset, rounds", [("tiny", 3), ("small", 2)])
+@pytest.mark.parametrize("preset, rounds", ROUND_PLAN)
 def test_round_overhead(tmp_path, preset, rounds):
     lines = federate(tmp_path, preset, rounds)
     rows = []
@@ -164,7 +168,9 @@ def step_rate(tmp: Path, preset: str, lines: list[dict]) -> str:
     the same thread count, their own per-step time (log lines after the first). Target: <= 1.3x."""
     from shared.config.presets import get_preset
 
-    steps = max(24, 3 * get_preset(preset).nerf_train.log_every)  # a few logged windows after the first
+    log_every = get_preset(preset).nerf_train.log_every
+    # a few logged windows after the first (a smoke run: one)
+    steps = 2 * log_every if benchkit.SMOKE else max(24, 3 * log_every)
     later = [c["metrics"] for ln in lines[1:] for c in ln["clients"]] or [
         c["metrics"] for ln in lines for c in ln["clients"]
     ]
@@ -199,15 +205,15 @@ def test_secure_aggregation_cost(tmp_path):
     aggregate; the first round includes rendering-free set-up and the sites' first model build)."""
     import statistics
 
-    plain = federate(tmp_path, "tiny", 4)
-    secure = federate(tmp_path, "tiny", 4, "secure_aggregation = true\n")
+    plain = federate(tmp_path, "tiny", SECURE_ROUNDS)
+    secure = federate(tmp_path, "tiny", SECURE_ROUNDS, "secure_aggregation = true\n")
     per = {
         name: statistics.median(ln["round_seconds"] for ln in lines[1:])
         for name, lines in (("plain", plain), ("secure", secure))
     }
     table = "\n".join(
         [
-            "\n### tiny: secure aggregation (SecAgg+) against plain FedAvg, 2 sites, median of rounds 2-4",
+            f"\n### tiny: secure aggregation (SecAgg+) against plain FedAvg, 2 sites, median of rounds 2-{SECURE_ROUNDS}",
             "| aggregation | round s | ratio |",
             "|---|---:|---:|",
             f"| plain FedAvg | {per['plain']:.1f} | 1.00 |",

@@ -66,14 +66,15 @@ from shared.grasp.train import make_optimizer, training_step
 SEED = 0
 SUPPORT_POSES = 42
 SCENE = ("prism-clutter", 0)
-# Part 1 per preset: (views, warm-up steps, timed rounds); every round times one step of each variant.
-TRAIN_PLAN = benchkit.presets({"tiny": ((1, 3), 1, 4), "small": ((1, 3), 1, 2)})
+# Part 1 per preset: (views, warm-up steps, timed rounds); every round times one step of each variant
+# (a smoke run, benchkit.SMOKE: one round at tiny).
+TRAIN_PLAN = benchkit.presets({"tiny": ((1, 3), 1, 1 if benchkit.SMOKE else 4), "small": ((1, 3), 1, 2)})
 VARIANTS = (("grasp", "-"), ("dgrasp", "naive"), ("dgrasp", "jacobian"))  # (variant, pose_gradient)
 # Part 2: candidates per evaluation, views, the what-if chunk (candidates per field call), repeats.
 EVAL_PRESETS = tuple(benchkit.presets({"tiny": None, "small": None}))
-EVAL_CANDIDATES = 64 if benchkit.SMOKE else 1024
+EVAL_CANDIDATES = 32 if benchkit.SMOKE else 1024
 EVAL_VIEWS = (1, 3)
-WHAT_IF_CHUNK = 64
+WHAT_IF_CHUNK = 16 if benchkit.SMOKE else 64  # below the candidates, so the what-if rows do chunk
 REPEATS = 1 if benchkit.SMOKE else 3  # best of this many after one warm-up
 
 

@@ -79,8 +79,10 @@ VIEWS_PER_SCENE = 6
 FLOP_GOALS = {64: 0.45, 128: 0.55}  # field width -> goal of field / matmul, forward + backward
 DATA_GOAL = 0.05
 # Per preset: (warm-up steps, timed steps) of the run with the preset's workers, and of the comparison
-# run with the other workers setting.
-STEP_PLAN = benchkit.presets({"tiny": ((3, 20), (2, 10)), "small": ((2, 8), (1, 5))})
+# run with the other workers setting; a smoke run (benchkit.SMOKE) takes a step or two of each at tiny.
+STEP_PLAN = benchkit.presets(
+    {"tiny": ((1, 2), (1, 1)) if benchkit.SMOKE else ((3, 20), (2, 10)), "small": ((2, 8), (1, 5))}
+)
 REPEATS = 1 if benchkit.SMOKE else 3  # micro-timings (part 2): best of this many, after one warm-up run
 LATE_NOTE = "the tables from there on use 1 thread"  # what a late drop to 1 thread applies to
 
@@ -490,8 +492,8 @@ def test_field_flops(report, threads, datasets):
         share = f" ({100 * total.fwdbwd / step:.0f}% of a step's compute)" if step else ""
         flop_rows.append(flop_row(name, f"**both calls**{share}", preset.nerf.field.width, "", total))
 
-        # What-if: the same inputs through fields of each goal's width (the whole field and the reference only).
-        for width in (w for w in FLOP_GOALS if w != preset.nerf.field.width):
+        # What-if: the same inputs through fields of each goal's width (the whole field and the reference; no smoke run)
+        for width in (w for w in FLOP_GOALS if w != preset.nerf.field.width and not benchkit.SMOKE):
             wide_cfg = dataclasses.replace(preset.nerf.field, width=width)
             wide = FlopTotals()
             for call in calls:

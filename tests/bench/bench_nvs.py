@@ -31,7 +31,7 @@ from shared.nerf.data import view_tensors
 from shared.nerf.evaluate import evaluate_dataset, nearest_source, ray_chunk, render_view, split_views
 
 SEED = 0
-PRESETS = ("tiny", "small")
+PRESETS = ("tiny",) if benchkit.SMOKE else ("tiny", "small")  # a smoke run: tiny only
 OLD_CHUNK = 4096  # rays per call before the large batches
 
 log = benchkit.logger("bench_nvs")

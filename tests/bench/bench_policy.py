@@ -124,6 +124,22 @@ def _child(*args: object) -> dict:
     return json.loads(out.stdout.splitlines()[-1])
 
 
+def _children(*runs: tuple) -> list[dict]:
+    """The outputs of a child per argument tuple, one after another (each timed alone); a smoke run's
+    (benchkit.SMOKE) all at once: it only shows that each still runs, and a child is mostly torch's import."""
+    import json
+    import subprocess
+    import sys
+
+    if not benchkit.SMOKE:
+        return [_child(*args) for args in runs]
+    argv = [[sys.executable, str(CHILD), *map(str, args)] for args in runs]
+    procs = [subprocess.Popen(a, stdout=subprocess.PIPE, text=True) for a in argv]
+    outs = [p.communicate()[0] for p in procs]
+    assert all(p.returncode == 0 for p in procs)
+    return [json.loads(out.splitlines()[-1]) for out in outs]
+
+
 def _plans_at_once(runs: list[tuple], sync: Path) -> tuple[float, list[dict]]:
     """Plans in child processes side by side, their timed plans started together once all are warm:
     (the longest child's seconds, their outputs)."""
@@ -155,13 +171,31 @@ def _profile_table(label: str, step: dict) -> list[str]:
     return [*lines, ""]
 
 
+def _plan_rows(cores: int, by_hand: bool, plans: int, sync: Path) -> list[str]:
+    """The plans table's rows: `plans` plans in one process on all cores, then in two processes at once on half
+    each. A smoke run (benchkit.SMOKE) runs only the two at once: the same child code, its start-together sync too."""
+    runs = []
+    if not benchkit.SMOKE:
+        one = _child("plans", cores, int(by_hand), plans)
+        runs.append(("1 process", one["seconds"], one["plans"], one["threads"]))
+    wall, outs = _plans_at_once([("plans", max(1, cores // 2), int(by_hand), plans)] * 2, sync)
+    runs.append(("2 processes at once", wall, sum(o["plans"] for o in outs), outs[0]["threads"]))
+    return [
+        f"| {'by hand' if by_hand else 'autograd (before)'} | {label} | {per} | {count} | {seconds:.1f} | "
+        f"**{count * 3600 / seconds:,.0f}** | {seconds / count:.2f} |"
+        for label, seconds, count, per in runs
+    ]
+
+
 def test_value_step_by_hand_against_autograd(report, threads, tmp_path):
     """Before (autograd through the model, today's reference) and after (`PoseValue`), each measured
     in a fresh process with the allocator settings every command uses."""
-    cores = benchkit.usable_cores()
     smoke = benchkit.SMOKE
+    # a smoke run's children take the bench's own threads (tests/test_bench_smoke.py: 1): on cores busy with other
+    # work, all of them spin-wait for a descheduled thread (the attempts child at tiny, 2 threads: 35 s of CPU; 1: ~4)
+    cores = threads if smoke else benchkit.usable_cores()
     recheck_threads(report)
-    steps = {by_hand: _child("step", cores, int(by_hand)) for by_hand in (False, True)}
+    steps = dict(zip((False, True), _children(*(("step", cores, int(by_hand)) for by_hand in (False, True)))))
     rows = []
     for by_hand, st in steps.items():
         rate = st["flops"] / st["best_s"]
@@ -174,16 +208,7 @@ def test_value_step_by_hand_against_autograd(report, threads, tmp_path):
     plans_n, scenes = (1, 1) if smoke else (4, 5)
     plan_rows = []
     for by_hand in (True,) if smoke else (False, True):  # a smoke run only shows that each part still runs
-        one = _child("plans", cores, int(by_hand), plans_n)
-        wall, outs = _plans_at_once([("plans", max(1, cores // 2), int(by_hand), plans_n)] * 2, tmp_path / str(by_hand))
-        for label, seconds, count, per in (
-            ("1 process", one["seconds"], one["plans"], one["threads"]),
-            ("2 processes at once", wall, sum(o["plans"] for o in outs), outs[0]["threads"]),
-        ):
-            plan_rows.append(
-                f"| {'by hand' if by_hand else 'autograd (before)'} | {label} | {per} | {count} | {seconds:.1f} | "
-                f"**{count * 3600 / seconds:,.0f}** | {seconds / count:.2f} |"
-            )
+        plan_rows += _plan_rows(cores, by_hand, plans_n, tmp_path / str(by_hand))
     attempt_rows = []
     for by_hand, workers in ((True, 2),) if smoke else ((False, 1), (True, 1), (True, 2)):
         a = _child("attempts", cores, int(by_hand), scenes, workers)

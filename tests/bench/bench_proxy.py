@@ -22,7 +22,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from test_exhaust import slow_connections, vm_hwm_kib  # noqa: E402
 
 OUT = Path(os.environ.get("FEDGRASP_BENCH_OUT", Path(__file__).resolve().parents[2] / "bench-results"))
-REQUESTS, WORKERS = 2000, 8
+# benchkit.SMOKE's switch, read here without benchkit (it loads torch, which nothing here needs): a smoke run
+# sends a few requests each phase beside a few slow connections of each kind, only to show the path still works
+SMOKE = os.environ.get("FEDGRASP_BENCH_SMOKE") == "1"
+REQUESTS, WORKERS = (40, 4) if SMOKE else (2000, 8)
+SLOW = 10 if SMOKE else 300  # slow connections of each kind (headers never finished, bodies never finished)
 
 
 def requests_per_second(port: int) -> float:
@@ -59,7 +63,7 @@ def test_proxy_throughput_and_superlink_memory_under_slow_connections(tmp_path):
     try:
         quiet = requests_per_second(port)
         quiet_peak = vm_hwm_kib(link.pid)
-        held = slow_connections(port, 300, "127.0.0.2", False) + slow_connections(port, 300, "127.0.0.2", True)
+        held = slow_connections(port, SLOW, "127.0.0.2", False) + slow_connections(port, SLOW, "127.0.0.2", True)
         loaded = requests_per_second(port)
         peak = vm_hwm_kib(link.pid)
     finally:
@@ -75,7 +79,7 @@ def test_proxy_throughput_and_superlink_memory_under_slow_connections(tmp_path):
         "| phase | requests/s | SuperLink peak RSS MiB |",
         "|---|---:|---:|",
         f"| alone | {quiet:.0f} | {quiet_peak / 1024:.0f} |",
-        f"| beside 600 slow connections from 127.0.0.2 ({len(held)} opened) | {loaded:.0f} | {peak / 1024:.0f} |",
+        f"| beside {2 * SLOW} slow connections from 127.0.0.2 ({len(held)} opened) | {loaded:.0f} | {peak / 1024:.0f} |",
         "",
     ]
     print("\n".join(lines))

@@ -59,10 +59,12 @@ YCB_ROOT = Path(
 SEED = 0
 GOAL = 0.9
 
-# Part 1: (scenes, views per scene, repeats) per resolution.
-PER_IMAGE_PLAN = {(80, 60): (6, 12, 5), (640, 480): (3, 6, 3)}
-# Part 2: runs of each command (the best is reported).
-COMMAND_REPEATS = 2
+# Part 1: (scenes, views per scene, repeats) per resolution; a smoke run (benchkit.SMOKE) renders one scene's
+# two views once, at tiny's image size only.
+PER_IMAGE_PLAN = {(80, 60): (1, 2, 1)} if benchkit.SMOKE else {(80, 60): (6, 12, 5), (640, 480): (3, 6, 3)}
+# Part 2: runs of each command (the best is reported), and of the bare calls and the start-up probe.
+COMMAND_REPEATS = 1 if benchkit.SMOKE else 2
+BARE_REPEATS, STARTUP_REPEATS = (1, 1) if benchkit.SMOKE else (2, 3)
 
 
 log = benchkit.logger("bench_render")
@@ -310,6 +312,8 @@ class Command:
 
 
 def commands(egl_loads: bool) -> list[Command]:
+    if benchkit.SMOKE:  # the command with and without demos, prisms and YCB, on a scene or two (EGL: part 1)
+        return [Command("prism-simple", "tiny", 2), Command("ycb-simple", "tiny", 1, demos=False)]
     cases = [
         Command("prism-simple", "tiny", 24),
         Command("prism-simple", "tiny", 24, workers=2),
@@ -344,7 +348,7 @@ def run_command(cmd: Command, out: Path, ycb_root: Path | None) -> float:
     return wall
 
 
-def bare_same_scenes(cmd: Command, ycb_root: Path | None, repeats: int = 2) -> float:
+def bare_same_scenes(cmd: Command, ycb_root: Path | None, repeats: int = BARE_REPEATS) -> float:
     """Seconds of bare getCameraImage calls over the command's scenes and views (best repeat per scene).
 
     The scenes are rebuilt the way `render_scene` builds them (same seed sequence, build, light, views).
@@ -375,7 +379,7 @@ def bare_same_scenes(cmd: Command, ycb_root: Path | None, repeats: int = 2) -> f
     return total
 
 
-def startup_seconds(repeats: int = 3) -> float:
+def startup_seconds(repeats: int = STARTUP_REPEATS) -> float:
     code = "import scenarios.cli, scenarios.scene, shared.dataset.writer"
     best = float("inf")
     for _ in range(repeats):

@@ -18,8 +18,11 @@ from shared.config.presets import get_preset
 from shared.studies.scale_check import check_steps
 
 GPU_FLOPS = 25e12  # sustained FP32 FLOP/s assumed for one H100-class GPU (~37 % of an H100 SXM's 67 TFLOP/s)
+# a smoke run (benchkit.SMOKE) measures tiny's steps, with tiny's policy batch of candidates, only to show that
+# the check still runs: its projection is not the paper's
+PRESET, CANDIDATES = ("tiny", 32) if benchkit.SMOKE else ("paper", 256)
 # per step kind: (thesis steps, thesis batch, the batch measured); the policy: candidate-steps of one plan
-SCHEDULE = {"backbone": (500_000, 8, 1), "readout": (102_400, 16, 1), "policy": (8_000 * 32, 1, 256)}
+SCHEDULE = {"backbone": (500_000, 8, 1), "readout": (102_400, 16, 1), "policy": (8_000 * 32, 1, CANDIDATES)}
 
 report = benchkit.report_fixture(
     "scale.md", "# The paper preset's steps, measured and projected (`tests/bench/bench_scale.py`)", ("steps",)
@@ -28,7 +31,7 @@ threads = benchkit.threads_fixture()
 
 
 def test_paper_steps(report, threads):
-    preset = get_preset("paper")
+    preset = get_preset(PRESET)
     figures = check_steps(preset, torch.device("cpu"), compile=False, candidates=SCHEDULE["policy"][2])
     rows = []
     for f in figures:
@@ -40,8 +43,13 @@ def test_paper_steps(report, threads):
             f"{steps:,} x {batch} / {measured} | {total:.2e} | **{total / GPU_FLOPS / 3600:,.2f}** | {torch.get_num_threads()} |"
         )
     report["steps"] = [
+        *(
+            [f"A smoke run: the `{PRESET}` preset's steps, not paper's; the projection below is not the paper's.", ""]
+            if benchkit.SMOKE
+            else []
+        ),
         "One step of each on CPU (`check_steps`, eager, random weights). *FLOP per run* = the step's GFLOP x thesis",
-        "steps x thesis batch / measured batch (the policy: candidate-steps of one plan, 8,000 x 32, over the 256 measured).",
+        f"steps x thesis batch / measured batch (the policy: candidate-steps of one plan, 8,000 x 32, over the {CANDIDATES} measured).",
         f"*GPU hours* = FLOP per run / {GPU_FLOPS:.1e} FLOP/s (FlopCounterMode counts matmuls, convolutions and attention",
         "only: a lower bound on time). *peak GiB*: this process's peak resident memory so far.",
         "",

@@ -36,11 +36,14 @@ from shared.nerf.model import MVNeRF
 
 REPO = Path(__file__).resolve().parents[2]
 CONTENDED_FACTOR = 4.0  # probe: N-thread elementwise op this much slower than 1-thread -> cores are busy
-REF_FLOPS = 2e9  # the reference matmul is repeated to about this many FLOPs per timing (at least once)
-REF_REPEATS = 7  # best of this many timings of the reference (each ~10-50 ms), after one warm-up
-# `make test-fast` runs every bench once at tiny (tests/test_bench_smoke.py): no timing is asserted, it
-# only shows that each still runs; sections that exist only beyond tiny are skipped
+# A smoke run: every bench once at tiny (tests/test_bench_smoke.py; `make test-fast` runs all but the
+# federation bench's): no timing is asserted, it only shows that each still runs; sections that exist only
+# beyond tiny are skipped
 SMOKE = os.environ.get("FEDGRASP_BENCH_SMOKE") == "1"
+# the reference matmul is repeated to about this many FLOPs per timing (at least once); a smoke run's reference
+# only has to run (at the tiny value step's shape 2e9 FLOPs are ~1,000 calls: 8 s a rate on a busy core)
+REF_FLOPS = 2e7 if SMOKE else 2e9
+REF_REPEATS = 1 if SMOKE else 7  # best of this many timings of the reference (each ~10-50 ms), after one warm-up
 not_in_smoke = pytest.mark.skipif(SMOKE, reason="beyond tiny only (smoke run)")
 LATE_NOTE_ROWS = "the rows from there on use 1 thread (*threads* column)"
 
