@@ -16,7 +16,9 @@ here, so each site checks its own before masking it (finite, inside SecAgg+'s cl
 quantises weighted weights in [-8, 8] to 2**22 levels; FedAvg's example weights need a bound known
 in advance (`max_weight`): with `expected_examples` stated, a site counts for min(examples,
 expected_examples) and that is the bound; without it every site counts once, which is FedAvg
-whenever the sites train equally many scenes a round (this project's federations do). Integer
+whenever the sites train equally many scenes a round (this project's federations do). The weight a
+site declares is checked against that rule (`weight_problem`); the factor it masked cannot be seen,
+only its effect, which the clipping range bounds (`aggregate_problems`). Integer
 buffers (BatchNorm's step counters) are not aggregated: they stay the server's. The cost per round
 is in `make bench` (tests/bench/bench_secure_aggregation.py).
 """
@@ -91,7 +93,7 @@ class SecureFedAvg(LegacyFedAvg):
         clients, problems = [], []
         for proxy, fit in results:
             metrics = dict(fit.metrics)
-            problem = metrics_problem(metrics)
+            problem = metrics_problem(metrics) or weight_problem(fit.num_examples, metrics, self.weight_cap)
             if problem is not None:  # the plain path's checks; one bad reply spoils the sum it is in
                 problems.append(f"node {proxy.node_id}: {problem}")
                 clients.append({"node": proxy.node_id, "status": "rejected", "reason": problem})
@@ -126,6 +128,19 @@ class SecureFedAvg(LegacyFedAvg):
         if self.after_round is not None:
             self.after_round(server_round, packed_record(self.packed(parameters)))
         return None
+
+
+def weight_problem(weight: object, metrics: dict, cap: int) -> str | None:
+    """Why a site's SecAgg+ weight (its FitRes `num_examples`, the factor it says it masked its update
+    with) is not the one it was told to use (None if it is): min(its num-examples, the cap), or 1
+    without a cap (client/secure.py). A larger one would own the round's mean and loss, and the
+    aggregate alone does not show it (a weighted mean of clipped values stays inside the range)."""
+    expected = min(int(metrics["num-examples"]), cap) if cap else 1
+    if isinstance(weight, bool) or not isinstance(weight, int) or weight != expected:
+        return (
+            f"its secure weight {short(weight, 40)} is not {expected}: min(num-examples, the cap {cap}), or 1 uncapped"
+        )
+    return None
 
 
 def aggregate_problems(arrays: list[np.ndarray]) -> list[str]:

@@ -138,3 +138,35 @@ def test_secure_aggregation_a_halted_round_fails_the_run():
     s.evaluate(0, ndarrays_to_parameters([np.zeros(6, np.float32)]))  # round 0: the initial weights
     with pytest.raises(RuntimeError, match="round 1: secure aggregation halted"):
         s.evaluate(1, ndarrays_to_parameters([np.zeros(6, np.float32)]))
+
+
+@pytest.mark.parametrize(
+    "cap, weight, examples, why",
+    [
+        (0, 10**6, 4, "its secure weight 1000000 is not 1"),  # uncapped: every site counts once
+        (1000, 5000, 4000, "its secure weight 5000 is not 1000"),  # above the cap SecAgg+'s max_weight is
+        (1000, 40, 4, "its secure weight 40 is not 4"),  # more than the examples it reports
+        (1000, 0, 4, "its secure weight 0 is not 4"),
+        (1000, -4, 4, "its secure weight -4 is not 4"),
+    ],
+)
+def test_secure_aggregation_refuses_a_weight_outside_what_the_site_declares(cap, weight, examples, why):
+    """A site's FitRes num_examples is its SecAgg+ weight: a site claiming more than min(its
+    num-examples, the cap) would own the mean while the aggregate stays inside the clipping range."""
+    from types import SimpleNamespace
+
+    from server.secure import SecureFedAvg
+
+    state = {"w": np.zeros((2, 3), np.float32)}
+    layout = Layout.of(state)
+    s = SecureFedAvg(layout, layout.pack(state), {}, cap, min_fit_clients=1, min_available_clients=1)
+    honest, hostile = fit(0.5), fit(0.5, **{"num-examples": examples})
+    honest.num_examples, hostile.num_examples = (min(4, cap) if cap else 1), weight
+    params, _ = s.aggregate_fit(1, [(SimpleNamespace(node_id=1), honest), (SimpleNamespace(node_id=2), hostile)], [])
+    assert params is None and why in s.rounds[1]["refused"], s.rounds[1]
+    assert [c["status"] for c in s.rounds[1]["clients"]] == ["rejected", "rejected"]
+    hostile.num_examples = min(examples, cap) if cap else 1  # what client/secure.py sends
+    params, metrics = s.aggregate_fit(
+        2, [(SimpleNamespace(node_id=1), honest), (SimpleNamespace(node_id=2), hostile)], []
+    )
+    assert params is not None and "refused" not in s.rounds[2]
