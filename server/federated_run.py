@@ -48,15 +48,18 @@ def serve_federation(run_dir: Path, settings: RunSettings, listening: Listening)
     # sites' port is the proxy's, opened once the keys are in
     link_port = spare_loopback_port()
     env = flwr_env(run_dir, LOOPBACK, link_port, tls)
+    limits = reply_limits(settings)
     private = open_private_link(run_dir, link_port, listening.isolate)
     inside = private.pid if private else None
     children: list[subprocess.Popen] = []
     try:
-        children.append(start_superlink(run_dir, LOOPBACK, link_port, tls, env, inside))
+        children.append(
+            start_superlink(run_dir, LOOPBACK, link_port, tls, env, inside, (limits.objects, limits.nbytes))
+        )
         if tls is not None:
             register_sites(run_dir, keys, env, inside)
         upstream = private.socket if private else link_port
-        children.append(start_proxy(run_dir, host, port, upstream, tls, body_limit(settings)))
+        children.append(start_proxy(run_dir, host, port, upstream, tls, limits.body))
         check_proxy(dial_host(host), port, tls)
         status, code = submit_and_wait(env, settings, run_dir, inside)
         if status != "finished:completed":
@@ -133,12 +136,35 @@ def relay_run(command: list[str], env: dict[str, str], inside: int | None = None
     return run_id, proc.returncode
 
 
-def body_limit(settings: RunSettings) -> str:
-    """The proxy's body cap: a 5 MiB chunk's, or under SecAgg+ the masked update's (one record)."""
-    if not settings.secure_aggregation:
-        return MAX_BODY
-    from shared.config.presets import get_preset
-    from shared.nerf.build import build_model
+@dataclass(frozen=True)
+class ReplyLimits:
+    """How large one site's reply may be: its objects and their bytes (the SuperLink stores no more,
+    server/pinned_superlink.py), and one request's body (the proxy's cap)."""
 
-    model, _ = build_model(get_preset(settings.preset), None, 0)
-    return secure_body_limit(sum(p.numel() for p in model.state_dict().values() if p.is_floating_point()))
+    objects: int
+    nbytes: int
+    body: str
+
+
+def reply_limits(settings: RunSettings) -> ReplyLimits:
+    """The limits for the model of `settings`' preset, from its parameters' shapes (built on torch's
+    meta device: no memory, no initialisation). The packed reply is one array per dtype
+    (shared/federation/packing.py); under SecAgg+ the masked update is one record of 64-bit integers per
+    floating-point parameter (flwr 1.42 secaggplus_mod), never chunked, so one push carries it whole."""
+    import torch
+
+    from server.grid import bytes_for_sizes, objects_for_sizes
+    from shared.config.presets import get_preset
+    from shared.nerf.model import MVNeRF
+
+    with torch.device("meta"):
+        state = MVNeRF(get_preset(settings.preset).nerf).state_dict()
+    packed: dict[torch.dtype, int] = {}
+    for t in state.values():
+        packed[t.dtype] = packed.get(t.dtype, 0) + t.numel() * t.element_size()
+    sizes = list(packed.values())
+    if not settings.secure_aggregation:
+        return ReplyLimits(objects_for_sizes(sizes), bytes_for_sizes(sizes), MAX_BODY)
+    floats = sum(t.numel() for t in state.values() if t.is_floating_point())
+    secure = [*sizes, 8 * floats]
+    return ReplyLimits(objects_for_sizes(secure), bytes_for_sizes(secure), secure_body_limit(floats))

@@ -31,11 +31,24 @@ log = logging.getLogger(__name__)
 PULL_INTERVAL = 0.1  # seconds between pulls of the replies
 CHUNK = 5 * 2**20  # flwr 1.42's largest array chunk (FLWR_PRIVATE_MAX_ARRAY_CHUNK_SIZE)
 OBJECT_SLACK = 32  # the message, its record dict, records, arrays: a handful; 32 leaves room
+OBJECT_OVERHEAD = 4096  # bytes per object beyond its array data: a header, a small protobuf, child ids
+BYTES_SLACK = 2**20  # the metrics and configs of a reply: kilobytes; 1 MiB leaves room
 
 
 def objects_for(arrays: dict[str, Any]) -> int:
     """Objects a reply carrying `arrays` (name -> numpy array) needs: their chunks, plus slack."""
-    return sum(max(1, math.ceil(a.nbytes / CHUNK)) + 1 for a in arrays.values()) + OBJECT_SLACK
+    return objects_for_sizes([a.nbytes for a in arrays.values()])
+
+
+def objects_for_sizes(sizes: Iterable[int]) -> int:
+    """Objects a reply carrying arrays of these byte sizes needs: each array's chunks and itself, plus slack."""
+    return sum(max(1, math.ceil(n / CHUNK)) + 1 for n in sizes) + OBJECT_SLACK
+
+
+def bytes_for_sizes(sizes: Iterable[int]) -> int:
+    """Bytes the objects of a reply carrying arrays of these sizes hold at most (server/pinned_superlink.py)."""
+    sizes = list(sizes)
+    return sum(sizes) + objects_for_sizes(sizes) * OBJECT_OVERHEAD + BYTES_SLACK
 
 
 class PollingGrid(Grid):

@@ -94,14 +94,24 @@ def in_network(inside: int | None) -> dict:
 
 
 def start_superlink(
-    run_dir: Path, host: str, port: int, tls: ServerTLS | None, env: dict[str, str], inside: int | None = None
+    run_dir: Path,
+    host: str,
+    port: int,
+    tls: ServerTLS | None,
+    env: dict[str, str],
+    inside: int | None = None,
+    reply_cap: tuple[int, int] | None = None,
 ) -> subprocess.Popen:
     """flower-superlink with its state in RUN_DIR/superlink.db, listening (checked) on host:port, in
-    the private network of process `inside` when one is given."""
+    the private network of process `inside` when one is given; a site's reply of more than
+    `reply_cap` (objects, bytes) is refused before it is stored (server/pinned_superlink.py; None:
+    Flower's own handlers, for the tests that drive a SuperLink without a model)."""
+    from server.pinned_superlink import BYTES_ENV, OBJECTS_ENV, launcher
+
     security = tls.superlink_args() if tls else ["--insecure"]
     proc = subprocess.Popen(
         [
-            str(Path(sys.executable).with_name("flower-superlink")),
+            *launcher(run_dir / "superlink-bin"),
             *security,
             "--database",
             str(run_dir / "superlink.db"),
@@ -113,7 +123,7 @@ def start_superlink(
         ],
         stdout=open(run_dir / "superlink.log", "ab"),
         stderr=subprocess.STDOUT,
-        env=env,
+        env={**env, **({OBJECTS_ENV: str(reply_cap[0]), BYTES_ENV: str(reply_cap[1])} if reply_cap else {})},
         start_new_session=True,
         **tied_to_parent(entering(inside) if inside is not None else None),
     )

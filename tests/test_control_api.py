@@ -189,17 +189,24 @@ def test_control_api_missing_nginx_is_one_line(monkeypatch, tmp_path):
 
 
 def test_control_api_body_cap_fits_a_chunk_or_under_secagg_the_masked_update():
-    from server.federated_run import body_limit
+    from server.federated_run import reply_limits
+    from server.grid import bytes_for_sizes, objects_for
     from server.proxy import MAX_BODY, secure_body_limit
+    from shared.federation.packing import Layout
     from shared.federation.settings import RunSettings
 
     assert MAX_BODY == "11m" and secure_body_limit(1000) == MAX_BODY  # one 5 MiB chunk, twice, and slack
     assert secure_body_limit(87_300_000) == f"{-(-(8 * 87_300_000 + 2 * 2**20) // 2**20)}m"  # paper: ~668 MiB
-    assert body_limit(RunSettings(secure_aggregation=False)) == MAX_BODY
+    assert reply_limits(RunSettings(secure_aggregation=False)).body == MAX_BODY
     from shared.config.presets import get_preset
     from shared.nerf.build import build_model
 
     model, _ = build_model(get_preset("tiny"), None, 0)
     floats = sum(p.numel() for p in model.state_dict().values() if p.is_floating_point())
-    assert body_limit(RunSettings(preset="tiny", secure_aggregation=True)) == secure_body_limit(floats)
+    assert reply_limits(RunSettings(preset="tiny", secure_aggregation=True)).body == secure_body_limit(floats)
+    # the SuperLink's reply cap, counted on the meta device, is the ServerApp's on the real packed model
+    packed = Layout.of(model.state_dict()).pack(model.state_dict())
+    plain = reply_limits(RunSettings(preset="tiny", secure_aggregation=False))
+    assert plain.objects == objects_for(packed)
+    assert plain.nbytes == bytes_for_sizes([a.nbytes for a in packed.values()])
     assert "client_max_body_size 700m;" in nginx_conf(Path("/srv/p"), "0.0.0.0", 9092, 40000, None, "700m")
