@@ -1,11 +1,11 @@
-"""`make bench`'s files still run: each bench with a smoke mode once at tiny (FEDGRASP_BENCH_SMOKE=1),
-no timing asserted, so a bench that no longer runs is caught in the edit loop, not the next time
-someone measures (the policy bench's small row once asked 1,000 candidates of a 512 batch and failed
-unnoticed)."""
+"""`make bench`'s files still run: every bench once at tiny (FEDGRASP_BENCH_SMOKE=1), no timing asserted,
+so a bench that no longer runs is caught in the edit loop, not the next time someone measures (the policy
+bench's small row once asked 1,000 candidates of a 512 batch and failed unnoticed)."""
 
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -13,21 +13,61 @@ from pathlib import Path
 import pytest
 
 BENCH = Path(__file__).resolve().parent / "bench"
-# the benches with a smoke mode (benchkit.SMOKE). The policy bench's runs here (~30 s on 2 idle cores);
-# the grasp and NeRF benches' take a minute or two each at tiny, more than the suite's time budget has
-# left, so they run with `make bench-smoke` (FEDGRASP_BENCH_SMOKE_ALL=1), not in CI
-SMOKED = (
-    "bench_policy.py",
-    *(("bench_grasp.py", "bench_nerf.py") if os.environ.get("FEDGRASP_BENCH_SMOKE_ALL") else ()),
-)
-CHECKS = {"bench_policy.py": "| by hand |", "bench_grasp.py": "| tiny |", "bench_nerf.py": "| tiny |"}
+# Per bench: what its smoke report must hold besides a row in every table: rows or sections that only a run
+# that got through its every part writes (labels of the bench's own, not figures of a preset)
+CHECKS = {
+    "bench_federation.py": ("| tiny | 1 |", "where a round goes", "seconds per training step", "| SecAgg+ |"),
+    "bench_grasp.py": ("| tiny | 3 |", "| dgrasp | jacobian |", "| forward (no grad) |", "| what-if: 16 |"),
+    "bench_nerf.py": ("(preset) |", "| tiny | fine |", "| tiny | field (whole call) |", "## Thread probe"),
+    "bench_nvs.py": ("| tiny |", "## Images per second"),
+    "bench_policy.py": ("| by hand |", "| 2 processes at once |", "| policy, tiny 3-view model |", "## Profile"),
+    "bench_proxy.py": ("| alone |", "| beside 20 slow connections"),
+    "bench_render.py": ("| tiny | 80x60 | 1 x 2 |", "| egl |", "| prism-simple --preset tiny |", "ycb-simple"),
+    "bench_scale.py": ("| backbone |", "| readout |", "| policy |"),
+}
+# A federation's processes (SuperLink, two SuperNodes, a ClientApp process per site and round, the sites' data
+# and train-nerf runs) take ~70 s for one tiny round and ~2.5 min more for the secure-aggregation pair (2 rounds
+# each) on a busy 2-core machine: with the slow tests (`make bench-smoke`), not in `make test-fast`
+SLOW = {"bench_federation.py"}
+NOT_A_NUMBER = re.compile(r"\b(nan|inf)\b", re.IGNORECASE)
 
 
-@pytest.mark.parametrize("name", SMOKED)
+def tables(report: str) -> list[list[str]]:
+    """Each markdown table of the report as its data rows (the lines after the header's |---| line)."""
+    found, rows = [], None
+    for line in report.splitlines():
+        if line.startswith("|---"):
+            rows = []
+            found.append(rows)
+        elif rows is not None and line.startswith("|"):
+            rows.append(line)
+        else:
+            rows = None
+    return found
+
+
+def test_every_bench_has_a_smoke_check():
+    assert sorted(p.name for p in BENCH.glob("bench_*.py")) == sorted(CHECKS)
+
+
+@pytest.mark.parametrize("name", [pytest.param(n, marks=[pytest.mark.slow] * (n in SLOW)) for n in CHECKS])
 def test_bench_runs_at_tiny(name, tmp_path):
-    env = {**os.environ, "FEDGRASP_BENCH_SMOKE": "1", "FEDGRASP_BENCH_OUT": str(tmp_path)}
+    # one torch thread unless told otherwise: tiny's shapes gain little from more, and beside other work
+    # the benches' probe may still pick all cores and then wait on a descheduled thread every op
+    env = {
+        "FEDGRASP_BENCH_THREADS": "1",
+        **os.environ,
+        "FEDGRASP_BENCH_SMOKE": "1",
+        "FEDGRASP_BENCH_OUT": str(tmp_path),
+    }
     argv = [sys.executable, "-m", "pytest", "-q", "-s", "-p", "no:cacheprovider", str(BENCH / name)]
-    out = subprocess.run([*argv, "-o", "python_files=bench_*.py"], env=env, capture_output=True, text=True)
+    argv += ["-o", "python_files=bench_*.py"]
+    out = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=900)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
-    report = next(tmp_path.glob("*.md")).read_text()
-    assert CHECKS[name] in report and "| nan" not in report
+    report = (tmp_path / f"{name.removeprefix('bench_').removesuffix('.py')}.md").read_text()
+    missing = [check for check in CHECKS[name] if check not in report]
+    assert not missing, f"{name}: {missing} not in its report:\n{report}"
+    found = tables(report)
+    assert found and all(found), f"{name}: a table without rows:\n{report}"
+    bad = [row for rows in found for row in rows if NOT_A_NUMBER.search(row)]
+    assert not bad, f"{name}: not a number in {bad}"
