@@ -94,7 +94,7 @@ log = benchkit.logger("bench_nerf")
 report = benchkit.report_fixture(
     "nerf.md",
     "# mVNeRF training throughput (`tests/bench/bench_nerf.py`)",
-    ("machine", "threads", "steps", "flops", "pieces", "notes"),
+    ("machine", "threads", "steps", "flops", "pieces", "profile", "notes"),
 )
 threads = benchkit.threads_fixture(
     probe_in_reason=False,
@@ -560,6 +560,85 @@ def test_field_flops(report, threads, datasets):
         "| preset | piece | ms fwd | ms fwd+bwd | share | GFLOP/s fwd / fwd+bwd |",
         "|---|---|---:|---:|---:|---|",
         *piece_rows,
+        "",
+    ]
+
+
+# --- part 3: one training step by operator, and what of the value step's work applies -------------
+def synthetic_batch(name: str) -> dict:
+    """A training batch of the preset's shape (random pixels, cameras 0.6-0.7 m in front): a step's
+    cost does not depend on what the images show."""
+    preset = get_preset(name)
+    cfg, w, h = preset.nerf_train, preset.render.width, preset.render.height
+    g = torch.Generator().manual_seed(SEED)
+    K = torch.tensor([[100.0, 0, w / 2], [0, 100.0, h / 2], [0, 0, 1]])
+    poses = torch.stack([torch.eye(4) for _ in range(SOURCE_VIEWS)])
+    poses[:, 2, 3] = torch.linspace(0.6, 0.7, SOURCE_VIEWS)
+    b = cfg.batch_size
+    return {
+        "src_images": torch.rand(b, SOURCE_VIEWS, 3, h, w, generator=g),
+        "src_K": K.expand(b, SOURCE_VIEWS, 3, 3).clone(),
+        "src_camera_from_world": poses.expand(b, -1, -1, -1).clone(),
+        "tgt_image": torch.rand(b, 3, h, w, generator=g),
+        "tgt_K": K.expand(b, 3, 3).clone(),
+        "tgt_world_from_camera": torch.linalg.inv(poses[1]).expand(b, 4, 4).clone(),
+    }
+
+
+def adam_step_ms(model: MVNeRF, **kind) -> float:
+    """Best ms of one Adam step over the model's parameters (gradients set once) with `kind`."""
+    for q in model.parameters():
+        q.grad = torch.randn_like(q)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-4, **kind)
+    return 1e3 * best_of(opt.step, 5 * REPEATS)
+
+
+def test_training_step_profile(report, threads):
+    """The top operators of one training step (`training_step`, the preset's batch), and the one
+    change of the value step's kind that applies to training: its hand-written backward to the poses
+    needs frozen weights (a training step needs every weight's gradient), so what is left is work the
+    step does besides its autograd graph: Adam's per-parameter loop against its fused kernel."""
+    from torch.profiler import ProfilerActivity, profile
+
+    from shared.nerf.train import training_step
+
+    name = "tiny" if benchkit.SMOKE else "small"
+    preset = get_preset(name)
+    model = fresh_backbone(name, SEED)
+    optimizer = make_optimizer(model, preset.nerf_train)
+    batch, g = synthetic_batch(name), torch.Generator().manual_seed(SEED)
+    step = lambda: training_step(model, optimizer, batch, preset.nerf_train, g)  # noqa: E731
+    step_s = best_of(step, REPEATS)
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for _ in range(REPEATS):
+            step()
+    events = sorted(prof.key_averages(), key=lambda e: -e.self_cpu_time_total)
+    total = sum(e.self_cpu_time_total for e in events)
+    rows = [
+        f"| `{e.key}` | {e.self_cpu_time_total / 1e3 / REPEATS:.1f} | {100 * e.self_cpu_time_total / total:.1f}% "
+        f"| {e.count // REPEATS} |"
+        for e in events[:10]
+    ]
+    loop, fused = adam_step_ms(model, foreach=False), adam_step_ms(model, fused=True)
+    assert step_s > 0 and loop > 0 and fused > 0 and rows
+    report["profile"] = [
+        f"## One training step by operator ({name}, `torch.profiler`, {REPEATS} step(s) after a warm-up)",
+        "",
+        f"Step: {1e3 * step_s:.0f} ms best of {REPEATS} (batch {preset.nerf_train.batch_size} x "
+        f"{preset.nerf_train.rays_per_sample} rays, {SOURCE_VIEWS} source views, random weights and pixels).",
+        "",
+        "| operator | self ms per step | share | calls per step |",
+        "|---|---:|---:|---:|",
+        *rows,
+        "",
+        "| Adam step over the backbone's parameters | ms | of the step |",
+        "|---|---:|---:|",
+        f"| per-parameter loop (`foreach=False`, what training runs) | {loop:.1f} | {loop / (1e3 * step_s):.1%} |",
+        f"| fused kernel (`fused=True`) | {fused:.1f} | {fused / (1e3 * step_s):.1%} |",
+        "",
+        "The fused kernel's weights differ from the loop's by float rounding (about 1e-8 after 50 steps), so",
+        "switching would make new backbones differ from the committed runs' (the convergence study reuses the",
+        "comparison's models as its 10-round budget): measured here, not switched.",
         "",
     ]
 
