@@ -10,6 +10,17 @@ request gets 403 from nginx itself, loopback included. The route list comes from
 router, so a Flower upgrade that adds a route is followed. Upstream, nginx speaks TLS again to the
 SuperLink (SuperNode authentication needs it) and checks its certificate against the CA.
 
+nginx counts a connection against its per-address limit only once the request's header has
+arrived: connections that stay in the TLS handshake, send nothing, or idle between requests are
+not counted, so one address could hold all of nginx's connections. So the sites' port itself is a
+door in front of nginx (shared/base/private_net.py's relay with `--per-address`): it admits
+`PER_ADDRESS` connections at once from one address (`DOOR_CONNECTIONS` in all) and drops the rest
+as they are accepted, and hands each to nginx on a Unix socket with a PROXY protocol line, from
+which nginx takes the caller's address for its own limits and logs. nginx bounds each phase of a
+connection: the handshake and the header (`HEADER_TIMEOUT_S`; nginx 1.22 times the TLS handshake
+with the header's timer), a body (`BODY_TIMEOUT_S` between reads), the keep-alive idle time and the
+requests and lifetime of a kept connection.
+
 `check_proxy` proves it before any site is let in: a Control API request through the proxy is
 refused and a Fleet API request reaches the SuperLink.
 """
@@ -43,6 +54,12 @@ BODY_TIMEOUT_S = 30  # between two reads of a body: a slow upload is cut off, no
 UPSTREAM_TIMEOUT_S = 120  # flwr 1.42's pull-messages answers at once; a minute or two covers a big push
 PER_ADDRESS = 64  # connections from one address at once: a SuperNode keeps a few; 600 slow ones are refused
 WORKER_CONNECTIONS = 4096  # client and upstream connections together, so 600 slow ones do not starve a site
+DOOR_CONNECTIONS = WORKER_CONNECTIONS // 2 - 64  # the door's total: each admitted one may take two of nginx's
+DOOR_LOG = (  # nginx's "combined" format with the caller's address from the door
+    """log_format door '$proxy_protocol_addr - $remote_user [$time_local] "$request" $status """
+    """$body_bytes_sent "$http_referer" "$http_user_agent"';"""
+)
+KEEPALIVE_S = 15  # a kept connection idle this long is closed (a SuperNode polls 4 times a second)
 SIGNED = ("flwr-public-key", "flwr-signature", "flwr-timestamp")  # flwr 1.42's SuperNode signs every request
 
 
@@ -121,15 +138,45 @@ def upstream_address(upstream: int | Path) -> str:
     return f"unix:{quoted(str(upstream))[1:-1]}:" if isinstance(upstream, Path) else f"{UPSTREAM_HOST}:{upstream}"
 
 
+def phase_limits() -> str:
+    """nginx's bound on each phase of a connection: handshake and header, body, keep-alive, upstream."""
+    return "\n  ".join(
+        [
+            f"client_header_timeout {HEADER_TIMEOUT_S}s;  # from accept: nginx 1.22 times the TLS handshake with it",
+            f"client_body_timeout {BODY_TIMEOUT_S}s;",
+            f"send_timeout {UPSTREAM_TIMEOUT_S}s;",
+            f"keepalive_timeout {KEEPALIVE_S}s;",
+            "keepalive_requests 1000;",
+            "keepalive_time 1h;",
+            "reset_timedout_connection on;  # a timed-out connection's buffers are freed at once, not lingered on",
+            "proxy_connect_timeout 10s;",
+            f"proxy_read_timeout {UPSTREAM_TIMEOUT_S}s;",
+            f"proxy_send_timeout {UPSTREAM_TIMEOUT_S}s;",
+        ]
+    )
+
+
 def nginx_conf(
-    folder: Path, host: str, port: int, upstream: int | Path, tls: ServerTLS | None, max_body: str = MAX_BODY
+    folder: Path,
+    host: str,
+    port: int,
+    upstream: int | Path,
+    tls: ServerTLS | None,
+    max_body: str = MAX_BODY,
+    door: Path | None = None,
 ) -> str:
-    """nginx.conf for the proxy: state under `folder`, listening on host:port. Upstream, the
+    """nginx.conf for the proxy: state under `folder`, listening on host:port, or behind the door on
+    the Unix socket `door` (the caller's address from its PROXY protocol line). Upstream, the
     SuperLink's certificate is verified against the CA and one of its DNS names; a certificate with
     addresses alone is verified by nobody there (the SuperLink's loopback port was checked to be its own)."""
     names = "|".join(r.rsplit("/", 1)[1] for r in fleet_routes())
     prefix = fleet_routes()[0].rsplit("/", 1)[0]
     listen = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+    real_ip = log_format = ""
+    if door is not None:  # the caller's address comes in the door's PROXY line, also for requests never read whole
+        listen = f"unix:{quoted(door)[1:-1]} proxy_protocol"
+        real_ip = f"set_real_ip_from unix:;\n  real_ip_header proxy_protocol;\n  {DOOR_LOG}\n  "
+        log_format = " door"
     scheme = "https" if tls else "http"
     server_tls, upstream_tls, unsigned = tls_blocks(tls, listen)
     temp = "\n  ".join(f"{kind}_temp_path {quoted(temp_folder(folder) / kind)};" for kind in TEMP_KINDS)
@@ -142,20 +189,14 @@ pid {quoted(folder / PID_FILE)};
 error_log {quoted(folder / "error.log")} warn;
 events {{ worker_connections {WORKER_CONNECTIONS}; }}
 http {{
-  access_log {quoted(folder / "access.log")};
+  {real_ip}access_log {quoted(folder / "access.log")}{log_format};
   {temp}
   limit_conn_zone $binary_remote_addr zone=per_address:1m;
   limit_conn per_address {PER_ADDRESS};
   limit_conn_status 429;
   client_max_body_size {max_body};
   client_body_buffer_size {BODY_BUFFER};
-  client_header_timeout {HEADER_TIMEOUT_S}s;
-  client_body_timeout {BODY_TIMEOUT_S}s;
-  send_timeout {UPSTREAM_TIMEOUT_S}s;
-  keepalive_timeout 30s;
-  proxy_connect_timeout 10s;
-  proxy_read_timeout {UPSTREAM_TIMEOUT_S}s;
-  proxy_send_timeout {UPSTREAM_TIMEOUT_S}s;
+  {phase_limits()}
   proxy_request_buffering on;  # a body is read whole (within the limits) before the SuperLink sees it
   proxy_buffering off;
   server_tokens off;
@@ -233,15 +274,46 @@ def secure_body_limit(float_parameters: int) -> str:
     return f"{max(int(MAX_BODY[:-1]), math.ceil((8 * float_parameters + 2 * 2**20) / 2**20))}m"
 
 
+def door_socket(folder: Path) -> Path:
+    """The Unix socket nginx listens on behind the door: in a folder of this user's alone under the
+    system's temporary directory (a socket's path must fit in 108 bytes), named after the run's
+    proxy folder so a restart finds it again."""
+    import hashlib
+    import tempfile
+
+    path = Path(tempfile.gettempdir()) / f"fedgrasp-door-{hashlib.sha256(str(folder).encode()).hexdigest()[:16]}"
+    path.mkdir(mode=0o700, exist_ok=True)
+    if path.is_symlink() or path.stat().st_uid != os.geteuid():
+        raise UserError(f"{path} exists and is not this server's (remove it)")
+    path.chmod(0o700)
+    (path / "nginx.sock").unlink(missing_ok=True)  # a stale one would fail nginx's bind
+    return path / "nginx.sock"
+
+
+def start_door(run_dir: Path, host: str, port: int, door: Path, nginx: subprocess.Popen) -> subprocess.Popen:
+    """The sites' port: the relay that admits `PER_ADDRESS` connections per address and passes them to
+    nginx on `door`; it ends when nginx does (and with this process)."""
+    from shared.base.private_net import start_relay
+
+    listen = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+    args = ["--outside", "--listen-tcp", listen, "--to-unix", str(door), "--per-address", str(PER_ADDRESS)]
+    args += ["--max-connections", str(DOOR_CONNECTIONS), "--proxy-protocol", "--exit-with", str(nginx.pid)]
+    try:
+        return start_relay(args, run_dir / "proxy-door.log", **tied_to_parent())
+    except OSError as e:
+        raise UserError(f"the proxy cannot listen on {host}:{port}: {e.strerror or e}") from None
+
+
 def start_proxy(
     run_dir: Path, host: str, port: int, upstream: int | Path, tls: ServerTLS | None, max_body: str = MAX_BODY
 ) -> subprocess.Popen:
-    """nginx in the foreground, tied to this process, listening (checked: by itself) on host:port."""
+    """nginx in the foreground, tied to this process, behind the door on host:port (checked: its own).
+    Stopping nginx stops the door."""
     folder = (run_dir / "proxy").resolve()
     folder.mkdir(parents=True, exist_ok=True)
     folder.chmod(0o700)
-    conf = folder / "nginx.conf"
-    atomic_write_text(conf, nginx_conf(folder, host, port, upstream, tls, max_body))
+    conf, door = folder / "nginx.conf", door_socket(folder)
+    atomic_write_text(conf, nginx_conf(folder, host, port, upstream, tls, max_body, door))
     (folder / PID_FILE).unlink(missing_ok=True)  # a dead master's pid: its number may be another's by now
     temp = temp_folder(folder)
     for kind in TEMP_KINDS:  # bodies past BODY_BUFFER are written here by the workers
@@ -258,19 +330,28 @@ def start_proxy(
         start_new_session=True,
         **tied_to_parent(),
     )
+    try:
+        wait_for_nginx(proc, folder, door)
+        front = start_door(run_dir, host, port, door, proc)
+        if not accepts_connections(dial_host(host), port) or owns_listener(front.pid, port) is False:
+            raise UserError(f"another process listens on port {port}: not the proxy this server started")
+    except BaseException:
+        stop_group(proc)
+        raise
+    return proc
+
+
+def wait_for_nginx(proc: subprocess.Popen, folder: Path, door: Path) -> None:
+    """Until nginx listens on its Unix socket `door`; its last complaint if it exits first."""
     deadline = time.monotonic() + 30
     while time.monotonic() < deadline:
         if proc.poll() is not None:
             log = (folder / "error.log").read_text(errors="replace").strip().splitlines()
             raise UserError(f"nginx exited with code {proc.returncode}: {log[-1] if log else 'see ' + str(folder)}")
-        if accepts_connections(dial_host(host), port):
-            if owns_listener(proc.pid, port) is False:
-                stop_group(proc)
-                raise UserError(f"another process listens on port {port}: not the proxy this server started")
-            return proc
+        if door.is_socket():
+            return
         time.sleep(0.2)
-    stop_group(proc)
-    raise UserError(f"nginx did not listen on {host}:{port} within 30 s (see {folder / 'error.log'})")
+    raise UserError(f"nginx did not listen within 30 s (see {folder / 'error.log'})")
 
 
 def post(

@@ -33,6 +33,13 @@ SPELLINGS = [
 ]
 
 
+def cmdline(proc: Path) -> bytes:
+    try:
+        return (proc / "cmdline").read_bytes()
+    except OSError:
+        return b""
+
+
 def nginx_or_skip():
     from server.proxy import find_nginx
 
@@ -113,7 +120,9 @@ def test_control_api_proxy_passes_the_fleet_routes_and_only_posts(link_and_proxy
 
     with httpx.Client(verify=str(tls.ca)) as client:
         assert client.get(f"https://127.0.0.1:{proxy_port}{fleet_routes()[0]}").status_code == 403
-    assert owns_listener(proxy.pid, proxy_port) is True
+    # the sites' port is the door's, which passes connections to nginx (server/proxy.py: start_door)
+    door = next(p for p in Path("/proc").glob("[0-9]*") if f"--exit-with\0{proxy.pid}\0".encode() in cmdline(p))
+    assert owns_listener(int(door.name), proxy_port) is True
 
 
 @pytest.mark.slow

@@ -59,6 +59,16 @@ def test_exhaust_an_oversized_body_gets_413_and_never_reaches_the_superlink(prox
     assert Counting.seen == [CHUNK]  # refused by nginx, the upstream read nothing of it
 
 
+def still_open(s: socket.socket) -> bool:
+    """Whether the server has neither closed nor reset this connection (nothing arrives on it)."""
+    try:
+        return s.recv(1, socket.MSG_DONTWAIT | socket.MSG_PEEK) != b""
+    except BlockingIOError:
+        return True
+    except OSError:
+        return False
+
+
 def slow_connections(port: int, count: int, source: str, whole_headers: bool) -> list[socket.socket]:
     """`count` connections from `source` that send part of a request and then nothing: half its
     headers, or its headers and 10 of its 100 body bytes."""
@@ -79,14 +89,16 @@ def slow_connections(port: int, count: int, source: str, whole_headers: bool) ->
 
 @pytest.mark.slow
 def test_exhaust_600_slow_connections_from_one_address_leave_another_served(proxy_to_counter, tmp_path):
-    """300 connections that never finish their headers (held until the header timeout) and 300 that
-    never finish their bodies (past PER_ADDRESS refused with 429), all from 127.0.0.2."""
+    """300 connections that never finish their headers and 300 that never finish their bodies, all from
+    127.0.0.2: the door admits PER_ADDRESS of them (held until nginx's header or body timeout) and
+    drops the rest as they come."""
     port, _ = proxy_to_counter
     url = f"http://127.0.0.1:{port}{fleet_routes()[0]}"
     signed = dict.fromkeys(SIGNED, "0")
     held = slow_connections(port, 300, "127.0.0.2", False) + slow_connections(port, 300, "127.0.0.2", True)
     try:
         time.sleep(1.0)
+        assert sum(still_open(s) for s in held) <= PER_ADDRESS
         started = time.monotonic()
         assert post(url, None, b"y" * 1000, headers=signed)[0] == 200  # a site on another address: served at once
         assert time.monotonic() - started < 2 and Counting.seen == [1000]  # no slow body reached the upstream
@@ -96,8 +108,6 @@ def test_exhaust_600_slow_connections_from_one_address_leave_another_served(prox
     finally:
         for s in held:
             s.close()
-    log = (tmp_path / "proxy" / "access.log").read_text()
-    assert log.count(" 429 ") >= 300 - PER_ADDRESS - 5  # the slow bodies past the per-address limit
 
 
 def vm_hwm_kib(pid: int) -> int:

@@ -19,6 +19,11 @@ then relays between a Unix socket and a TCP address, inside to outside or outsid
 pid the file holds, and that process is this user's: nginx's workers, whose master writes the file.
 The socket's permissions alone cannot tell them apart from anything else that runs as their user
 (nobody, when the server runs as root).
+`--per-address N` makes a TCP listener the door in front of a server that counts its callers too
+late (nginx counts a connection only once its request header arrived): more than N connections
+at once from one address, or `--max-connections` in all, are closed as they are accepted; with
+`--proxy-protocol` each connection it passes on starts with a PROXY protocol v1 line naming the
+caller, and it ends once the server's side ends. `--exit-with PID` ends the relay when process PID does.
 With `--outside` it creates no namespace (the relay back out, run by the site in its own network).
 With `--probe` it creates the namespace and exits: 0 where this system allows it, else `UNAVAILABLE`.
 `--connect-only HOST:PORT` makes a relay an HTTP proxy for that one address: it answers a
@@ -33,12 +38,14 @@ import contextlib
 import ctypes
 import fcntl
 import os
+import resource
 import signal
 import socket
 import struct
 import subprocess
 import sys
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 
 CLONE_NEWUSER, CLONE_NEWNET = 0x10000000, 0x40000000  # linux/sched.h
@@ -178,15 +185,49 @@ PEERCRED = struct.Struct("3i")  # struct ucred: pid, uid, gid (linux/socket.h)
 LOGGED_REFUSALS = 10  # a flood of refused callers must not fill the log
 
 
+@dataclass
+class Door:
+    """What a TCP listener in front of a server admits: at most `per_address` connections from one
+    address and `total` in all, each announced with a PROXY protocol line when `proxy_protocol`."""
+
+    per_address: int
+    total: int
+    proxy_protocol: bool
+    open: dict[str, int] = field(default_factory=dict)
+
+    def enter(self, address: str) -> bool:
+        if self.open.get(address, 0) >= self.per_address or sum(self.open.values()) >= self.total:
+            return False
+        self.open[address] = self.open.get(address, 0) + 1
+        return True
+
+    def leave(self, address: str) -> None:
+        self.open[address] -= 1
+        if not self.open[address]:
+            del self.open[address]
+
+
+def proxy_line(writer: asyncio.StreamWriter) -> bytes:
+    """The PROXY protocol v1 line for this TCP connection (caller, then the address it dialled)."""
+    src, dst = writer.get_extra_info("peername"), writer.get_extra_info("sockname")
+    family = "TCP6" if ":" in src[0] else "TCP4"
+    return f"PROXY {family} {src[0]} {dst[0]} {src[1]} {dst[1]}\r\n".encode()
+
+
 class Relay:
     """Accept on one side, connect to the other, pass bytes both ways until either side closes."""
 
     def __init__(
-        self, connect: Callable, connect_only: tuple[str, int] | None = None, peers_of: Path | None = None
+        self,
+        connect: Callable,
+        connect_only: tuple[str, int] | None = None,
+        peers_of: Path | None = None,
+        door: Door | None = None,
     ) -> None:
         self.connect = connect
         self.connect_only = connect_only
         self.peers_of = peers_of
+        self.door = door
         self.refused = 0
 
     def admits(self, writer: asyncio.StreamWriter) -> bool:
@@ -204,6 +245,19 @@ class Relay:
         return False
 
     async def handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        if self.door is None:
+            await self.relay(reader, writer)
+            return
+        address = writer.get_extra_info("peername")[0]
+        if not self.door.enter(address):  # dropped at once: a reset costs neither side a wait
+            writer.transport.abort()
+            return
+        try:
+            await self.relay(reader, writer)
+        finally:
+            self.door.leave(address)
+
+    async def relay(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         head, tunnel = b"", False
         if not self.admits(writer):
             return
@@ -226,8 +280,15 @@ class Relay:
             return
         if tunnel:
             writer.write(b"HTTP/1.1 200 Connection established\r\n\r\n")
+        if self.door is not None and self.door.proxy_protocol:
+            head = proxy_line(writer) + head
         up_writer.write(head)
-        await asyncio.gather(_pipe(reader, up_writer), _pipe(up_reader, writer))
+        if self.door is None:
+            await asyncio.gather(_pipe(reader, up_writer), _pipe(up_reader, writer))
+        else:  # the server's end ends the connection: a caller that sends nothing more is not held open
+            upload = asyncio.ensure_future(_pipe(reader, up_writer))
+            await _pipe(up_reader, writer)
+            upload.cancel()
         for w in (writer, up_writer):
             with contextlib.suppress(OSError):
                 w.close()
@@ -239,7 +300,15 @@ async def serve(args: argparse.Namespace) -> None:
         connect = lambda: asyncio.open_connection(host, port)  # noqa: E731
     else:
         connect = lambda: asyncio.open_unix_connection(args.to_unix)  # noqa: E731
-    relay = Relay(connect, args.connect_only, Path(args.peers_of) if args.peers_of else None)
+    door = None
+    if args.per_address:
+        door = Door(args.per_address, args.max_connections or 2**31, args.proxy_protocol)
+        soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)  # two descriptors per connection held
+        resource.setrlimit(resource.RLIMIT_NOFILE, (hard, hard))
+    relay = Relay(connect, args.connect_only, Path(args.peers_of) if args.peers_of else None, door)
+    if args.exit_with:
+        watch = os.pidfd_open(args.exit_with)  # readable once that process has ended
+        asyncio.get_running_loop().add_reader(watch, lambda: os._exit(0))
     if args.listen_unix:
         old = os.umask(0o117)  # the socket: its owner and group (nginx's workers, as root) may connect
         try:
@@ -275,6 +344,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--peers-of", metavar="PIDFILE", help="on a Unix socket, admit only children of the process PIDFILE names"
     )
+    p.add_argument("--per-address", type=int, metavar="N", help="a TCP listener admits N connections per address")
+    p.add_argument("--max-connections", type=int, metavar="N", help="with --per-address: N connections in all")
+    p.add_argument("--proxy-protocol", action="store_true", help="with --per-address: a PROXY v1 line first")
+    p.add_argument("--exit-with", type=int, metavar="PID", help="end when process PID ends")
     p.add_argument("--outside", action="store_true", help="stay in this network (create no namespace)")
     return p
 
