@@ -21,8 +21,19 @@ connection: the handshake and the header (`HEADER_TIMEOUT_S`; nginx 1.22 times t
 with the header's timer), a body (`BODY_TIMEOUT_S` between reads), the keep-alive idle time and the
 requests and lifetime of a kept connection.
 
+With TLS the SuperLink checks each request's signature, but only once it has read and parsed the
+whole body. So nginx refuses (403) a request whose three signature headers cannot be Flower's
+(`SIGNATURE_SHAPES`: a made-up value never reaches the SuperLink), and bounds what a caller without
+a key costs before that check: a request other than push-object carries at most `SMALL_BODY`, kept
+in memory, and push-objects (up to the body cap, buffered on disk until whole) are at most
+`PUSHES_PER_ADDRESS` at once from one address. One address thus holds at most PER_ADDRESS x
+SMALL_BODY of nginx's memory (16 MiB) and PUSHES_PER_ADDRESS x the body cap of its disk (44 MiB at
+11 MiB), and the SuperLink parses at most that many of its big bodies at once. A well-formed
+signature by a key no site has still reaches the SuperLink, within those bounds.
+
 `check_proxy` proves it before any site is let in: a Control API request through the proxy is
-refused and a Fleet API request reaches the SuperLink.
+refused, made-up signature headers are refused, and a request on each Fleet route with a real
+signature by a throwaway key reaches the SuperLink's signature check there (HTTP 401).
 """
 
 from __future__ import annotations
@@ -48,7 +59,13 @@ DENIED = "X-Fedgrasp-Proxy"  # the header nginx adds to its own refusals (never 
 # the node's signature, so the body cap is what bounds an unauthenticated client's cost there:
 CHUNK = 5 * 2**20  # flwr 1.42 splits arrays into objects of at most this (FLWR_PRIVATE_MAX_ARRAY_CHUNK_SIZE)
 MAX_BODY = f"{(2 * CHUNK + 2**20) // 2**20}m"  # a push-object: one chunk, framed; twice over plus 1 MiB of slack
-BODY_BUFFER = "1m"  # bodies past this are buffered in client_body/ on disk, not in nginx's memory
+BODY_BUFFER = "256k"  # a body up to this stays in nginx's memory; past it, it is buffered in client_body/ on disk
+SMALL_BODY = BODY_BUFFER  # every Fleet request but push-object is small (a message's metadata and object ids,
+# a key, a node id): it never reaches the disk, and one address holds at most PER_ADDRESS of them in memory
+PUSH_OBJECT = "push-object"  # the one route with big bodies (an object: one chunk, or SecAgg+'s masked record)
+PUSHES_PER_ADDRESS = 4  # push-objects from one address at once, buffered whole on disk before the SuperLink
+# reads them: flwr 1.42's SuperNode pushes 2 at a time (FLWR_PRIVATE_MAX_CONCURRENT_OBJ_PUSHES), so 2 sites
+# behind one address; one more waits for a 503, which Flower's SuperNode retries (supercore/retry/http_retry.py)
 HEADER_TIMEOUT_S = 10  # a request's headers must arrive within this (one SuperNode request is small)
 BODY_TIMEOUT_S = 30  # between two reads of a body: a slow upload is cut off, not held open
 UPSTREAM_TIMEOUT_S = 120  # flwr 1.42's pull-messages answers at once; a minute or two covers a big push
@@ -61,6 +78,15 @@ DOOR_LOG = (  # nginx's "combined" format with the caller's address from the doo
 )
 KEEPALIVE_S = 15  # a kept connection idle this long is closed (a SuperNode polls 4 times a second)
 SIGNED = ("flwr-public-key", "flwr-signature", "flwr-timestamp")  # flwr 1.42's SuperNode signs every request
+# What the three can be (flwr 1.42 supernode/node_auth_http_interceptor.py): the base64 of the node's public
+# key as PEM (always this prefix: "-----BEGIN PUBLIC KEY-----\n"; P-256 to P-521: 240 to 360 characters),
+# the base64 of an ECDSA signature in DER (a SEQUENCE: "M"; 96 to 188 characters) and an ISO time in UTC.
+# `check_proxy` signs with Flower's own functions, so a Flower that changes them is caught at start.
+SIGNATURE_SHAPES = {
+    "flwr-public-key": "^LS0tLS1CRUdJTiBQVUJMSUMgS0VZLS0tLS0K[A-Za-z0-9+/]{150,400}={0,2}$",
+    "flwr-signature": "^M[A-Za-z0-9+/]{60,250}={0,2}$",
+    "flwr-timestamp": "^[0-9]{4}-[0-9]{2}-[0-9]{2}T[0-9]{2}:[0-9]{2}:[0-9]{2}(\\.[0-9]{1,6})?\\+00:00$",
+}
 
 
 def find_nginx() -> Path:
@@ -102,6 +128,16 @@ def is_address(name: str) -> bool:
     return True
 
 
+def signature_maps() -> str:
+    """nginx maps: $flwr_signed is 1 when all three of Flower's signature headers have their shapes."""
+    names = [f"$flwr_{h[5:].replace('-', '_')}_ok" for h in SIGNED]
+    maps = [
+        f'map $http_{h.replace("-", "_")} {name} {{ "~{SIGNATURE_SHAPES[h]}" 1; default 0; }}'
+        for h, name in zip(SIGNED, names, strict=True)
+    ]
+    return "\n  ".join([*maps, f'map "{"".join(names)}" $flwr_signed {{ "111" 1; default 0; }}'])
+
+
 def tls_blocks(tls: ServerTLS | None, listen: str) -> tuple[str, str, str]:
     """nginx.conf's TLS parts: the listening side, the upstream check, the refusal of unsigned requests."""
     server_tls = upstream_tls = unsigned = ""
@@ -122,12 +158,10 @@ def tls_blocks(tls: ServerTLS | None, listen: str) -> tuple[str, str, str]:
             f"\n      proxy_ssl_trusted_certificate {quoted(tls.ca)};"
             f"\n      proxy_ssl_name {name};\n      proxy_ssl_server_name on;"
         )
-        # with TLS the SuperLink authenticates every site: a request without Flower's signature headers
-        # would only be refused there, after its body was read; refuse it here for nothing
-        unsigned = "".join(
-            f'\n      if ($http_{h.replace("-", "_")} = "") {{ add_header {DENIED} unsigned always; return 403; }}'
-            for h in SIGNED
-        )
+        # with TLS the SuperLink authenticates every site: a request without Flower's signature headers,
+        # or with ones that cannot be a signature, would only be refused there, after its body was read;
+        # refuse it here for nothing (`signature_maps`)
+        unsigned = f"\n      if ($flwr_signed = 0) {{ add_header {DENIED} unsigned always; return 403; }}"
     else:
         server_tls = f"listen {listen};"
     return server_tls, upstream_tls, unsigned
@@ -169,8 +203,6 @@ def nginx_conf(
     the Unix socket `door` (the caller's address from its PROXY protocol line). Upstream, the
     SuperLink's certificate is verified against the CA and one of its DNS names; a certificate with
     addresses alone is verified by nobody there (the SuperLink's loopback port was checked to be its own)."""
-    names = "|".join(r.rsplit("/", 1)[1] for r in fleet_routes())
-    prefix = fleet_routes()[0].rsplit("/", 1)[0]
     listen = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
     real_ip = log_format = ""
     if door is not None:  # the caller's address comes in the door's PROXY line, also for requests never read whole
@@ -179,6 +211,8 @@ def nginx_conf(
         log_format = " door"
     scheme = "https" if tls else "http"
     server_tls, upstream_tls, unsigned = tls_blocks(tls, listen)
+    maps = signature_maps() if tls else ""
+    fleet = fleet_locations(f"{scheme}://{upstream_address(upstream)}", f"{unsigned}\n      {upstream_tls}", max_body)
     temp = "\n  ".join(f"{kind}_temp_path {quoted(temp_folder(folder) / kind)};" for kind in TEMP_KINDS)
     workers = worker_user()
     user = f"user {workers[2]} {workers[3]};\n" if workers is not None else ""
@@ -191,10 +225,11 @@ events {{ worker_connections {WORKER_CONNECTIONS}; }}
 http {{
   {real_ip}access_log {quoted(folder / "access.log")}{log_format};
   {temp}
+  {maps}
   limit_conn_zone $binary_remote_addr zone=per_address:1m;
+  limit_conn_zone $binary_remote_addr zone=pushes:1m;
   limit_conn per_address {PER_ADDRESS};
   limit_conn_status 429;
-  client_max_body_size {max_body};
   client_body_buffer_size {BODY_BUFFER};
   {phase_limits()}
   proxy_request_buffering on;  # a body is read whole (within the limits) before the SuperLink sees it
@@ -202,13 +237,7 @@ http {{
   server_tokens off;
   server {{
     {server_tls}
-    location ~ ^{prefix}/({names})$ {{
-      limit_except POST {{ deny all; }}{unsigned}
-      proxy_pass {scheme}://{upstream_address(upstream)}{prefix}/$1;
-      proxy_http_version 1.1;
-      proxy_set_header Host $host;
-      {upstream_tls}
-    }}
+    {fleet}
     location / {{
       add_header {DENIED} denied always;
       return 403;
@@ -216,6 +245,32 @@ http {{
   }}
 }}
 """
+
+
+def fleet_locations(upstream: str, checks: str, max_body: str) -> str:
+    """nginx locations for the Fleet API's routes, each passed to its fixed path: push-object with bodies
+    up to `max_body` and `PUSHES_PER_ADDRESS` at once per address, the others with small bodies only.
+    The route is a named capture: the signature maps' regexes, evaluated after the location matched,
+    overwrite the numbered ones ($1 would then pass a wrong path)."""
+    routes = fleet_routes()
+    prefix = routes[0].rsplit("/", 1)[0]
+    small = "|".join(r.rsplit("/", 1)[1] for r in routes if not r.endswith("/" + PUSH_OBJECT))
+    common = (
+        f"limit_except POST {{ deny all; }}{checks}\n      proxy_http_version 1.1;\n      proxy_set_header Host $host;"
+    )
+    return f"""location = {prefix}/{PUSH_OBJECT} {{
+      client_max_body_size {max_body};
+      limit_conn per_address {PER_ADDRESS};
+      limit_conn pushes {PUSHES_PER_ADDRESS};
+      limit_conn_status 503;
+      proxy_pass {upstream}{prefix}/{PUSH_OBJECT};
+      {common}
+    }}
+    location ~ ^{prefix}/(?<route>{small})$ {{
+      client_max_body_size {SMALL_BODY};
+      proxy_pass {upstream}{prefix}/$route;
+      {common}
+    }}"""
 
 
 TEMP_KINDS = ("client_body", "proxy", "fastcgi", "uwsgi", "scgi")
@@ -366,6 +421,21 @@ def post(
         return reply.status_code, {k.lower(): v for k, v in reply.headers.items()}
 
 
+def throwaway_signature() -> dict[str, str]:
+    """Flower's three signature headers, signed now with a fresh key, by flwr 1.42's own functions (as
+    its SuperNode signs, supernode/node_auth_http_interceptor.py): what the proxy must pass."""
+    from base64 import b64encode
+
+    from flwr.supercore.date import now
+    from flwr.supercore.primitives.asymmetric import generate_key_pairs, public_key_to_bytes, sign_message
+
+    private, public = generate_key_pairs()
+    stamp = now().isoformat()
+    signature = b64encode(sign_message(private, stamp.encode("ascii"))).decode()
+    key = b64encode(public_key_to_bytes(public)).decode()
+    return dict(zip(SIGNED, (key, signature, stamp), strict=True))
+
+
 def check_proxy(dial: str, port: int, tls: ServerTLS | None) -> None:
     """Fail unless the sites' port refuses the Control API and passes the Fleet API."""
     import httpx
@@ -376,12 +446,15 @@ def check_proxy(dial: str, port: int, tls: ServerTLS | None) -> None:
         if status != 403 or DENIED.lower() not in headers:
             raise UserError(f"the proxy on port {port} let a Control API request through (HTTP {status})")
         if tls is not None:
-            status, headers = post(base + fleet_routes()[0], tls)
-            if status != 403 or DENIED.lower() not in headers:
-                raise UserError(f"the proxy on port {port} let a request without Flower's signature through")
-        # signature headers of the right names (their values fail the SuperLink's check, as they should)
-        status, headers = post(base + fleet_routes()[0], tls, headers=dict.fromkeys(SIGNED, "0"))
+            for forged in ({}, dict.fromkeys(SIGNED, "0")):
+                status, headers = post(base + fleet_routes()[0], tls, headers=forged)
+                if status != 403 or DENIED.lower() not in headers:
+                    raise UserError(f"the proxy on port {port} let a request without Flower's signature through")
+        # a signature of Flower's own making, by a key no site has, on every route: each reaches the
+        # SuperLink's signature check, which refuses it with 401, as it should (a wrong path would be a 404)
+        for route in fleet_routes():
+            status, headers = post(base + route, tls, headers=throwaway_signature())
+            if DENIED.lower() in headers or status != 401:
+                raise UserError(f"the proxy on port {port} does not pass {route} to the SuperLink (HTTP {status})")
     except httpx.HTTPError as e:
         raise UserError(f"cannot reach the proxy on {dial}:{port}: {e}") from None
-    if DENIED.lower() in headers or status in (502, 503, 504):
-        raise UserError(f"the proxy on port {port} does not reach the SuperLink's Fleet API (HTTP {status})")

@@ -13,7 +13,16 @@ from pathlib import Path
 
 import pytest
 
-from server.proxy import DENIED, SIGNED, check_proxy, fleet_routes, nginx_conf, post, start_proxy
+from server.proxy import (
+    DENIED,
+    SIGNED,
+    check_proxy,
+    fleet_routes,
+    nginx_conf,
+    post,
+    start_proxy,
+    throwaway_signature,
+)
 from server.superlink import flwr_env, start_superlink
 from shared.base.errors import UserError
 from shared.base.processes import listening_inodes, owns_listener, stop_group
@@ -108,14 +117,16 @@ def test_control_api_refused_to_flowers_own_cli_through_the_proxy(link_and_proxy
 def test_control_api_proxy_passes_the_fleet_routes_and_only_posts(link_and_proxy):
     proxy_port, _, tls, _, proxy = link_and_proxy
     check_proxy("127.0.0.1", proxy_port, tls)  # what `server` runs before the federation opens
-    signed = dict.fromkeys(SIGNED, "0")  # the header names Flower's SuperNode signs with (values checked upstream)
+    signed = throwaway_signature()  # Flower's own signature by a key of no site's: checked upstream, refused there
+    forged = dict.fromkeys(SIGNED, "0")  # the header names with values that cannot be a signature
     for route in fleet_routes():
         status, headers = post(f"https://127.0.0.1:{proxy_port}{route}", tls, headers=signed)
-        assert DENIED.lower() not in headers and status not in (403, 502), (route, status)
+        assert DENIED.lower() not in headers and status == 401, (route, status)  # the SuperLink's signature check
         status, headers = post(f"https://127.0.0.1:{proxy_port}{route}", tls)  # unsigned: refused by nginx
         assert status == 403 and headers[DENIED.lower()] == "unsigned", (route, status)
         one_missing = {k: v for k, v in signed.items() if k != "flwr-signature"}
         assert post(f"https://127.0.0.1:{proxy_port}{route}", tls, headers=one_missing)[0] == 403
+        assert post(f"https://127.0.0.1:{proxy_port}{route}", tls, headers=forged)[0] == 403
     import httpx
 
     with httpx.Client(verify=str(tls.ca)) as client:
@@ -146,7 +157,7 @@ def test_control_api_nginx_conf_names_every_fleet_route_and_no_other():
     assert routes and all(r.startswith("/v1/fleet/") for r in routes)
     assert all(r.rsplit("/", 1)[1] in conf for r in routes)
     assert "control" not in conf and "runtime" not in conf
-    assert "listen 0.0.0.0:9092;" in conf and "proxy_pass http://127.0.0.1:40000/v1/fleet/$1;" in conf
+    assert "listen 0.0.0.0:9092;" in conf and "proxy_pass http://127.0.0.1:40000/v1/fleet/$route;" in conf
 
 
 def test_control_api_nginx_conf_quotes_paths_and_refuses_what_cannot_be_quoted():

@@ -12,7 +12,7 @@ import time
 import pytest
 from test_control_api import nginx_or_skip
 
-from server.proxy import CHUNK, HEADER_TIMEOUT_S, PER_ADDRESS, SIGNED, fleet_routes, post, start_proxy
+from server.proxy import CHUNK, HEADER_TIMEOUT_S, PER_ADDRESS, PUSH_OBJECT, SIGNED, fleet_routes, post, start_proxy
 from shared.base.processes import stop_group
 from shared.federation.transport import spare_loopback_port
 
@@ -51,12 +51,15 @@ def proxy_to_counter(tmp_path):
 
 def test_exhaust_an_oversized_body_gets_413_and_never_reaches_the_superlink(proxy_to_counter):
     port, _ = proxy_to_counter
-    url = f"http://127.0.0.1:{port}{fleet_routes()[0]}"
+    push = next(r for r in fleet_routes() if r.endswith("/" + PUSH_OBJECT))
     signed = dict.fromkeys(SIGNED, "0")
-    assert post(url, None, b"x" * CHUNK, headers=signed)[0] == 200  # a real push-object's size passes
+    assert post(f"http://127.0.0.1:{port}{push}", None, b"x" * CHUNK, headers=signed)[0] == 200  # a real push-object
     assert Counting.seen == [CHUNK]
-    assert post(url, None, b"x" * (3 * CHUNK), headers=signed)[0] == 413
-    assert Counting.seen == [CHUNK]  # refused by nginx, the upstream read nothing of it
+    assert post(f"http://127.0.0.1:{port}{push}", None, b"x" * (3 * CHUNK), headers=signed)[0] == 413
+    other = f"http://127.0.0.1:{port}{fleet_routes()[0]}"  # every other route's requests are small
+    assert post(other, None, b"x" * 1000, headers=signed)[0] == 200
+    assert post(other, None, b"x" * (2**20), headers=signed)[0] == 413
+    assert Counting.seen == [CHUNK, 1000]  # refused by nginx, the upstream read nothing of them
 
 
 def still_open(s: socket.socket) -> bool:
