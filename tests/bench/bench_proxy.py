@@ -85,3 +85,38 @@ def test_proxy_throughput_and_superlink_memory_under_slow_connections(tmp_path):
     print("\n".join(lines))
     OUT.mkdir(parents=True, exist_ok=True)
     (OUT / "proxy.md").write_text("\n".join(lines))
+
+
+@pytest.mark.timeout(900)
+def test_proxy_disk_and_superlink_memory_beside_slow_bodies_from_one_address(tmp_path):
+    """Slow 11 MiB push-objects from 127.0.0.2 with real-looking signatures, at once, against a real
+    `server` with TLS (tests/test_proxy_bodies.py's): the most bytes nginx buffered on disk at one time,
+    and the SuperLink's and nginx worker's peak memory before and after."""
+    from test_proxy_bodies import MIB, slow_bodies, tls_server
+
+    from server.proxy import PUSHES_PER_ADDRESS, find_nginx
+
+    find_nginx()
+    count = PUSHES_PER_ADDRESS + 2 if SMOKE else 24
+    server, port, run, ca = tls_server(tmp_path)
+    try:
+        disk, link, worker = slow_bodies(run, port, ca, count)
+    finally:
+        server.terminate()
+        server.wait(timeout=60)
+    lines = [
+        "## The sites' port: slow bodies from one address",
+        "",
+        f"{count} push-objects of 11 MiB from 127.0.0.2, each sent 1 MiB a second, at once "
+        f"(nginx admits {PUSHES_PER_ADDRESS} per address; `tests/bench/bench_proxy.py`).",
+        "",
+        "| what | before | peak |",
+        "|---|---:|---:|",
+        f"| disk buffered by nginx, MiB | 0 | {disk / MIB:.1f} |",
+        f"| SuperLink RSS, MiB | {link[0] / 1024:.0f} | {link[1] / 1024:.0f} |",
+        f"| nginx worker RSS, MiB | {worker[0] / 1024:.0f} | {worker[1] / 1024:.0f} |",
+        "",
+    ]
+    print("\n".join(lines))
+    OUT.mkdir(parents=True, exist_ok=True)
+    (OUT / "proxy-bodies.md").write_text("\n".join(lines))
