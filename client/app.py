@@ -1,6 +1,7 @@
 """The ClientApp: each round, hand the global weights to the site, reply with its new weights.
 
-Flower starts this in a fresh process per message. With `client`, the site's worker (a thread of
+Flower starts this in a fresh process per message (with `client`, forked from the site's warm
+forkserver, client/forkserver.py). With `client`, the site's worker (a thread of
 `client` holding torch, the model and the data; client/worker.py) trains the round, so this
 process imports neither torch nor the model. Without one (node config `worker` unset), the round
 runs here (client/round.py: the same code). The reply holds only weights and metrics; images

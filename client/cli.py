@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import shutil
 import sys
@@ -10,15 +11,22 @@ import tempfile
 from dataclasses import replace
 from pathlib import Path
 
-from client.pinned_flower import SUPERNODE, guard_folder
+from client.forkserver import forkserver
+from client.pinned_flower import CLIENTAPP_IMPORTS, MAIN, SUPERNODE, guard_folder
 from client.private_node import ISOLATE_CHOICES, open_private_node
 from client.supernode import join, wait_for_server
 from client.worker import site_worker
 from shared.base.cli import ArgumentParser, add_offline, non_negative_int, port_number, positive_int, run_command
-from shared.base.processes import exit_on_hangup
+from shared.base.errors import UserError
+from shared.base.private_net import entering
+from shared.base.processes import exit_on_hangup, tied_to_parent
 from shared.config.scenario_names import SITE_SCENARIOS
 from shared.federation.settings import NodeSettings, config_args
 from shared.federation.transport import FLOWER_POLLING, ClientTLS, require_secure, split_host_port
+
+COLD = (
+    "FEDGRASP_COLD_CLIENTAPP"  # "1": flwr-clientapp cold per message and Flower's own waits (as before the warm start)
+)
 
 
 def build_parser() -> ArgumentParser:
@@ -114,14 +122,12 @@ def views_list(text: str) -> tuple[str, ...]:
     return counts
 
 
-def serve(args) -> int:
+def site_settings(args) -> NodeSettings:
+    """The site's node config from its options, its data rendered first where --preset asks."""
     from scenarios.site_data import site_datasets
     from scenarios.ycb import resolve_ycb_root
     from shared.config.scenario_names import site_scenarios
 
-    host, _ = split_host_port(args.superlink)
-    tls = ClientTLS.from_args(args.tls_ca, args.site_key)
-    require_secure("client", host, tls, args.insecure, f"the SuperLink at {args.superlink}")
     names = site_scenarios(args.scenario)
     ycb_root = str(resolve_ycb_root(args.ycb_root)) if any(n.startswith("ycb") for n in names) else ""
     data_dir = args.data_dir.resolve()
@@ -129,7 +135,7 @@ def serve(args) -> int:
         from shared.config.presets import get_preset
 
         site_datasets(args.scenario, get_preset(args.preset), args.seed, data_dir, ycb_root or None)
-    node = NodeSettings(
+    return NodeSettings(
         scenario=args.scenario,
         data_dir=str(data_dir),
         seed=args.seed,
@@ -139,32 +145,49 @@ def serve(args) -> int:
         threads=args.threads if args.threads is not None else 0,
         site_index=args.site_index if args.site_index is not None else -1,
     )
-    bindir = Path(sys.executable).parent
+
+
+def cold_clientapp(env: dict[str, str]) -> bool:
+    """`COLD` in `env`: the site as before its warm start, for benchmarks and equivalence tests."""
+    value = env.get(COLD, "")
+    if value not in ("", "0", "1"):
+        raise UserError(f"{COLD} is 1 (start flwr-clientapp cold), 0 or unset, not {value[:20]!r}")
+    return value == "1"
+
+
+def serve(args) -> int:
+    host, _ = split_host_port(args.superlink)
+    tls = ClientTLS.from_args(args.tls_ca, args.site_key)
+    require_secure("client", host, tls, args.insecure, f"the SuperLink at {args.superlink}")
+    node, cold = site_settings(args), cold_clientapp(dict(os.environ))
     guard = Path(tempfile.mkdtemp(prefix="fedgrasp-fab-guard-"))
     # our flwr-clientapp first: it checks each FAB the server sends before Flower installs it (client/pinned_flower.py)
-    path = os.pathsep.join([str(guard_folder(guard)), str(bindir), os.environ.get("PATH", "")])
+    path = os.pathsep.join([str(guard), str(Path(sys.executable).parent), os.environ.get("PATH", "")])
     env = {**os.environ, **FLOWER_POLLING, "PATH": path}
     security = tls.supernode_args() if tls else ["--insecure"]
-    argv = [
-        sys.executable,
-        str(guard / SUPERNODE),  # Flower's SuperNode, its idle pause shortened (client/pinned_flower.py)
-        *security,
-        "--superlink",
-        args.superlink,
-        "--node-config",
-        "",
-        "--port",
-        str(args.port),
-    ]
+    # Flower's SuperNode, its pauses shortened (client/pinned_flower.py)
+    argv = [sys.executable, str(guard / SUPERNODE), *security, "--superlink", args.superlink]
     private = None
     try:
         private = open_private_node(args.superlink, args.isolate)
         if private is not None:
             env = private.environment(env, args.port)
-        with site_worker() as worker:  # trains the rounds here, in this process (client/worker.py)
-            argv[argv.index("--node-config") + 1] = config_args(replace(node, worker=worker).to_config())
+        inside = private.inside.pid if private else None
+        # the forkserver enters the SuperNode's network, where its children reach the SuperNode's Runtime API
+        popen = tied_to_parent(entering(inside) if inside is not None else None)
+        with contextlib.ExitStack() as stack:
+            starter = None if cold else stack.enter_context(forkserver(MAIN, CLIENTAPP_IMPORTS, env, **popen))
+            guard_folder(guard, starter, quick_waits=not cold)
+            worker = stack.enter_context(site_worker())  # trains the rounds here, in this process (client/worker.py)
+            config = config_args(replace(node, worker=worker).to_config())
             wait_for_server(*split_host_port(args.superlink))  # this process's own way out, not the SuperNode's
-            return join(argv, env, args.superlink, args.rejoin_wait, private.inside.pid if private else None)
+            return join(
+                [*argv, "--node-config", config, "--port", str(args.port)],
+                env,
+                args.superlink,
+                args.rejoin_wait,
+                inside,
+            )
     finally:
         if private is not None:
             private.close()

@@ -1,11 +1,24 @@
 """Flower 1.42's site processes with this site's changes, pinned to that version
 (`tests/test_pinned_flower.py` fails when the wrapped code changes).
 
-**The SuperNode's idle pause.** `flwr.supernode.start_client_internal`'s loop sleeps a hard-coded
+**The SuperNode's pauses.** `flwr.supernode.start_client_internal`'s loop sleeps a hard-coded
 3 s after every pull that brought no message, and pushes replies only after a pull: a round waits
 up to 3 s to be noticed and up to 3 s more for its reply to leave (6-11 s a tiny round beyond its
 training, measured by `tests/bench/bench_federation.py`). `supernode_main` runs Flower's own
-`flower-supernode` with that one pause at `POLL_SECONDS`; every other sleep stays Flower's.
+`flower-supernode` with that pause at `POLL_SECONDS`. With `quick_waits` (what `client` runs) two
+more of Flower's waits are shortened: its 0.5 s polls of its own state for the ClientApp's reply
+and that reply's objects (`_push_messages`, no request leaves the machine) become
+`LOCAL_POLL_SECONDS`, and an object of the server's message that the server has not finished
+pushing (the SuperNode sees the message before its objects; Flower's `pull_objects` waits 1 s, then
+doubles up to 10 s) is looked for again as `PULL_BACKOFF` says. The same holds for `flwr-clientapp`,
+which Flower starts before the SuperNode has all of the message (`LOCAL_PULL_BACKOFF`): a cold
+process spent that time importing flwr.
+
+**flwr-clientapp starts warm.** Each message's `flwr-clientapp` is a new process that imports
+flwr (1.8-2.5 s on a busy 2-core machine). With a forkserver folder (`guard_folder`'s `starter`,
+client/forkserver.py), the `flwr-clientapp` on the SuperNode's PATH hands its arguments, streams
+and environment to the site's forkserver, which has imported `CLIENTAPP_IMPORTS` once and forks a
+child that runs `main` below: one fresh process per message as before, with every check below.
 
 **A site runs nothing but its own installed ClientApp.** Flower 1.42's SuperNode installs and
 imports whatever FAB the server names: for each message of a run it has not seen it fetches the run
@@ -33,6 +46,7 @@ naming `client.app:app` (server/federated_run.py: `app_dir`). So this module, fo
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import io
 import logging
@@ -49,6 +63,7 @@ from pathlib import Path
 from typing import Any
 
 log = logging.getLogger(__name__)
+MAIN = "client.pinned_flower:main"  # flwr-clientapp's function, cold or in the forkserver's child
 CLIENT_APP = "client.app:app"  # the only ClientApp a site runs (pyproject.toml's [tool.flwr.app.components])
 ALLOWED = {"pyproject.toml"}  # besides Flower's own .info/ folder
 COMMAND = "flwr-clientapp"  # what Flower's SuperExec starts by name (TASK_TYPE_TO_COMMAND[CLIENT_APP])
@@ -56,6 +71,35 @@ SERVER_APP_RUN = "flwr-serverapp"  # TaskType.SERVER_APP: the runs of a ServerAp
 SUPERNODE = "flower-supernode"  # the launcher's file name: client/threads.py counts sites by it
 FLOWER_IDLE_PAUSE = 3  # seconds, flwr 1.42's `time.sleep(3)` after an empty pull
 POLL_SECONDS = 0.25  # ours: 4 pulls a second per idle site, each a small request through the proxy
+FLOWER_LOCAL_WAIT = 0.5  # seconds, flwr 1.42's two `time.sleep(0.5)` in `_push_messages`
+LOCAL_POLL_SECONDS = 0.05  # ours: a look at the SuperNode's own state, in this process
+# Retries of an object not there yet. Flower's: after 1 s, doubling up to 10 s (tries at 0, 1, 3, 7 s: an object
+# pushed at 1.5 s was fetched at 3 s). Ours: from the server, each retry one small request through the proxy;
+# from the SuperNode, in flwr-clientapp, a request on this machine
+PULL_BACKOFF = (0.1, 0.5)  # seconds: the first retry, the longest pause between two
+LOCAL_PULL_BACKOFF = (0.05, 0.2)
+# Imported once by the site's forkserver: Flower's flwr-clientapp and what the ClientApp (client/app.py,
+# client/secure.py for SecAgg+, client/faults.py's recording) imports; client.app itself is imported by
+# each child, under its own environment (tests/test_warm_clientapp.py checks that this list covers it)
+CLIENTAPP_IMPORTS = (
+    "flwr.supernode.cli.flwr_clientapp",
+    "flwr.supernode.runtime.run_clientapp",
+    "flwr.cli.install",
+    "flwr.clientapp.utils",
+    "flwr.app",
+    "flwr.clientapp",
+    "flwr.client.mod",
+    "flwr.common.secure_aggregation.secaggplus_constants",
+    "flwr.compat.common.recorddict_compat",
+    "safetensors.numpy",
+    "shared.federation.packing",
+    "shared.federation.settings",
+    "client.faults",
+    "client.round",
+    "client.secure",
+    "client.worker",
+    "client.pinned_flower",
+)
 # a publisher, name or version that is one plain path component (Flower joins them into a folder name)
 PLAIN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._+!-]{0,99}")
 
@@ -212,29 +256,35 @@ def bound_loader(get_load_client_app_fn, installed: dict[str, Path]):
     return get_bound_loader
 
 
-class _ShortIdlePause:
-    """Stands in for the `time` module inside Flower's SuperNode loop: its 3 s idle pause becomes
-    `POLL_SECONDS`; everything else is the `time` module's."""
+class _ShortPauses:
+    """Stands in for the `time` module inside Flower's SuperNode loop: a sleep of a length in
+    `pauses` is that entry's shorter one; everything else is the `time` module's."""
 
-    def __init__(self, module):
-        self._module = module
+    def __init__(self, module, pauses: dict[float, float]):
+        self._module, self._pauses = module, pauses
 
     def sleep(self, seconds: float) -> None:
-        self._module.sleep(POLL_SECONDS if seconds == FLOWER_IDLE_PAUSE else seconds)
+        self._module.sleep(self._pauses.get(seconds, seconds))
 
     def __getattr__(self, name: str):
         return getattr(self._module, name)
 
 
-def supernode_main() -> None:
-    """Flower's flower-supernode, its idle pause shortened and each new run checked (the launcher
-    `guard_folder` writes runs this)."""
+def supernode_main(quick_waits: bool = False) -> None:
+    """Flower's flower-supernode, its idle pause shortened (and with `quick_waits` its waits for
+    its own ClientApp's reply and its first retry of an object not yet there) and each new run
+    checked (the launcher `guard_folder` writes runs this)."""
     import time
 
     from flwr.supernode import start_client_internal
     from flwr.supernode.cli.flower_supernode import flower_supernode
 
-    start_client_internal.time = _ShortIdlePause(time)  # type: ignore[assignment]
+    pauses = {FLOWER_IDLE_PAUSE: POLL_SECONDS, **({FLOWER_LOCAL_WAIT: LOCAL_POLL_SECONDS} if quick_waits else {})}
+    start_client_internal.time = _ShortPauses(time, pauses)  # type: ignore[assignment]
+    if quick_waits:
+        first, cap = PULL_BACKOFF
+        pull = functools.partial(start_client_internal.pull_objects, initial_backoff=first, backoff_cap=cap)
+        start_client_internal.pull_objects = pull
     start_client_internal._pull_and_store_message = refusing(start_client_internal._pull_and_store_message)
     flower_supernode()
 
@@ -252,29 +302,34 @@ def write_program(folder: Path, name: str, text: str, mode: int) -> None:
     os.replace(tmp, folder / name)
 
 
-def guard_folder(folder: Path) -> Path:
+def guard_folder(folder: Path, starter: Path | None = None, quick_waits: bool = False) -> Path:
     """A folder holding a program for every task command of Flower's SuperExec (`flwr-clientapp`
-    runs `main`, the others refuse) and the SuperNode's launcher (put it first on the SuperNode's PATH)."""
+    runs `main`, through the forkserver in `starter` if given; the others refuse) and the
+    SuperNode's launcher (`quick_waits`: see `supernode_main`); put it first on the SuperNode's PATH."""
     from flwr.supercore.constant import TASK_TYPE_TO_COMMAND
 
     folder.mkdir(parents=True, exist_ok=True)
     folder.chmod(0o700)
     # /bin/sh runs this Python by path: a shebang line cannot hold a path with spaces, nor a long one;
     # -P: the working directory is not put first on sys.path (a flwr.py there would be imported)
-    clientapp = (
-        f'#!/bin/sh\nexec {shlex.quote(sys.executable)} -P -c "from client.pinned_flower import main; main()" "$@"\n'
-    )
+    python = f"#!/bin/sh\nexec {shlex.quote(sys.executable)} -P -c"
+    clientapp = f'{python} "from client.pinned_flower import main; main()" "$@"\n'
+    if starter is not None:  # client/forkserver.py's launcher: main in a forked child, or here if it cannot
+        code = f"from client.forkserver import launch; launch({MAIN!r}, {COMMAND!r})"
+        clientapp = f'{python} "{code}" {shlex.quote(str(starter))} "$@"\n'
     for command in sorted(set(TASK_TYPE_TO_COMMAND.values()) | {COMMAND}):
         write_program(folder, command, clientapp if command == COMMAND else refusal_script(command), stat.S_IRWXU)
     # the SuperNode's launcher, run as `python FOLDER/flower-supernode ...` (its name is what sites are
     # counted by); a script's own folder, this private one, is what Python puts first on its sys.path
-    write_program(folder, SUPERNODE, "from client.pinned_flower import supernode_main\n\nsupernode_main()\n", 0o600)
+    launcher = f"from client.pinned_flower import supernode_main\n\nsupernode_main(quick_waits={quick_waits})\n"
+    write_program(folder, SUPERNODE, launcher, 0o600)
     return folder
 
 
 def main() -> None:
-    """Flower's flwr-clientapp, with the FAB check in place of its install_from_fab and the ClientApp
-    loaded from where the checked FAB was extracted."""
+    """Flower's flwr-clientapp, with the FAB check in place of its install_from_fab, the ClientApp
+    loaded from where the checked FAB was extracted, and the message's objects looked for again
+    as `LOCAL_PULL_BACKOFF` says."""
     from flwr.supernode.cli.flwr_clientapp import flwr_clientapp
     from flwr.supernode.runtime import run_clientapp
 
@@ -284,6 +339,9 @@ def main() -> None:
     # the app's folder for runtime dependencies (off on sites) and for loading: the checked one
     run_clientapp.get_project_dir = lambda fab_id, fab_version, fab_hash: installed_folder(installed, fab_hash)
     run_clientapp.get_load_client_app_fn = bound_loader(run_clientapp.get_load_client_app_fn, installed)
+    first, cap = LOCAL_PULL_BACKOFF
+    inflate = run_clientapp.pull_and_inflate_object_from_tree
+    run_clientapp.pull_and_inflate_object_from_tree = functools.partial(inflate, initial_backoff=first, backoff_cap=cap)
     sys.argv[0] = COMMAND  # Flower tells its processes apart by argv[0] (flwr supercore/exit/exit.py)
     try:
         flwr_clientapp()

@@ -16,7 +16,14 @@ BENCH = Path(__file__).resolve().parent / "bench"
 # Per bench: what its smoke report must hold besides a row in every table: rows or sections that only a run
 # that got through its every part writes (labels of the bench's own, not figures of a preset)
 CHECKS = {
-    "bench_federation.py": ("| tiny | 1 |", "where a round goes", "seconds per training step", "| SecAgg+ |"),
+    "bench_federation.py": (
+        "| tiny | 1 |",
+        "where a round goes",
+        "| tiny | after (warm start) |",
+        "| flwr-clientapp --help |",
+        "seconds per training step",
+        "| SecAgg+ |",
+    ),
     "bench_grasp.py": ("| tiny | 3 |", "| dgrasp | jacobian |", "| forward (no grad) |", "| what-if: 16 |"),
     "bench_nerf.py": ("(preset) |", "| tiny | fine |", "| tiny | field (whole call) |", "## Thread probe"),
     "bench_nvs.py": ("| tiny |", "## Images per second"),
@@ -26,8 +33,9 @@ CHECKS = {
     "bench_scale.py": ("| backbone |", "| readout |", "| policy |"),
 }
 # A federation's processes (SuperLink, two SuperNodes, a ClientApp process per site and round, the sites' data
-# and train-nerf runs) take ~70 s for one tiny round and ~2.5 min more for the secure-aggregation pair (2 rounds
-# each) on a busy 2-core machine: with the slow tests (`make bench-smoke`), not in `make test-fast`
+# and train-nerf runs) take ~70 s for one tiny round (twice: the sites as before their warm start and now) and
+# ~2.5 min more for the secure-aggregation pair (2 rounds each) on a busy 2-core machine: with the slow tests
+# (`make bench-smoke`), not in `make test-fast`
 SLOW = {"bench_federation.py"}
 NOT_A_NUMBER = re.compile(r"\b(nan|inf)\b", re.IGNORECASE)
 

@@ -87,6 +87,16 @@ PINNED = {
     "flwr.clientapp.utils.get_load_client_app_fn": "f7790dd641bafaff",  # its app_path branch loads the checked FAB
     "flwr.supercore.superexec.executor.subprocess_executor.SubprocessExecutor": "9c58435eb28cd789",  # by name on PATH
     "flwr.cli.install.validate_and_install": "628b69fb852ae858",  # the folder from the FAB's name and version
+    # flwr-clientapp in a child of the site's forkserver (client/forkserver.py): its arguments from sys.argv,
+    # its end by sys.exit (the child reports the status), the SuperExec watched by pid (not as the parent)
+    "flwr.supernode.cli.flwr_clientapp.flwr_clientapp": "9e02b412fb895b05",
+    "flwr.supercore.exit.exit.flwr_exit": "1445f36e9999abb4",
+    "flwr.supercore.app_utils.start_parent_process_monitor": "0fe6df28b3175305",
+    "flwr.supercore.app_utils._pid_exists": "ef78073854696419",
+    # the waits shortened: the reply's two 0.5 s polls, and the retries of an object not yet there
+    "flwr.supernode.start_client_internal._push_messages": "00bb86faffdec114",
+    "flwr.supercore.inflatable.inflatable_utils.pull_objects": "31bb2de46b450e6a",
+    "flwr.supercore.inflatable.inflatable_utils.pull_and_inflate_object_from_tree": "139811483a15e4a6",
 }
 
 
@@ -214,19 +224,44 @@ def test_fab_guard_folder_has_every_task_command_and_all_but_the_client_app_refu
         assert ran.returncode == 1 and f"refused to start {command}" in ran.stderr, (command, ran.stderr)
 
 
-def test_the_supernodes_idle_pause_is_the_one_flower_hard_codes_and_ours_replaces_only_it():
+def test_the_supernodes_pauses_are_the_ones_flower_hard_codes_and_ours_replace_only_them():
+    from flwr.supercore.inflatable import inflatable_utils
     from flwr.supernode import start_client_internal
+    from flwr.supernode.runtime import run_clientapp
 
-    from client.pinned_flower import FLOWER_IDLE_PAUSE, POLL_SECONDS, _ShortIdlePause
+    from client.pinned_flower import (
+        FLOWER_IDLE_PAUSE,
+        FLOWER_LOCAL_WAIT,
+        LOCAL_POLL_SECONDS,
+        POLL_SECONDS,
+        _ShortPauses,
+    )
 
     source = inspect.getsource(start_client_internal)
     assert source.count(f"time.sleep({FLOWER_IDLE_PAUSE})") == 1 and start_client_internal.time is time
+    pushing = inspect.getsource(start_client_internal._push_messages)  # both local waits are the reply's
+    assert source.count(f"time.sleep({FLOWER_LOCAL_WAIT})") == pushing.count(f"time.sleep({FLOWER_LOCAL_WAIT})") == 2
+    # the retries are the module globals' keywords (what supernode_main and main bind)
+    assert start_client_internal.pull_objects is inflatable_utils.pull_objects
+    assert run_clientapp.pull_and_inflate_object_from_tree is inflatable_utils.pull_and_inflate_object_from_tree
+    assert "pull_and_inflate_object_from_tree(" in inspect.getsource(run_clientapp.pull_task_input)
+    for function in (inflatable_utils.pull_objects, inflatable_utils.pull_and_inflate_object_from_tree):
+        assert {"initial_backoff", "backoff_cap"} <= set(inspect.signature(function).parameters)
     slept = []
     fake = types.SimpleNamespace(sleep=slept.append, monotonic=lambda: 42.0)
-    pause = _ShortIdlePause(fake)
+    pause = _ShortPauses(fake, {FLOWER_IDLE_PAUSE: POLL_SECONDS, FLOWER_LOCAL_WAIT: LOCAL_POLL_SECONDS})
     pause.sleep(FLOWER_IDLE_PAUSE)
-    pause.sleep(0.5)  # Flower's other pauses stay
-    assert slept == [POLL_SECONDS, 0.5] and pause.monotonic() == 42.0
+    pause.sleep(FLOWER_LOCAL_WAIT)
+    pause.sleep(0.7)  # any other pause stays Flower's
+    assert slept == [POLL_SECONDS, LOCAL_POLL_SECONDS, 0.7] and pause.monotonic() == 42.0
+
+
+def test_the_supernode_launcher_shortens_the_waits_only_when_asked(tmp_path):
+    from client.pinned_flower import SUPERNODE
+
+    assert "supernode_main(quick_waits=False)" in (guard_folder(tmp_path / "a") / SUPERNODE).read_text()
+    quick = guard_folder(tmp_path / "b", tmp_path / "starter", quick_waits=True)
+    assert "supernode_main(quick_waits=True)" in (quick / SUPERNODE).read_text()
 
 
 def test_the_launcher_runs_flowers_supernode_by_the_name_sites_are_counted_by(tmp_path):

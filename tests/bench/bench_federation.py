@@ -4,7 +4,12 @@ overhead = (round wall time - slowest client's local training time) / round wall
 round, at tiny and small, with two sites; bytes moved per round against 2 x model size x clients.
 A second table splits each round along the last site to reply, from wall-clock stamps the server
 and the ClientApp record (one machine, one clock; the process start comes from /proc and is
-good to about a second).
+good to about a second; a warm ClientApp's is its fork from the site's forkserver).
+A third sets a round's fixed cost (round wall time minus the slowest site's training seconds) and
+rounds per hour side by side, in the same run: the sites as before their warm start
+(`FEDGRASP_COLD_CLIENTAPP=1`: flwr-clientapp cold per message, Flower's own waits) and as they run
+now (client/forkserver.py, client/pinned_flower.py); `test_clientapp_start` times the replaced part
+alone, `flwr-clientapp --help` cold and warm.
 The figures go to stdout and to bench-results/federation.md (or $FEDGRASP_BENCH_OUT).
 """
 
@@ -21,7 +26,7 @@ import pytest
 BIN = Path(sys.executable).parent
 OUT = Path(os.environ.get("FEDGRASP_BENCH_OUT", Path(__file__).resolve().parents[2] / "bench-results"))
 # (preset, rounds) of the overhead runs; a smoke run (benchkit.SMOKE): one tiny round, only to show it still runs
-ROUND_PLAN = [("tiny", 1)] if benchkit.SMOKE else [("tiny", 3), ("small", 2)]
+ROUND_PLAN = [("tiny", 1)] if benchkit.SMOKE else [("tiny", 4), ("small", 3)]
 SECURE_ROUNDS = 2 if benchkit.SMOKE else 4  # the secure-aggregation runs' rounds (the first is not counted)
 
 
@@ -31,11 +36,14 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def federate(tmp: Path, preset: str, rounds: int, extra: str = "") -> list[dict]:
-    """A two-site federation of `rounds` rounds (federation-file lines `extra` added): its metrics lines
-    after round 0."""
-    if extra:  # beside the plain run's files
-        tmp = tmp / extra.split("=")[0].strip()
+def federate(tmp: Path, preset: str, rounds: int, extra: str = "", cold: bool = False) -> list[dict]:
+    """A two-site federation of `rounds` rounds (federation-file lines `extra` added; `cold`: the sites
+    as before their warm start): its metrics lines after round 0. The sites' data is rendered once
+    into `tmp`, for every federation of the preset."""
+    base = tmp
+    label = "-".join(part for part in (extra.split("=")[0].strip(), "cold" if cold else "") if part)
+    if label:  # beside the plain run's files
+        tmp = tmp / label
         tmp.mkdir(parents=True, exist_ok=True)
     fed = tmp / f"{preset}.toml"
     fed.write_text(
@@ -43,7 +51,7 @@ def federate(tmp: Path, preset: str, rounds: int, extra: str = "") -> list[dict]
         + extra
     )
     port = free_port()
-    sites = [tmp / f"{preset}-site{k}" for k in range(2)]
+    sites = [base / f"{preset}-site{k}" for k in range(2)]
     for k, site in enumerate(sites):  # render the sites' data up front: rounds then time training, not rendering
         subprocess.run(
             [
@@ -70,7 +78,8 @@ def federate(tmp: Path, preset: str, rounds: int, extra: str = "") -> list[dict]
                 "--port",
                 str(free_port()),
             ],
-            env={**os.environ, "FEDGRASP_TEST_FAULTS": "stamps"},  # client/faults.py: the reply's wall-clock stamps
+            # client/faults.py: the reply's wall-clock stamps; client/cli.py: the site's path as before
+            env={**os.environ, "FEDGRASP_TEST_FAULTS": "stamps", "FEDGRASP_COLD_CLIENTAPP": "1" if cold else "0"},
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
         )
@@ -102,6 +111,7 @@ def federate(tmp: Path, preset: str, rounds: int, extra: str = "") -> list[dict]
 
 @pytest.mark.parametrize("preset, rounds", ROUND_PLAN)
 def test_round_overhead(tmp_path, preset, rounds):
+    before = federate(tmp_path, preset, rounds, cold=True)
     lines = federate(tmp_path, preset, rounds)
     rows = []
     for ln in lines:
@@ -126,6 +136,7 @@ def test_round_overhead(tmp_path, preset, rounds):
         ]
     )
     table += "\n" + breakdown(preset, lines)
+    table += "\n" + before_after(preset, before, lines)
     table += "\n" + step_rate(tmp_path, preset, lines)
     print(table)
     OUT.mkdir(parents=True, exist_ok=True)
@@ -140,8 +151,11 @@ def breakdown(preset: str, lines: list[dict]) -> str:
         c = max((c["metrics"] for c in ln["clients"]), key=lambda m: m.get("left-at", 0.0))
         t0, wall = ln["started_at"], ln["round_seconds"]
         parts = [
-            c["process-started-at"] - t0,  # SuperNode pull (Flower sleeps 3 s when idle) + SuperExec poll + spawn
-            c["entered-at"] - c["process-started-at"],  # flwr-clientapp: interpreter, flwr, the app (no torch)
+            # the SuperNode's idle pull and its task (made before it fetches the message's objects), the SuperExec's
+            # poll, the launcher, the fork
+            c["process-started-at"] - t0,
+            # flwr-clientapp: the message's objects still arriving from the server, the FAB, the app (no torch)
+            c["entered-at"] - c["process-started-at"],
             c["client-seconds"]
             - c["step-seconds"]
             - (c["left-at"] - c["trained-at"]),  # hand-over to the worker, set-up
@@ -160,6 +174,68 @@ def breakdown(preset: str, lines: list[dict]) -> str:
             *rows,
         ]
     )
+
+
+def fixed_cost(lines: list[dict]) -> tuple[int, float, float, float]:
+    """(rounds counted, mean round s, mean slowest site's training s, mean fixed s) over the rounds
+    after the first (its model build and first data load are once per federation), all in a 1-round run."""
+    counted = lines[1:] or lines
+    wall = [ln["round_seconds"] for ln in counted]
+    train = [max(c["metrics"]["train-seconds"] for c in ln["clients"]) for ln in counted]
+    n = len(counted)
+    return n, sum(wall) / n, sum(train) / n, sum(w - t for w, t in zip(wall, train, strict=True)) / n
+
+
+def before_after(preset: str, before: list[dict], after: list[dict]) -> str:
+    """A round's fixed cost and rounds per hour, the sites as before their warm start and now."""
+    rows = []
+    for name, lines in (("before (cold flwr-clientapp, Flower's waits)", before), ("after (warm start)", after)):
+        n, wall, train, fixed = fixed_cost(lines)
+        rows.append(f"| {preset} | {name} | {n} | {wall:.1f} | {train:.1f} | **{fixed:.1f}** | {3600 / wall:.0f} |")
+    gain = fixed_cost(before)[3] - fixed_cost(after)[3]
+    return "\n".join(
+        [
+            f"\n### {preset}: a round's fixed cost before and after the warm start (same run, one after the other; "
+            f"load average {benchkit.load_average()})",
+            "| preset | sites | rounds counted | round s | slowest site's training s | fixed s | rounds per hour |",
+            "|---|---|---:|---:|---:|---:|---:|",
+            *rows,
+            f"\nfixed cost saved per round: {gain:.1f} s",
+        ]
+    )
+
+
+def test_clientapp_start(tmp_path):
+    """The part replaced, alone: `flwr-clientapp --help` (Flower's parser, no federation) through the
+    site's guard, cold and from a forkserver, alternately; median seconds until it exits."""
+    import statistics
+    import time
+
+    from client.forkserver import forkserver
+    from client.pinned_flower import CLIENTAPP_IMPORTS, COMMAND, MAIN, guard_folder
+
+    repeats = 2 if benchkit.SMOKE else 7
+    times: dict[str, list[float]] = {"cold": [], "warm": []}
+    with forkserver(MAIN, CLIENTAPP_IMPORTS, dict(os.environ)) as folder:
+        guards = {"cold": guard_folder(tmp_path / "cold"), "warm": guard_folder(tmp_path / "warm", folder)}
+        for _ in range(repeats):
+            for name, guard in guards.items():
+                start = time.perf_counter()
+                subprocess.run([str(guard / COMMAND), "--help"], check=True, stdout=subprocess.DEVNULL)
+                times[name].append(time.perf_counter() - start)
+    cold, warm = (statistics.median(times[k]) for k in ("cold", "warm"))
+    table = "\n".join(
+        [
+            f"\n### flwr-clientapp started cold and warm, median of {repeats} (load average {benchkit.load_average()})",
+            "| command | cold s | warm s | ratio |",
+            "|---|---:|---:|---:|",
+            f"| flwr-clientapp --help | {cold:.2f} | {warm:.2f} | {cold / warm:.1f} |",
+        ]
+    )
+    print(table)
+    OUT.mkdir(parents=True, exist_ok=True)
+    with open(OUT / "federation.md", "a") as f:
+        f.write(table + "\n")
 
 
 def step_rate(tmp: Path, preset: str, lines: list[dict]) -> str:
