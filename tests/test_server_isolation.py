@@ -95,8 +95,12 @@ def test_isolate_no_serves_on_the_loopback_where_no_private_network_can_be_made(
             time.sleep(0.3)
         assert not list(run.glob("private-link.log"))  # it did not try
     finally:
-        server.terminate()
-        server.wait(timeout=60)
+        server.terminate()  # its children stop in turn, each given its grace: minutes on a loaded machine
+        try:
+            server.wait(timeout=180)
+        except subprocess.TimeoutExpired:
+            server.kill()
+            server.wait()
 
 
 NOBODY = 65534  # the user and group nginx's workers run as when the server is root (server/proxy.py)
