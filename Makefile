@@ -7,7 +7,7 @@ TORCH_VERSION := 2.13.0
 # Developer checkouts have the YCB test objects beside them; users fetch theirs (scenarios fetch-ycb).
 YCB_ROOT ?= $(firstword $(FEDGRASP_YCB_ROOT) $(wildcard ../shared/assets/ycb))
 
-.PHONY: install nginx lint test test-fast demo bench bench-smoke paper-check small clean
+.PHONY: install nginx lint test test-fast demo bench bench-smoke paper-check small convergence clean
 
 install: $(STAMP) nginx
 
@@ -54,6 +54,17 @@ small: install
 		compare --preset small --run-dir $(SMALL_RUN) --resume --policy-config small-dgrasp-1v-pruned \
 		$(if $(YCB_ROOT),--ycb-root $(YCB_ROOT)) > runs/small-comparison.log 2>&1 &
 	@echo "small: running in the background (log: runs/small-comparison.log, the study's own: $(SMALL_RUN)/run.log)"
+
+# What federation costs over rounds at small (README "What federation costs over rounds"): budgets of
+# 10, 20 and 40 rounds branched from trunks, on the comparison's data and reusing its 10-round models,
+# so it starts once `make small` has finished; in the repository and committed as it goes, like it.
+CONVERGENCE_RUN := docs/results/small/convergence
+convergence: install
+	mkdir -p runs
+	nohup $(VENV)/bin/fedgrasp long-run --run-dir $(CONVERGENCE_RUN) --label "small convergence" -- \
+		study convergence --preset small --run-dir $(CONVERGENCE_RUN) --resume --data-from $(SMALL_RUN) \
+		--vit-weights none $(if $(YCB_ROOT),--ycb-root $(YCB_ROOT)) > runs/small-convergence.log 2>&1 &
+	@echo "convergence: running in the background (log: runs/small-convergence.log)"
 
 bench: install
 	$(PY) -m pytest -q -s tests/bench -o python_files='bench_*.py'

@@ -1,49 +1,51 @@
-"""`fedgrasp study convergence`: the rule that reads the curve, the steps axis, and the study end to end at tiny."""
+"""`fedgrasp study convergence`: the plan of points, the verdicts against the margins, the gaps on
+known values, the steps axis, and the study end to end at tiny."""
 
 from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from shared.commands import main as fedgrasp
-from shared.studies.convergence_report import site_steps, within_from
+from shared.studies.convergence import MARGINS, Point, plan
+from shared.studies.convergence_report import psnr_gap, verdict
 from shared.studies.reference import BACKBONES
 
 
-def rows(*intervals):
-    return [
-        {"round": 10 * (k + 1), "low": lo, "high": hi, "difference": (lo + hi) / 2}
-        for k, (lo, hi) in enumerate(intervals)
-    ]
+def test_fed_gets_every_seed_at_every_budget_the_others_at_the_ends():
+    points = plan((10, 20, 40), 2)
+    assert [p for p in points if p.backbone == "fed"] == [Point("fed", s, r) for s in (0, 1) for r in (10, 20, 40)]
+    for name in ("pool", "pool-fed"):
+        mine = {(p.seed, p.budget) for p in points if p.backbone == name}
+        assert mine == {(0, 10), (0, 20), (0, 40), (1, 10), (1, 40)}
+    assert len(points) == len(set(points)) == 16
 
 
-def test_fed_is_within_pool_from_the_first_round_after_which_every_interval_holds_zero():
-    assert within_from(rows((-0.3, -0.1), (-0.2, 0.05), (-0.1, 0.1))) == 20
-    assert within_from(rows((-0.2, 0.1), (-0.3, -0.05), (-0.1, 0.1))) == 30  # left the interval again at 20
-    assert within_from(rows((-0.3, -0.1), (-0.2, -0.01))) is None
-    assert within_from(rows((-0.1, 0.1), (0.0, 0.2))) == 10  # an end at 0 holds it
-    nan = float("nan")
-    one_scene = [{"round": 10, "low": nan, "high": nan, "difference": 0.0}]
-    assert within_from(one_scene) == 10 and within_from([{**one_scene[0], "difference": -0.5}]) is None
+def test_verdicts_against_the_margin():
+    m = MARGINS["strict_success"]
+    assert verdict(-0.05, 0.08, m) == "equivalent"
+    assert verdict(-0.2, -0.01, m) == "worse"  # excludes 0 on the bad side
+    assert verdict(-0.12, 0.03, m) == "undecided"  # holds 0 but reaches past the margin
+    assert verdict(0.02, 0.3, m) == "better"
+    assert verdict(None, None, m) == "undecided" and verdict(float("nan"), 0.0, m) == "undecided"
 
 
-def test_site_steps_count_one_site_per_round(tmp_path):
-    pool = tmp_path / "runs" / "pool"
-    pool.mkdir(parents=True)
-    (pool / "config.json").write_text(json.dumps({"steps_per_epoch": 40}))
-    assert site_steps(tmp_path, "pool", 3) == 120
-    fed = tmp_path / "runs" / "fed"
-    fed.mkdir()
-    lines = [{"round": 0, "clients": []}]
-    for r in (1, 2, 3):  # four sites of 10, 10, 12 and 8 steps; one rejected in round 2 is not counted
-        clients = [{"status": "accepted", "metrics": {"steps": s}} for s in (10, 10, 12, 8)]
-        if r == 2:
-            clients[3] = {"status": "rejected", "metrics": {"steps": 1000}}
-        lines.append({"round": r, "clients": clients})
-    (fed / "metrics.jsonl").write_text("".join(json.dumps(x) + "\n" for x in lines))
-    assert site_steps(tmp_path, "fed", 1) == 10
-    assert site_steps(tmp_path, "fed", 3) == pytest.approx(10 + 32 / 3 + 10)
+def _images(values, scenes=4):
+    return {"images": [{"scenario": "prism-simple", "scene": k % scenes, "target": k, "psnr": v, "ssim": v / 100}
+                       for k, v in enumerate(values)]}  # fmt: skip
+
+
+def test_the_psnr_gap_is_paired_image_by_image():
+    rng = np.random.default_rng(3)
+    base = rng.normal(20.0, 3.0, 48)  # images that differ far more than the two models do
+    close = psnr_gap(_images(base + 0.1 + rng.normal(0, 0.05, 48)), _images(base))
+    assert close["difference"] == pytest.approx(0.1, abs=0.03) and close["verdict"] == "equivalent"
+    worse = psnr_gap(_images(base - 1.5 + rng.normal(0, 0.05, 48)), _images(base))
+    assert worse["verdict"] == "worse" and worse["high90"] < 0
+    # unpaired, the images' own spread would swamp a 0.1 dB difference: the interval shows the pairing
+    assert close["high90"] - close["low90"] < 0.2 and close["images"] == 48 and close["scenes"] == 4
 
 
 @pytest.mark.slow
@@ -53,29 +55,27 @@ def test_tiny_convergence_study_end_to_end(tmp_path, ycb_root, capsys):
     args += ["--ycb-root", str(ycb_root)]
     assert fedgrasp(args) == 0
     result = json.loads((run / "convergence.json").read_text())
-    assert result["rounds"] == [1, 2]
+    assert result["budgets"] == [1, 2] and result["margins"] == MARGINS
     for name in BACKBONES:
-        points = result["points"][name]
-        assert [p["round"] for p in points] == [1, 2]
-        assert points[0]["site_steps"] < points[1]["site_steps"]  # steps accumulate over rounds
-        assert all(0 <= p["strict_success"] <= 1 and p["psnr"] > 0 and p["objects"] >= 1 for p in points)
-        probe = json.loads((run / "points" / f"{name}-r0002-probe.json").read_text())
-        assert probe["settings"]["scene_seed"] == 3000 and probe["episodes_file"]
+        points = [p for p in result["points"] if p["backbone"] == name]
+        assert [p["budget"] for p in points] == [1, 2]
+        assert points[0]["site_steps"] < points[1]["site_steps"]  # a longer budget trains longer
+        assert all(0 <= p["strict_success"] <= 1 and p["psnr"] > 0 and p["objects"] >= 4 for p in points)
+        probe = json.loads((run / "points" / f"{name}-s0-r0002-probe.json").read_text())
+        assert probe["settings"]["scene_seed"] == 3000 and len(probe["settings"]["scenes"]) == 4  # all four scenarios
     # each pool-fed site sees all four scenarios per round, as pool does; a fed site only its own
-    pool, pool_fed, fed = (result["points"][n][-1]["site_steps"] for n in BACKBONES)
-    assert pool_fed == pytest.approx(pool, rel=0.05) and fed < 0.5 * pool
-    # the two rounds' backbones differ (round 1's checkpoint is not the final one)
-    assert (run / "runs" / "pool" / "checkpoints").is_dir()
-    nvs = [json.loads((run / "points" / f"pool-r{r:04d}-nvs.json").read_text())["backbone"] for r in (1, 2)]
-    assert nvs[0] != nvs[1]
+    last = {p["backbone"]: p["site_steps"] for p in result["points"] if p["budget"] == 2}
+    assert last["pool-fed"] == pytest.approx(last["pool"], rel=0.05) and last["fed"] < 0.5 * last["pool"]
+    assert {(g["a"], g["b"]) for g in result["gaps"]} == {("fed", "pool"), ("pool-fed", "pool"), ("fed", "pool-fed")}
+    for g in result["gaps"]:
+        assert g["psnr"]["verdict"] in ("equivalent", "worse", "better", "undecided")
+    # the 2-round budget is a branch of its trunk with the drop; the 1-round one starts afresh
+    b2 = json.loads((run / "backbones" / "pool-s0-r0002.json").read_text())
+    assert b2["warmup_rounds"] == 2 and (b2["branched_at"] == 0) == (not list((run / "trunks").glob("pool-*")))
     report = (run / "report.md").read_text()
-    assert "## Results" in report and "convergence.png" in report and (run / "convergence.png").exists()
-    assert ("fed is within the interval of pool from round" in report) != (
-        "fed does not come within the interval of pool" in report
-    )
-    for name in BACKBONES:
-        for p in result["points"][name]:
-            assert f"| {name} | {p['round']} | {p['site_steps']:.0f} | {p['psnr']:.2f} |" in report
+    assert "## Gaps to pool" in report and "convergence.png" in report and (run / "convergence.png").exists()
+    for p in result["points"]:
+        assert f"| {p['backbone']} | {p['seed']} | {p['budget']} | {p['site_steps']:.0f} | {p['psnr']:.2f} |" in report
     capsys.readouterr()
     assert fedgrasp([*args, "--resume"]) == 0  # every stage done: same report
     assert (run / "report.md").read_text().split("## Wall time")[0] == report.split("## Wall time")[0]

@@ -248,3 +248,15 @@ def test_report_sizes_itself_from_its_own_disagreement(tmp_path):
 
 def paired_needed_floor(disagreement: float) -> int:
     return pairs_needed(0.10, disagreement)  # the design effect only raises it
+
+
+def test_a_handful_of_objects_that_all_agree_is_not_equivalence():
+    """Both models fail all 11 objects: the bootstrap is a point mass at 0, but 11 objects cannot show
+    that the models differ by less than 0.10; 300 that all agree can."""
+    few = episodes(np.zeros((11, 1, 1), dtype=bool))
+    (c,) = correct([compare("a", "b", match(few, few, "strict_success"), "strict_success", "x")])
+    assert c.difference == 0 and c.low90 == pytest.approx(-0.238, abs=0.01) and c.high90 == -c.low90
+    assert not c.equivalent and c.decision() == "undecided"
+    many = episodes(np.zeros((100, 1, 3), dtype=bool))
+    (m,) = correct([compare("a", "b", match(many, many, "strict_success"), "strict_success", "x")])
+    assert m.equivalent and m.high90 < 0.02

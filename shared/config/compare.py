@@ -18,10 +18,12 @@ class CompareConfig:
     diagnosis_episodes: int = 10  # prism-simple episodes per diagnostic planner (0: value diagnosis only)
     readout_curve: tuple[float, ...] = (0.25, 0.5)  # pool readout checkpoints diagnosed (fractions of its steps)
     backbone_curve: tuple[float, ...] = (0.5,)  # pool backbone checkpoints a readout is trained on and diagnosed
-    # `study convergence`: the rounds (= pool epochs) at which each backbone is measured, the last one
-    # its length (beyond the thesis, which reports only the end point), and its held-out probe scenes
+    # `study convergence`: the budgets (rounds = pool epochs) a user might train for, each a real run
+    # branched from a trunk (beyond the thesis, which reports only the end point); federation seeds
+    # (fed at every budget, pool and pool-fed at the first and last); held-out probe scenes
     convergence_rounds: tuple[int, ...] = (400, 800, 1600)
-    probe_scenes: int = 20  # prism-simple scenes of the evaluation stream at the probe's own seed
+    convergence_seeds: int = 2
+    probe_scenes: int = 20  # per scenario, of the evaluation stream at the probe's own seed
 
     def scenes(self, scenario: str) -> int:
         """Test scenes of `scenario` in a grasping table."""

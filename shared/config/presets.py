@@ -89,6 +89,7 @@ PRESETS: dict[str, Preset] = {
             diagnosis_episodes=1,
             readout_curve=(0.5,),
             convergence_rounds=(1, 2),
+            convergence_seeds=1,  # the suite's time: the second seed runs the same code at small
             probe_scenes=1,
         ),
     ),
@@ -125,7 +126,10 @@ PRESETS: dict[str, Preset] = {
             diagnosis_data_scenes=20,
             diagnosis_episodes=4,
             convergence_rounds=(10, 20, 40),
-            probe_scenes=20,
+            # 8 probe scenes per scenario (~80 objects per point): the convergence study's plan from the
+            # comparison's measured stage costs is then ~10.4 h of 2 cores (20 per scenario: 13.6 h; its
+            # plan.json), so its strict-success gaps are coarse and its PSNR gaps the primary curve
+            probe_scenes=8,
         ),
     ),
     "paper": Preset(

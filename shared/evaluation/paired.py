@@ -179,6 +179,14 @@ def rate_interval(pairs: Pairs, rng: np.random.Generator) -> tuple[float, float]
     return low, high
 
 
+def discordance_bounds(discordant: int, objects: int) -> tuple[float, float]:
+    """(-u, u): |rate(A) - rate(B)| is at most the fraction of objects on which they disagree, and u
+    is that fraction's exact upper bound at one-sided 95 % (Clopper-Pearson): the equivalence tests'
+    interval where the bootstrap has nothing to resample (0 of 11 discordant: +-0.24; 0 of 300: +-0.01)."""
+    ci = stats.binomtest(discordant, objects).proportion_ci(confidence_level=1 - 2 * ALPHA, method="exact")
+    return -float(ci.high), float(ci.high)
+
+
 def mcnemar_exact(a_only: int, b_only: int) -> float:
     """Two-sided exact McNemar p: the discordant objects as a Binomial(a_only + b_only, 1/2)."""
     total = a_only + b_only
@@ -192,6 +200,8 @@ def compare(a_label: str, b_label: str, pairs: Pairs, metric: str, scope: str, s
     low, high, se, low90, high90 = difference_intervals(pairs, np.random.default_rng(seed))
     a_only = int(np.sum(pairs.a & ~pairs.b))
     b_only = int(np.sum(~pairs.a & pairs.b))
+    if low90 == high90:  # a point mass (every scene the same difference): it would call 11 objects "equivalent"
+        low90, high90 = discordance_bounds(a_only + b_only, int(pairs.a.size))
     return Comparison(
         a_label,
         b_label,

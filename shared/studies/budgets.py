@@ -114,3 +114,36 @@ def branch_federated_run(trunk: Path, branch: Path, at_round: int, budget: int) 
     atomic_write_json(staging / "branched-from.json", {"trunk": str(trunk), "at_round": at_round})
     staging.rename(branch)
     return branch
+
+
+def extend_local_run(run: Path, epochs: int) -> None:
+    """Let a trunk (a local run without a drop, whose schedule does not depend on its length) go on
+    to `epochs`: its config's length becomes that many epochs and its end model is set aside, so
+    `train_run(..., epochs=epochs, resume=True)` continues from its newest checkpoint. A run already
+    that long, or longer, is left as it is."""
+    path = run / "config.json"
+    config = json.loads(path.read_text())
+    schedule = config.get("schedule") or {}
+    if schedule.get("decay_total", 0) is not None:
+        raise UserError(f"{run} is not a trunk (its schedule drops the rates), so it cannot be made longer")
+    total = epochs * int(config["steps_per_epoch"])
+    if total <= int(config["total_steps"]):
+        return
+    atomic_write_json(path, {**config, "total_steps": total})
+    for end in (run / "model.safetensors", run / "model.json"):
+        end.unlink(missing_ok=True)
+
+
+def extend_federated_run(run: Path, rounds: int) -> None:
+    """The same for a federated trunk (decay_rounds -1): federation.json's rounds become `rounds`,
+    so `server --resume` goes on from the trunk's last round."""
+    from shared.federation.settings import RunSettings
+
+    path = run / "federation.json"
+    settings = RunSettings.from_json(path.read_text())
+    if settings.decay_rounds != -1:
+        raise UserError(f"{run} is not a trunk (its schedule drops the rates), so it cannot be made longer")
+    if rounds <= settings.rounds:
+        return
+    atomic_write_text(path, dataclasses.replace(settings, rounds=rounds).to_json())
+    (run / "finished.json").unlink(missing_ok=True)

@@ -1,54 +1,73 @@
 """What federation costs over rounds (`fedgrasp study convergence`; beyond the thesis, which gives
-only the end point): pool, pool-fed and fed trained for the preset's last convergence round, and
-at each of its `convergence_rounds` the backbone of that round measured twice: novel-view PSNR /
-SSIM on the comparison's test views, and the strict success of a dGrasp readout trained on it
-(same demonstrations, steps and policy as the comparison) on a fixed held-out probe set.
+only end points): for each budget of R rounds in the preset's `convergence_rounds`, the backbone a
+user with that budget gets from pool, pool-fed and fed, measured twice: novel-view PSNR / SSIM per
+test image (the primary curve), and the strict success of a dGrasp readout trained on it exactly
+as the comparison trains one, probed with the comparison's policy on held-out scenes of all four
+scenarios (the probe's own seed stream, never test scenes), paired to pool object by object.
 
-The probe is prism-simple scenes of the evaluation stream at `PROBE_SCENE_SEED`, a seed no test
-table, diagnosis or tuning uses: it is for the curve, the comparison's test scenes are for the
-table. Every backbone is probed on the same scenes with the same planner seed, so fed and pool are
-compared object by object (`shared.evaluation.paired`) at each round.
+Budgets are real runs (`shared.studies.budgets`): one trunk per backbone and seed trains without
+the learning-rate drop, its warm-up that of the comparison's round count W; budget R branches
+from it at the last round before R's drop and runs the rest with the drop. The trunk is trained in
+segments, one per budget (to the branch round of each, in order), and each segment's result names
+the checkpoint its branch starts from, so the commit loop keeps it (a fresh clone can branch).
+With `--data-from` a comparison, the W-round budget of seed 0 *is* the comparison's model and
+readout (the same data, seeds and schedule): they are reused, not trained again.
 
-Rounds and epochs: one round is one local epoch at every site, so after r rounds pool (one site,
-all data) and each pool-fed site have made r epochs over all four scenarios and each fed site r
-epochs over its one scenario (a quarter of the steps). The report plots both axes: rounds and
-each site's training steps.
+Seeds: fed at every budget with `convergence_seeds` federation seeds (0, 1, ...), pool-fed and pool
+with seed 0 at every budget and the others at the first and last budget (the seed spread where
+the curve starts and ends). Margins are stated before any run (`MARGINS`): each budget's
+difference to pool is *equivalent* when its 90 % interval lies inside the margin, *worse* when it
+excludes 0 on the bad side, else *undecided* (`convergence_report.verdict`).
 
 Run directory:
-    data/       sites/, test-*.mcap, grasp-prism-simple.mcap (or those of `--data-from`'s comparison)
-    runs/       pool/ (train-nerf, a checkpoint every epoch), pool-fed/ and fed/ (server run dirs)
-    backbones/  NAME.json (the last round's checkpoint)
-    points/     NAME-rRRRR-nvs.json, NAME-rRRRR/ (the readout), NAME-rRRRR-probe.json (+ episodes)
-    convergence.json, convergence.png, report.md, timings.json
+    data/       manifest.json (a comparison's data, or rendered here as the comparison would)
+    runs/       NAME-sS/trunk (a run without a drop), NAME-sS/bRRRR (the budget's branch)
+    trunks/     NAME-sS-rKKKK.json (a trunk segment: the checkpoint at round KKKK)
+    backbones/  NAME-sS-rRRRR.json;  points/ TAG-nvs.json, TAG/ (readout), TAG-probe.json
+    convergence.json, convergence.png, report.md, timings.json, commits.json
 """
 
 from __future__ import annotations
 
-import functools
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import ClassVar
+from typing import Any, ClassVar
 
 from shared.base.errors import UserError
 from shared.base.files import atomic_write_json
 from shared.config.scenario_names import SCENARIOS
 from shared.evaluation import seed_streams
+from shared.nerf.schedule import EpochSchedule
 from shared.studies.reference import BACKBONES
-from shared.studies.stages import (
-    DEMO_SEED,
-    Setup,
-    evaluate_nvs,
-    render_demonstrations,
-    render_test_sets,
-    train_grasp_model,
-    train_local_backbone,
-)
+from shared.studies.repository_run import check_data, prepare
+from shared.studies.stages import DEMO_SEED, Setup, render_demonstrations, render_test_sets, train_grasp_model
 from shared.studies.study import Study, open_study
 
 PROBE_SCENE_SEED = seed_streams.PROBE  # the probe's scenes: a stream of their own (seed_streams)
-PROBE_SCENARIO = "prism-simple"
 MARKER = "convergence-study.json"
+MARGINS = {"psnr": 0.5, "strict_success": 0.10}  # equivalence margins, fixed before any run
+
+
+@dataclass(frozen=True)
+class Point:
+    backbone: str
+    seed: int
+    budget: int
+
+    @property
+    def tag(self) -> str:
+        return f"{self.backbone}-s{self.seed}-r{self.budget:04d}"
+
+
+def plan(budgets: tuple[int, ...], seeds: int) -> list[Point]:
+    """Every (backbone, seed, budget) the study measures, in the order it trains them."""
+    out = []
+    for name in BACKBONES:
+        for seed in range(seeds):
+            every = name == "fed" or seed == 0
+            out += [Point(name, seed, r) for r in budgets if every or r in (budgets[0], budgets[-1])]
+    return out
 
 
 @dataclass(kw_only=True)
@@ -56,37 +75,71 @@ class Convergence(Study):
     label: ClassVar[str] = "convergence"
     setup: Setup
     views: int = 1
-    policy: str = "mvnerf-dgrasp-1v"
+    policy: str
+    comparison: Path | None = None  # the comparison whose data and W-round models this reuses
 
     @property
-    def rounds(self) -> tuple[int, ...]:
+    def budgets(self) -> tuple[int, ...]:
         return tuple(sorted(set(self.setup.preset.compare.convergence_rounds)))
+
+    @property
+    def reference(self) -> int:
+        """W: the comparison's round count, whose warm-up every trunk and branch has."""
+        return self.setup.preset.compare.rounds
 
 
 def run_convergence(run_dir: Path, setup: Setup, resume: bool, data_from: Path | None = None, views: int = 1) -> Path:
     """The study's stages in order (each skipped when its result exists); returns report.md."""
-    from shared.config.policy import tuned_policy_name
     from shared.studies.convergence_report import summarise, write_report
 
-    rounds = setup.preset.compare.convergence_rounds
-    if not rounds or min(rounds) < 1:
+    cc = setup.preset.compare
+    if not cc.convergence_rounds or min(cc.convergence_rounds) < 1:
         raise UserError(f"the {setup.preset.name} preset has no convergence rounds")
-    policy = tuned_policy_name("dgrasp", views)
+    policy = comparison_policy(data_from, views)
     settings = {
         **setup.settings(),
         "views": views,
         "policy": policy,
         "data_from": str(data_from) if data_from else None,
     }
+    settings |= {"budgets": sorted(set(cc.convergence_rounds)), "seeds": cc.convergence_seeds, "margins": MARGINS}
     open_study(run_dir, MARKER, settings, resume)
-    c = Convergence(run_dir, setup=setup, views=views, policy=policy)
+    prepare(run_dir)  # a run directory cloned elsewhere (kept in the repository) is relocated first
+    c = Convergence(run_dir, setup=setup, views=views, policy=policy, comparison=data_from)
     manifest = c.stage("data", c.path("data", "manifest.json"), lambda: data(c, data_from))
-    for name in BACKBONES:
-        c.stage(f"{name}: backbone", c.path("backbones", f"{name}.json"), functools.partial(train, c, name, manifest))
-        for r in c.rounds:
-            point_stages(c, name, r, manifest)
-    c.stage("summary", c.path("convergence.json"), lambda: summarise(c.run_dir, c.rounds))
+    checked_data(c, manifest)
+    planned = planned_seconds(c, plan(c.budgets, cc.convergence_seeds), manifest)
+    if planned is not None:
+        atomic_write_json(c.path("plan.json"), planned)
+        print(f"convergence: about {planned['total_s'] / 3600:.1f} h of machine time planned ({planned['basis']})")
+    for p in plan(c.budgets, cc.convergence_seeds):
+        point_stages(c, p, manifest)
+    c.stage("summary", c.path("convergence.json"), lambda: summarise(c.run_dir, plan(c.budgets, cc.convergence_seeds)))
     return write_report(c.run_dir, setup.preset, views, policy)
+
+
+def comparison_policy(data_from: Path | None, views: int) -> str:
+    """The comparison's policy (its compare.json), or the one a comparison would use by default."""
+    from shared.config.policy import tuned_policy_name
+
+    marker = Path(data_from) / "compare.json" if data_from is not None else None
+    if marker is not None and marker.is_file():
+        return str(json.loads(marker.read_text())["policy"])
+    return tuned_policy_name("dgrasp", views)
+
+
+def checked_data(c: Convergence, manifest: dict) -> None:
+    """The datasets, which git does not keep, rendered again where missing and checked against the
+    recorded scene hashes: the comparison's (by the comparison's own code) or this study's."""
+    if c.comparison is None:
+        check_data(c.run_dir, manifest, lambda: data(c, None))
+        return
+    from shared.studies.comparison.compare import Comparison, render_data
+
+    comparison = Path(c.comparison)
+    prepare(comparison)
+    theirs = Comparison(comparison, setup=c.setup, views=c.views, policy=c.policy)
+    check_data(comparison, json.loads((comparison / "data" / "manifest.json").read_text()), lambda: render_data(theirs))
 
 
 def data(c: Convergence, data_from: Path | None) -> dict:
@@ -97,8 +150,14 @@ def data(c: Convergence, data_from: Path | None) -> dict:
         marker = Path(data_from) / "compare.json"
         if not path.exists() or not marker.exists():
             raise UserError(f"--data-from {data_from}: not a comparison's run directory (no data/manifest.json)")
-        if json.loads(marker.read_text()).get("preset") != c.setup.preset.name:
+        theirs = json.loads(marker.read_text())
+        if theirs.get("preset") != c.setup.preset.name:
             raise UserError(f"--data-from {data_from}: that comparison ran another preset than {c.setup.preset.name}")
+        ours = c.setup.settings()["vit_weights"]
+        if theirs.get("vit_weights") != ours:  # its models are reused: they must have started alike
+            raise UserError(
+                f"--data-from {data_from}: that comparison's ViT weights ({theirs.get('vit_weights')}) are not these ({ours})"
+            )
         got = json.loads(path.read_text())
         manifest = {k: got[k] for k in ("sites", "test", "grasp")}
     else:
@@ -113,79 +172,68 @@ def data(c: Convergence, data_from: Path | None) -> dict:
     return manifest
 
 
-def train(c: Convergence, name: str, manifest: dict) -> dict:
-    """A backbone to the last round: pool locally with a checkpoint every epoch, the others federated
-    (every round's weights are kept by the server)."""
-    last = c.rounds[-1]
-    if name == "pool":
-        sites = [Path(manifest["sites"][s]) for s in SCENARIOS]
-        return train_local_backbone(
-            c.setup,
-            sites,
-            c.views,
-            c.path("runs", "pool"),
-            c.path("backbones", "pool.json"),
-            "pool",
-            last,
-            epoch_checkpoints=True,
-        )
-    from shared.studies.comparison.compare import FEDERATIONS
-    from shared.studies.comparison.federation_processes import run_federation
+def point_stages(c: Convergence, p: Point, manifest: dict) -> None:
+    """The budget's backbone (reused, or branched from its trunk), its novel views, readout and probe."""
+    from shared.studies.convergence_budgets import budget_backbone, reused, trunk_stage
 
-    sites_dir = Path(next(iter(manifest["sites"].values()))).parent
-    c.path("runs").mkdir(parents=True, exist_ok=True)
-    final = run_federation(
-        c.setup,
-        name,
-        FEDERATIONS[name],
-        c.views,
-        sites_dir,
-        c.path("runs", name),
-        c.path("runs", f"{name}.log"),
-        rounds=last,
+    tag, reuse = p.tag, reused(c, p)
+    done = c.path("backbones", f"{tag}.json").exists()
+    at = 0 if reuse is not None or done else trunk_stage(c, p, manifest)
+    backbone = c.stage(
+        f"{tag}: backbone", c.path("backbones", f"{tag}.json"), lambda: budget_backbone(c, p, manifest, reuse, at)
     )
-    out = {"checkpoint": str(final), "kind": name, "views": c.views, "sites": len(FEDERATIONS[name]), "rounds": last}
-    atomic_write_json(c.path("backbones", f"{name}.json"), out)
-    return out
-
-
-def checkpoint_at(run_dir: Path, name: str, r: int, last: int) -> Path:
-    """The backbone of `name` after round (pool: epoch) `r`."""
-    if name == "pool":
-        run = run_dir / "runs" / "pool"
-        if r == last:
-            return run / "model.safetensors"
-        per_epoch = int(json.loads((run / "config.json").read_text())["steps_per_epoch"])
-        path = run / "checkpoints" / f"step-{r * per_epoch:07d}.safetensors"
-    else:
-        path = run_dir / "runs" / name / "rounds" / f"round-{r:04d}.safetensors"
-    if not path.exists():
-        raise UserError(f"{name} has no checkpoint of round {r} ({path})")
-    return path
-
-
-def point_stages(c: Convergence, name: str, r: int, manifest: dict) -> None:
-    """Novel views, a readout and the probe of one backbone at round `r`."""
-    tag = f"{name}-r{r:04d}"
-    backbone = {"checkpoint": str(checkpoint_at(c.run_dir, name, r, c.rounds[-1]))}
     c.stage(
-        f"{name} round {r}: novel views",
+        f"{tag}: novel views",
         c.path("points", f"{tag}-nvs.json"),
-        lambda: evaluate_nvs(
-            backbone, manifest["test"], c.views, c.path("points", f"{tag}-nvs.json"), c.path("points", f"{tag}-renders")
-        ),
+        lambda: evaluate_nvs_images(backbone, manifest["test"], c.views, c.path("points", f"{tag}-nvs.json")),
     )
     model = c.stage(
-        f"{name} round {r}: grasp training",
+        f"{tag}: grasp training",
         c.path("points", tag, "model.safetensors"),
-        lambda: train_grasp_model(c.setup, Path(manifest["grasp"]), "dgrasp", c.views, backbone, c.path("points", tag)),
+        lambda: (
+            reuse["readout"]
+            if reuse
+            else train_grasp_model(c.setup, Path(manifest["grasp"]), "dgrasp", c.views, backbone, c.path("points", tag))
+        ),
     )
     out = c.path("points", f"{tag}-probe.json")
-    c.stage(f"{name} round {r}: probe", out, lambda: evaluate_probe(c.setup, model, c.policy, out))
+    c.stage(f"{tag}: probe", out, lambda: evaluate_probe(c.setup, Path(model), c.policy, out))
+
+
+def evaluate_nvs_images(backbone: dict, tests: dict[str, str], views: int, out: Path) -> dict:
+    """PSNR and SSIM of every test image (the paired differences need them image by image) and their
+    means (LPIPS is left out: its weights cannot be had everywhere, and the curve's margins are in PSNR)."""
+    import numpy as np
+    import torch
+
+    from shared.nerf.build import default_device
+    from shared.nerf.checkpoints import load_backbone
+    from shared.nerf.evaluate import evaluate_dataset
+
+    device = default_device()
+    model, _ = load_backbone(Path(backbone["checkpoint"]), device)
+    images: list[dict[str, Any]] = []
+    with torch.no_grad():
+        for s in SCENARIOS:
+            for score in evaluate_dataset(model, Path(tests[s]), views, device, None, None):
+                images.append(
+                    {
+                        "scenario": s,
+                        "scene": score.scene,
+                        "target": score.target,
+                        "psnr": score.psnr,
+                        "ssim": score.ssim,
+                    }
+                )
+    mean = {m: float(np.mean([i[m] for i in images])) for m in ("psnr", "ssim")}
+    result = {"backbone": backbone["checkpoint"], "views": views, "mean": mean, "images": images}
+    atomic_write_json(out, result)
+    return result
 
 
 def evaluate_probe(setup: Setup, grasp_model: Path, policy: str, out: Path) -> dict:
-    """Strict success on the probe scenes (one repeat: new scenes tell more than repeats of the same)."""
+    """Strict success on the probe scenes of all four scenarios (one repeat: new scenes tell more than
+    repeats of the same), journalled episode by episode."""
     from shared.config.policy import load_policy_config
     from shared.evaluation.episode import evaluate_scenarios
     from shared.evaluation.journal import EpisodeJournal
@@ -198,11 +246,12 @@ def evaluate_probe(setup: Setup, grasp_model: Path, policy: str, out: Path) -> d
     p = setup.preset
     model, _ = load_grasp_model(grasp_model, default_device())
     cfg = load_policy_config(policy, p.policy)
+    scenes = {s: p.compare.probe_scenes for s in SCENARIOS}
     settings = {
         "grasp_model": str(grasp_model),
         "policy_name": policy,
         "policy": cfg.to_dict(),
-        "scenes": {PROBE_SCENARIO: p.compare.probe_scenes},
+        "scenes": scenes,
         "scene_seed": PROBE_SCENE_SEED,
         "repeats": 1,
         "width": p.render.width,
@@ -210,8 +259,8 @@ def evaluate_probe(setup: Setup, grasp_model: Path, policy: str, out: Path) -> d
     }
     journal = EpisodeJournal(out.with_name(out.name + ".episodes.jsonl"), settings)
     result = evaluate_scenarios(
-        [PROBE_SCENARIO],
-        p.compare.probe_scenes,
+        list(SCENARIOS),
+        scenes,
         1,
         model_planner_factory(model, cfg),
         0,
@@ -220,9 +269,44 @@ def evaluate_probe(setup: Setup, grasp_model: Path, policy: str, out: Path) -> d
         ycb_root=setup.ycb_root,
         scene_seed=PROBE_SCENE_SEED,
         journal=journal,
-        workers=resolve_workers(setup.workers, p.compare.probe_scenes - len(journal)),
+        workers=resolve_workers(setup.workers, sum(scenes.values()) - len(journal)),
     )
     result["settings"] = settings
     save_evaluation(out, result)
     journal.remove()
     return result
+
+
+def trunk_schedule(c: Convergence) -> EpochSchedule:
+    return EpochSchedule(c.reference, None)
+
+
+def planned_seconds(c: Convergence, points: list[Point], manifest: dict) -> dict | None:
+    """The study's machine time, stated before it runs, from the comparison's measured stage costs
+    (its `timings.json`: seconds per round of each backbone, per readout, per novel-view evaluation,
+    per probe episode); None without a comparison to measure from."""
+    from shared.evaluation.outcomes import load_episodes
+    from shared.studies.convergence_budgets import branch_point
+
+    if c.comparison is None or not (Path(c.comparison) / "timings.json").is_file():
+        return None
+    t = json.loads((Path(c.comparison) / "timings.json").read_text())
+    eval_file = Path(c.comparison) / "grasp" / "pool-eval.json"
+    if "pool: grasp evaluation" not in t or not eval_file.is_file():
+        return None
+    per_round = {n: t[f"{n}: backbone"] / c.reference for n in BACKBONES}
+    per_episode = t["pool: grasp evaluation"] / max(1, len(load_episodes(eval_file)))
+    nvs = min(v for k, v in t.items() if k.endswith(": novel views"))
+    trunk: dict[tuple[str, int], int] = {}
+    rounds = readouts = 0.0
+    for p in points:
+        if p.seed == 0 and p.budget == c.reference:  # the comparison's own model (`convergence_budgets.reused`)
+            continue
+        at = branch_point(c, p, manifest)
+        trunk[(p.backbone, p.seed)] = max(trunk.get((p.backbone, p.seed), 0), at)
+        rounds += (p.budget - at) * per_round[p.backbone]
+        readouts += t["pool: grasp training"]
+    rounds += sum(k * per_round[name] for (name, _), k in trunk.items())
+    probes = len(points) * len(SCENARIOS) * c.setup.preset.compare.probe_scenes * per_episode
+    parts = {"backbones_s": rounds, "readouts_s": readouts, "novel_views_s": len(points) * nvs, "probes_s": probes}
+    return {**parts, "total_s": sum(parts.values()), "basis": f"stage costs of {c.comparison}/timings.json"}

@@ -15,6 +15,7 @@ from pathlib import Path
 from shared.base.files import atomic_write_json
 from shared.config.presets import Preset
 from shared.config.scenario_names import SCENARIOS
+from shared.nerf.schedule import EpochSchedule
 
 TEST_SEED, DEMO_SEED = 1, 2  # training data uses seed 0; test scenes and demonstrations are other scenes
 
@@ -73,10 +74,13 @@ def train_local_backbone(
     kind: str,
     epochs: int | None = None,
     epoch_checkpoints: bool = False,
+    seed: int = 0,
+    schedule: EpochSchedule | None = None,
 ) -> dict:
     """An mVNeRF backbone trained on one machine, for `epochs` passes over `data` (the comparison's
     pool: as many as the federations have rounds, the thesis matches global epochs) or else for the
-    preset's steps (`train-nerf`'s default; thesis 3.3.1: 500k steps); its description goes to `out`."""
+    preset's steps (`train-nerf`'s default; thesis 3.3.1: 500k steps); its description goes to `out`.
+    `seed` and `schedule` as `train_run`'s (a budget's trunk or branch: `shared.studies.budgets`)."""
     from shared.nerf.backbone_run import train_run
 
     run.mkdir(parents=True, exist_ok=True)
@@ -89,9 +93,11 @@ def train_local_backbone(
         resume=(run / "config.json").exists(),
         vit_weights=setup.vit_weights,
         epoch_checkpoints=epoch_checkpoints,
+        seed=seed,
+        schedule=schedule,
     )
     length = {"epochs": epochs} if epochs is not None else {"steps": setup.preset.nerf_train.steps}
-    result = {"checkpoint": str(final), "kind": kind, "views": views, "sites": 1, **length}
+    result = {"checkpoint": str(final), "kind": kind, "views": views, "sites": 1, "seed": seed, **length}
     atomic_write_json(out, result)
     return result
 

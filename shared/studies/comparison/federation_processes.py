@@ -25,9 +25,13 @@ def run_federation(
     run_dir: Path,
     log_path: Path,
     rounds: int | None = None,
+    seed: int = 0,
+    schedule: tuple[int, int] = (0, 0),
 ) -> Path:
     """Run (or resume) the federation for `rounds` (default: the preset's comparison rounds);
-    returns the final round's checkpoint (every round's is kept in `run_dir/rounds`).
+    returns the final round's checkpoint (every round's is kept in `run_dir/rounds`). `seed`: the
+    federation's (initial weights, the sites' draws); `schedule`: its (warmup_rounds, decay_rounds)
+    (`shared.federation.file.Federation`; (0, 0): the plain schedule of `rounds`).
     Site k is started with `--site-index k`, so its sampling seed is fixed by the federation, not
     by the order in which the sites happen to connect."""
     bindir = Path(sys.executable).parent
@@ -36,12 +40,16 @@ def run_federation(
     final = run_dir / "rounds" / f"round-{rounds:04d}.safetensors"
     if final.exists() and final.with_suffix(".json").exists():
         return final
+    warmup, decay = schedule
     fed = save_federation(
-        Federation(name, setup.preset.name, rounds, len(sites), len(sites), cc.round_timeout, 0, tuple(sites)),
-        run_dir.parent / f"{name}.toml",
-    )
+        Federation(
+            name, setup.preset.name, rounds, len(sites), len(sites), cc.round_timeout, 0, tuple(sites),
+            warmup_rounds=warmup, decay_rounds=decay,
+        ),
+        run_dir.parent / f"{run_dir.name}.toml",
+    )  # fmt: skip
     port = spare_loopback_port()
-    server_cmd = server_command(bindir, run_dir, fed, port, views, setup.vit_weights)
+    server_cmd = server_command(bindir, run_dir, fed, port, views, setup.vit_weights, seed)
     extra = ["--ycb-root", setup.ycb_root] if setup.ycb_root else []
     extra += ["--allow-preset", setup.preset.name, "--allow-views", str(views)]  # what this study asks of its sites
     with open(log_path, "ab") as log:
@@ -62,15 +70,17 @@ def run_federation(
 
 
 def server_command(
-    bindir: Path, run_dir: Path, fed: Path, port: int, views: int, vit_weights: Path | None
+    bindir: Path, run_dir: Path, fed: Path, port: int, views: int, vit_weights: Path | None, seed: int = 0
 ) -> list[str]:
-    """`server` for this federation: a new run, or `--resume` of the one `run_dir` holds. A run
-    directory `server` has started holds federation.json, even when it was stopped before its first
-    round ended; `server --resume` then starts from fresh weights (server/resume.py)."""
+    """`server` for this federation: a new run, or `--resume` of the one `run_dir` holds (with its
+    own settings, seed included). A run directory `server` has started holds federation.json, even
+    when it was stopped before its first round ended; `server --resume` then starts from fresh
+    weights (server/resume.py)."""
     if (run_dir / "federation.json").is_file():
         return [str(bindir / "server"), "--port", str(port), "--resume", str(run_dir)]
     cmd = [str(bindir / "server"), "--port", str(port), "--federation", str(fed), "--run-dir", str(run_dir)]
-    return cmd + ["--views", str(views)] + (["--vit-weights", str(vit_weights)] if vit_weights else [])
+    cmd += ["--views", str(views), "--seed", str(seed)]
+    return cmd + (["--vit-weights", str(vit_weights)] if vit_weights else [])
 
 
 def _client_command(bindir: Path, site: str, index: int, port: int, data_dir: Path, extra: list[str]) -> list[str]:
