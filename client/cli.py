@@ -55,7 +55,8 @@ def build_parser() -> ArgumentParser:
         choices=ISOLATE_CHOICES,
         default="auto",
         help="run the SuperNode in a private network that no other user of this machine can reach, its one "
-        "way out to --superlink (auto: where the system allows it, else warn; default: auto)",
+        "way out to --superlink (auto, yes: refuse where the system cannot make one; no: the host's loopback; "
+        "default: auto)",
     )
     p.add_argument(
         "--tls-ca",

@@ -8,16 +8,16 @@ through a Unix socket in a 0700 folder to a relay outside, which opens it to the
 and to nothing else. TLS stays end to end: a `CONNECT` tunnel carries it, and the SuperNode checks
 the server's certificate against the name it dials as before.
 
-As on the server, `--isolate auto` warns and runs without where the system has no user
-namespaces, `yes` refuses, `no` does not try. A site that must itself go through a proxy of its
-own to reach the server runs with `--isolate no`.
+As on the server, where the system has no user namespaces `--isolate auto` (the default) and
+`yes` refuse in one line: on the host's loopback the Runtime API would be open to every user of
+the machine, so running there is a choice made on purpose, `--isolate no` (which does not try). A
+site that must itself go through a proxy of its own to reach the server runs with `--isolate no`.
 """
 
 from __future__ import annotations
 
 import shutil
 import subprocess
-import sys
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -72,13 +72,11 @@ def open_private_node(superlink: str, isolate: str) -> PrivateNode | None:
         )
         return PrivateNode(inside, outside, folder)
     except Unavailable as e:
-        if isolate == "yes":
-            raise UserError(f"--isolate yes: this system gives no private network ({e.strerror})") from None
-        print(
-            f"client: WARNING: no private network here ({e.strerror}): this SuperNode's Runtime API listens "
-            "on a loopback port where every user of this machine can reach it (see --isolate)",
-            file=sys.stderr,
-        )
+        raise UserError(
+            f"--isolate {isolate}: this system gives no private network ({e.strerror}), and on the host's "
+            "loopback this SuperNode's Runtime API is open to every user of this machine; give --isolate no "
+            "to run there anyway (e.g. in a container, whose own network keeps the host's users out)"
+        ) from None
     except OSError as e:
         raise UserError(f"the SuperNode's private network did not start: {e.strerror or e}") from None
     finally:

@@ -159,3 +159,22 @@ def test_the_superlinks_socket_admits_the_proxys_workers_only(tmp_path):
     finally:
         server.terminate()
         assert server.wait(timeout=30) == 143
+
+
+@pytest.mark.timeout(180)
+@pytest.mark.parametrize("isolate", ["auto", "yes"])
+def test_a_site_without_a_private_network_refuses_in_one_line(tmp_path, isolate):
+    """The site's SuperNode's Runtime API on the host's loopback would be open to every user too."""
+    argv = [str(BIN / "client"), "--scenario", "prism-simple", "--superlink", f"127.0.0.1:{spare_loopback_port()}"]
+    argv += ["--data-dir", str(tmp_path / "data"), "--isolate", isolate]
+    site = without_namespaces(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        _, err = site.communicate(timeout=120)
+    finally:
+        if site.poll() is None:  # the old fallback warned and went on to wait for the server
+            site.kill()
+            site.wait()
+    text = err.decode().strip()
+    assert site.returncode == 2, text
+    assert text.count("\n") == 0 and f"--isolate {isolate}: this system gives no private network" in text
+    assert "give --isolate no" in text and "Traceback" not in text
