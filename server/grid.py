@@ -134,7 +134,9 @@ def _pull(grid: Any, client: Any, run_id: int, message_ids: list[str], max_objec
         else:
             fetch = make_pull_object_fn_protobuf(pull_object_protobuf=client.PullObject, node=grid.node, run_id=run_id)
             try:
-                contents = pull_objects(object_ids=ids, pull_object_fn=fetch)
+                # a reply's message is visible before its objects have all arrived: ask again after 0.1 s, at
+                # most 0.5 s apart, as the sites do (client/pinned_flower.py), not after Flower's 1 s, doubling
+                contents = pull_objects(object_ids=ids, pull_object_fn=fetch, initial_backoff=0.1, backoff_cap=0.5)
             except ObjectPullError as e:
                 reason = f"the reply's objects are unavailable: {e}"
         client.ConfirmMessageReceived(
