@@ -32,7 +32,8 @@ lint: install
 test: install
 	$(PY) -m pytest -q
 
-# The edit loop's tier: everything but the tests marked slow (78 s on 2 idle cores)
+# The edit loop's tier: everything but the tests marked slow (78 s on 2 idle cores before every bench got its
+# smoke run here, which added about 90 s on busy cores: tests/test_bench_smoke.py)
 test-fast: install
 	$(PY) -m pytest -q -m "not slow"
 
@@ -72,7 +73,7 @@ bench: install
 # Every bench once at tiny (tests/test_bench_smoke.py, no timing asserted): make test-fast runs them all but the
 # federation bench's, marked slow (its SuperLink, SuperNodes and ClientApp processes take minutes even at tiny)
 bench-smoke: install
-	$(PY) -m pytest -q tests/test_bench_smoke.py
+	FEDGRASP_BENCH_SMOKE_ALL=1 $(PY) -m pytest -q tests/test_bench_smoke.py
 
 # One backbone, readout and policy step of the paper preset on CUDA, measured (a few minutes on a GPU):
 # seconds, peak memory, FLOPs per step, and whether each moved its weights (README "Scale").

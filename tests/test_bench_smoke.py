@@ -35,8 +35,12 @@ CHECKS = {
 # A federation's processes (SuperLink, two SuperNodes, a ClientApp process per site and round, the sites' data
 # and train-nerf runs) take ~70 s for one tiny round (twice: the sites as before their warm start and now) and
 # ~2.5 min more for the secure-aggregation pair (2 rounds each) on a busy 2-core machine: with the slow tests
-# (`make bench-smoke`), not in `make test-fast`
+# (`make bench-smoke`), not in `make test-fast`; and not in `make test` either (FEDGRASP_BENCH_SMOKE_ALL=1
+# asks for it), where its 2 minutes would take the suite past its 30 minutes on 2 cores while the federation's
+# own end-to-end tests (tests/test_federation_e2e.py, tests/test_warm_clientapp.py) run the same processes
 SLOW = {"bench_federation.py"}
+ALL = os.environ.get("FEDGRASP_BENCH_SMOKE_ALL") == "1"
+SKIPPED_HERE = pytest.mark.skipif(not ALL, reason="make bench-smoke runs it (FEDGRASP_BENCH_SMOKE_ALL=1)")
 NOT_A_NUMBER = re.compile(r"\b(nan|inf)\b", re.IGNORECASE)
 
 
@@ -58,7 +62,9 @@ def test_every_bench_has_a_smoke_check():
     assert sorted(p.name for p in BENCH.glob("bench_*.py")) == sorted(CHECKS)
 
 
-@pytest.mark.parametrize("name", [pytest.param(n, marks=[pytest.mark.slow] * (n in SLOW)) for n in CHECKS])
+@pytest.mark.parametrize(
+    "name", [pytest.param(n, marks=[pytest.mark.slow, SKIPPED_HERE] * (n in SLOW)) for n in CHECKS]
+)
 def test_bench_runs_at_tiny(name, tmp_path):
     # one torch thread unless told otherwise: tiny's shapes gain little from more, and beside other work
     # the benches' probe may still pick all cores and then wait on a descheduled thread every op

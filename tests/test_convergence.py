@@ -4,6 +4,7 @@ known values, the steps axis, and the study end to end at tiny."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -55,11 +56,10 @@ def test_tiny_convergence_study_end_to_end(tmp_path, ycb_root, capsys):
     args += ["--ycb-root", str(ycb_root)]
     assert fedgrasp(args) == 0
     result = json.loads((run / "convergence.json").read_text())
-    assert result["budgets"] == [1, 2] and result["margins"] == MARGINS
+    assert result["budgets"] == [2] and result["margins"] == MARGINS
     for name in BACKBONES:
         points = [p for p in result["points"] if p["backbone"] == name]
-        assert [p["budget"] for p in points] == [1, 2]
-        assert points[0]["site_steps"] < points[1]["site_steps"]  # a longer budget trains longer
+        assert [(p["budget"], p["seed"]) for p in points] == [(2, 0)]
         assert all(0 <= p["strict_success"] <= 1 and p["psnr"] > 0 and p["objects"] >= 4 for p in points)
         probe = json.loads((run / "points" / f"{name}-s0-r0002-probe.json").read_text())
         assert probe["settings"]["scene_seed"] == 3000 and len(probe["settings"]["scenes"]) == 4  # all four scenarios
@@ -69,9 +69,10 @@ def test_tiny_convergence_study_end_to_end(tmp_path, ycb_root, capsys):
     assert {(g["a"], g["b"]) for g in result["gaps"]} == {("fed", "pool"), ("pool-fed", "pool"), ("fed", "pool-fed")}
     for g in result["gaps"]:
         assert g["psnr"]["verdict"] in ("equivalent", "worse", "better", "undecided")
-    # the 2-round budget is a branch of its trunk with the drop; the 1-round one starts afresh
+    # the 2-round budget is a branch of its trunk (trained to the branch round, which its result names)
     b2 = json.loads((run / "backbones" / "pool-s0-r0002.json").read_text())
-    assert b2["warmup_rounds"] == 2 and (b2["branched_at"] == 0) == (not list((run / "trunks").glob("pool-*")))
+    trunk = json.loads((run / "trunks" / f"pool-s0-r{b2['branched_at']:04d}.json").read_text())
+    assert b2["warmup_rounds"] == 2 and 0 < b2["branched_at"] <= 2 and Path(trunk["checkpoint"]).exists()
     report = (run / "report.md").read_text()
     assert "## Gaps to pool" in report and "convergence.png" in report and (run / "convergence.png").exists()
     for p in result["points"]:

@@ -88,8 +88,10 @@ PRESETS: dict[str, Preset] = {
             diagnosis_data_scenes=2,
             diagnosis_episodes=1,
             readout_curve=(0.5,),
-            convergence_rounds=(1, 2),
-            convergence_seeds=1,  # the suite's time: the second seed runs the same code at small
+            # one budget and one seed: the suite's time (its end-to-end test ran 293 s with budgets 1 and 2);
+            # the 2-round budget still branches from its trunk, and the other points run the same code at small
+            convergence_rounds=(2,),
+            convergence_seeds=1,
             probe_scenes=1,
         ),
     ),
