@@ -90,3 +90,20 @@ def test_data_from_is_the_convergence_studys_option_only(tmp_path, ycb_root, cap
         + ["--vit-weights", "none", "--ycb-root", str(ycb_root)]
     )
     assert code != 0 and "not a comparison's run directory" in capsys.readouterr().err
+
+
+def test_the_study_goes_on_to_the_extension_budget_only_where_fed_is_not_yet_equivalent():
+    from shared.studies.convergence import extended, extension_of
+
+    def gaps(verdict):
+        return [{"a": "fed", "b": "pool", "budget": 40, "psnr": {"verdict": verdict}},
+                {"a": "pool-fed", "b": "pool", "budget": 40, "psnr": {"verdict": "worse"}}]  # fmt: skip
+
+    assert extension_of(gaps("worse"), 40, 80)["budget"] == 80
+    assert extension_of(gaps("undecided"), 40, 80)["budget"] == 80
+    assert extension_of(gaps("equivalent"), 40, 80)["budget"] is None  # pool-fed's verdict does not decide
+    assert extension_of(gaps("worse"), 40, None)["budget"] is None  # a preset without one
+    assert extended({"budget": 80}, 2) == [Point("pool", 0, 80), Point("pool-fed", 0, 80)] + [
+        Point("fed", s, 80) for s in (0, 1)
+    ]
+    assert extended({"budget": None}, 2) == []

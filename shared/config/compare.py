@@ -23,6 +23,7 @@ class CompareConfig:
     # (fed at every budget, pool and pool-fed at the first and last); held-out probe scenes
     convergence_rounds: tuple[int, ...] = (400, 800, 1600)
     convergence_seeds: int = 2
+    convergence_extension: int | None = None  # a longer budget, run where fed is not equivalent at the last
     probe_scenes: int = 20  # per scenario, of the evaluation stream at the probe's own seed
 
     def scenes(self, scenario: str) -> int:

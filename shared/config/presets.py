@@ -128,6 +128,7 @@ PRESETS: dict[str, Preset] = {
             diagnosis_data_scenes=20,
             diagnosis_episodes=4,
             convergence_rounds=(10, 20, 40),
+            convergence_extension=80,  # where fed's PSNR is not equivalent to pool's at 40: ~4.9 h more (plan.json)
             # 8 probe scenes per scenario (~80 objects per point): the convergence study's plan from the
             # comparison's measured stage costs is then ~10.4 h of 2 cores (20 per scenario: 13.6 h; its
             # plan.json), so its strict-success gaps are coarse and its PSNR gaps the primary curve

@@ -110,12 +110,49 @@ def run_convergence(run_dir: Path, setup: Setup, resume: bool, data_from: Path |
     checked_data(c, manifest)
     planned = planned_seconds(c, plan(c.budgets, cc.convergence_seeds), manifest)
     if planned is not None:
+        more = extended({"budget": cc.convergence_extension}, cc.convergence_seeds)
+        longer = planned_seconds(c, plan(c.budgets, cc.convergence_seeds) + more, manifest) if more else None
+        planned["with_extension_s"] = longer["total_s"] if longer else None
         atomic_write_json(c.path("plan.json"), planned)
-        print(f"convergence: about {planned['total_s'] / 3600:.1f} h of machine time planned ({planned['basis']})")
-    for p in plan(c.budgets, cc.convergence_seeds):
+        print(f"convergence: about {planned['total_s'] / 3600:.1f} h of machine time planned ({planned['basis']})"
+              + (f"; {longer['total_s'] / 3600:.1f} h if it goes on to {cc.convergence_extension} rounds" if longer else ""))  # fmt: skip
+    points = plan(c.budgets, cc.convergence_seeds)
+    for p in points:
         point_stages(c, p, manifest)
-    c.stage("summary", c.path("convergence.json"), lambda: summarise(c.run_dir, plan(c.budgets, cc.convergence_seeds)))
+    extension = c.stage("extension", c.path("extension.json"), lambda: decide_extension(c, points))
+    points += extended(extension, cc.convergence_seeds)
+    for p in points[len(plan(c.budgets, cc.convergence_seeds)) :]:
+        point_stages(c, p, manifest)
+    c.stage("summary", c.path("convergence.json"), lambda: summarise(c.run_dir, points))
     return write_report(c.run_dir, setup.preset, views, policy)
+
+
+def decide_extension(c: Convergence, points: list[Point]) -> dict:
+    """Whether the study goes on to the preset's `convergence_extension` budget: where fed is not yet
+    equivalent to pool in PSNR (the primary curve) at the last budget measured."""
+    from shared.studies.convergence_report import summarise
+
+    out = extension_of(
+        summarise(c.run_dir, points, write=False)["gaps"], c.budgets[-1], c.setup.preset.compare.convergence_extension
+    )
+    atomic_write_json(c.path("extension.json"), out)
+    return out
+
+
+def extension_of(gaps: list[dict], last: int, budget: int | None) -> dict:
+    """The extension decision from the gaps: `budget` where fed - pool's PSNR verdict at `last` is not
+    *equivalent*, else None."""
+    verdict = next((g["psnr"]["verdict"] for g in gaps if (g["a"], g["b"], g["budget"]) == ("fed", "pool", last)), None)
+    go = budget is not None and budget > last and verdict != "equivalent"
+    return {"budget": budget if go else None, "fed_pool_psnr_verdict_at_last_budget": verdict, "last_budget": last}
+
+
+def extended(extension: dict, seeds: int) -> list[Point]:
+    """The extension budget's points: fed with every seed, pool and pool-fed with seed 0 (none without one)."""
+    r = extension.get("budget")
+    if r is None:
+        return []
+    return [Point("pool", 0, r), Point("pool-fed", 0, r), *(Point("fed", s, r) for s in range(seeds))]
 
 
 def comparison_policy(data_from: Path | None, views: int) -> str:

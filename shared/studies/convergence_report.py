@@ -85,7 +85,7 @@ def strict_gap(a: list, b: list) -> dict:
     return out
 
 
-def summarise(run_dir: Path, points: list[Point]) -> dict:
+def summarise(run_dir: Path, points: list[Point], write: bool = True) -> dict:
     """Every point's PSNR, SSIM, strict success (95 % interval), site steps; per budget the gaps at seed 0."""
     rows, nvs, episodes = [], {}, {}
     for p in points:
@@ -110,7 +110,8 @@ def summarise(run_dir: Path, points: list[Point]) -> dict:
         "budgets": budgets, "margins": MARGINS, "points": rows, "gaps": gaps,
         "fed_equivalent_from": {m: first_equivalent(gaps, m) for m in ("psnr", "strict_success")},
     })  # fmt: skip
-    atomic_write_json(run_dir / "convergence.json", result)
+    if write:
+        atomic_write_json(run_dir / "convergence.json", result)
     return result
 
 
