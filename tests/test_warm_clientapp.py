@@ -11,6 +11,8 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from multiprocessing import AuthenticationError
 from multiprocessing.connection import Client
 from pathlib import Path
@@ -26,10 +28,17 @@ BIN = Path(sys.executable).parent
 PROBE = "forkserver_probe:report"  # tests/forkserver_probe.py
 
 
-def probe_server(**env: str):
-    """A forkserver for the probe command that has imported xml.dom.minidom."""
+@contextmanager
+def probe_server(**env: str) -> Iterator[Path]:
+    """A forkserver for the probe command that has imported xml.dom.minidom, listening: a launcher
+    that came before its socket existed would start cold (on a loaded machine its start takes seconds)."""
     env = {**os.environ, "PYTHONPATH": str(TESTS), "FORKSERVER_ONLY": "x", **env}
-    return forkserver(PROBE, ["xml.dom.minidom"], env)
+    with forkserver(PROBE, ["xml.dom.minidom"], env) as folder:
+        deadline = time.monotonic() + 60
+        while not (folder / SOCKET).exists():
+            assert time.monotonic() < deadline, "the forkserver never listened"
+            time.sleep(0.05)
+        yield folder
 
 
 LAUNCH = f"from client.forkserver import launch; launch({PROBE!r}, 'probe')"
@@ -84,10 +93,6 @@ def test_a_caller_without_the_key_or_from_another_network_is_refused(tmp_path):
     from multiprocessing.reduction import sendfds
 
     with probe_server() as folder:
-        for _ in range(50):  # until it listens
-            if (folder / SOCKET).exists():
-                break
-            time.sleep(0.1)
         with pytest.raises(AuthenticationError):
             Client(str(folder / SOCKET), family="AF_UNIX", authkey=b"not the key")
         with Client(str(folder / SOCKET), family="AF_UNIX", authkey=(folder / KEY).read_bytes()) as conn:
