@@ -17,11 +17,13 @@ from flwr.app import ArrayRecord, ConfigRecord, Context, Message, MetricRecord, 
 from flwr.clientapp import ClientApp
 
 from client.faults import faulty_reply, requested, requested_mods
+from client.privacy import privacy_mod
 from client.round import RoundRequest, Site
 from client.secure import is_secure, secure_aggregation_mod, secure_train
 from shared.federation.packing import packed_record
 
-app = ClientApp(mods=[*requested_mods(), secure_aggregation_mod])  # the first: tests' faults only (client/faults.py)
+# the first: tests' faults only (client/faults.py); the last, nearest the round: its update clipped (client/privacy.py)
+app = ClientApp(mods=[*requested_mods(), secure_aggregation_mod, privacy_mod])
 FAULTS = requested()  # {} but in the tests (client/faults.py)
 
 

@@ -16,10 +16,12 @@ from typing import cast
 
 from flwr.app import ArrayRecord, ConfigRecord, Context, Message, MetricRecord, RecordDict
 from flwr.serverapp import Grid, ServerApp
+from flwr.serverapp.exception import PrivacyBudgetExhausted
 from flwr.serverapp.strategy import FedAvg
 
 from server.aggregation import Aggregator
 from server.grid import PollingGrid, objects_for
+from server.privacy import PrivacyLedger, add_noise, unclipped
 from server.secure import SecureFedAvg, run_secure
 from server.validation import reply_problem, short, site_metrics
 from shared.base.processes import die_with_parent
@@ -42,15 +44,19 @@ class CheckedFedAvg(FedAvg):
     (shared.federation.file.site_sampling_seed): two sites holding the same data train independently.
     """
 
-    def __init__(self, layout: Layout, aggregation: Aggregator, **kwargs):
+    def __init__(self, layout: Layout, aggregation: Aggregator, ledger: PrivacyLedger | None = None, **kwargs):
         super().__init__(**kwargs)
         self.layout = layout  # the model travels packed (shared.federation.packing)
         self.aggregation = aggregation
+        self.ledger = ledger  # differential privacy's accounting (server/privacy.py); None when off
+        self.round_offset = 0  # rounds done before this submission (a resumed run)
         self.global_arrays: ArrayRecord | None = None
         self.rounds: dict[int, dict] = {}
         self.site_indices: dict[int, int] = {}
 
     def configure_train(self, server_round, arrays, config, grid):
+        if self.ledger is not None:
+            self.ledger.check_next(server_round + self.round_offset)  # Flower's PrivacyBudgetExhausted
         self.global_arrays = arrays
         messages = [self._for_site(m) for m in super().configure_train(server_round, arrays, config, grid)]
         self.rounds[server_round] = {
@@ -87,8 +93,10 @@ class CheckedFedAvg(FedAvg):
                 log.warning(
                     "round %d: rejected the update of node %s: %s", server_round, entry["node"], entry["reason"]
                 )
-        good = [g for g in good if g[1]["status"] == "accepted"]
+        good = [g for g in good if g[1]["status"] == "accepted" and self._clipped(server_round, reference, *g[1:])]
         weights = self.aggregation.weights([int(entry["metrics"]["num-examples"]) for _, entry, _ in good])
+        if self.ledger is not None and self.ledger.privacy.mode == "central":
+            weights = [1] * len(good)  # the noise is calibrated to the equal-weight mean (server/privacy.py)
         for (_, entry, _), weight in zip(good, weights, strict=True):
             entry["weight"] = weight  # the examples it counted for (shared/aggregation.py's caps)
         info = self.rounds.setdefault(server_round, {"started": time.time(), "sent_bytes": 0})
@@ -110,7 +118,33 @@ class CheckedFedAvg(FedAvg):
         losses = [entry["metrics"]["loss"] for _, entry, _ in good]
         loss = sum(x * w for x, w in zip(losses, weights, strict=True)) / sum(weights)
         combined = self.aggregation.combine([u for _, _, u in good], weights, [m for m, _, _ in good])
+        if self.ledger is not None:
+            info["privacy"] = self._released(server_round, combined, len(good))
         return (array_record(self.layout, combined), MetricRecord({"loss": loss, "num-examples": sum(weights)}))
+
+    def _clipped(self, server_round: int, reference: dict, entry: dict, update: dict) -> bool:
+        """Under central DP, whether the update is within the clip norm (else it is rejected)."""
+        if self.ledger is None or self.ledger.privacy.mode != "central":
+            return True
+        problem = unclipped(self.ledger.privacy, reference, update)
+        if problem is not None:
+            entry.update(status="rejected", reason=problem)
+            log.warning("round %d: rejected the update of node %s: %s", server_round, entry["node"], problem)
+        return problem is None
+
+    def _released(self, server_round: int, combined: dict, sites: int) -> dict:
+        """Central DP's noise on the mean, and the round composed into the accountant: its log entry."""
+        assert self.ledger is not None
+        std = add_noise(self.ledger.privacy, combined, sites) if self.ledger.privacy.mode == "central" else 0.0
+        entry = {**self.ledger.release(sites), "noise_std": std, "accountant": self.ledger.state()}
+        spent = (
+            "unbounded (no noise)" if entry["epsilon"] is None else f"{entry['epsilon']:.4g} at δ = {entry['delta']:g}"
+        )
+        log.info(
+            "round %d: ε %s (%s DP, z = %g, C = %g, %d sites)",
+            server_round + self.round_offset, spent, entry["mode"], entry["noise_multiplier"], entry["clip_norm"], sites,
+        )  # fmt: skip
+        return entry
 
     def _checked(self, server_round: int, reference: dict, msg: Message) -> tuple[dict, dict]:
         """(the round log's entry for this reply, its unpacked update: empty unless it passed every check)."""
@@ -136,7 +170,7 @@ class CheckedFedAvg(FedAvg):
         }, update
 
 
-def build_strategy(run: RunSettings, layout: Layout, state: dict, round_config: dict):
+def build_strategy(run: RunSettings, layout: Layout, state: dict, round_config: dict, ledger_state: dict | None = None):
     """The plain path's checked FedAvg (or robust aggregator), or SecAgg+'s legacy FedAvg. After the
     start, a round needs only min-clients sites: a site that drops out does not stall the run."""
     least, settings = run.min_clients, run.aggregation_settings()
@@ -151,14 +185,18 @@ def build_strategy(run: RunSettings, layout: Layout, state: dict, round_config: 
             min_fit_clients=least,
             min_available_clients=least,
         )
-    return CheckedFedAvg(
+    privacy = run.privacy()
+    strategy = CheckedFedAvg(
         layout,
         Aggregator(settings),
+        PrivacyLedger(privacy, run.clients, ledger_state) if privacy.on else None,
         fraction_train=1.0,
         fraction_evaluate=0.0,
         min_train_nodes=least,
         min_available_nodes=least,
     )
+    strategy.round_offset = run.round_offset
+    return strategy
 
 
 def wait_for_sites(grid: Grid, expected: int, timeout: float) -> list[int]:
@@ -174,7 +212,8 @@ def wait_for_sites(grid: Grid, expected: int, timeout: float) -> list[int]:
 
 def initial_state(run: RunSettings, preset) -> tuple[dict, dict]:
     """(the weights round 1 starts from, where their ViT came from): the checkpoint a resumed run
-    continues from, else a new model (with the pretrained ViT when one was given)."""
+    continues from, else a new model (with the pretrained ViT when one was given). A resumed run's
+    privacy accountant is in its checkpoint's sidecar (`resumed_ledger`)."""
     from shared.engine.checkpoint import load_checkpoint
     from shared.nerf.build import build_model
     from shared.nerf.vit import PROVENANCE_KEYS, weights_provenance
@@ -184,6 +223,18 @@ def initial_state(run: RunSettings, preset) -> tuple[dict, dict]:
         return state, {k: sidecar.get(k) for k in PROVENANCE_KEYS}
     model, report = build_model(preset, Path(run.vit_weights) if run.vit_weights else None, run.seed)
     return model.state_dict(), weights_provenance(report)
+
+
+def resumed_ledger(run: RunSettings) -> dict | None:
+    """The accountant's state in the checkpoint a resumed run goes on from (None: a new run, or no DP)."""
+    if not (run.resume_from and run.privacy().on):
+        return None
+    import json
+
+    sidecar = json.loads(Path(run.resume_from).with_suffix(".json").read_text())
+    if "privacy" not in sidecar:
+        raise RuntimeError(f"{run.resume_from}: its sidecar holds no privacy accountant to resume a DP run with")
+    return sidecar["privacy"]
 
 
 @app.main()
@@ -211,8 +262,12 @@ def main(grid: Grid, context: Context) -> None:
         run.seed,
         warmup_rounds=run.warmup_rounds,
         decay_rounds=run.decay_rounds,
+        dp=run.dp,
+        dp_noise_multiplier=run.dp_noise_multiplier,
+        dp_clip_norm=run.dp_clip_norm,
+        dp_delta=run.dp_delta,
     ).shared_config()
-    strategy = build_strategy(run, layout, state, round_config)
+    strategy = build_strategy(run, layout, state, round_config, resumed_ledger(run))
     strategy.site_indices = {node: i for i, node in enumerate(sorted(nodes))}
     book = RoundLog(
         run_dir,
@@ -224,16 +279,23 @@ def main(grid: Grid, context: Context) -> None:
         views=run.views,
         provenance=provenance,
     )
+    polling = PollingGrid(grid, max_objects=cap)
     if isinstance(strategy, SecureFedAvg):
         strategy.after_round = book.after_round
-        run_secure(PollingGrid(grid, max_objects=cap), context, strategy, run.rounds - offset, run.round_timeout)
-    else:
+        run_secure(polling, context, strategy, run.rounds - offset, run.round_timeout)
+        atomic_write_json(run_dir / "finished.json", {"rounds": run.rounds})
+        return
+    try:
         strategy.start(
-            grid=PollingGrid(grid, max_objects=cap),
+            grid=polling,
             initial_arrays=array_record(layout, state),
             num_rounds=run.rounds - offset,
             timeout=run.round_timeout,
             train_config=ConfigRecord(dict(round_config)),
             evaluate_fn=book.after_round,
         )
+    except PrivacyBudgetExhausted as e:  # before a round: the rounds so far are checkpointed
+        log.warning("stopping: %s", e)
+        atomic_write_json(run_dir / "finished.json", {"rounds": book.last_round, "stopped": str(e)})
+        return
     atomic_write_json(run_dir / "finished.json", {"rounds": run.rounds})

@@ -14,6 +14,7 @@ from shared.base.cli import ArgumentParser, port_number, positive_int, run_comma
 from shared.base.errors import UserError
 from shared.base.files import atomic_write_text
 from shared.base.processes import exit_on_hangup
+from shared.federation.privacy import DP_MODES
 from shared.federation.settings import RunSettings
 from shared.federation.transport import ServerTLS, require_secure
 
@@ -80,6 +81,19 @@ def build_parser() -> ArgumentParser:
         "default: random initialisation",
     )
     p.add_argument("--resume", type=Path, metavar="DIR", help="continue the run in DIR from its last complete round")
+    dp = p.add_argument_group("differential privacy (override the federation file's dp* keys)")
+    dp.add_argument(
+        "--dp", choices=DP_MODES, help="off; central: sites clip, the server adds noise; local: sites clip and noise"
+    )
+    dp.add_argument("--dp-noise-multiplier", type=float, metavar="Z", help="noise std over the clip norm")
+    dp.add_argument("--dp-clip-norm", type=float, metavar="C", help="the largest L2 norm of a site's update")
+    dp.add_argument("--dp-delta", type=float, metavar="DELTA", help="the δ that ε is reported at (default: 1e-5)")
+    dp.add_argument(
+        "--dp-target-epsilon",
+        type=float,
+        metavar="EPS",
+        help="stop the run before a round that would take ε past this (default: no limit)",
+    )
     return p
 
 
@@ -135,7 +149,10 @@ def new_settings(args) -> tuple[Path, RunSettings]:
 
     if args.federation is None:
         raise UserError("give --federation FILE (or --resume DIR)")
-    fed = load_federation(args.federation, preset=args.preset, rounds=args.rounds)
+    privacy = {
+        k: getattr(args, k) for k in ("dp", "dp_noise_multiplier", "dp_clip_norm", "dp_delta", "dp_target_epsilon")
+    }
+    fed = load_federation(args.federation, preset=args.preset, rounds=args.rounds, **privacy)
     if (args.run_dir / "federation.json").exists():
         raise UserError(f"{args.run_dir} already holds a federated run; use --resume {args.run_dir} or a new --run-dir")
     if args.vit_weights is not None:  # fail here, not later inside the ServerApp

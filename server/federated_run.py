@@ -5,6 +5,7 @@ run directory's `federation.json`, and calls `serve_federation`."""
 
 from __future__ import annotations
 
+import json
 import re
 import subprocess
 import sys
@@ -65,6 +66,14 @@ def serve_federation(run_dir: Path, settings: RunSettings, listening: Listening)
         if status != "finished:completed":
             print(f"server: the run ended as {status!r} (flwr run exited {code})", file=sys.stderr)
             return 1
+        finished = json.loads((run_dir / "finished.json").read_text())
+        if "stopped" in finished:  # the privacy budget (server/privacy.py): a clean end before the last round
+            print(
+                f"server: stopped after round {finished['rounds']} of {settings.rounds}: {finished['stopped']}; "
+                f"checkpoints in {run_dir / 'rounds'}",
+                file=sys.stderr,
+            )
+            return 0
         print(f"server: {settings.rounds} rounds completed; checkpoints in {run_dir / 'rounds'}", file=sys.stderr)
         return 0
     finally:

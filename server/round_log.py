@@ -37,6 +37,7 @@ class RoundLog:
         self.provenance = provenance  # where the initial ViT weights came from (shared.nerf.vit.weights_provenance)
         (run_dir / "rounds").mkdir(parents=True, exist_ok=True)
         self.events = EventLog(run_dir, resumed_at=offset)  # TensorBoard, from the metrics lines
+        self.last_round = offset  # the newest round checkpointed
 
     def after_round(self, server_round: int, arrays: ArrayRecord) -> MetricRecord | None:
         global_round = server_round + self.offset
@@ -68,6 +69,11 @@ class RoundLog:
             "replies_at": info.get("replies_at"),
             **({"secure": True} if info.get("secure") else {}),  # SecAgg+: the server saw only the sum
         }
+        if "privacy" in info:  # the ε spent so far (server/privacy.py); the accountant goes to the sidecar
+            line["privacy"] = {k: v for k, v in info["privacy"].items() if k != "accountant"}
+            sidecar["privacy"] = info["privacy"]["accountant"]
+        elif server_round == 0 and getattr(self.strategy, "ledger", None) is not None:
+            sidecar["privacy"] = self.strategy.ledger.state()  # nothing spent yet
         if self.eval_data and self.eval_every and server_round > 0 and global_round % self.eval_every == 0:
             line["nvs"] = self._evaluate(state, global_round)
         # the line first, then the checkpoint (its sidecar last): a round whose sidecar exists has its line
@@ -77,6 +83,7 @@ class RoundLog:
             os.fsync(f.fileno())
         round_events(self.events, line)
         save_checkpoint(self.run_dir / "rounds" / f"round-{global_round:04d}", state, sidecar)
+        self.last_round = global_round
         log.info("round %d: checkpoint and metrics written", global_round)
         return MetricRecord({"round": global_round})
 
@@ -110,4 +117,8 @@ def round_events(events: EventLog, line: dict) -> None:
         events.scalars(at, {**site, **{k: metrics[k] for k in ("loss", "train-seconds") if k in metrics}}, f"{name}/")
     kept = ("round_seconds", "bytes_sent", "bytes_received", "nvs")
     events.scalars(at, {k: line[k] for k in kept if k in line}, prefix="round/")
+    if "privacy" in line and line["privacy"]["epsilon"] is not None:
+        events.scalars(
+            at, {"epsilon": line["privacy"]["epsilon"], "noise_std": line["privacy"]["noise_std"]}, "privacy/"
+        )
     events.flush()

@@ -14,6 +14,7 @@ from shared.base.errors import UserError
 from shared.base.files import atomic_write_text, read_user_file
 from shared.config.presets import PRESETS
 from shared.config.scenario_names import SITE_SCENARIOS
+from shared.federation.privacy import Privacy
 
 AGGREGATIONS = ("fedavg", "median", "trimmed-mean", "krum", "multi-krum", "bulyan")
 
@@ -56,6 +57,8 @@ class Aggregation:
 
 # the federation file's keys for the Aggregation's fields
 AGGREGATION_KEYS = {"aggregation": "method", **{f.name: f.name for f in dataclasses.fields(Aggregation)[1:]}}
+# ... and the Privacy's (shared/federation/privacy.py)
+PRIVACY_KEYS = {"dp": "mode", **{f"dp_{f.name}": f.name for f in dataclasses.fields(Privacy)[1:]}}
 
 
 @dataclass(frozen=True)
@@ -69,6 +72,7 @@ class Federation:
     eval_every: int  # rounds between novel-view evaluations on the server (0: never)
     sites: tuple[str, ...] = ()  # the scenario each expected site holds (documentation and deployment)
     aggregation: Aggregation = Aggregation()
+    privacy: Privacy = Privacy()
     # the learning-rate schedule's warm-up and drop as in a run of this many rounds (0: this run's
     # rounds; decay_rounds -1: no drop, a trunk that budgets branch from: shared/studies/budgets.py)
     warmup_rounds: int = 0
@@ -85,6 +89,8 @@ class Federation:
             raise UserError(f"federation {self.name}: unknown preset {self.preset!r}; valid: {', '.join(PRESETS)}")
         if problem := self.aggregation.problem(self.min_clients):
             raise UserError(f"federation {self.name}: {problem}")
+        if problem := self.privacy.problem(self.aggregation.method, self.aggregation.secure_aggregation):
+            raise UserError(f"federation {self.name}: {problem}")
         if self.warmup_rounds < 0 or self.decay_rounds < -1:
             raise UserError(f"federation {self.name}: warmup_rounds must be >= 0 and decay_rounds >= -1 (-1: no drop)")
         if self.sites and len(self.sites) != self.clients:
@@ -96,8 +102,9 @@ class Federation:
             )
 
 
-FIELDS = tuple(f.name for f in dataclasses.fields(Federation) if f.name not in ("name", "aggregation"))
-OPTIONAL = ("sites", "warmup_rounds", "decay_rounds", *AGGREGATION_KEYS)
+FIELDS = tuple(f.name for f in dataclasses.fields(Federation) if f.name not in ("name", "aggregation", "privacy"))
+OPTIONAL = ("sites", "warmup_rounds", "decay_rounds", *AGGREGATION_KEYS, *PRIVACY_KEYS)
+SETTING_KEYS = (*FIELDS, *AGGREGATION_KEYS, *PRIVACY_KEYS)
 
 
 def load_federation(path: Path, **overrides) -> Federation:
@@ -108,9 +115,9 @@ def load_federation(path: Path, **overrides) -> Federation:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise UserError(f"{path} is not valid TOML ({e})") from None
-    unknown = sorted(set(raw) - set(FIELDS) - set(AGGREGATION_KEYS))
+    unknown = sorted(set(raw) - set(SETTING_KEYS))
     if unknown:
-        raise UserError(f"{path}: unknown key {unknown[0]!r}; valid keys: {', '.join((*FIELDS, *AGGREGATION_KEYS))}")
+        raise UserError(f"{path}: unknown key {unknown[0]!r}; valid keys: {', '.join(SETTING_KEYS)}")
     missing = [k for k in FIELDS if k not in raw and k not in OPTIONAL]
     if missing:
         raise UserError(f"{path}: missing key {missing[0]!r}")
@@ -133,6 +140,8 @@ def load_federation(path: Path, **overrides) -> Federation:
         "trim_fraction": numbers,
         "warmup_rounds": int,
         "decay_rounds": int,
+        "dp": str,
+        **{key: numbers for key in PRIVACY_KEYS if key != "dp"},
     }
     if "secure_aggregation" in raw and not isinstance(raw["secure_aggregation"], bool):
         raise UserError(f"{path}: secure_aggregation must be true or false, got {raw['secure_aggregation']!r}")
@@ -140,11 +149,13 @@ def load_federation(path: Path, **overrides) -> Federation:
         if key in raw and (not isinstance(raw[key], kind) or isinstance(raw[key], bool)):
             raise UserError(f"{path}: {key} must be {getattr(kind, '__name__', 'a number')}, got {raw[key]!r}")
     aggregation = Aggregation(**{field: raw[key] for key, field in AGGREGATION_KEYS.items() if key in raw})
+    privacy = Privacy(**{field: raw[key] for key, field in PRIVACY_KEYS.items() if key in raw})
     schedule = {k: raw[k] for k in ("warmup_rounds", "decay_rounds") if k in raw}
     return Federation(
         name=path.stem,
         sites=tuple(raw.pop("sites", ())),
         aggregation=aggregation,
+        privacy=privacy,
         **{k: raw[k] for k in types},
         **schedule,
     )
@@ -154,6 +165,7 @@ def save_federation(fed: Federation, path: Path) -> Path:
     """Write `fed` as a federation file that `load_federation` reads back (the name is the file's)."""
     values = {k: getattr(fed, k) for k in FIELDS}
     values.update({key: getattr(fed.aggregation, field) for key, field in AGGREGATION_KEYS.items()})
+    values.update({key: getattr(fed.privacy, field) for key, field in PRIVACY_KEYS.items()})
     lines = [f"{k} = {_toml_value(v)}" for k, v in values.items() if not (k == "sites" and not v)]
     atomic_write_text(path, "\n".join(lines) + "\n")
     return path

@@ -24,6 +24,7 @@ from typing import Any, ClassVar, Self
 
 from shared.base.errors import UserError
 from shared.federation.file import Aggregation, Federation
+from shared.federation.privacy import Privacy
 
 Value = bool | int | float | str  # what Flower's config records hold
 
@@ -92,6 +93,11 @@ class RunSettings(ConfigForm):
     secure_aggregation: bool = False
     warmup_rounds: int = 0  # the schedule's warm-up as in a run of this many rounds (0: `rounds`)
     decay_rounds: int = 0  # its drop as in a run of this many rounds (0: `rounds`; -1: none, a trunk)
+    dp: str = "off"  # differential privacy (shared/federation/privacy.py): off, central, local
+    dp_noise_multiplier: float = 0.0
+    dp_clip_norm: float = 0.0
+    dp_delta: float = 1e-5
+    dp_target_epsilon: float = 0.0
     # set per submission (a resumed run submits again from its last round)
     run_dir: str = ""
     round_offset: int = 0
@@ -106,7 +112,8 @@ class RunSettings(ConfigForm):
             fed.name, fed.preset, fed.rounds, fed.clients, fed.min_clients, float(fed.round_timeout), fed.eval_every,
             eval_data, views, seed, vit_weights, a.method, float(a.weight_cap), a.expected_examples,
             float(a.screen_distance), a.malicious_sites, float(a.trim_fraction), a.secure_aggregation,
-            fed.warmup_rounds, fed.decay_rounds,
+            fed.warmup_rounds, fed.decay_rounds, fed.privacy.mode, float(fed.privacy.noise_multiplier),
+            float(fed.privacy.clip_norm), float(fed.privacy.delta), float(fed.privacy.target_epsilon),
         )  # fmt: skip
 
     def aggregation_settings(self) -> Aggregation:
@@ -114,6 +121,9 @@ class RunSettings(ConfigForm):
             self.aggregation, self.weight_cap, self.expected_examples, self.screen_distance,
             self.malicious_sites, self.trim_fraction, self.secure_aggregation,
         )  # fmt: skip
+
+    def privacy(self) -> Privacy:
+        return Privacy(self.dp, self.dp_noise_multiplier, self.dp_clip_norm, self.dp_delta, self.dp_target_epsilon)
 
     def to_json(self) -> str:
         """`federation.json`: the run's settings without the submission's."""
@@ -146,6 +156,13 @@ class RoundSettings(ConfigForm):
     server_round: int = 0  # Flower's, 1-based within this submission
     warmup_rounds: int = 0  # RunSettings' (0: `rounds`)
     decay_rounds: int = 0  # RunSettings' (0: `rounds`; -1: no drop)
+    dp: str = "off"  # RunSettings': what the site's privacy mod does (client/privacy.py)
+    dp_noise_multiplier: float = 0.0
+    dp_clip_norm: float = 0.0
+    dp_delta: float = 1e-5
+
+    def privacy(self) -> Privacy:
+        return Privacy(self.dp, self.dp_noise_multiplier, self.dp_clip_norm, self.dp_delta)
 
     def shared_config(self) -> dict[str, Value]:
         """What every site gets alike: the server adds `site-index` per site, Flower `server-round`."""
