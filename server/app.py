@@ -19,7 +19,7 @@ from flwr.serverapp import Grid, ServerApp
 from flwr.serverapp.exception import PrivacyBudgetExhausted
 from flwr.serverapp.strategy import FedAvg
 
-from server.aggregation import Aggregator
+from server.aggregation import Aggregator, distance
 from server.grid import PollingGrid, objects_for
 from server.privacy import PrivacyLedger, add_noise, unclipped
 from server.secure import SecureFedAvg, run_secure
@@ -166,6 +166,9 @@ class CheckedFedAvg(FedAvg):
             "node": node,
             "status": "accepted",
             "metrics": kept,
+            "update_norm": distance(
+                reference, update
+            ),  # L2 over the floats, as sent: what a DP clip norm is chosen from
             **({"ignored": ignored} if ignored else {}),
         }, update
 

@@ -113,6 +113,7 @@ def evaluate_dataset(
     reader = DatasetReader(path)
     if not reader.info.get("test_views"):
         raise UserError(f"{path} was not rendered with --test-views; evaluation needs the table 3.2 views")
+    model.eval()  # before the first encode: in training mode the encoder's BatchNorm would use and update batch statistics
     scores = []
     s = model.cfg.sampling
     for i in range(len(reader)):
