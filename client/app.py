@@ -20,10 +20,12 @@ from client.faults import faulty_reply, requested, requested_mods
 from client.privacy import privacy_mod
 from client.round import RoundRequest, Site
 from client.secure import is_secure, secure_aggregation_mod, secure_train
+from client.update_codec import codec_mod
 from shared.federation.packing import packed_record
 
-# the first: tests' faults only (client/faults.py); the last, nearest the round: its update clipped (client/privacy.py)
-app = ClientApp(mods=[*requested_mods(), secure_aggregation_mod, privacy_mod])
+# the first: tests' faults only (client/faults.py); the last two, nearest the round: its update clipped (and
+# noised) by client/privacy.py, then encoded by client/update_codec.py
+app = ClientApp(mods=[*requested_mods(), secure_aggregation_mod, codec_mod, privacy_mod])
 FAULTS = requested()  # {} but in the tests (client/faults.py)
 
 

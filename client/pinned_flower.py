@@ -95,8 +95,10 @@ CLIENTAPP_IMPORTS = (
     "shared.federation.packing",
     "shared.federation.settings",
     "client.faults",
+    "client.privacy",
     "client.round",
     "client.secure",
+    "client.update_codec",
     "client.worker",
     "client.pinned_flower",
 )

@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 from typing import cast
 
+import numpy as np
 from flwr.app import ArrayRecord, ConfigRecord, Context, Message, MetricRecord, RecordDict
 from flwr.serverapp import Grid, ServerApp
 from flwr.serverapp.exception import PrivacyBudgetExhausted
@@ -25,6 +26,7 @@ from server.privacy import PrivacyLedger, add_noise, unclipped
 from server.secure import SecureFedAvg, run_secure
 from server.validation import reply_problem, short, site_metrics
 from shared.base.processes import die_with_parent
+from shared.federation.codec import FLOAT, PREFIX, Codec, shapes_text
 from shared.federation.packing import Layout, array_record
 from shared.federation.settings import RoundSettings, RunSettings
 
@@ -50,6 +52,8 @@ class CheckedFedAvg(FedAvg):
         self.aggregation = aggregation
         self.ledger = ledger  # differential privacy's accounting (server/privacy.py); None when off
         self.round_offset = 0  # rounds done before this submission (a resumed run)
+        self.codec = Codec()  # what the sites send (shared/federation/codec.py): none, their whole weights
+        self.shapes = [e.shape for e in layout.entries if e.dtype == FLOAT]
         self.global_arrays: ArrayRecord | None = None
         self.rounds: dict[int, dict] = {}
         self.site_indices: dict[int, int] = {}
@@ -122,6 +126,18 @@ class CheckedFedAvg(FedAvg):
             info["privacy"] = self._released(server_round, combined, len(good))
         return (array_record(self.layout, combined), MetricRecord({"loss": loss, "num-examples": sum(weights)}))
 
+    def _decoded(self, sent: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray] | None, str | None]:
+        """(the packed weights an encoded reply stands for, or why it is not one of this round's codec)."""
+        assert self.global_arrays is not None
+        start = self.global_arrays[FLOAT].numpy()
+        encoded = {k.removeprefix(PREFIX): v for k, v in sent.items() if k.startswith(PREFIX)}
+        try:
+            delta = self.codec.decode(encoded, self.shapes, start.size)
+        except (KeyError, ValueError) as e:
+            return None, f"not an update in codec {self.codec.name!r}: {e}"
+        rest = {k: v for k, v in sent.items() if not k.startswith(PREFIX)}
+        return {**rest, FLOAT: start + delta}, None
+
     def _clipped(self, server_round: int, reference: dict, entry: dict, update: dict) -> bool:
         """Under central DP, whether the update is within the clip norm (else it is rejected)."""
         if self.ledger is None or self.ledger.privacy.mode != "central":
@@ -156,7 +172,11 @@ class CheckedFedAvg(FedAvg):
         if "arrays" in msg.content.array_records and "metrics" in msg.content.metric_records:
             arrays = msg.content.array_records["arrays"]
             packed, metrics = {k: v.numpy() for k, v in arrays.items()}, dict(msg.content.metric_records["metrics"])
-        update, problem = reply_problem(self.layout, reference, packed, metrics)
+        problem = None
+        if self.codec.on and packed is not None:  # decoded before any check (shared/federation/codec.py)
+            packed, problem = self._decoded(packed)
+        if problem is None:
+            update, problem = reply_problem(self.layout, reference, packed, metrics)
         if problem is not None:
             log.warning("round %d: rejected the update of node %s: %s", server_round, node, short(problem))
             return {"node": node, "status": "rejected", "reason": short(problem)}, {}
@@ -199,6 +219,7 @@ def build_strategy(run: RunSettings, layout: Layout, state: dict, round_config: 
         min_available_nodes=least,
     )
     strategy.round_offset = run.round_offset
+    strategy.codec = Codec.parse(run.codec)
     return strategy
 
 
@@ -269,6 +290,10 @@ def main(grid: Grid, context: Context) -> None:
         dp_noise_multiplier=run.dp_noise_multiplier,
         dp_clip_norm=run.dp_clip_norm,
         dp_delta=run.dp_delta,
+        codec=run.codec,
+        codec_shapes=shapes_text([e.shape for e in layout.entries if e.dtype == FLOAT])
+        if "lowrank" in run.codec
+        else "",
     ).shared_config()
     strategy = build_strategy(run, layout, state, round_config, resumed_ledger(run))
     strategy.site_indices = {node: i for i, node in enumerate(sorted(nodes))}

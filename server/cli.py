@@ -81,6 +81,11 @@ def build_parser() -> ArgumentParser:
         "default: random initialisation",
     )
     p.add_argument("--resume", type=Path, metavar="DIR", help="continue the run in DIR from its last complete round")
+    p.add_argument(
+        "--codec",
+        metavar="SPEC",
+        help="override the file's update codec: none, dense, lowrank:R, topk:F, each +fp16 or +int8 (default: none)",
+    )
     dp = p.add_argument_group("differential privacy (override the federation file's dp* keys)")
     dp.add_argument(
         "--dp", choices=DP_MODES, help="off; central: sites clip, the server adds noise; local: sites clip and noise"
@@ -152,7 +157,7 @@ def new_settings(args) -> tuple[Path, RunSettings]:
     privacy = {
         k: getattr(args, k) for k in ("dp", "dp_noise_multiplier", "dp_clip_norm", "dp_delta", "dp_target_epsilon")
     }
-    fed = load_federation(args.federation, preset=args.preset, rounds=args.rounds, **privacy)
+    fed = load_federation(args.federation, preset=args.preset, rounds=args.rounds, codec=args.codec, **privacy)
     if (args.run_dir / "federation.json").exists():
         raise UserError(f"{args.run_dir} already holds a federated run; use --resume {args.run_dir} or a new --run-dir")
     if args.vit_weights is not None:  # fail here, not later inside the ServerApp

@@ -72,9 +72,11 @@ UPSTREAM_TIMEOUT_S = 120  # flwr 1.42's pull-messages answers at once; a minute 
 PER_ADDRESS = 64  # connections from one address at once: a SuperNode keeps a few; 600 slow ones are refused
 WORKER_CONNECTIONS = 4096  # client and upstream connections together, so 600 slow ones do not starve a site
 DOOR_CONNECTIONS = WORKER_CONNECTIONS // 2 - 64  # the door's total: each admitted one may take two of nginx's
-DOOR_LOG = (  # nginx's "combined" format with the caller's address from the door
-    """log_format door '$proxy_protocol_addr - $remote_user [$time_local] "$request" $status """
-    """$body_bytes_sent "$http_referer" "$http_user_agent"';"""
+# nginx's "combined" format (with the caller's address from the door, behind one) and then each request's
+# bytes on the wire, both ways, and when it ended: what server/wire_log.py counts per round
+WIRE_LOG = (
+    """log_format wire '{address} - $remote_user [$time_local] "$request" $status $body_bytes_sent """
+    """"$http_referer" "$http_user_agent" $request_length $bytes_sent $msec';"""
 )
 KEEPALIVE_S = 15  # a kept connection idle this long is closed (a SuperNode polls 4 times a second)
 SIGNED = ("flwr-public-key", "flwr-signature", "flwr-timestamp")  # flwr 1.42's SuperNode signs every request
@@ -204,11 +206,11 @@ def nginx_conf(
     SuperLink's certificate is verified against the CA and one of its DNS names; a certificate with
     addresses alone is verified by nobody there (the SuperLink's loopback port was checked to be its own)."""
     listen = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
-    real_ip = log_format = ""
+    real_ip, address = "", "$remote_addr"
     if door is not None:  # the caller's address comes in the door's PROXY line, also for requests never read whole
         listen = f"unix:{quoted(door)[1:-1]} proxy_protocol"
-        real_ip = f"set_real_ip_from unix:;\n  real_ip_header proxy_protocol;\n  {DOOR_LOG}\n  "
-        log_format = " door"
+        real_ip, address = "set_real_ip_from unix:;\n  real_ip_header proxy_protocol;\n  ", "$proxy_protocol_addr"
+    real_ip += WIRE_LOG.format(address=address) + "\n  "
     scheme = "https" if tls else "http"
     server_tls, upstream_tls, unsigned = tls_blocks(tls, listen)
     maps = signature_maps() if tls else ""
@@ -223,7 +225,7 @@ pid {quoted(folder / PID_FILE)};
 error_log {quoted(folder / "error.log")} warn;
 events {{ worker_connections {WORKER_CONNECTIONS}; }}
 http {{
-  {real_ip}access_log {quoted(folder / "access.log")}{log_format};
+  {real_ip}access_log {quoted(folder / "access.log")} wire;
   {temp}
   {maps}
   limit_conn_zone $binary_remote_addr zone=per_address:1m;

@@ -10,6 +10,7 @@ from pathlib import Path
 
 from flwr.app import ArrayRecord, MetricRecord
 
+from server.wire_log import round_traffic
 from shared.config.presets import Preset
 from shared.engine.checkpoint import save_checkpoint
 from shared.engine.events import EventLog
@@ -69,6 +70,10 @@ class RoundLog:
             "replies_at": info.get("replies_at"),
             **({"secure": True} if info.get("secure") else {}),  # SecAgg+: the server saw only the sum
         }
+        if "started" in info and "replies_at" in info:  # what crossed the proxy in the round, as it counted
+            wire = round_traffic(self.run_dir / "proxy" / "access.log", info["started"], info["replies_at"])
+            if wire is not None:
+                line["wire"] = wire
         if "privacy" in info:  # the ε spent so far (server/privacy.py); the accountant goes to the sidecar
             line["privacy"] = {k: v for k, v in info["privacy"].items() if k != "accountant"}
             sidecar["privacy"] = info["privacy"]["accountant"]
@@ -117,6 +122,8 @@ def round_events(events: EventLog, line: dict) -> None:
         events.scalars(at, {**site, **{k: metrics[k] for k in ("loss", "train-seconds") if k in metrics}}, f"{name}/")
     kept = ("round_seconds", "bytes_sent", "bytes_received", "nvs")
     events.scalars(at, {k: line[k] for k in kept if k in line}, prefix="round/")
+    if "wire" in line:
+        events.scalars(at, {k: line["wire"][k] for k in ("uploaded", "downloaded")}, prefix="wire/")
     if "privacy" in line and line["privacy"]["epsilon"] is not None:
         events.scalars(
             at, {"epsilon": line["privacy"]["epsilon"], "noise_std": line["privacy"]["noise_std"]}, "privacy/"

@@ -125,6 +125,9 @@ def test_two_sites_two_rounds(tmp_path):
             c["status"] == "accepted" and c["metrics"]["num-examples"] > 0 for c in ln["clients"]
         )
         assert ln["bytes_received"] > 0 and ln["bytes_sent"] > 0
+        # on the wire (the proxy's count): each site pushed its whole weights, and pulled the global ones
+        assert 2 * ln["bytes_received"] > ln["wire"]["pushed"] >= ln["bytes_received"]
+        assert ln["wire"]["pulled"] >= ln["bytes_sent"]
     # same data, but each site's own sampling seed (site 7 by --site-index, the other numbered by the server)
     data = [sorted((tmp_path / f"site{k}").rglob("*.mcap")) for k in (0, 1)]
     assert data[0] and [p.read_bytes() for p in data[0]] == [p.read_bytes() for p in data[1]]

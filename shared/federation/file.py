@@ -14,6 +14,7 @@ from shared.base.errors import UserError
 from shared.base.files import atomic_write_text, read_user_file
 from shared.config.presets import PRESETS
 from shared.config.scenario_names import SITE_SCENARIOS
+from shared.federation.codec import Codec
 from shared.federation.privacy import Privacy
 
 AGGREGATIONS = ("fedavg", "median", "trimmed-mean", "krum", "multi-krum", "bulyan")
@@ -77,6 +78,7 @@ class Federation:
     # rounds; decay_rounds -1: no drop, a trunk that budgets branch from: shared/studies/budgets.py)
     warmup_rounds: int = 0
     decay_rounds: int = 0
+    codec: str = "none"  # what the sites send instead of their whole weights (shared/federation/codec.py)
 
     def __post_init__(self) -> None:
         if self.rounds < 1 or self.clients < 1:
@@ -91,6 +93,8 @@ class Federation:
             raise UserError(f"federation {self.name}: {problem}")
         if problem := self.privacy.problem(self.aggregation.method, self.aggregation.secure_aggregation):
             raise UserError(f"federation {self.name}: {problem}")
+        if problem := codec_problem(self.codec, self.aggregation, self.privacy):
+            raise UserError(f"federation {self.name}: {problem}")
         if self.warmup_rounds < 0 or self.decay_rounds < -1:
             raise UserError(f"federation {self.name}: warmup_rounds must be >= 0 and decay_rounds >= -1 (-1: no drop)")
         if self.sites and len(self.sites) != self.clients:
@@ -103,7 +107,7 @@ class Federation:
 
 
 FIELDS = tuple(f.name for f in dataclasses.fields(Federation) if f.name not in ("name", "aggregation", "privacy"))
-OPTIONAL = ("sites", "warmup_rounds", "decay_rounds", *AGGREGATION_KEYS, *PRIVACY_KEYS)
+OPTIONAL = ("sites", "warmup_rounds", "decay_rounds", "codec", *AGGREGATION_KEYS, *PRIVACY_KEYS)
 SETTING_KEYS = (*FIELDS, *AGGREGATION_KEYS, *PRIVACY_KEYS)
 
 
@@ -141,6 +145,7 @@ def load_federation(path: Path, **overrides) -> Federation:
         "warmup_rounds": int,
         "decay_rounds": int,
         "dp": str,
+        "codec": str,
         **{key: numbers for key in PRIVACY_KEYS if key != "dp"},
     }
     if "secure_aggregation" in raw and not isinstance(raw["secure_aggregation"], bool):
@@ -150,7 +155,7 @@ def load_federation(path: Path, **overrides) -> Federation:
             raise UserError(f"{path}: {key} must be {getattr(kind, '__name__', 'a number')}, got {raw[key]!r}")
     aggregation = Aggregation(**{field: raw[key] for key, field in AGGREGATION_KEYS.items() if key in raw})
     privacy = Privacy(**{field: raw[key] for key, field in PRIVACY_KEYS.items() if key in raw})
-    schedule = {k: raw[k] for k in ("warmup_rounds", "decay_rounds") if k in raw}
+    schedule = {k: raw[k] for k in ("warmup_rounds", "decay_rounds", "codec") if k in raw}
     return Federation(
         name=path.stem,
         sites=tuple(raw.pop("sites", ())),
@@ -159,6 +164,23 @@ def load_federation(path: Path, **overrides) -> Federation:
         **{k: raw[k] for k in types},
         **schedule,
     )
+
+
+def codec_problem(spec: str, aggregation: Aggregation, privacy: Privacy) -> str | None:
+    """Why the update codec `spec` cannot run with these settings (None if it can)."""
+    try:
+        codec = Codec.parse(spec)
+    except UserError as e:
+        return str(e)
+    if codec.on and aggregation.secure_aggregation:
+        return f"codec {codec.name!r} and secure_aggregation do not compose: SecAgg+ masks the whole weights"
+    if codec.grows_norms and privacy.mode == "central":
+        return (
+            f"codec {codec.name!r} can make a decoded update longer than the site's clipped one (error feedback, "
+            "int8 rounding), so the server could not check dp = 'central''s clip norm: use lowrank or dense, "
+            "+fp16 at most, or dp = 'local'"
+        )
+    return None
 
 
 def save_federation(fed: Federation, path: Path) -> Path:

@@ -98,6 +98,7 @@ class RunSettings(ConfigForm):
     dp_clip_norm: float = 0.0
     dp_delta: float = 1e-5
     dp_target_epsilon: float = 0.0
+    codec: str = "none"  # the sites' update codec (shared/federation/codec.py)
     # set per submission (a resumed run submits again from its last round)
     run_dir: str = ""
     round_offset: int = 0
@@ -113,7 +114,7 @@ class RunSettings(ConfigForm):
             eval_data, views, seed, vit_weights, a.method, float(a.weight_cap), a.expected_examples,
             float(a.screen_distance), a.malicious_sites, float(a.trim_fraction), a.secure_aggregation,
             fed.warmup_rounds, fed.decay_rounds, fed.privacy.mode, float(fed.privacy.noise_multiplier),
-            float(fed.privacy.clip_norm), float(fed.privacy.delta), float(fed.privacy.target_epsilon),
+            float(fed.privacy.clip_norm), float(fed.privacy.delta), float(fed.privacy.target_epsilon), fed.codec,
         )  # fmt: skip
 
     def aggregation_settings(self) -> Aggregation:
@@ -160,6 +161,8 @@ class RoundSettings(ConfigForm):
     dp_noise_multiplier: float = 0.0
     dp_clip_norm: float = 0.0
     dp_delta: float = 1e-5
+    codec: str = "none"  # RunSettings': how the site sends its update (shared/federation/codec.py)
+    codec_shapes: str = ""  # the float32 tensors' shapes in packing order, for a low-rank codec
 
     def privacy(self) -> Privacy:
         return Privacy(self.dp, self.dp_noise_multiplier, self.dp_clip_norm, self.dp_delta)
