@@ -7,7 +7,7 @@ TORCH_VERSION := 2.13.0
 # Developer checkouts have the YCB test objects beside them; users fetch theirs (scenarios fetch-ycb).
 YCB_ROOT ?= $(firstword $(FEDGRASP_YCB_ROOT) $(wildcard ../shared/assets/ycb))
 
-.PHONY: install nginx lint test test-fast demo bench bench-smoke paper-check small convergence clean
+.PHONY: install nginx lint test test-fast demo bench bench-smoke paper-check small convergence privacy bandwidth clean
 
 install: $(STAMP) nginx
 
@@ -66,6 +66,25 @@ convergence: install
 		study convergence --preset small --run-dir $(CONVERGENCE_RUN) --resume --data-from $(SMALL_RUN) \
 		--vit-weights none $(if $(YCB_ROOT),--ycb-root $(YCB_ROOT)) > runs/small-convergence.log 2>&1 &
 	@echo "convergence: running in the background (log: runs/small-convergence.log)"
+
+# What a site's update gives away and what it costs to send, at small (README "What a site's update gives
+# away"): central DP at several noise levels, and fed's update codecs; on the comparison's data, reusing
+# its models for the points without DP or codec; in the repository and committed as they go, like it.
+PRIVACY_RUN := docs/results/small/privacy
+BANDWIDTH_RUN := docs/results/small/bandwidth
+privacy: install
+	mkdir -p runs
+	nohup $(VENV)/bin/fedgrasp long-run --run-dir $(PRIVACY_RUN) --label "small privacy" -- \
+		study privacy --preset small --run-dir $(PRIVACY_RUN) --resume --data-from $(SMALL_RUN) \
+		--vit-weights none $(if $(YCB_ROOT),--ycb-root $(YCB_ROOT)) > runs/small-privacy.log 2>&1 &
+	@echo "privacy: running in the background (log: runs/small-privacy.log)"
+
+bandwidth: install
+	mkdir -p runs
+	nohup $(VENV)/bin/fedgrasp long-run --run-dir $(BANDWIDTH_RUN) --label "small bandwidth" -- \
+		study bandwidth --preset small --run-dir $(BANDWIDTH_RUN) --resume --data-from $(SMALL_RUN) \
+		--vit-weights none $(if $(YCB_ROOT),--ycb-root $(YCB_ROOT)) > runs/small-bandwidth.log 2>&1 &
+	@echo "bandwidth: running in the background (log: runs/small-bandwidth.log)"
 
 bench: install
 	$(PY) -m pytest -q -s tests/bench -o python_files='bench_*.py'

@@ -6,6 +6,9 @@ import re
 
 import pytest
 from report_check import check_intervals, check_report
+from test_bandwidth_study import check_tiny_bandwidth_from
+from test_convergence import check_tiny_convergence_from
+from test_privacy_study import check_tiny_privacy_from
 from timm_checkpoint import write_timm_checkpoint
 
 from shared.commands import main as fedgrasp
@@ -106,3 +109,10 @@ def test_tiny_comparison_end_to_end(tmp_path, ycb_server, capsys, monkeypatch):
     # a second comparison into the same directory without --resume is refused; so is a resume with other views
     assert fedgrasp(args) == 2
     assert fedgrasp([*args, "--resume", "--views", "3"]) == 2
+    # the convergence study on this comparison, as `make convergence` runs it at small
+    monkeypatch.delenv("FEDGRASP_YCB_ROOT")
+    check_tiny_convergence_from(run, tmp_path / "conv", vit, tmp_path / "no-ycb-yet", capsys)
+    # and the privacy study, its noise-free points the comparison's own
+    check_tiny_privacy_from(run, tmp_path / "privacy", vit, tmp_path / "no-ycb-yet", capsys)
+    # and the bandwidth study, its `none` the comparison's fed
+    check_tiny_bandwidth_from(run, tmp_path / "bandwidth", vit, tmp_path / "no-ycb-yet", capsys)

@@ -1,5 +1,6 @@
 """`fedgrasp study convergence`: the plan of points, the verdicts against the margins, the gaps on
-known values, the steps axis, and the study end to end at tiny."""
+known values, the steps axis, and the study at tiny on a tiny comparison (`check_tiny_convergence_from`,
+run by tests/test_compare.py's end-to-end comparison)."""
 
 from __future__ import annotations
 
@@ -49,11 +50,12 @@ def test_the_psnr_gap_is_paired_image_by_image():
     assert close["high90"] - close["low90"] < 0.2 and close["images"] == 48 and close["scenes"] == 4
 
 
-@pytest.mark.slow
-def test_tiny_convergence_study_end_to_end(tmp_path, ycb_root, capsys):
-    run = tmp_path / "conv"
-    args = ["study", "convergence", "--preset", "tiny", "--run-dir", str(run), "--vit-weights", "none"]
-    args += ["--ycb-root", str(ycb_root)]
+def check_tiny_convergence_from(comparison: Path, run: Path, vit: Path, ycb_root: Path, capsys) -> None:
+    """The convergence study at tiny on a finished tiny comparison (`make convergence`'s path: its data
+    and its 2-round models reused, every point probed and reported; tests/test_compare.py calls this
+    after its own checks). Branching a budget from its trunk is checked in tests/test_budgets.py."""
+    args = ["study", "convergence", "--preset", "tiny", "--run-dir", str(run), "--vit-weights", str(vit)]
+    args += ["--ycb-root", str(ycb_root), "--data-from", str(comparison)]
     assert fedgrasp(args) == 0
     result = json.loads((run / "convergence.json").read_text())
     assert result["budgets"] == [2] and result["margins"] == MARGINS
@@ -63,16 +65,16 @@ def test_tiny_convergence_study_end_to_end(tmp_path, ycb_root, capsys):
         assert all(0 <= p["strict_success"] <= 1 and p["psnr"] > 0 and p["objects"] >= 4 for p in points)
         probe = json.loads((run / "points" / f"{name}-s0-r0002-probe.json").read_text())
         assert probe["settings"]["scene_seed"] == 3000 and len(probe["settings"]["scenes"]) == 4  # all four scenarios
+        # the comparison's own 2-round model, not trained again
+        backbone = json.loads((run / "backbones" / f"{name}-s0-r0002.json").read_text())
+        theirs = json.loads((comparison / "backbones" / f"{name}.json").read_text())
+        assert backbone["reused_from"] == str(comparison) and backbone["checkpoint"] == theirs["checkpoint"]
     # each pool-fed site sees all four scenarios per round, as pool does; a fed site only its own
     last = {p["backbone"]: p["site_steps"] for p in result["points"] if p["budget"] == 2}
     assert last["pool-fed"] == pytest.approx(last["pool"], rel=0.05) and last["fed"] < 0.5 * last["pool"]
     assert {(g["a"], g["b"]) for g in result["gaps"]} == {("fed", "pool"), ("pool-fed", "pool"), ("fed", "pool-fed")}
     for g in result["gaps"]:
         assert g["psnr"]["verdict"] in ("equivalent", "worse", "better", "undecided")
-    # the 2-round budget is a branch of its trunk (trained to the branch round, which its result names)
-    b2 = json.loads((run / "backbones" / "pool-s0-r0002.json").read_text())
-    trunk = json.loads((run / "trunks" / f"pool-s0-r{b2['branched_at']:04d}.json").read_text())
-    assert b2["warmup_rounds"] == 2 and 0 < b2["branched_at"] <= 2 and Path(trunk["checkpoint"]).exists()
     report = (run / "report.md").read_text()
     assert "## Gaps to pool" in report and "convergence.png" in report and (run / "convergence.png").exists()
     for p in result["points"]:
@@ -84,7 +86,7 @@ def test_tiny_convergence_study_end_to_end(tmp_path, ycb_root, capsys):
 
 def test_data_from_is_the_convergence_studys_option_only(tmp_path, ycb_root, capsys):
     code = fedgrasp(["study", "views", "--run-dir", str(tmp_path / "v"), "--data-from", str(tmp_path)])
-    assert code != 0 and "--data-from: an option of the convergence study only" in capsys.readouterr().err
+    assert code != 0 and "--data-from: an option of the convergence, privacy and bandwidth studies only" in capsys.readouterr().err
     code = fedgrasp(
         ["study", "convergence", "--run-dir", str(tmp_path / "c"), "--data-from", str(tmp_path)]
         + ["--vit-weights", "none", "--ycb-root", str(ycb_root)]

@@ -15,7 +15,13 @@ STUDIES = {
     "federated": "pool / pool-fed / fed backbones: novel views and dGrasp grasping (tables 5.1-5.5)",
     "convergence": "pool / pool-fed / fed over rounds: novel views and probe grasp success at chosen rounds "
     "(beyond the thesis)",
+    "privacy": "pool-fed / fed under central differential privacy at several noise levels: ε, novel views, probe "
+    "grasp success and a membership-inference attack's AUC (beyond the thesis)",
 }
+STUDIES["bandwidth"] = (
+    "fed with each update codec: bytes on the wire per round, novel views and probe grasp success (beyond the thesis)"
+)
+DATA_FROM = ("convergence", "privacy", "bandwidth")  # the studies that can reuse a comparison's data and models
 
 
 def backbone_list(text: str) -> tuple[str, ...]:
@@ -45,12 +51,13 @@ def add_options(p: argparse.ArgumentParser) -> None:
         help="pretrained ViT (timm key names) for every backbone and base grasp model: a safetensors file or a "
         "hub id; default: the thesis's ImageNet ViT when 'fedgrasp weights' has fetched it, else random init",
     )
-    conv = p.add_argument_group("convergence study")
+    conv = p.add_argument_group("convergence, privacy and bandwidth studies")
     conv.add_argument(
         "--data-from",
         type=Path,
         metavar="DIR",
-        help="use the data of a comparison's run directory (same preset) instead of rendering it again",
+        help="use the data (and the models it has) of a comparison's run directory (same preset) instead of "
+        "rendering and training them again",
     )
     fed = p.add_argument_group("federated study")
     fed.add_argument(
@@ -106,11 +113,11 @@ def run(args) -> int:
     given = [
         f"--{k.replace('_', '-')}" for k in ("only", "policy_config", "brief") if getattr(args, k, None) is not None
     ]
-    given += ["--views"] if args.views is not None and args.name not in ("federated", "convergence") else []
+    given += ["--views"] if args.views is not None and args.name not in ("federated", *DATA_FROM) else []
     if args.name != "federated" and given:
         raise UserError(f"{', '.join(given)}: an option of the federated study only")
-    if args.data_from is not None and args.name != "convergence":
-        raise UserError("--data-from: an option of the convergence study only")
+    if args.data_from is not None and args.name not in DATA_FROM:
+        raise UserError("--data-from: an option of the convergence, privacy and bandwidth studies only")
     if args.policy_config is not None:
         from shared.config.policy import load_policy_config
 
@@ -167,6 +174,14 @@ def run_study(args, setup) -> Path:
         from shared.studies.convergence import run_convergence
 
         return run_convergence(args.run_dir, setup, args.resume, args.data_from, args.views or 1)
+    if args.name == "bandwidth":
+        from shared.studies.bandwidth import run_bandwidth
+
+        return run_bandwidth(args.run_dir, setup, args.resume, args.data_from, args.views or 1)
+    if args.name == "privacy":
+        from shared.studies.privacy import run_privacy
+
+        return run_privacy(args.run_dir, setup, args.resume, args.data_from, args.views or 1)
     from shared.studies.comparison.compare import run_comparison
     from shared.studies.reference import BACKBONES
 

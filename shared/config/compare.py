@@ -25,6 +25,12 @@ class CompareConfig:
     convergence_seeds: int = 2
     convergence_extension: int | None = None  # a longer budget, run where fed is not equivalent at the last
     probe_scenes: int = 20  # per scenario, of the evaluation stream at the probe's own seed
+    # `study privacy`: central DP's noise multipliers (0: without DP), and the scenes per scenario of the
+    # membership-inference attack (as many unseen scenes are rendered as the members it tests)
+    privacy_noise: tuple[float, ...] = (0.0, 0.5, 1.0, 2.0)
+    attack_scenes: int = 20
+    # `study bandwidth`: fed's update codecs (shared/federation/codec.py), "none" first (the reference)
+    bandwidth_codecs: tuple[str, ...] = ("none", "dense+fp16", "lowrank:8+fp16", "lowrank:2+fp16", "topk:0.05+fp16")
 
     def scenes(self, scenario: str) -> int:
         """Test scenes of `scenario` in a grasping table."""

@@ -93,6 +93,9 @@ PRESETS: dict[str, Preset] = {
             convergence_rounds=(2,),
             convergence_seeds=1,
             probe_scenes=1,
+            privacy_noise=(0.0, 1.0),
+            attack_scenes=2,
+            bandwidth_codecs=("none", "lowrank:2+fp16"),
         ),
     ),
     # small: the largest scale at which the whole comparison runs on 2 CPU cores in about 3 hours and
@@ -133,6 +136,7 @@ PRESETS: dict[str, Preset] = {
             # comparison's measured stage costs is then ~10.4 h of 2 cores (20 per scenario: 13.6 h; its
             # plan.json), so its strict-success gaps are coarse and its PSNR gaps the primary curve
             probe_scenes=8,
+            attack_scenes=8,  # 8 x 6 images per scenario on each side: ~4 min of rendering per point
         ),
     ),
     "paper": Preset(

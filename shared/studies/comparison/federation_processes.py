@@ -12,6 +12,7 @@ from pathlib import Path
 
 from shared.base.errors import UserError
 from shared.federation.file import Federation, save_federation
+from shared.federation.privacy import Privacy
 from shared.federation.transport import spare_loopback_port
 from shared.studies.stages import Setup
 
@@ -27,11 +28,15 @@ def run_federation(
     rounds: int | None = None,
     seed: int = 0,
     schedule: tuple[int, int] = (0, 0),
+    privacy: Privacy = Privacy(),
+    codec: str = "none",
 ) -> Path:
     """Run (or resume) the federation for `rounds` (default: the preset's comparison rounds);
     returns the final round's checkpoint (every round's is kept in `run_dir/rounds`). `seed`: the
     federation's (initial weights, the sites' draws); `schedule`: its (warmup_rounds, decay_rounds)
-    (`shared.federation.file.Federation`; (0, 0): the plain schedule of `rounds`).
+    (`shared.federation.file.Federation`; (0, 0): the plain schedule of `rounds`); `privacy`: its
+    differential privacy (shared/federation/privacy.py; default: none); `codec`: how its sites send
+    their updates (shared/federation/codec.py; default: their whole weights).
     Site k is started with `--site-index k`, so its sampling seed is fixed by the federation, not
     by the order in which the sites happen to connect."""
     bindir = Path(sys.executable).parent
@@ -44,7 +49,7 @@ def run_federation(
     fed = save_federation(
         Federation(
             name, setup.preset.name, rounds, len(sites), len(sites), cc.round_timeout, 0, tuple(sites),
-            warmup_rounds=warmup, decay_rounds=decay,
+            warmup_rounds=warmup, decay_rounds=decay, privacy=privacy, codec=codec,
         ),
         run_dir.parent / f"{run_dir.name}.toml",
     )  # fmt: skip

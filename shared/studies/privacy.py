@@ -1,0 +1,232 @@
+"""`fedgrasp study privacy`: what central differential privacy (shared/federation/privacy.py) costs
+pool-fed and fed, and what it buys against a membership-inference attack (beyond the thesis).
+
+Every point is a federation of the comparison's round count W on the comparison's data (`--data-from`
+a comparison, or rendered here as it would be), at a noise multiplier z of `compare.privacy_noise`.
+z = 0 is the federation without DP: with `--data-from`, the comparison's own model and readout,
+reused. The clip norm C of each backbone is chosen before any DP run, from training updates only:
+the median update norm (every round log records them) of a one-round calibration federation
+without DP on the same sites. Each point then gets:
+
+- ε after every round at δ = 1e-5 (its round log; Flower's RDP accountant, server/privacy.py);
+- novel views on the test sets, image by image (paired against z = 0 of the same backbone);
+- a grasp probe: a dGrasp readout trained on the backbone, then strict success on the convergence
+  study's held-out probe scenes with the comparison's policy (paired against z = 0);
+- the membership-inference attack (shared/nerf/membership.py) in each scenario: the first
+  `attack_scenes` scenes of that scenario's training set (every site holding it trained on them)
+  against as many unseen scenes rendered alike (seed `ATTACK_SEED`).
+
+Run directory:
+    data/          manifest.json, attack/ (the unseen scenes per scenario)
+    calibration/   {backbone}/ (one round without DP), {backbone}.json (its norms and C)
+    runs/          {backbone}-z{z}/ federations (z = 0 only without a comparison to reuse)
+    backbones/     {tag}.json          points/  {tag}-nvs.json, {tag}/, {tag}-probe.json, {tag}-attack.json
+    privacy.json, privacy.png, report.md, timings.json
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+from dataclasses import dataclass
+from pathlib import Path
+from typing import ClassVar
+
+from shared.base.errors import UserError
+from shared.base.files import atomic_write_json
+from shared.config.scenario_names import SCENARIOS
+from shared.federation.privacy import Privacy
+from shared.studies.stages import Setup, train_grasp_model
+from shared.studies.study import Study, open_study
+
+BACKBONES = ("pool-fed", "fed")
+DELTA = 1e-5
+ATTACK_SEED = 4000  # the unseen scenes' render seed: no training, test, probe or tuning scene shares it
+
+
+@dataclass(frozen=True)
+class Point:
+    backbone: str
+    noise: float
+
+    @property
+    def tag(self) -> str:
+        return f"{self.backbone}-z{self.noise:g}"
+
+
+@dataclass(kw_only=True)
+class PrivacyStudy(Study):
+    label: ClassVar[str] = "privacy"
+    setup: Setup
+    views: int = 1
+    policy: str
+    comparison: Path | None = None
+
+
+def run_privacy(run_dir: Path, setup: Setup, resume: bool, data_from: Path | None = None, views: int = 1) -> Path:
+    """The study's stages in order (each skipped when its result exists); returns report.md."""
+    from shared.studies.convergence import Convergence, comparison_policy, data
+    from shared.studies.privacy_report import write_report
+
+    policy = comparison_policy(data_from, views)
+    settings = {"study": "privacy", **setup.settings(), "views": views, "policy": policy, "delta": DELTA}
+    open_study(run_dir, "study.json", {**settings, "data_from": str(data_from) if data_from else None}, resume)
+    c = PrivacyStudy(run_dir, setup=setup, views=views, policy=policy, comparison=data_from)
+    borrowed = Convergence(run_dir, setup=setup, views=views, policy=policy, comparison=data_from)
+    manifest = c.stage("data", c.path("data", "manifest.json"), lambda: data(borrowed, data_from))
+    unseen = c.stage("attack data", c.path("data", "attack", "manifest.json"), lambda: attack_data(c))
+    points = [Point(b, z) for b in BACKBONES for z in setup.preset.compare.privacy_noise]
+    for b in BACKBONES:
+        clip = c.stage(f"{b}: clip norm", c.path("calibration", f"{b}.json"), lambda: calibrate(c, b, manifest))
+        for p in (p for p in points if p.backbone == b):
+            point_stages(c, p, manifest, unseen, clip["clip_norm"])
+    return write_report(c, points)
+
+
+def attack_data(c: PrivacyStudy) -> dict:
+    """The unseen scenes of each scenario, rendered as its training set is (cameras, views, size)."""
+    from scenarios.dataset import RenderJob, render_dataset
+
+    folder, preset = c.path("data", "attack"), c.setup.preset
+    folder.mkdir(parents=True, exist_ok=True)
+    out = {}
+    for s in SCENARIOS:
+        path = folder / f"{s}-seed{ATTACK_SEED}-n{preset.compare.attack_scenes}.mcap"
+        if not path.exists():
+            scenes = preset.compare.attack_scenes
+            render_dataset(
+                RenderJob(s, path, preset, seed=ATTACK_SEED, scenes=scenes, demos=False, ycb_root=c.setup.ycb_root)
+            )
+        out[s] = str(path)
+    atomic_write_json(c.path("data", "attack", "manifest.json"), out)
+    return out
+
+
+def sites_of(backbone: str) -> list[str]:
+    from shared.studies.comparison.compare import FEDERATIONS
+
+    return list(FEDERATIONS[backbone])
+
+
+def sites_dir(manifest: dict) -> Path:
+    """Where the sites find their training sets (the comparison's, or this study's own)."""
+    return Path(next(iter(manifest["sites"].values()))).parent
+
+
+def calibrate(c: PrivacyStudy, backbone: str, manifest: dict) -> dict:
+    """C for `backbone`: the median norm of the updates of a one-round federation without DP."""
+    from shared.studies.comparison.federation_processes import run_federation
+
+    run = c.path("calibration", backbone)
+    run.parent.mkdir(parents=True, exist_ok=True)
+    run_federation(c.setup, f"{backbone}-calibration", sites_of(backbone), c.views, sites_dir(manifest), run,
+                   c.path("calibration", f"{backbone}.log"), rounds=1)  # fmt: skip
+    norms = [
+        client["update_norm"]
+        for line in (run / "metrics.jsonl").read_text().splitlines()
+        for client in json.loads(line)["clients"]
+        if client.get("status") == "accepted"
+    ]
+    if not norms:
+        raise UserError(f"the {backbone} calibration round recorded no update norms ({run / 'metrics.jsonl'})")
+    out = {"backbone": backbone, "norms": norms, "clip_norm": statistics.median(norms), "rule": "median update norm"}
+    atomic_write_json(c.path("calibration", f"{backbone}.json"), out)
+    return out
+
+
+def point_stages(c: PrivacyStudy, p: Point, manifest: dict, unseen: dict, clip: float) -> None:
+    """The point's federation, novel views, readout, probe and attack."""
+    from shared.studies.convergence import evaluate_nvs_images, evaluate_probe
+
+    reuse = reused(c, p)
+    backbone = c.stage(
+        f"{p.tag}: backbone",
+        c.path("backbones", f"{p.tag}.json"),
+        lambda: reuse["backbone"] if reuse else federate(c, p, clip, manifest),
+    )
+    c.stage(
+        f"{p.tag}: novel views",
+        c.path("points", f"{p.tag}-nvs.json"),
+        lambda: evaluate_nvs_images(backbone, manifest["test"], c.views, c.path("points", f"{p.tag}-nvs.json")),
+    )
+    model = c.stage(
+        f"{p.tag}: grasp training",
+        c.path("points", p.tag, "model.safetensors"),
+        lambda: (
+            reuse["readout"]
+            if reuse
+            else train_grasp_model(
+                c.setup, Path(manifest["grasp"]), "dgrasp", c.views, backbone, c.path("points", p.tag)
+            )
+        ),
+    )
+    probe = c.path("points", f"{p.tag}-probe.json")
+    c.stage(f"{p.tag}: probe", probe, lambda: evaluate_probe(c.setup, Path(model), c.policy, probe))
+    attack = c.path("points", f"{p.tag}-attack.json")
+    c.stage(f"{p.tag}: attack", attack, lambda: attack_point(backbone, manifest, unseen, c.setup, attack))
+
+
+def reused(c: PrivacyStudy, p: Point) -> dict | None:
+    """The comparison's own model and readout for z = 0 (None: no comparison, or a DP point)."""
+    return reused_model(c.comparison, p.backbone, c.path("backbones", f"{p.tag}.json")) if p.noise == 0 else None
+
+
+def reused_model(comparison: Path | None, backbone: str, out: Path) -> dict | None:
+    """A comparison's `backbone` and its readout, described again in `out` (None without a comparison)."""
+    if comparison is None:
+        return None
+    described = Path(comparison) / "backbones" / f"{backbone}.json"
+    readout = Path(comparison) / "grasp" / backbone / "model.safetensors"
+    if not described.is_file() or not readout.is_file():
+        raise UserError(f"--data-from {comparison}: its {backbone} backbone or readout is not trained yet")
+    model = {**json.loads(described.read_text()), "reused_from": str(comparison)}
+    atomic_write_json(out, model)
+    return {"backbone": model, "readout": str(readout)}
+
+
+def federate(c: PrivacyStudy, p: Point, clip: float, manifest: dict) -> dict:
+    from shared.studies.comparison.federation_processes import run_federation
+
+    privacy = Privacy("central", p.noise, clip, DELTA) if p.noise > 0 else Privacy()
+    c.path("runs").mkdir(parents=True, exist_ok=True)
+    final = run_federation(c.setup, p.tag, sites_of(p.backbone), c.views, sites_dir(manifest), c.path("runs", p.tag),
+                           c.path("runs", f"{p.tag}.log"), privacy=privacy)  # fmt: skip
+    rounds = [json.loads(line) for line in (c.path("runs", p.tag, "metrics.jsonl")).read_text().splitlines()]
+    out = {
+        "checkpoint": str(final),
+        "kind": p.backbone,
+        "views": c.views,
+        "sites": len(sites_of(p.backbone)),
+        "rounds": c.setup.preset.compare.rounds,
+        "noise": p.noise,
+        "clip_norm": clip if p.noise > 0 else None,
+        "epsilon": [r["privacy"]["epsilon"] for r in rounds if "privacy" in r],
+    }
+    atomic_write_json(c.path("backbones", f"{p.tag}.json"), out)
+    return out
+
+
+def attack_point(backbone: dict, manifest: dict, unseen: dict, setup: Setup, out: Path) -> dict:
+    """The membership-inference attack in each scenario on the point's final global model."""
+    import dataclasses
+
+    import torch
+
+    from shared.nerf.build import default_device
+    from shared.nerf.checkpoints import load_backbone
+    from shared.nerf.membership import attack, image_losses
+
+    device, scenes = default_device(), setup.preset.compare.attack_scenes
+    model, _ = load_backbone(Path(backbone["checkpoint"]), device)
+    result: dict = {"checkpoint": backbone["checkpoint"], "scenes": scenes, "scenarios": {}}
+    with torch.no_grad():
+        for s in SCENARIOS:
+            members = image_losses(model, Path(manifest["sites"][s]), scenes, device)
+            others = image_losses(model, Path(unseen[s]), scenes, device)
+            result["scenarios"][s] = {
+                **attack(members, others),
+                "losses": {"members": [dataclasses.asdict(x) for x in members],
+                           "non_members": [dataclasses.asdict(x) for x in others]},
+            }  # fmt: skip
+    atomic_write_json(out, result)
+    return result
