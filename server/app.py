@@ -223,6 +223,17 @@ def build_strategy(run: RunSettings, layout: Layout, state: dict, round_config: 
     return strategy
 
 
+def round_settings(run: RunSettings, preset: str, layout: Layout) -> dict:
+    """What every site is told each round (the server adds its site index, Flower the round)."""
+    float_shapes = [e.shape for e in layout.entries if e.dtype == FLOAT]
+    return RoundSettings(
+        preset, run.rounds, run.round_offset, run.views, run.seed,
+        warmup_rounds=run.warmup_rounds, decay_rounds=run.decay_rounds,
+        dp=run.dp, dp_noise_multiplier=run.dp_noise_multiplier, dp_clip_norm=run.dp_clip_norm, dp_delta=run.dp_delta,
+        codec=run.codec, codec_shapes=shapes_text(float_shapes) if "lowrank" in run.codec else "",
+    ).shared_config()  # fmt: skip
+
+
 def wait_for_sites(grid: Grid, expected: int, timeout: float) -> list[int]:
     """Block until `expected` SuperNodes are connected (the federation file's `clients`); their node ids."""
     deadline = time.monotonic() + timeout
@@ -278,23 +289,7 @@ def main(grid: Grid, context: Context) -> None:
     # masked update is one record, so the same cap holds there
     cap = objects_for(layout.pack(state))
     nodes = wait_for_sites(grid, run.clients, run.round_timeout)
-    round_config = RoundSettings(
-        preset.name,
-        run.rounds,
-        offset,
-        run.views,
-        run.seed,
-        warmup_rounds=run.warmup_rounds,
-        decay_rounds=run.decay_rounds,
-        dp=run.dp,
-        dp_noise_multiplier=run.dp_noise_multiplier,
-        dp_clip_norm=run.dp_clip_norm,
-        dp_delta=run.dp_delta,
-        codec=run.codec,
-        codec_shapes=shapes_text([e.shape for e in layout.entries if e.dtype == FLOAT])
-        if "lowrank" in run.codec
-        else "",
-    ).shared_config()
+    round_config = round_settings(run, preset.name, layout)
     strategy = build_strategy(run, layout, state, round_config, resumed_ledger(run))
     strategy.site_indices = {node: i for i, node in enumerate(sorted(nodes))}
     book = RoundLog(

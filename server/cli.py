@@ -44,9 +44,7 @@ def build_parser() -> ArgumentParser:
         "(auto, yes: refuse to start where the system cannot make one; no: the host's loopback, "
         "e.g. in a container; default: auto)",
     )
-    p.add_argument(
-        "--tls-ca", type=Path, metavar="CA.crt", help="the federation's CA certificate (python -m deploy.certs)"
-    )
+    p.add_argument("--tls-ca", type=Path, metavar="CA.crt", help="the federation's CA (python -m deploy.certs)")
     p.add_argument(
         "--tls-cert", type=Path, metavar="SERVER.pem", help="the server certificate; its SAN names what sites dial"
     )
@@ -81,6 +79,12 @@ def build_parser() -> ArgumentParser:
         "default: random initialisation",
     )
     p.add_argument("--resume", type=Path, metavar="DIR", help="continue the run in DIR from its last complete round")
+    add_update_options(p)
+    return p
+
+
+def add_update_options(p: ArgumentParser) -> None:
+    """What a site's update may reveal and how it is sent: overrides of the federation file's keys."""
     p.add_argument(
         "--codec",
         metavar="SPEC",
@@ -99,7 +103,6 @@ def build_parser() -> ArgumentParser:
         metavar="EPS",
         help="stop the run before a round that would take ε past this (default: no limit)",
     )
-    return p
 
 
 def transport(args, run_dir: Path, clients: int) -> tuple[ServerTLS | None, list[SiteKey]]:

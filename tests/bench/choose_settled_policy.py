@@ -1,0 +1,91 @@
+"""Run by hand on idle cores (python tests/bench/choose_settled_policy.py, ~30 min on 2 cores): does
+the comparison's policy do work whose result is already settled? Two candidates that skip some of
+it, against today's `small-dgrasp-1v-pruned`, with the pool readout of docs/results/small/comparison:
+
+- `quarter`: after every 4th step only the best quarter of the candidates goes on (today: half);
+- `short`: 21 steps instead of 29 (today's last 8 steps move a candidate by under 1 mm: lr_t decays 0.9 a step).
+
+Chosen on 20 prism-simple scenes of the tuning stream (seed 1000): the candidate with the fewest
+plan seconds whose paired difference in strict success against today's (90 % cluster-bootstrap
+interval, shared/evaluation/paired.py) has its lower end above -0.05; then checked on 20 fresh
+scenes of the tuning stream's second look (2000). Writes docs/results/scale/settled-policy.json;
+the chosen candidate ships as its own policy file only where both tests pass."""
+
+import dataclasses
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+from shared.base.host_memory import keep_freed_memory  # noqa: E402
+
+keep_freed_memory()
+import numpy as np  # noqa: E402
+
+from shared.config.policy import load_policy_config  # noqa: E402
+from shared.config.presets import get_preset  # noqa: E402
+from shared.evaluation import paired, seed_streams  # noqa: E402
+from shared.evaluation.episode import evaluate_scenarios  # noqa: E402
+from shared.evaluation.model_planner import model_planner_factory  # noqa: E402
+from shared.evaluation.outcomes import load_episodes, save_evaluation  # noqa: E402
+from shared.grasp.model import load_grasp_model  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[2]
+MODEL = REPO / "docs/results/small/comparison/grasp/pool/model.safetensors"
+SCENES, MARGIN = 20, 0.05
+p = get_preset("small")
+today = load_policy_config("small-dgrasp-1v-pruned", p.policy)
+CANDIDATES = {
+    "today": today,
+    "quarter": dataclasses.replace(today, prune_keep=0.25),
+    "short": dataclasses.replace(today, steps=21),
+}
+work = Path(tempfile.mkdtemp(prefix="settled-"))
+
+
+def play(name: str, stream: int) -> dict:
+    model, _ = load_grasp_model(MODEL)
+    t = time.perf_counter()
+    r = evaluate_scenarios(["prism-simple"], SCENES, 1, model_planner_factory(model, CANDIDATES[name]), stream,
+                           width=p.render.width, height=p.render.height, progress=False, workers=2)  # fmt: skip
+    seconds = time.perf_counter() - t
+    out = work / f"{name}-{stream}.json"
+    save_evaluation(out, r)
+    attempts = sum(len(o.attempts) for o in load_episodes(out))
+    print(name, stream, f"{seconds:.0f} s", attempts, "attempts", r["mean"]["strict_success"]["mean"], flush=True)
+    return {"seconds": seconds, "attempts": attempts, "file": out}
+
+
+def against_today(runs: dict, name: str) -> dict:
+    pairs = paired.match(load_episodes(runs[name]["file"]), load_episodes(runs["today"]["file"]), "strict_success")
+    c = paired.compare(name, "today", pairs, "strict_success", "prism-simple")
+    return {"difference": c.difference, "low90": c.low90, "high90": c.high90, "objects": c.objects,
+            "only_candidate": c.a_only, "only_today": c.b_only, "p": c.p,
+            "seconds_per_attempt": runs[name]["seconds"] / max(1, runs[name]["attempts"]),
+            "seconds_per_attempt_today": runs["today"]["seconds"] / max(1, runs["today"]["attempts"])}  # fmt: skip
+
+
+tuning = {name: play(name, seed_streams.TUNING) for name in CANDIDATES}
+chosen_on = {name: against_today(tuning, name) for name in CANDIDATES if name != "today"}
+passing = [n for n, c in chosen_on.items() if c["low90"] is not None and c["low90"] > -MARGIN]
+chosen = min(passing, key=lambda n: chosen_on[n]["seconds_per_attempt"]) if passing else None
+check = None
+if chosen is not None:
+    second = {name: play(name, seed_streams.TUNING_SECOND) for name in ("today", chosen)}
+    check = against_today(second, chosen)
+summary = {
+    "what": "policy work that can be skipped: candidates against small-dgrasp-1v-pruned (paired strict success, "
+    "90 % cluster-bootstrap interval), pool readout of docs/results/small/comparison, prism-simple",
+    "scenes": SCENES,
+    "margin": MARGIN,
+    "candidates": {n: dataclasses.asdict(c) for n, c in CANDIDATES.items()},
+    "tuning": {"scene_seed": seed_streams.TUNING, "against_today": chosen_on},
+    "chosen": chosen,
+    "second_look": None if check is None else {"scene_seed": seed_streams.TUNING_SECOND, "against_today": check},
+    "ships": chosen is not None and check is not None and check["low90"] is not None and check["low90"] > -MARGIN,
+}
+out = REPO / "docs/results/scale/settled-policy.json"
+out.write_text(json.dumps(summary, indent=1, default=lambda x: x.item() if isinstance(x, np.generic) else str(x)))
+print(json.dumps({k: v for k, v in summary.items() if k != "candidates"}, indent=1, default=str))
