@@ -19,6 +19,19 @@ def test_readme_results_match_their_json():
     assert check_report(SMALL, section) >= 5  # at least the pool row of table 5.4
 
 
+def test_the_sized_comparisons_report_matches_its_json():
+    """docs/results/small/comparison, the run kept in the repository: every table cell and interval of
+    its report from the JSON and the per-object outcomes it names (the report is written at its end)."""
+    run = SMALL / "comparison"
+    report = run / "report.md"
+    if not report.exists():  # still running: nothing to check yet
+        assert (run / "compare.json").exists()
+        return
+    text = report.read_text()
+    assert check_report(run, text) == 90  # tables 5.1, 5.2, 5.4, 5.5 (LPIPS: no weights here)
+    assert check_intervals(run, text) == 2 * (6 * 4 + 6 * 5)  # six models in four scenarios, six pairs in five rows
+
+
 def test_small_report_matches_its_json():
     report = SMALL / "report.md"
     if not report.exists():  # the run is still going (README "Results"); its tables are checked once it lands
