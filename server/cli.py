@@ -21,6 +21,8 @@ from shared.federation.transport import ServerTLS, require_secure
 if TYPE_CHECKING:
     from server.site_keys import SiteKey
 
+PRIVACY_FLAGS = ("dp", "dp_noise_multiplier", "dp_clip_norm", "dp_delta", "dp_target_epsilon")
+
 
 def build_parser() -> ArgumentParser:
     p = ArgumentParser(prog="server", description="Run a federation of mVNeRF sites on Flower's deployment engine.")
@@ -144,7 +146,11 @@ def resumed_at(run_dir: Path) -> tuple[int, Path | None]:
 
 
 def resumed_settings(args) -> tuple[Path, RunSettings]:
-    """The run directory and settings of the run `--resume` names."""
+    """The run directory and settings of the run `--resume` names (its own: what it was started with)."""
+    given = [k for k in ("codec", *PRIVACY_FLAGS) if getattr(args, k) is not None]
+    if given:
+        flags = ", ".join("--" + k.replace("_", "-") for k in given)
+        raise UserError(f"{flags}: a resumed run keeps the settings it started with (its federation.json)")
     saved = args.resume / "federation.json"
     if not saved.is_file():
         raise UserError(f"--resume: {args.resume} holds no federated run (no federation.json)")
@@ -157,9 +163,7 @@ def new_settings(args) -> tuple[Path, RunSettings]:
 
     if args.federation is None:
         raise UserError("give --federation FILE (or --resume DIR)")
-    privacy = {
-        k: getattr(args, k) for k in ("dp", "dp_noise_multiplier", "dp_clip_norm", "dp_delta", "dp_target_epsilon")
-    }
+    privacy = {k: getattr(args, k) for k in PRIVACY_FLAGS}
     fed = load_federation(args.federation, preset=args.preset, rounds=args.rounds, codec=args.codec, **privacy)
     if (args.run_dir / "federation.json").exists():
         raise UserError(f"{args.run_dir} already holds a federated run; use --resume {args.run_dir} or a new --run-dir")

@@ -39,6 +39,7 @@ class RoundLog:
         (run_dir / "rounds").mkdir(parents=True, exist_ok=True)
         self.events = EventLog(run_dir, resumed_at=offset)  # TensorBoard, from the metrics lines
         self.last_round = offset  # the newest round checkpointed
+        self.wire_offset = 0  # where the next round's requests start in the proxy's access log
 
     def after_round(self, server_round: int, arrays: ArrayRecord) -> MetricRecord | None:
         global_round = server_round + self.offset
@@ -71,7 +72,8 @@ class RoundLog:
             **({"secure": True} if info.get("secure") else {}),  # SecAgg+: the server saw only the sum
         }
         if "started" in info and "replies_at" in info:  # what crossed the proxy in the round, as it counted
-            wire = round_traffic(self.run_dir / "proxy" / "access.log", info["started"], info["replies_at"])
+            log_path = self.run_dir / "proxy" / "access.log"
+            wire, self.wire_offset = round_traffic(log_path, info["started"], info["replies_at"], self.wire_offset)
             if wire is not None:
                 line["wire"] = wire
         if "privacy" in info:  # the ε spent so far (server/privacy.py); the accountant goes to the sidecar

@@ -14,15 +14,26 @@ from pathlib import Path
 LINE = re.compile(r'"(?:GET|POST|PUT|HEAD) (?P<path>\S+) [^"]*" .* (?P<up>\d+) (?P<down>\d+) (?P<at>\d+\.\d+)$')
 
 
-def round_traffic(log: Path, start: float, end: float) -> dict | None:
-    """Bytes the sites uploaded and downloaded in requests that ended in [start, end] (seconds since
-    the epoch), in all and on the push-object route (a reply's arrays); None without a log."""
+def round_traffic(log: Path, start: float, end: float, offset: int = 0) -> tuple[dict | None, int]:
+    """(bytes the sites uploaded and downloaded in requests that ended in [start, end] (seconds since
+    the epoch), in all and on the push-object and pull-object routes (the arrays); None without a
+    log, the offset to read the next round's from). nginx appends each request as it ends, so a
+    round reads on from where the last one's requests ended, not the whole log again."""
     if not log.is_file():
-        return None
+        return None, offset
     out = {"uploaded": 0, "downloaded": 0, "requests": 0, "pushed": 0, "pulled": 0}
-    for line in log.read_text(errors="replace").splitlines():
-        found = LINE.search(line)
-        if found is None or not start <= float(found["at"]) <= end:
+    with open(log, "rb") as f:
+        f.seek(offset)
+        data = f.read()
+    done = 0  # bytes of `data` whose requests ended by `end`: the next round starts after them
+    for raw in data.splitlines(keepends=True):
+        if not raw.endswith(b"\n"):
+            break  # a line nginx is still writing
+        found = LINE.search(raw.decode(errors="replace").rstrip("\n"))
+        if found is not None and float(found["at"]) > end:
+            break
+        done += len(raw)
+        if found is None or float(found["at"]) < start:
             continue
         up, down = int(found["up"]), int(found["down"])
         out["uploaded"] += up
@@ -32,4 +43,4 @@ def round_traffic(log: Path, start: float, end: float) -> dict | None:
             out["pushed"] += up
         if found["path"].endswith("/pull-object"):
             out["pulled"] += down
-    return out
+    return out, offset + done

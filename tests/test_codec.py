@@ -83,7 +83,18 @@ def test_names_read_back_and_bad_ones_are_refused():
     for spec in ("none", "dense", "dense+fp16", "lowrank:4+int8", "topk:0.05", "topk:0.25+fp16"):
         assert Codec.parse(spec).name == spec
     assert Codec.parse("dense+fp32").name == "dense"
-    for bad in ("gzip", "lowrank", "lowrank:0", "topk:2", "topk:x", "dense:3", "none+fp16", "dense+int4"):
+    for bad in (
+        "gzip",
+        "lowrank",
+        "lowrank:0",
+        "topk:2",
+        "topk:x",
+        "dense:3",
+        "none+fp16",
+        "dense+int4",
+        "topk:0.5",
+        "topk:0.7+fp16",
+    ):
         with pytest.raises(UserError, match="codec"):
             Codec.parse(bad)
     assert Codec.parse("topk:0.1").grows_norms and Codec.parse("dense+int8").grows_norms
@@ -92,7 +103,7 @@ def test_names_read_back_and_bad_ones_are_refused():
 
 
 def test_a_malformed_encoding_is_an_error_not_a_wrong_update():
-    codec = Codec.parse("topk:0.5")
+    codec = Codec.parse("topk:0.3")
     arrays, _ = codec.encode(np.ones(10, np.float32), [(10,)])
     with pytest.raises(ValueError):
         codec.decode(arrays, [(10,)], 4)  # indices past the model

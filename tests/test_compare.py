@@ -18,7 +18,7 @@ from shared.studies.reference import BACKBONES, TABLES
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(1500)
+@pytest.mark.timeout(3000)  # with the convergence, privacy and bandwidth studies on it
 def test_tiny_comparison_end_to_end(tmp_path, ycb_server, capsys, monkeypatch):
     """On a machine without the YCB objects: the comparison fetches them (from the local server
     that `ycb_server` names in $FEDGRASP_YCB_URL) before its data stage, then runs on them."""

@@ -162,7 +162,10 @@ def test_control_api_nginx_conf_names_every_fleet_route_and_no_other():
 
 def test_control_api_nginx_conf_quotes_paths_and_refuses_what_cannot_be_quoted():
     conf = nginx_conf(Path("/srv/my run;x/proxy"), "0.0.0.0", 9092, 40000, None)
-    assert 'pid "/srv/my run;x/proxy/nginx.pid";' in conf and 'access_log "/srv/my run;x/proxy/access.log";' in conf
+    assert (
+        'pid "/srv/my run;x/proxy/nginx.pid";' in conf and 'access_log "/srv/my run;x/proxy/access.log" wire;' in conf
+    )
+    assert "log_format wire '$remote_addr - " in conf and "$request_length $bytes_sent $msec';" in conf
     with pytest.raises(UserError, match="cannot be given to nginx"):
         nginx_conf(Path('/srv/a"b'), "0.0.0.0", 9092, 40000, None)
 

@@ -34,6 +34,8 @@ from shared.base.errors import UserError
 METHODS = ("none", "dense", "lowrank", "topk")
 QUANTS = ("fp32", "fp16", "int8")
 BLOCK = 256  # int8: values per scale
+INDEX_BYTES = 4  # top-k's indices: uint32
+VALUE_BYTES = {"fp32": 4, "fp16": 2, "int8": 1 + 4 / BLOCK}  # per value sent, int8 with its share of a scale
 PREFIX = "codec."  # the encoded arrays' keys in the reply's record
 FLOAT = "float32"  # the packed array a codec encodes; the other dtypes' arrays travel as they are
 
@@ -65,6 +67,11 @@ class Codec:
                 fraction = float(parameter)
                 if not 0 < fraction <= 1:
                     raise ValueError
+                if fraction * (INDEX_BYTES + VALUE_BYTES[quant]) >= VALUE_BYTES["fp32"]:
+                    raise UserError(
+                        f"codec {spec!r}: {fraction:g} of the coordinates as index and value is more than the whole "
+                        "float32 update (and more than the server takes as a reply): send fewer, or dense"
+                    )
                 return Codec(method, fraction=fraction, quant=quant)
         except ValueError:
             raise UserError(f"codec {spec!r}: lowrank takes a rank >= 1, topk a fraction in (0, 1]") from None

@@ -54,7 +54,8 @@ class BandwidthStudy(Study):
 def run_bandwidth(run_dir: Path, setup: Setup, resume: bool, data_from: Path | None = None, views: int = 1) -> Path:
     """The study's stages in order (each skipped when its result exists); returns report.md."""
     from shared.studies.bandwidth_report import write_report
-    from shared.studies.convergence import Convergence, comparison_policy, data
+    from shared.studies.convergence import Convergence, checked_data, comparison_policy, data
+    from shared.studies.repository_run import prepare
 
     codecs = setup.preset.compare.bandwidth_codecs
     if not codecs or codecs[0] != "none":
@@ -66,7 +67,9 @@ def run_bandwidth(run_dir: Path, setup: Setup, resume: bool, data_from: Path | N
     open_study(run_dir, "study.json", {**settings, "data_from": str(data_from) if data_from else None}, resume)
     c = BandwidthStudy(run_dir, setup=setup, views=views, policy=policy, comparison=data_from)
     borrowed = Convergence(run_dir, setup=setup, views=views, policy=policy, comparison=data_from)
+    prepare(run_dir)  # a run directory cloned elsewhere (kept in the repository) is relocated first
     manifest = c.stage("data", c.path("data", "manifest.json"), lambda: data(borrowed, data_from))
+    checked_data(borrowed, manifest)  # the comparison's (or this study's) datasets rendered again where missing
     points = [Point(spec) for spec in codecs]
     for p in points:
         point_stages(c, p, manifest)
@@ -78,7 +81,8 @@ def point_stages(c: BandwidthStudy, p: Point, manifest: dict) -> None:
     from shared.studies.convergence import evaluate_nvs_images, evaluate_probe
     from shared.studies.privacy import reused_model
 
-    reuse = reused_model(c.comparison, BACKBONE, c.path("backbones", f"{p.tag}.json")) if p.codec == "none" else None
+    out = c.path("backbones", f"{p.tag}.json")
+    reuse = reused_model(c.comparison, BACKBONE, c.views, out) if p.codec == "none" else None
     backbone = c.stage(
         f"{p.tag}: backbone",
         c.path("backbones", f"{p.tag}.json"),

@@ -65,15 +65,20 @@ class PrivacyStudy(Study):
 
 def run_privacy(run_dir: Path, setup: Setup, resume: bool, data_from: Path | None = None, views: int = 1) -> Path:
     """The study's stages in order (each skipped when its result exists); returns report.md."""
-    from shared.studies.convergence import Convergence, comparison_policy, data
+    from shared.studies.convergence import Convergence, checked_data, comparison_policy, data
     from shared.studies.privacy_report import write_report
+    from shared.studies.repository_run import prepare
 
+    if 0 not in setup.preset.compare.privacy_noise:
+        raise UserError("the privacy study's noise multipliers must hold 0, the reference every other is paired with")
     policy = comparison_policy(data_from, views)
     settings = {"study": "privacy", **setup.settings(), "views": views, "policy": policy, "delta": DELTA}
     open_study(run_dir, "study.json", {**settings, "data_from": str(data_from) if data_from else None}, resume)
     c = PrivacyStudy(run_dir, setup=setup, views=views, policy=policy, comparison=data_from)
     borrowed = Convergence(run_dir, setup=setup, views=views, policy=policy, comparison=data_from)
+    prepare(run_dir)  # a run directory cloned elsewhere (kept in the repository) is relocated first
     manifest = c.stage("data", c.path("data", "manifest.json"), lambda: data(borrowed, data_from))
+    checked_data(borrowed, manifest)  # the comparison's (or this study's) datasets rendered again where missing
     unseen = c.stage("attack data", c.path("data", "attack", "manifest.json"), lambda: attack_data(c))
     points = [Point(b, z) for b in BACKBONES for z in setup.preset.compare.privacy_noise]
     for b in BACKBONES:
@@ -119,8 +124,9 @@ def calibrate(c: PrivacyStudy, backbone: str, manifest: dict) -> dict:
 
     run = c.path("calibration", backbone)
     run.parent.mkdir(parents=True, exist_ok=True)
+    w = c.setup.preset.compare.rounds  # round 1 as a W-round run has it (warm-up and drop as there)
     run_federation(c.setup, f"{backbone}-calibration", sites_of(backbone), c.views, sites_dir(manifest), run,
-                   c.path("calibration", f"{backbone}.log"), rounds=1)  # fmt: skip
+                   c.path("calibration", f"{backbone}.log"), rounds=1, schedule=(w, w))  # fmt: skip
     norms = [
         client["update_norm"]
         for line in (run / "metrics.jsonl").read_text().splitlines()
@@ -168,10 +174,11 @@ def point_stages(c: PrivacyStudy, p: Point, manifest: dict, unseen: dict, clip: 
 
 def reused(c: PrivacyStudy, p: Point) -> dict | None:
     """The comparison's own model and readout for z = 0 (None: no comparison, or a DP point)."""
-    return reused_model(c.comparison, p.backbone, c.path("backbones", f"{p.tag}.json")) if p.noise == 0 else None
+    out = c.path("backbones", f"{p.tag}.json")
+    return reused_model(c.comparison, p.backbone, c.views, out) if p.noise == 0 else None
 
 
-def reused_model(comparison: Path | None, backbone: str, out: Path) -> dict | None:
+def reused_model(comparison: Path | None, backbone: str, views: int, out: Path) -> dict | None:
     """A comparison's `backbone` and its readout, described again in `out` (None without a comparison)."""
     if comparison is None:
         return None
@@ -180,6 +187,10 @@ def reused_model(comparison: Path | None, backbone: str, out: Path) -> dict | No
     if not described.is_file() or not readout.is_file():
         raise UserError(f"--data-from {comparison}: its {backbone} backbone or readout is not trained yet")
     model = {**json.loads(described.read_text()), "reused_from": str(comparison)}
+    if int(model.get("views", 1)) != views:
+        raise UserError(
+            f"--data-from {comparison}: its {backbone} backbone has {model.get('views')} views, not {views}"
+        )
     atomic_write_json(out, model)
     return {"backbone": model, "readout": str(readout)}
 
