@@ -69,6 +69,28 @@ def test_ranking_is_descending_and_values_match_the_poses():
     assert len(result.top(10_000)) == 200
 
 
+def test_a_candidate_with_a_non_finite_value_or_gradient_stays_put_and_ranks_last():
+    """A garbage model (e.g. a backbone under heavy DP noise) must not turn poses into NaN: such a
+    candidate keeps its pose and ranks last; the others ascend as they would."""
+    start = optimise(peak, BOX, PolicyConfig(candidates=64, steps=0), gen(4))
+    bad = start.positions[:, 0] > 0  # where the model is garbage
+
+    def broken(p, q):
+        hit = (p[:, None, :] - start.positions[None]).abs().amax(-1).lt(1e-9)  # a bad candidate, not moved
+        garbage = torch.where((hit & bad[None]).any(1), torch.nan, 0.0)[:, None].detach()
+        return peak(p, q) + (p * garbage).sum(-1)  # NaN value and gradient there, nothing elsewhere
+
+    cfg = PolicyConfig(candidates=64, steps=3)
+    initial = (start.positions.clone(), start.quaternions.clone())
+    result = optimise(broken, BOX, cfg, gen(4), initial=initial)
+    assert torch.isfinite(result.positions).all() and torch.isfinite(result.quaternions).all()
+    assert (
+        torch.isinf(result.values[-int(bad.sum()) :]).all() and torch.isfinite(result.values[: int((~bad).sum())]).all()
+    )
+    healthy = optimise(peak, BOX, cfg, gen(4), initial=(start.positions[~bad].clone(), start.quaternions[~bad].clone()))
+    assert torch.allclose(result.values[: len(healthy)], healthy.values)
+
+
 def test_zero_steps_ranks_the_uniform_candidates():
     result = optimise(peak, BOX, PolicyConfig(candidates=64, steps=0), gen(3))
     pos, quat = uniform_poses(64, BOX, gen(3))

@@ -81,7 +81,15 @@ def _pose_gradients(value_fn: ValueFn, pos: torch.Tensor, quat: torch.Tensor):
         raise ValueError("value_fn's output does not depend differentiably on the pose")
     g_pos, g_quat = torch.autograd.grad(value.sum(), [pos, quat], allow_unused=True)
     g_pos = torch.zeros_like(pos) if g_pos is None else g_pos
-    return g_pos, (torch.zeros_like(quat) if g_quat is None else g_quat), value.detach()
+    g_quat = torch.zeros_like(quat) if g_quat is None else g_quat
+    # a model that is garbage where a candidate stands (e.g. a backbone under heavy DP noise) gives it a
+    # non-finite value or gradient: that candidate stays where it is and ranks last, instead of turning
+    # its pose into NaN (whose projection the hand-written backward's grid sampler reads out of bounds:
+    # a segfault). Finite values and gradients pass unchanged
+    if not (torch.isfinite(g_pos).all() and torch.isfinite(g_quat).all() and torch.isfinite(value).all()):
+        g_pos, g_quat = (torch.nan_to_num(g, nan=0.0, posinf=0.0, neginf=0.0) for g in (g_pos, g_quat))
+        value = torch.nan_to_num(value.detach(), nan=-torch.inf, posinf=-torch.inf)
+    return g_pos, g_quat, value.detach()
 
 
 @dataclass
@@ -219,6 +227,7 @@ def optimise(
             [value_fn(pos[s : s + cfg.batch], quat[s : s + cfg.batch]).detach() for s in range(0, len(pos), cfg.batch)]
         )
     quat = torch.where(quat[:, 3:] < 0, -quat, quat)
+    value = torch.nan_to_num(value, nan=-torch.inf, posinf=-torch.inf)  # garbage ranks last (`_pose_gradients`)
     order = torch.sort(value, descending=True, stable=True).indices
     return RankedGrasps(pos[order], quat[order], value[order])
 
