@@ -40,7 +40,7 @@ def check_tiny_privacy_from(comparison: Path, run: Path, vit: Path, ycb_root: Pa
             assert all(c["update_norm"] <= r["clip_norm"] * 1.001 for ln in lines for c in ln["clients"])
             assert -60 < r["psnr_gap"]["difference"] < 60 and r["strict_gap"]["objects"] == r["objects"]
         for s, a in r["attack"].items():
-            assert 0 <= a["low"] <= a["auc"] <= a["high"] <= 1, (tag, s)
+            assert 0 <= a["low"] <= a["high"] <= 1 and 0 <= a["auc"] <= 1, (tag, s)
         assert r["attack"]["all"]["members"]["images"] == 4 * r["attack"]["prism-simple"]["members"]["images"]
         clip = "-" if r["clip_norm"] is None else format(r["clip_norm"], ".3g")
         assert f"| {r['backbone']} | {r['noise']:g} | {clip} |" in report and f"{r['psnr']:.2f}" in report

@@ -74,7 +74,7 @@ def attack(members: list[ImageLoss], non_members: list[ImageLoss], confidence: f
         raise UserError("the attack needs at least two member and two non-member scenes")
     flat = lambda groups, keys: np.concatenate([groups[int(k)] for k in keys])  # noqa: E731
     value = auc(flat(m, list(m)), flat(n, list(n)))
-    interval = stats.bootstrap(
+    res = stats.bootstrap(
         (np.array(sorted(m)), np.array(sorted(n))),
         lambda a, b: auc(flat(m, a), flat(n, b)),
         vectorized=False,
@@ -82,12 +82,15 @@ def attack(members: list[ImageLoss], non_members: list[ImageLoss], confidence: f
         confidence_level=confidence,
         method="percentile",
         rng=np.random.default_rng(seed),
-    ).confidence_interval
+    )
+    low, high = float(res.confidence_interval.low), float(res.confidence_interval.high)
+    if np.isnan(low):  # every resample gave the same AUC (e.g. 1: no member's loss above any non-member's)
+        low, high = float(np.min(res.bootstrap_distribution)), float(np.max(res.bootstrap_distribution))
     summary = lambda losses: {"images": len(losses), "mean_mse": float(np.mean([x.mse for x in losses]))}  # noqa: E731
     return {
         "auc": value,
-        "low": float(interval.low),
-        "high": float(interval.high),
+        "low": low,
+        "high": high,
         "confidence": confidence,
         "members": {**summary(members), "scenes": len(m)},
         "non_members": {**summary(non_members), "scenes": len(n)},

@@ -21,6 +21,7 @@ from shared.evaluation.outcomes import load_episodes
 from shared.studies import report
 from shared.studies.convergence_report import _no_nan, psnr_gap, strict_gap
 from shared.studies.paired_report import interval
+from shared.studies.privacy_report import error_bars
 
 if TYPE_CHECKING:
     from shared.studies.bandwidth import BandwidthStudy, Point
@@ -64,8 +65,8 @@ def figure(c: BandwidthStudy, result: dict) -> Path:
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
     mb = [r["pushed_per_site"] / 1e6 for r in rows]
     axes[0].plot(mb, [r["psnr"] for r in rows], "o")
-    axes[1].errorbar(mb, [r["strict_success"] for r in rows], fmt="o",
-                     yerr=np.array([[r["strict_success"] - r["low"], r["high"] - r["strict_success"]] for r in rows]).T)  # fmt: skip
+    strict = [r["strict_success"] for r in rows]
+    axes[1].errorbar(mb, strict, yerr=error_bars(strict, rows), fmt="o")
     for r, x in zip(rows, mb, strict=True):
         axes[0].annotate(r["codec"], (x, r["psnr"]), fontsize=7, xytext=(3, 3), textcoords="offset points")
     for ax, title in zip(axes, ("novel-view PSNR (dB)", "probe strict success"), strict=True):

@@ -61,6 +61,14 @@ def summarise(c: PrivacyStudy, points: list[Point]) -> dict:
     return result
 
 
+def error_bars(values: list[float], intervals: list[dict]) -> np.ndarray:
+    """matplotlib's (2, n) error bars from each value's interval ("low", "high"; none where None)."""
+    return np.array(
+        [[v - (i["low"] if i["low"] is not None else v), (i["high"] if i["high"] is not None else v) - v]
+         for v, i in zip(values, intervals, strict=True)]
+    ).T  # fmt: skip
+
+
 def figure(c: PrivacyStudy, result: dict) -> Path:
     """PSNR, probe strict success and the attack's AUC against the noise multiplier, ε beside each point."""
     import matplotlib
@@ -73,11 +81,12 @@ def figure(c: PrivacyStudy, result: dict) -> Path:
         rows = [r for r in result["points"] if r["backbone"] == name]
         z = [r["noise"] for r in rows]
         axes[0].plot(z, [r["psnr"] for r in rows], "o-", label=name)
-        axes[1].errorbar(z, [r["strict_success"] for r in rows], fmt="o-", label=name,
-                         yerr=np.array([[r["strict_success"] - r["low"], r["high"] - r["strict_success"]] for r in rows]).T)  # fmt: skip
+        strict = [r["strict_success"] for r in rows]
+        axes[1].errorbar(z, strict, yerr=error_bars(strict, rows), fmt="o-", label=name)
         auc = [r["attack"]["all"] for r in rows]
-        axes[2].errorbar(z, [a["auc"] for a in auc], fmt="o-", label=name,
-                         yerr=np.array([[a["auc"] - a["low"], a["high"] - a["auc"]] for a in auc]).T)  # fmt: skip
+        axes[2].errorbar(
+            z, [a["auc"] for a in auc], yerr=error_bars([a["auc"] for a in auc], auc), fmt="o-", label=name
+        )
         for r in rows:
             eps = "no DP" if r["epsilon"] is None else f"ε={r['epsilon']:.3g}"
             axes[0].annotate(eps, (r["noise"], r["psnr"]), fontsize=7, xytext=(3, 3), textcoords="offset points")
