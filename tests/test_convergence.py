@@ -86,7 +86,10 @@ def check_tiny_convergence_from(comparison: Path, run: Path, vit: Path, ycb_root
 
 def test_data_from_is_the_convergence_studys_option_only(tmp_path, ycb_root, capsys):
     code = fedgrasp(["study", "views", "--run-dir", str(tmp_path / "v"), "--data-from", str(tmp_path)])
-    assert code != 0 and "--data-from: an option of the convergence, privacy and bandwidth studies only" in capsys.readouterr().err
+    assert (
+        code != 0
+        and "--data-from: an option of the convergence, privacy and bandwidth studies only" in capsys.readouterr().err
+    )
     code = fedgrasp(
         ["study", "convergence", "--run-dir", str(tmp_path / "c"), "--data-from", str(tmp_path)]
         + ["--vit-weights", "none", "--ycb-root", str(ycb_root)]
