@@ -101,3 +101,25 @@ def test_one_view_model_and_lpips_from_a_local_file(setup):
     for s in res["scenarios"].values():
         assert s["lpips"] is not None and s["lpips"] > 0
     assert res["mean"]["lpips"] == pytest.approx(np.mean([s["lpips"] for s in res["scenarios"].values()]))
+
+
+def test_a_model_that_renders_nan_scores_black_pixels_not_a_nan_mean(datasets):
+    """A broken backbone (e.g. under heavy DP noise) renders NaN: its images score as black, so the
+    means stay finite; a healthy model's render is untouched (checked against the same call)."""
+    from shared.dataset import DatasetReader
+    from shared.nerf.data import view_tensors
+    from shared.nerf.evaluate import render_view
+
+    torch.manual_seed(0)
+    model = MVNeRF(get_preset("tiny").nerf)
+    scene = DatasetReader(datasets["prism-simple"]).scene(0)
+    t = view_tensors(scene.views)
+    encoded = model.eval().encode(t["images"][:1][None], t["K"][:1][None], t["camera_from_world"][:1][None])
+    H, W = scene.views[1].rgb.shape[:2]
+    healthy, _ = render_view(model, encoded, t["K"][1], t["world_from_camera"][1], H, W)
+    assert np.isfinite(healthy).all() and healthy.max() > 0
+    with torch.no_grad():
+        for p in model.parameters():
+            p.fill_(float("nan"))
+    rgb, depth = render_view(model, encoded, t["K"][1], t["world_from_camera"][1], H, W)
+    assert np.array_equal(rgb, np.zeros_like(rgb)) and np.all(depth == model.cfg.sampling.far)

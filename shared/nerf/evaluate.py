@@ -58,9 +58,12 @@ def render_view(
         out = model.render_rays(sources, o, d, perturb=False).fine
         rgb.append(out.rgb[0])
         depth.append(out.depth[0])
+    # a pixel a broken model renders as NaN (e.g. a backbone under heavy DP noise) is scored as black,
+    # its depth as the far plane: a finite, bad score instead of a NaN mean (finite pixels are unchanged)
+    s = model.cfg.sampling
     return (
-        torch.cat(rgb).reshape(height, width, 3).clamp(0, 1).cpu().numpy(),
-        torch.cat(depth).reshape(height, width).cpu().numpy(),
+        torch.cat(rgb).reshape(height, width, 3).nan_to_num(0.0, 0.0, 0.0).clamp(0, 1).cpu().numpy(),
+        torch.cat(depth).reshape(height, width).nan_to_num(s.far, s.far, s.far).cpu().numpy(),
     )
 
 
