@@ -3,12 +3,15 @@ the comparison's policy do work whose result is already settled? Two candidates 
 it, against today's `small-dgrasp-1v-pruned`, with the pool readout of docs/results/small/comparison:
 
 - `quarter`: after every 4th step only the best quarter of the candidates goes on (today: half);
-- `short`: 21 steps instead of 29 (today's last 8 steps move a candidate by under 1 mm: lr_t decays 0.9 a step).
+- `early`: the best half goes on after every 2nd step (today: every 4th).
 
-Chosen on 20 prism-simple scenes of the tuning stream (seed 1000): the candidate with the fewest
-plan seconds whose paired difference in strict success against today's (90 % cluster-bootstrap
-interval, shared/evaluation/paired.py) has its lower end above -0.05; then checked on 20 fresh
-scenes of the tuning stream's second look (2000). Writes docs/results/scale/settled-policy.json;
+Today's pruning already makes the late steps cheap (16 candidates from step 20 on), so fewer steps
+would save little: the first segment of 512 candidates is half of a plan's candidate-steps. Chosen
+on 20 prism-simple scenes of the tuning stream (seed 1000): the candidate with the fewest
+candidate-steps per plan (the work, counted from the policy's own segments; wall seconds are
+reported beside it) whose paired difference in strict success against today's (90 %
+cluster-bootstrap interval, shared/evaluation/paired.py) has its lower end above -0.05; then
+checked on 20 fresh scenes of the tuning stream's second look (2000). Writes docs/results/scale/settled-policy.json;
 the chosen candidate ships as its own policy file only where both tests pass."""
 
 import dataclasses
@@ -40,8 +43,23 @@ today = load_policy_config("small-dgrasp-1v-pruned", p.policy)
 CANDIDATES = {
     "today": today,
     "quarter": dataclasses.replace(today, prune_keep=0.25),
-    "short": dataclasses.replace(today, steps=21),
+    "early": dataclasses.replace(today, prune_every=2),
 }
+
+
+def candidate_steps(cfg) -> int:
+    """Candidates times the steps each runs, over one plan (the policy's own segments and survivors)."""
+    import math
+
+    from shared.grasp.policy import segments
+
+    n, total = cfg.candidates, 0
+    for steps in segments(cfg):
+        total += n * steps
+        n = min(n, max(cfg.prune_min, math.ceil(cfg.prune_keep * n)))
+    return total
+
+
 work = Path(tempfile.mkdtemp(prefix="settled-"))
 
 
@@ -63,6 +81,7 @@ def against_today(runs: dict, name: str) -> dict:
     c = paired.compare(name, "today", pairs, "strict_success", "prism-simple")
     return {"difference": c.difference, "low90": c.low90, "high90": c.high90, "objects": c.objects,
             "only_candidate": c.a_only, "only_today": c.b_only, "p": c.p,
+            "candidate_steps": candidate_steps(CANDIDATES[name]), "candidate_steps_today": candidate_steps(today),
             "seconds_per_attempt": runs[name]["seconds"] / max(1, runs[name]["attempts"]),
             "seconds_per_attempt_today": runs["today"]["seconds"] / max(1, runs["today"]["attempts"])}  # fmt: skip
 
@@ -70,7 +89,7 @@ def against_today(runs: dict, name: str) -> dict:
 tuning = {name: play(name, seed_streams.TUNING) for name in CANDIDATES}
 chosen_on = {name: against_today(tuning, name) for name in CANDIDATES if name != "today"}
 passing = [n for n, c in chosen_on.items() if c["low90"] is not None and c["low90"] > -MARGIN]
-chosen = min(passing, key=lambda n: chosen_on[n]["seconds_per_attempt"]) if passing else None
+chosen = min(passing, key=lambda n: chosen_on[n]["candidate_steps"]) if passing else None
 check = None
 if chosen is not None:
     second = {name: play(name, seed_streams.TUNING_SECOND) for name in ("today", chosen)}
