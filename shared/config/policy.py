@@ -94,7 +94,7 @@ THESIS_POLICIES = (
 )  # thesis table 4.2, in its order
 # Shipped beyond the thesis (named options, never the thesis tables' default)
 # table 4.2's 1v dGrasp row with candidate pruning; the 1v dGrasp policy chosen for `small` (pruned)
-EXTRA_POLICIES = ("mvnerf-dgrasp-1v-pruned", "small-dgrasp-1v-pruned")
+EXTRA_POLICIES = ("mvnerf-dgrasp-1v-pruned", "small-dgrasp-1v-pruned", "small-dgrasp-1v-early")
 SHIPPED_POLICIES = THESIS_POLICIES + EXTRA_POLICIES
 VARIANT_POLICY = {"base": "base-grasp", "grasp": "mvnerf-grasp", "dgrasp": "mvnerf-dgrasp"}
 
