@@ -22,7 +22,8 @@ def test_the_clientapp_has_no_fault_unless_the_environment_asks():
         for env in ({"PATH": ""}, {"FEDGRASP_TEST_FAULTS": "nan"}, {"FEDGRASP_TEST_FAULTS": "hang stamps"})
     ]
     shown = [r.stdout.strip() for r in runs]
-    assert shown == ["1 []", "1 ['nan']", "2 ['hang', 'stamps']"], [r.stderr[-500:] for r in runs]
+    # SecAgg+'s, the update codec's and the privacy mod always (client/app.py); the hang mod when asked
+    assert shown == ["3 []", "3 ['nan']", "4 ['hang', 'stamps']"], [r.stderr[-500:] for r in runs]
 
 
 def test_nan_poisons_only_floating_weights_and_record_keeps_what_was_sent(tmp_path):

@@ -34,11 +34,16 @@ def probe_server(**env: str) -> Iterator[Path]:
     that came before its socket existed would start cold (on a loaded machine its start takes seconds)."""
     env = {**os.environ, "PYTHONPATH": str(TESTS), "FORKSERVER_ONLY": "x", **env}
     with forkserver(PROBE, ["xml.dom.minidom"], env) as folder:
-        deadline = time.monotonic() + 60
-        while not (folder / SOCKET).exists():
-            assert time.monotonic() < deadline, "the forkserver never listened"
-            time.sleep(0.05)
-        yield folder
+        yield listening(folder)
+
+
+def listening(folder: Path) -> Path:
+    """`folder` once its forkserver listens (before, a launcher starts cold)."""
+    deadline = time.monotonic() + 60
+    while not (folder / SOCKET).exists():
+        assert time.monotonic() < deadline, "the forkserver never listened"
+        time.sleep(0.05)
+    return folder
 
 
 LAUNCH = f"from client.forkserver import launch; launch({PROBE!r}, 'probe')"
@@ -119,7 +124,7 @@ def test_a_warm_flwr_clientapp_is_flowers_own_command(tmp_path):
     """The guard's flwr-clientapp through a forkserver of client/pinned_flower.py's `main`: Flower's
     own argument parsing, output and exit status, on the caller's streams."""
     with forkserver(MAIN, CLIENTAPP_IMPORTS, dict(os.environ)) as folder:
-        guard = guard_folder(tmp_path / "guard", folder)
+        guard = guard_folder(tmp_path / "guard", listening(folder))
         helped = subprocess.run([str(guard / COMMAND), "--help"], capture_output=True, text=True, timeout=120)
         wrong = subprocess.run([str(guard / COMMAND)], capture_output=True, text=True, timeout=120)
     assert helped.returncode == 0 and helped.stdout.startswith(f"usage: {COMMAND}"), helped.stderr
