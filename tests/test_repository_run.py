@@ -47,6 +47,35 @@ def test_a_run_directory_moved_elsewhere_is_relocated(tmp_path):
     assert prepare(old) == 0  # the original stays as it was
 
 
+def test_paths_into_another_run_of_the_repository_are_relocated_with_it(tmp_path):
+    """A study started `--data-from` a comparison names the comparison's files: a clone elsewhere
+    must rewrite those too, and a start recorded before the repository's folder was (only `root`)
+    still relocates."""
+    old = tmp_path / "main"
+    (old / ".git").mkdir(parents=True)
+    study, comparison = old / "docs" / "study", old / "docs" / "comparison"
+    prepare(study)
+    data = {"grasp": f"{comparison}/data/grasp.mcap", "other": f"{tmp_path}/main2/x.mcap", "top": str(old)}
+    (study / "manifest.json").write_text(json.dumps(data))
+    new = tmp_path / "clone" / "main"
+    shutil.copytree(old, new)
+    assert prepare(new / "docs" / "study") == 1
+    got = json.loads((new / "docs" / "study" / "manifest.json").read_text())
+    assert got == {
+        "grasp": f"{new}/docs/comparison/data/grasp.mcap",
+        "other": f"{tmp_path}/main2/x.mcap",
+        "top": str(new),
+    }
+    assert json.loads((new / "docs" / "study" / "location.json").read_text())["repository"] == str(new)
+
+    legacy = tmp_path / "legacy" / "main"
+    shutil.copytree(old, legacy)
+    (legacy / "docs" / "study" / "location.json").write_text(json.dumps({"root": str(study)}))
+    assert prepare(legacy / "docs" / "study") == 1
+    got = json.loads((legacy / "docs" / "study" / "manifest.json").read_text())
+    assert got["grasp"] == f"{legacy}/docs/comparison/data/grasp.mcap"
+
+
 def _render(path: Path, seed: int) -> None:
     from scenarios.dataset import RenderJob, render_dataset
 

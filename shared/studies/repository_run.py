@@ -6,9 +6,12 @@ repository, and this module keeps it so:
 
 - `write_gitignore`: the directory's `.gitignore` (what regenerates deterministically: rendered
   datasets, rendered images; checkpoints, which `CommitLoop` adds by hand).
-- `prepare`, on every start of a study: relocation: a run directory cloned to another folder holds the absolute paths of the folder it
-  ran in, in its JSON, JSON-lines and TOML files; they are rewritten to the new folder, in one
-  pass, before any stage reads them (`location.json` names the folder of the last start).
+- `prepare`, on every start of a study: relocation. A run directory cloned to another folder holds
+  absolute paths in its JSON, JSON-lines and TOML files: its own, and those of other run
+  directories of the same repository it reuses (a study started `--data-from` a comparison). They
+  are rewritten from the repository's old folder to its new one, in one pass, before any stage
+  reads them (`location.json` names the run's folder and its repository's at the last start; a
+  run directory outside any repository is its own root).
 - `check_data`: the datasets of the data stage are ignored by git; `data/hashes.json` holds a
   content hash of each of their scenes (`shared.dataset.reader.scene_hashes`). Datasets missing
   in a fresh clone are rendered again by the stage's own code and must hash the same, scene for
@@ -28,6 +31,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import subprocess
 import sys
 import time
@@ -74,24 +78,48 @@ def prepare(run_dir: Path) -> int:
     """Relocate the run directory when it was last started in another folder (a fresh clone);
     returns the number of files rewritten."""
     run_dir.mkdir(parents=True, exist_ok=True)
-    here = str(run_dir.resolve())
+    here = run_dir.resolve()
+    top = repository_root(here)
     location = run_dir / LOCATION
-    before = json.loads(location.read_text())["root"] if location.is_file() else here
-    rewritten = relocate(run_dir, before, here) if before != here else 0
-    atomic_write_json(location, {"root": here})
+    stored = json.loads(location.read_text()) if location.is_file() else {}
+    before = stored.get("repository") or earlier_root(stored.get("root"), here, top)
+    rewritten = relocate(run_dir, before, str(top)) if before and before != str(top) else 0
+    atomic_write_json(location, {"root": str(here), "repository": str(top)})
     return rewritten
 
 
+def repository_root(folder: Path) -> Path:
+    """The nearest folder at or above `folder` holding `.git` (a clone's or a worktree's); `folder`
+    itself when there is none."""
+    return next((p for p in (folder, *folder.parents) if (p / ".git").exists()), folder)
+
+
+def earlier_root(root: str | None, here: Path, top: Path) -> str | None:
+    """The repository folder of a start that recorded only the run's own folder (`root`): that
+    folder less the run directory's place inside the repository."""
+    if root is None:
+        return None
+    inside = here.relative_to(top).parts
+    old = Path(root)
+    if inside and old.parts[-len(inside) :] == inside:
+        return str(Path(*old.parts[: -len(inside)]))
+    return root if not inside else None
+
+
 def relocate(run_dir: Path, old_root: str, new_root: str) -> int:
-    """Rewrite `old_root` to `new_root` in the run directory's JSON, JSON-lines and TOML files."""
+    """Rewrite the folder `old_root` to `new_root` in the run directory's JSON, JSON-lines and TOML
+    files: where it stands whole (followed by a separator or a quote), never as part of a longer name."""
+    pattern = re.compile(re.escape(old_root) + r'(?=[/\\"\'\s]|$)')
     count = 0
     for path in sorted(run_dir.rglob("*")):
         if not path.is_file() or path.suffix not in RELOCATED_SUFFIXES or path.name == LOCATION:
             continue
         text = path.read_text(errors="surrogateescape")
         if old_root in text:
-            atomic_write_bytes(path, text.replace(old_root, new_root).encode(errors="surrogateescape"))
-            count += 1
+            rewritten = pattern.sub(lambda _: new_root, text)
+            if rewritten != text:
+                atomic_write_bytes(path, rewritten.encode(errors="surrogateescape"))
+                count += 1
     return count
 
 
