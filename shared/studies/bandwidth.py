@@ -8,7 +8,7 @@ the comparison's own model and readout, reused, and its bytes measured on a one-
 the same sites (the comparison's runs predate the proxy's byte counts; without a codec every round
 sends the same). Each point: the bytes each site pushed per round as the proxy counted them
 (server/wire_log.py), novel views image by image and a grasp probe on held-out scenes with the
-comparison's policy (the convergence study's), both paired against `none`.
+comparison's policy (shared/studies/measured_point.py), both paired against `none`.
 
 Run directory:
     data/         manifest.json       runs/  {tag}/ federations (and none-wire/)
@@ -27,8 +27,9 @@ from typing import ClassVar
 from shared.base.errors import UserError
 from shared.base.files import atomic_write_json
 from shared.federation.codec import Codec
-from shared.studies.stages import Setup, train_grasp_model
-from shared.studies.study import Study, open_study
+from shared.studies.measured_point import MeasuringStudy, measure, reused_model
+from shared.studies.stages import Setup
+from shared.studies.study import open_study
 
 BACKBONE = "fed"
 
@@ -43,12 +44,8 @@ class Point:
 
 
 @dataclass(kw_only=True)
-class BandwidthStudy(Study):
+class BandwidthStudy(MeasuringStudy):
     label: ClassVar[str] = "bandwidth"
-    setup: Setup
-    views: int = 1
-    policy: str
-    comparison: Path | None = None
 
 
 def run_bandwidth(run_dir: Path, setup: Setup, resume: bool, data_from: Path | None = None, views: int = 1) -> Path:
@@ -78,9 +75,6 @@ def run_bandwidth(run_dir: Path, setup: Setup, resume: bool, data_from: Path | N
 
 def point_stages(c: BandwidthStudy, p: Point, manifest: dict) -> None:
     """The point's federation (and its bytes), novel views, readout and probe."""
-    from shared.studies.convergence import evaluate_nvs_images, evaluate_probe
-    from shared.studies.privacy import reused_model
-
     out = c.path("backbones", f"{p.tag}.json")
     reuse = reused_model(c.comparison, BACKBONE, c.views, out) if p.codec == "none" else None
     backbone = c.stage(
@@ -89,24 +83,7 @@ def point_stages(c: BandwidthStudy, p: Point, manifest: dict) -> None:
         lambda: reuse["backbone"] if reuse else federate(c, p, manifest),
     )
     c.stage(f"{p.tag}: wire", c.path("points", f"{p.tag}-wire.json"), lambda: wire(c, p, manifest, reuse is not None))
-    c.stage(
-        f"{p.tag}: novel views",
-        c.path("points", f"{p.tag}-nvs.json"),
-        lambda: evaluate_nvs_images(backbone, manifest["test"], c.views, c.path("points", f"{p.tag}-nvs.json")),
-    )
-    model = c.stage(
-        f"{p.tag}: grasp training",
-        c.path("points", p.tag, "model.safetensors"),
-        lambda: (
-            reuse["readout"]
-            if reuse
-            else train_grasp_model(
-                c.setup, Path(manifest["grasp"]), "dgrasp", c.views, backbone, c.path("points", p.tag)
-            )
-        ),
-    )
-    probe = c.path("points", f"{p.tag}-probe.json")
-    c.stage(f"{p.tag}: probe", probe, lambda: evaluate_probe(c.setup, Path(model), c.policy, probe))
+    measure(c, p.tag, backbone, manifest, reuse["readout"] if reuse else None)
 
 
 def _run(c: BandwidthStudy, p: Point, manifest: dict, tag: str, rounds: int | None) -> Path:

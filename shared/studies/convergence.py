@@ -32,19 +32,18 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import ClassVar
 
 from shared.base.errors import UserError
 from shared.base.files import atomic_write_json
 from shared.config.scenario_names import SCENARIOS
-from shared.evaluation import seed_streams
 from shared.nerf.schedule import EpochSchedule
+from shared.studies.measured_point import MeasuringStudy, measure
 from shared.studies.reference import BACKBONES
 from shared.studies.repository_run import check_data, prepare
-from shared.studies.stages import DEMO_SEED, Setup, render_demonstrations, render_test_sets, train_grasp_model
-from shared.studies.study import Study, open_study
+from shared.studies.stages import DEMO_SEED, Setup, render_demonstrations, render_test_sets
+from shared.studies.study import open_study
 
-PROBE_SCENE_SEED = seed_streams.PROBE  # the probe's scenes: a stream of their own (seed_streams)
 MARKER = "convergence-study.json"
 MARGINS = {"psnr": 0.5, "strict_success": 0.10}  # equivalence margins, fixed before any run
 
@@ -71,12 +70,8 @@ def plan(budgets: tuple[int, ...], seeds: int) -> list[Point]:
 
 
 @dataclass(kw_only=True)
-class Convergence(Study):
+class Convergence(MeasuringStudy):
     label: ClassVar[str] = "convergence"
-    setup: Setup
-    views: int = 1
-    policy: str
-    comparison: Path | None = None  # the comparison whose data and W-round models this reuses
 
     @property
     def budgets(self) -> tuple[int, ...]:
@@ -219,99 +214,7 @@ def point_stages(c: Convergence, p: Point, manifest: dict) -> None:
     backbone = c.stage(
         f"{tag}: backbone", c.path("backbones", f"{tag}.json"), lambda: budget_backbone(c, p, manifest, reuse, at)
     )
-    c.stage(
-        f"{tag}: novel views",
-        c.path("points", f"{tag}-nvs.json"),
-        lambda: evaluate_nvs_images(backbone, manifest["test"], c.views, c.path("points", f"{tag}-nvs.json")),
-    )
-    model = c.stage(
-        f"{tag}: grasp training",
-        c.path("points", tag, "model.safetensors"),
-        lambda: (
-            reuse["readout"]
-            if reuse
-            else train_grasp_model(c.setup, Path(manifest["grasp"]), "dgrasp", c.views, backbone, c.path("points", tag))
-        ),
-    )
-    out = c.path("points", f"{tag}-probe.json")
-    c.stage(f"{tag}: probe", out, lambda: evaluate_probe(c.setup, Path(model), c.policy, out))
-
-
-def evaluate_nvs_images(backbone: dict, tests: dict[str, str], views: int, out: Path) -> dict:
-    """PSNR and SSIM of every test image (the paired differences need them image by image) and their
-    means (LPIPS is left out: its weights cannot be had everywhere, and the curve's margins are in PSNR)."""
-    import numpy as np
-    import torch
-
-    from shared.nerf.build import default_device
-    from shared.nerf.checkpoints import load_backbone
-    from shared.nerf.evaluate import evaluate_dataset
-
-    device = default_device()
-    model, _ = load_backbone(Path(backbone["checkpoint"]), device)
-    images: list[dict[str, Any]] = []
-    with torch.no_grad():
-        for s in SCENARIOS:
-            for score in evaluate_dataset(model, Path(tests[s]), views, device, None, None):
-                images.append(
-                    {
-                        "scenario": s,
-                        "scene": score.scene,
-                        "target": score.target,
-                        "psnr": score.psnr,
-                        "ssim": score.ssim,
-                    }
-                )
-    mean = {m: float(np.mean([i[m] for i in images])) for m in ("psnr", "ssim")}
-    result = {"backbone": backbone["checkpoint"], "views": views, "mean": mean, "images": images}
-    atomic_write_json(out, result)
-    return result
-
-
-def evaluate_probe(setup: Setup, grasp_model: Path, policy: str, out: Path) -> dict:
-    """Strict success on the probe scenes of all four scenarios (one repeat: new scenes tell more than
-    repeats of the same), journalled episode by episode."""
-    from shared.config.policy import load_policy_config
-    from shared.evaluation.episode import evaluate_scenarios
-    from shared.evaluation.journal import EpisodeJournal
-    from shared.evaluation.model_planner import model_planner_factory
-    from shared.evaluation.outcomes import save_evaluation
-    from shared.evaluation.workers import resolve_workers
-    from shared.grasp.model import load_grasp_model
-    from shared.nerf.build import default_device
-
-    p = setup.preset
-    model, _ = load_grasp_model(grasp_model, default_device())
-    cfg = load_policy_config(policy, p.policy)
-    scenes = {s: p.compare.probe_scenes for s in SCENARIOS}
-    settings = {
-        "grasp_model": str(grasp_model),
-        "policy_name": policy,
-        "policy": cfg.to_dict(),
-        "scenes": scenes,
-        "scene_seed": PROBE_SCENE_SEED,
-        "repeats": 1,
-        "width": p.render.width,
-        "height": p.render.height,
-    }
-    journal = EpisodeJournal(out.with_name(out.name + ".episodes.jsonl"), settings)
-    result = evaluate_scenarios(
-        list(SCENARIOS),
-        scenes,
-        1,
-        model_planner_factory(model, cfg),
-        0,
-        width=p.render.width,
-        height=p.render.height,
-        ycb_root=setup.ycb_root,
-        scene_seed=PROBE_SCENE_SEED,
-        journal=journal,
-        workers=resolve_workers(setup.workers, sum(scenes.values()) - len(journal)),
-    )
-    result["settings"] = settings
-    save_evaluation(out, result)
-    journal.remove()
-    return result
+    measure(c, tag, backbone, manifest, reuse["readout"] if reuse else None)
 
 
 def trunk_schedule(c: Convergence) -> EpochSchedule:

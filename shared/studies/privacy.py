@@ -36,8 +36,9 @@ from shared.base.errors import UserError
 from shared.base.files import atomic_write_json
 from shared.config.scenario_names import SCENARIOS
 from shared.federation.privacy import Privacy
-from shared.studies.stages import Setup, train_grasp_model
-from shared.studies.study import Study, open_study
+from shared.studies.measured_point import MeasuringStudy, measure, reused_model
+from shared.studies.stages import Setup
+from shared.studies.study import open_study
 
 BACKBONES = ("pool-fed", "fed")
 DELTA = 1e-5
@@ -55,12 +56,8 @@ class Point:
 
 
 @dataclass(kw_only=True)
-class PrivacyStudy(Study):
+class PrivacyStudy(MeasuringStudy):
     label: ClassVar[str] = "privacy"
-    setup: Setup
-    views: int = 1
-    policy: str
-    comparison: Path | None = None
 
 
 def run_privacy(run_dir: Path, setup: Setup, resume: bool, data_from: Path | None = None, views: int = 1) -> Path:
@@ -142,32 +139,13 @@ def calibrate(c: PrivacyStudy, backbone: str, manifest: dict) -> dict:
 
 def point_stages(c: PrivacyStudy, p: Point, manifest: dict, unseen: dict, clip: float) -> None:
     """The point's federation, novel views, readout, probe and attack."""
-    from shared.studies.convergence import evaluate_nvs_images, evaluate_probe
-
     reuse = reused(c, p)
     backbone = c.stage(
         f"{p.tag}: backbone",
         c.path("backbones", f"{p.tag}.json"),
         lambda: reuse["backbone"] if reuse else federate(c, p, clip, manifest),
     )
-    c.stage(
-        f"{p.tag}: novel views",
-        c.path("points", f"{p.tag}-nvs.json"),
-        lambda: evaluate_nvs_images(backbone, manifest["test"], c.views, c.path("points", f"{p.tag}-nvs.json")),
-    )
-    model = c.stage(
-        f"{p.tag}: grasp training",
-        c.path("points", p.tag, "model.safetensors"),
-        lambda: (
-            reuse["readout"]
-            if reuse
-            else train_grasp_model(
-                c.setup, Path(manifest["grasp"]), "dgrasp", c.views, backbone, c.path("points", p.tag)
-            )
-        ),
-    )
-    probe = c.path("points", f"{p.tag}-probe.json")
-    c.stage(f"{p.tag}: probe", probe, lambda: evaluate_probe(c.setup, Path(model), c.policy, probe))
+    measure(c, p.tag, backbone, manifest, reuse["readout"] if reuse else None)
     attack = c.path("points", f"{p.tag}-attack.json")
     c.stage(f"{p.tag}: attack", attack, lambda: attack_point(backbone, manifest, unseen, c.setup, attack))
 
@@ -176,23 +154,6 @@ def reused(c: PrivacyStudy, p: Point) -> dict | None:
     """The comparison's own model and readout for z = 0 (None: no comparison, or a DP point)."""
     out = c.path("backbones", f"{p.tag}.json")
     return reused_model(c.comparison, p.backbone, c.views, out) if p.noise == 0 else None
-
-
-def reused_model(comparison: Path | None, backbone: str, views: int, out: Path) -> dict | None:
-    """A comparison's `backbone` and its readout, described again in `out` (None without a comparison)."""
-    if comparison is None:
-        return None
-    described = Path(comparison) / "backbones" / f"{backbone}.json"
-    readout = Path(comparison) / "grasp" / backbone / "model.safetensors"
-    if not described.is_file() or not readout.is_file():
-        raise UserError(f"--data-from {comparison}: its {backbone} backbone or readout is not trained yet")
-    model = {**json.loads(described.read_text()), "reused_from": str(comparison)}
-    if int(model.get("views", 1)) != views:
-        raise UserError(
-            f"--data-from {comparison}: its {backbone} backbone has {model.get('views')} views, not {views}"
-        )
-    atomic_write_json(out, model)
-    return {"backbone": model, "readout": str(readout)}
 
 
 def federate(c: PrivacyStudy, p: Point, clip: float, manifest: dict) -> dict:

@@ -1,5 +1,5 @@
 """Run by hand (python tests/bench/comparison_nvs_pairs.py, ~8 min on 2 cores): the novel views of the
-small comparison's three backbones image by image (the convergence study's `evaluate_nvs_images`, as
+small comparison's three backbones image by image (the studies' `measured_point.evaluate_nvs_images`, as
 its 10-round points will), and their paired differences with 90 % intervals over test scenes (its
 `psnr_gap`). Writes docs/results/small/comparison-nvs/ (README "Results")."""
 
@@ -9,8 +9,8 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
-from shared.studies.convergence import evaluate_nvs_images  # noqa: E402
 from shared.studies.convergence_report import psnr_gap  # noqa: E402
+from shared.studies.measured_point import evaluate_nvs_images  # noqa: E402
 
 run, out = REPO / "docs/results/small/comparison", REPO / "docs/results/small/comparison-nvs"
 out.mkdir(exist_ok=True)
