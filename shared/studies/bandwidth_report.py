@@ -20,7 +20,7 @@ from shared.evaluation import paired
 from shared.evaluation.outcomes import load_episodes
 from shared.studies import report
 from shared.studies.convergence_report import _no_nan, psnr_gap, strict_gap
-from shared.studies.paired_report import interval
+from shared.studies.paired_report import gap_cell, interval
 from shared.studies.privacy_report import error_bars
 
 if TYPE_CHECKING:
@@ -91,13 +91,7 @@ def write_report(c: BandwidthStudy, points: list[Point]) -> Path:
         "as the server's proxy counted the replies' pushes; probe: policy "
         f"`{c.policy}` on held-out scenes of all four scenarios. Differences against `none`, with 90 % intervals.",
         "",
-        "## Scale",
-        "",
-        report.data_scale(preset),
-        report.backbone_scale(preset, f"{c.views}-view; federations: one local epoch per round", epochs=True),
-        report.readout_scale(preset, f"dGrasp {c.views}v, one per point"),
-        "",
-        *report.caveat(preset),
+        *report.point_scale(preset, c.views),
         "## Results: every codec",
         "",
         "| codec | pushed per site per round | of none | PSNR | PSNR vs none [90 %] | strict success [95 %] | strict vs none [90 %] |",
@@ -107,9 +101,9 @@ def write_report(c: BandwidthStudy, points: list[Point]) -> Path:
         ps, st = r["psnr_gap"], r["strict_gap"]
         lines.append(
             f"| `{r['codec']}` | {r['pushed_per_site'] / 1e3:,.0f} KB | {r['bytes_ratio']:.3f} | {r['psnr']:.2f} "
-            f"| {'-' if ps is None else format(ps['difference'], '+.2f') + ' ' + interval(ps['low90'], ps['high90'])} "
+            f"| {gap_cell(ps)} "
             f"| {r['strict_success']:.2f} {interval(r['low'], r['high'], signed=False)} "
-            f"| {'-' if st is None else format(st['difference'], '+.2f') + ' ' + interval(st['low90'], st['high90'])} |"
+            f"| {gap_cell(st)} |"
         )
     lines += [
         "",

@@ -23,7 +23,7 @@ from shared.evaluation import paired
 from shared.evaluation.outcomes import load_episodes
 from shared.studies import report
 from shared.studies.convergence import MARGINS, Point
-from shared.studies.paired_report import interval
+from shared.studies.paired_report import gap_cell, interval
 from shared.studies.reference import BACKBONES
 
 GAPS = (("fed", "pool"), ("pool-fed", "pool"), ("fed", "pool-fed"))
@@ -185,13 +185,7 @@ def write_report(run_dir: Path, preset: Preset, views: int, policy: str) -> Path
         "scenes and planner seed for every backbone). Margins stated before the run: PSNR "
         f"±{margins['psnr']} dB, strict success ±{margins['strict_success']}.",
         "",
-        "## Scale",
-        "",
-        report.data_scale(preset),
-        report.backbone_scale(preset, f"{views}-view; federations: one local epoch per round", epochs=True),
-        report.readout_scale(preset, f"dGrasp {views}v, one per point"),
-        "",
-        *report.caveat(preset),
+        *report.point_scale(preset, views),
         "## Gaps to pool, per budget (federation seed 0; 90 % intervals)",
         "",
         "| budget | gap | PSNR difference [90 %] | verdict | strict success difference [90 %] | objects | verdict |",
@@ -200,8 +194,8 @@ def write_report(run_dir: Path, preset: Preset, views: int, policy: str) -> Path
     for g in result["gaps"]:
         ps, st = g["psnr"], g["strict_success"]
         lines.append(
-            f"| {g['budget']} | {g['a']} - {g['b']} | {ps['difference']:+.2f} {interval(ps['low90'], ps['high90'])} "
-            f"| {ps['verdict']} | {st['difference']:+.2f} {interval(st['low90'], st['high90'])} | {st['objects']} "
+            f"| {g['budget']} | {g['a']} - {g['b']} | {gap_cell(ps)} "
+            f"| {ps['verdict']} | {gap_cell(st)} | {st['objects']} "
             f"| {st['verdict']} |"
         )
     lines += ["", *_first(result), "", "## Every point", ""]

@@ -61,6 +61,12 @@ def interval(low: float | None, high: float | None, signed: bool = True) -> str:
     return f"[{low:+.2f}, {high:+.2f}]" if signed else f"[{low:.2f}, {high:.2f}]"
 
 
+def gap_cell(gap: dict | None) -> str:
+    """A paired difference and its 90 % interval ("+0.12 [+0.03, +0.21]"), or "-" where there is none
+    (the reference point itself)."""
+    return "-" if gap is None else f"{gap['difference']:+.2f} {interval(gap['low90'], gap['high90'])}"
+
+
 def size(value: float | None) -> str:
     return "n/a" if value is None or math.isnan(value) else f"{value:.2f}"
 

@@ -20,7 +20,7 @@ from shared.evaluation.outcomes import load_episodes
 from shared.nerf.membership import ImageLoss, attack
 from shared.studies import report
 from shared.studies.convergence_report import _no_nan, psnr_gap, strict_gap
-from shared.studies.paired_report import interval
+from shared.studies.paired_report import gap_cell, interval
 
 if TYPE_CHECKING:
     from shared.studies.privacy import Point, PrivacyStudy
@@ -114,13 +114,7 @@ def write_report(c: PrivacyStudy, points: list[Point]) -> Path:
         "all four scenarios; attack: members are each scenario's first training scenes, non-members as many unseen "
         "scenes rendered alike. Differences are against z = 0 of the same backbone, with 90 % intervals.",
         "",
-        "## Scale",
-        "",
-        report.data_scale(preset),
-        report.backbone_scale(preset, f"{c.views}-view; federations: one local epoch per round", epochs=True),
-        report.readout_scale(preset, f"dGrasp {c.views}v, one per point"),
-        "",
-        *report.caveat(preset),
+        *report.point_scale(preset, c.views),
         "## Results: every point",
         "",
         "| backbone | z | C | ε | PSNR | PSNR vs z = 0 [90 %] | strict success [95 %] | strict vs z = 0 [90 %] | attack AUC [90 %] |",
@@ -131,9 +125,9 @@ def write_report(c: PrivacyStudy, points: list[Point]) -> Path:
         lines.append(
             f"| {r['backbone']} | {r['noise']:g} | {'-' if r['clip_norm'] is None else format(r['clip_norm'], '.3g')} "
             f"| {'∞' if r['epsilon'] is None else format(r['epsilon'], '.3g')} | {r['psnr']:.2f} "
-            f"| {'-' if ps is None else format(ps['difference'], '+.2f') + ' ' + interval(ps['low90'], ps['high90'])} "
+            f"| {gap_cell(ps)} "
             f"| {r['strict_success']:.2f} {interval(r['low'], r['high'], signed=False)} "
-            f"| {'-' if st is None else format(st['difference'], '+.2f') + ' ' + interval(st['low90'], st['high90'])} "
+            f"| {gap_cell(st)} "
             f"| {a['auc']:.3f} {interval(a['low'], a['high'], signed=False)} |"
         )
     lines += ["", "Ours from: `privacy.json`", "", f"![privacy]({png.name})", ""]

@@ -121,6 +121,20 @@ def readout_scale(preset: Preset, what: str) -> str:
     )
 
 
+def point_scale(preset: Preset, views: int) -> list[str]:
+    """The Scale section of a study whose points are federations measured alike
+    (shared/studies/measured_point.py): data, backbones, readouts and the preset's caveat."""
+    return [
+        "## Scale",
+        "",
+        data_scale(preset),
+        backbone_scale(preset, f"{views}-view; federations: one local epoch per round", epochs=True),
+        readout_scale(preset, f"dGrasp {views}v, one per point"),
+        "",
+        *caveat(preset),
+    ]
+
+
 def grasping_scale(preset: Preset, repeats: str, policy: str) -> str:
     c = preset.compare
     scenes = (
