@@ -7,7 +7,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from shared.base.cli import add_workers, vit_weights_arg
+from shared.base.cli import add_workers, positive_int, vit_weights_arg
 
 STUDIES = {
     "views": "1-view vs 3-view mVNeRF trained on prism-simple: novel views in the four scenarios (table 3.3)",
@@ -74,6 +74,14 @@ def add_options(p: argparse.ArgumentParser) -> None:
         help="the demo's extent: every backbone, federation, evaluation and baseline, but only pool's diagnosis "
         "and no learning curves",
     )
+    for flag, which in (("--grasp-scenes", "prism-simple"), ("--other-grasp-scenes", "each other scenario")):
+        fed.add_argument(
+            flag,
+            type=positive_int,
+            metavar="N",
+            help=f"test scenes of {which} in the grasping evaluation (default: the preset's); more than a "
+            "finished run has grows its evaluations with new scenes of the same stream, playing only those",
+        )
     fed.add_argument(
         "--policy-config",
         metavar="NAME|FILE",
@@ -111,7 +119,9 @@ def run(args) -> int:
     preset = get_preset(args.preset)
     args.run_dir = args.run_dir.expanduser().resolve()  # its manifest's paths then hold from any folder
     given = [
-        f"--{k.replace('_', '-')}" for k in ("only", "policy_config", "brief") if getattr(args, k, None) is not None
+        f"--{k.replace('_', '-')}"
+        for k in ("only", "policy_config", "brief", "grasp_scenes", "other_grasp_scenes")
+        if getattr(args, k, None) is not None
     ]
     given += ["--views"] if args.views is not None and args.name not in ("federated", *DATA_FROM) else []
     if args.name != "federated" and given:
@@ -185,6 +195,8 @@ def run_study(args, setup) -> Path:
     from shared.studies.comparison.compare import run_comparison
     from shared.studies.reference import BACKBONES
 
+    scenes = (args.grasp_scenes, args.other_grasp_scenes)
     return run_comparison(
-        args.run_dir, setup, args.only or BACKBONES, args.resume, args.views or 1, args.policy_config, bool(args.brief)
-    )
+        args.run_dir, setup, args.only or BACKBONES, args.resume, args.views or 1, args.policy_config, bool(args.brief),
+        scenes,
+    )  # fmt: skip

@@ -26,6 +26,7 @@ class EpisodeJournal:
     def __init__(self, path: Path, settings: dict[str, Any]) -> None:
         self.path = Path(path)
         self.settings = json.loads(json.dumps(settings))  # as it reads back
+        self.stale = False  # the file held another evaluation's episodes (dropped)
         self.outcomes: dict[Key, EpisodeOutcome] = self._read()
         if not self.outcomes:
             self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -57,6 +58,7 @@ class EpisodeJournal:
             except json.JSONDecodeError:
                 break  # a torn last line; anything after it is not trusted either
         if not records or records[0] != {"settings": self.settings}:
+            self.stale = bool(records)
             return {}
         outcomes: dict[Key, EpisodeOutcome] = {}
         good = [records[0]]

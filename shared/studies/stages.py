@@ -16,6 +16,7 @@ from shared.base.files import atomic_write_json
 from shared.config.presets import Preset
 from shared.config.scenario_names import SCENARIOS
 from shared.nerf.schedule import EpochSchedule
+from shared.studies.grown_evaluation import scene_counts
 
 TEST_SEED, DEMO_SEED = 1, 2  # training data uses seed 0; test scenes and demonstrations are other scenes
 
@@ -181,6 +182,33 @@ def evaluate_baseline(setup: Setup, baseline: str, repeats: int, out: Path) -> d
     return _evaluate(setup, baseline_factory(baseline), repeats, out, {"baseline": baseline})
 
 
+def journal_path(out: Path) -> Path:
+    """Where an evaluation keeps its finished episodes until its result is written."""
+    return out.with_name(out.name + ".episodes.jsonl")
+
+
+def played_settings(setup: Setup, settings: dict, repeats: int) -> dict:
+    """What an evaluation's episodes depend on (its journal's settings): the model or planner, the
+    scenes, repeats, image size and planner seed."""
+    p = setup.preset
+    return {**settings, "scenes": scene_counts(p), "repeats": repeats, "width": p.render.width,
+            "height": p.render.height, "seed": 0}  # fmt: skip
+
+
+def reopen_evaluation(setup: Setup, out: Path) -> bool:
+    """A finished evaluation `out` with fewer scenes than the setup's preset turned back into the
+    journal of its next run (`grown_evaluation.reopen`); True when it was."""
+    import json
+
+    from shared.studies.grown_evaluation import reopen
+
+    if not out.is_file():
+        return False
+    old = json.loads(out.read_text())["settings"]
+    base = {k: v for k, v in old.items() if k not in ("scenes", "repeats")}
+    return reopen(out, scene_counts(setup.preset), played_settings(setup, base, old["repeats"]), journal_path(out))
+
+
 def _evaluate(setup: Setup, factory, repeats: int, out: Path, settings: dict) -> dict:
     from shared.evaluation.episode import evaluate_scenarios
     from shared.evaluation.journal import EpisodeJournal
@@ -188,12 +216,13 @@ def _evaluate(setup: Setup, factory, repeats: int, out: Path, settings: dict) ->
     from shared.evaluation.workers import describe, resolve_workers
 
     p = setup.preset
-    scenes = {s: p.compare.scenes(s) for s in SCENARIOS}
+    scenes = scene_counts(p)
     settings = {**settings, "scenes": scenes, "repeats": repeats}
     width, height = p.render.width, p.render.height
-    # episodes finished before a kill are kept beside `out` and not played again
-    played = {**settings, "width": width, "height": height, "seed": 0}
-    journal = EpisodeJournal(out.with_name(out.name + ".episodes.jsonl"), played)
+    # episodes finished before a kill (or of the scenes a grown evaluation had) are not played again
+    journal = EpisodeJournal(journal_path(out), played_settings(setup, settings, repeats))
+    if journal.stale:
+        print(f"evaluation {out.name}: its journal holds another evaluation's episodes; playing all", file=sys.stderr)
     rates = RunningRates(out)  # TensorBoard, as it goes
     workers = resolve_workers(setup.workers, sum(scenes.values()) * repeats - len(journal))
     if workers > 1:

@@ -25,7 +25,8 @@ Run directory:
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import ClassVar
 
@@ -34,6 +35,8 @@ from shared.config.scenario_names import SCENARIOS
 from shared.studies.comparison.compare_report import write_report
 from shared.studies.comparison.diagnosis import diagnose, render_diagnosis_data
 from shared.studies.comparison.learning_curves import learning_curves
+from shared.studies.grown_evaluation import KEY as GROWN
+from shared.studies.grown_evaluation import grown_preset, stage_suffix
 from shared.studies.reference import BACKBONES
 from shared.studies.repository_run import check_data, prepare
 from shared.studies.stages import (
@@ -45,11 +48,13 @@ from shared.studies.stages import (
     evaluate_nvs,
     render_demonstrations,
     render_test_sets,
+    reopen_evaluation,
     train_grasp_model,
     train_local_backbone,
 )
 from shared.studies.study import Study, open_study
 
+MARKER = "compare.json"
 FEDERATIONS = {"pool-fed": ["pooled", "pooled"], "fed": list(SCENARIOS)}
 
 
@@ -62,6 +67,13 @@ class Comparison(Study):
     base_policy: str = "base-grasp-1v"  # the base model's: the table 4.2 row tuned for it, unless a policy is given
     only: tuple[str, ...] = BACKBONES
     brief: bool = False  # the demo's extent: only pool is diagnosed, no learning curves
+    grown: dict[str, int] = field(default_factory=dict)  # scene counts beyond the preset's (grown_evaluation)
+
+    def evaluation(self, name: str, out: Path, fn: Callable[[], dict]) -> dict:
+        """`name`'s grasp evaluation stage; one finished with fewer scenes than the setup's grows
+        (only its new scenes are played, in a stage of its own name)."""
+        reopen_evaluation(self.setup, out)
+        return self.stage(f"{name}: grasp evaluation{stage_suffix(self.grown)}", out, fn)
 
 
 def run_comparison(
@@ -72,17 +84,25 @@ def run_comparison(
     views: int = 1,
     policy: str | None = None,
     brief: bool = False,
+    scenes: tuple[int | None, int | None] = (None, None),
 ) -> Path:
     """The comparison's stages in order (each skipped when its result exists); returns report.md.
     `policy`: a table 4.2 name or a policy file (default: the row tuned for dGrasp with `views`);
-    `brief`: only pool's diagnosis and no learning curves (what `fedgrasp demo` runs)."""
+    `brief`: only pool's diagnosis and no learning curves (what `fedgrasp demo` runs); `scenes`:
+    the grasping evaluation's prism-simple and other scenes when not the preset's (a finished
+    evaluation grows with new scenes: `shared/studies/grown_evaluation.py`)."""
     from shared.config.policy import tuned_policy_name
 
     base_policy = policy or tuned_policy_name("base", views)
     policy = policy or tuned_policy_name("dgrasp", views)
-    open_study(run_dir, "compare.json", {**setup.settings(), "views": views, "policy": policy}, resume)
+    preset, grown = grown_preset(setup.preset, run_dir / MARKER, *scenes)
+    setup = replace(setup, preset=preset)
+    settings = {**setup.settings(), "views": views, "policy": policy, **({GROWN: grown} if grown else {})}
+    open_study(run_dir, MARKER, settings, resume)
     prepare(run_dir)  # a run directory cloned elsewhere (a run kept in the repository) is relocated first
-    c = Comparison(run_dir, setup=setup, views=views, policy=policy, base_policy=base_policy, only=only, brief=brief)
+    c = Comparison(
+        run_dir, setup=setup, views=views, policy=policy, base_policy=base_policy, only=only, brief=brief, grown=grown
+    )
     manifest = c.stage("data", c.path("data", "manifest.json"), lambda: render_data(c))
     check_data(run_dir, manifest, lambda: render_data(c))  # datasets are not kept in git: rendered again, checked
     held_out = c.path("data", "diagnosis-prism-simple.mcap")  # (a run begun before diagnoses renders it now)
@@ -141,11 +161,8 @@ def readout_stages(c: Comparison, name: str, backbone: dict, manifest: dict, hel
     )
     if name == "pool" and curves_wanted(c):
         keep_curve_checkpoints(c)
-    c.stage(
-        f"{name}: grasp evaluation",
-        c.path("grasp", f"{name}-eval.json"),
-        lambda: evaluate_grasping(setup, model, policy, repeats, c.path("grasp", f"{name}-eval.json")),
-    )
+    out = c.path("grasp", f"{name}-eval.json")
+    c.evaluation(name, out, lambda: evaluate_grasping(setup, model, policy, repeats, out))
     if name == "pool" or not c.brief:
         c.stage(
             f"{name}: diagnosis",
@@ -191,9 +208,9 @@ def run_baselines(c: Comparison, demos: Path, repeats: int) -> None:
                 c.path("grasp", "base", "model.safetensors"),
                 lambda: train_grasp_model(setup, demos, "base", c.views, None, c.path("grasp", "base")),
             )
-            c.stage("base: grasp evaluation", out, lambda: evaluate_grasping(setup, model, c.base_policy, repeats, out))
+            c.evaluation("base", out, lambda: evaluate_grasping(setup, model, c.base_policy, repeats, out))
         else:
-            c.stage(f"{name}: grasp evaluation", out, lambda: evaluate_baseline(setup, name, repeats, out))
+            c.evaluation(name, out, lambda: evaluate_baseline(setup, name, repeats, out))
 
 
 def render_data(c: Comparison) -> dict:
