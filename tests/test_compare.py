@@ -116,3 +116,18 @@ def test_tiny_comparison_end_to_end(tmp_path, ycb_server, capsys, monkeypatch):
     check_tiny_privacy_from(run, tmp_path / "privacy", vit, tmp_path / "no-ycb-yet", capsys)
     # and the bandwidth study, its `none` the comparison's fed
     check_tiny_bandwidth_from(run, tmp_path / "bandwidth", vit, tmp_path / "no-ycb-yet", capsys)
+    # grown with a prism-simple scene: every evaluation plays only it, and the report says the new size
+    grow = ["study", "federated", *args[1:], "--resume", "--grasp-scenes", "2"]
+    assert fedgrasp(grow) == 0
+    timings = json.loads((run / "timings.json").read_text())
+    for m in (*BACKBONES, *BASELINE_LABELS):
+        settings = json.loads((run / "grasp" / f"{m}-eval.json").read_text())["settings"]
+        assert settings["scenes"] == {s: 2 if s == "prism-simple" else 1 for s in SCENARIOS}
+        assert (
+            f"{m}: grasp evaluation" in timings and f"{m}: grasp evaluation, grown to 2 prism-simple scenes" in timings
+        )
+    grown = (run / "report.md").read_text()
+    assert "2 prism-simple scene(s), 1 in each other scenario" in grown
+    assert fedgrasp(["study", "federated", *args[1:], "--resume"]) == 0  # the growth holds on a resume
+    assert (run / "report.md").read_text() == grown
+    assert fedgrasp([*grow[:-1], "1"]) == 2  # an evaluation never drops scenes

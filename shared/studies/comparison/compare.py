@@ -97,8 +97,10 @@ def run_comparison(
     policy = policy or tuned_policy_name("dgrasp", views)
     preset, grown = grown_preset(setup.preset, run_dir / MARKER, *scenes)
     setup = replace(setup, preset=preset)
-    settings = {**setup.settings(), "views": views, "policy": policy, **({GROWN: grown} if grown else {})}
+    settings = {**setup.settings(), "views": views, "policy": policy}
     open_study(run_dir, MARKER, settings, resume)
+    if grown:  # kept beside the settings a resume must match: it may grow them (never shrink)
+        atomic_write_json(run_dir / MARKER, {**settings, GROWN: grown})
     prepare(run_dir)  # a run directory cloned elsewhere (a run kept in the repository) is relocated first
     c = Comparison(
         run_dir, setup=setup, views=views, policy=policy, base_policy=base_policy, only=only, brief=brief, grown=grown
