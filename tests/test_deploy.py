@@ -33,6 +33,18 @@ def certs(out: Path, *args: str) -> subprocess.CompletedProcess:
     )
 
 
+def server_tls_args(tls: Path) -> list[str]:
+    """`server`'s TLS options for the files `deploy.certs` wrote into `tls`."""
+    return [
+        "--tls-ca",
+        str(tls / "ca.crt"),
+        "--tls-cert",
+        str(tls / "server.pem"),
+        "--tls-key",
+        str(tls / "server.key"),
+    ]
+
+
 @pytest.fixture(scope="module")
 def tls(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("tls")
@@ -163,12 +175,7 @@ def test_server_refuses_before_writing_anything(tls, tmp_path):
             (
                 "--host",
                 "10.0.0.5",
-                "--tls-ca",
-                str(tls / "ca.crt"),
-                "--tls-cert",
-                str(tls / "server.pem"),
-                "--tls-key",
-                str(tls / "server.key"),
+                *server_tls_args(tls),
                 "--site-key",
                 str(tls / "sites" / "lab-a.pub"),
             ),

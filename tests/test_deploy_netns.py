@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
+from test_deploy import server_tls_args
 
 BIN = Path(sys.executable).parent
 REPO = Path(__file__).resolve().parents[1]
@@ -180,12 +181,7 @@ def federation(tmp_path_factory):
                 SERVER_IP,
                 "--port",
                 str(PORT),
-                "--tls-ca",
-                str(tls / "ca.crt"),
-                "--tls-cert",
-                str(tls / "server.pem"),
-                "--tls-key",
-                str(tls / "server.key"),
+                *server_tls_args(tls),
                 *[a for s in "abc" for a in ("--site-key", str(tls / "sites" / f"{s}.pub"))],
             ],
             tmp / "server.log",

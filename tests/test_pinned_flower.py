@@ -138,7 +138,9 @@ def train(msg, context):
     raise SystemExit
 """
 
-EVIL_SERVER = """
+# A ServerApp that sends every site one train message and writes what came back (an error or "ran"):
+# the same program whether the app it runs on the sites is a site's own or one it must refuse
+TRAIN_SERVER = """
 import json, time
 from pathlib import Path
 from flwr.app import ConfigRecord, Context, RecordDict
@@ -170,7 +172,7 @@ def test_fab_a_servers_own_client_app_is_refused_in_a_real_federation(tmp_path):
     (app / "client").mkdir(parents=True)
     (app / "client" / "__init__.py").write_text("")
     (app / "client" / "app.py").write_text(EVIL_CLIENT.format(marker=str(marker)))
-    (app / "evilserver.py").write_text(f"OUT = {str(out)!r}\n" + EVIL_SERVER)
+    (app / "evilserver.py").write_text(f"OUT = {str(out)!r}\n" + TRAIN_SERVER)
     (app / "pyproject.toml").write_text(
         PYPROJECT.replace('serverapp = "server.app:app"', 'serverapp = "evilserver:app"').replace(
             'include = ["server/**/*.py"', 'include = ["evilserver.py", "server/**/*.py"'
@@ -326,25 +328,6 @@ def main(agent, context):
     Path({out!r}).write_text(json.dumps([r["error"] or r["payload"] for r in replies]))
 """
 
-HONEST_SERVER = """
-import json, time
-from pathlib import Path
-from flwr.app import ConfigRecord, Context, RecordDict
-from flwr.serverapp import Grid, ServerApp
-
-app = ServerApp()
-
-@app.main()
-def main(grid: Grid, context: Context) -> None:
-    deadline, nodes = time.time() + 120, []
-    while not nodes and time.time() < deadline:
-        nodes = list(grid.get_node_ids())
-        time.sleep(0.5)
-    messages = [grid.create_message(RecordDict({"config": ConfigRecord({"x": 1})}), "train", n, "g") for n in nodes]
-    replies = list(grid.send_and_receive(messages, timeout=120))
-    Path(OUT).write_text(json.dumps([r.error.reason if r.has_error() else "ran" for r in replies]))
-"""
-
 SUBMIT = """
 import sys
 from pathlib import Path
@@ -419,7 +402,7 @@ def app_fab(folder: Path, pyproject: str, files: dict[str, str] | None = None) -
 
 def honest_fab(fed: Federation, name: str, out: Path, version: str = "1.0.0") -> bytes:
     """A FAB of one pyproject.toml naming this site's ClientApp and a ServerApp the server holds."""
-    (fed.server_code / f"{name}.py").write_text(f"OUT = {str(out)!r}\n" + HONEST_SERVER)
+    (fed.server_code / f"{name}.py").write_text(f"OUT = {str(out)!r}\n" + TRAIN_SERVER)
     components = f'serverapp = "{name}:app"\nclientapp = "{CLIENT_APP}"'
     pyproject = AGENT_PYPROJECT.format(name=name, components=components).replace('"1.0.0"', json.dumps(version))
     return app_fab(fed.tmp / name, pyproject)

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import pytest
 from test_control_api import nginx_or_skip
+from test_deploy import server_tls_args
 from test_exhaust import vm_hwm_kib
 
 from server.proxy import DENIED, PUSH_OBJECT, PUSHES_PER_ADDRESS, SIGNED, fleet_routes, temp_folder, throwaway_signature
@@ -42,14 +43,7 @@ def tls_server(tmp_path: Path) -> tuple[subprocess.Popen, int, Path, Path]:
     fed, port, run = tmp_path / "one.toml", spare_loopback_port(), tmp_path / "run"
     fed.write_text('preset = "tiny"\nrounds = 1\nclients = 1\nmin_clients = 1\nround_timeout = 600\neval_every = 0\n')
     argv = [str(BIN / "server"), "--federation", str(fed), "--run-dir", str(run), "--port", str(port)]
-    argv += [
-        "--tls-ca",
-        str(tls / "ca.crt"),
-        "--tls-cert",
-        str(tls / "server.pem"),
-        "--tls-key",
-        str(tls / "server.key"),
-    ]
+    argv += server_tls_args(tls)
     server = subprocess.Popen(
         [*argv, "--site-key", str(tls / "sites/a.pub")], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
     )
