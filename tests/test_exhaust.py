@@ -6,8 +6,10 @@ from __future__ import annotations
 import contextlib
 import http.server
 import socket
+import subprocess
 import threading
 import time
+from pathlib import Path
 
 import pytest
 from test_control_api import nginx_or_skip
@@ -123,14 +125,9 @@ def vm_hwm_kib(pid: int) -> int:
     return 0
 
 
-def one_site_round(tmp_path, load: int) -> tuple[float, int]:
-    """A real 1-site, 1-round tiny federation with `load` slow connections from 127.0.0.2 held open on
-    the server's port while it runs: (the round's seconds from the server's log, the SuperLink's peak KiB)."""
-    import json
-    import subprocess
-
-    from process_table import servers_children
-    from test_federation_e2e import BIN, start_clients, stop
+def one_site_server(tmp_path: Path) -> tuple[subprocess.Popen, int, Path]:
+    """`server` for a 1-site, 1-round tiny federation on a spare loopback port: (process, port, run dir)."""
+    from test_federation_e2e import BIN
 
     tmp_path.mkdir(parents=True, exist_ok=True)
     fed = tmp_path / "one.toml"
@@ -141,6 +138,18 @@ def one_site_round(tmp_path, load: int) -> tuple[float, int]:
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )
+    return server, port, run
+
+
+def one_site_round(tmp_path, load: int) -> tuple[float, int]:
+    """A real 1-site, 1-round tiny federation with `load` slow connections from 127.0.0.2 held open on
+    the server's port while it runs: (the round's seconds from the server's log, the SuperLink's peak KiB)."""
+    import json
+
+    from process_table import servers_children
+    from test_federation_e2e import start_clients, stop
+
+    server, port, run = one_site_server(tmp_path)
     held: list[socket.socket] = []
     clients = []
     try:

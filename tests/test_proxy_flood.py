@@ -9,7 +9,6 @@ import contextlib
 import json
 import resource
 import socket
-import subprocess
 import threading
 import time
 from pathlib import Path
@@ -19,7 +18,6 @@ from test_control_api import nginx_or_skip
 from test_exhaust import vm_hwm_kib
 
 from server.proxy import PER_ADDRESS, WORKER_CONNECTIONS, fleet_routes
-from shared.federation.transport import spare_loopback_port
 
 KINDS = (
     b"",  # connects and sends nothing
@@ -95,17 +93,10 @@ def round_beside(tmp_path: Path, flood_target: int) -> tuple[float, int, int]:
     with up to `flood_target` connections: (the round's seconds from the server's log, the most flood
     connections held open at once, the SuperLink's peak KiB)."""
     from process_table import servers_children
-    from test_federation_e2e import BIN, start_clients, stop
+    from test_exhaust import one_site_server
+    from test_federation_e2e import start_clients, stop
 
-    tmp_path.mkdir(parents=True, exist_ok=True)
-    fed = tmp_path / "one.toml"
-    fed.write_text('preset = "tiny"\nrounds = 1\nclients = 1\nmin_clients = 1\nround_timeout = 600\neval_every = 0\n')
-    port, run = spare_loopback_port(), tmp_path / "run"
-    server = subprocess.Popen(
-        [str(BIN / "server"), "--federation", str(fed), "--run-dir", str(run), "--port", str(port)],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
+    server, port, run = one_site_server(tmp_path)
     flood, clients, peak = Flood(port, "127.0.0.2", flood_target, rate=500), [], 0
     try:
         deadline = time.monotonic() + 180
