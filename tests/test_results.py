@@ -32,6 +32,32 @@ def test_the_sized_comparisons_report_matches_its_json():
     assert check_intervals(run, text) == 2 * (6 * 4 + 6 * 5)  # six models in four scenarios, six pairs in five rows
 
 
+def _rows(text: str) -> list[list[str]]:
+    return [[c.strip() for c in ln.strip().strip("|").split("|")] for ln in text.splitlines() if ln.startswith("| ")]
+
+
+def test_readmes_decisions_and_intervals_are_the_sized_reports():
+    """README's paired table (strict success, every scenario pooled) and its rates with intervals are
+    rows of the comparison's report, cell for cell (whose cells `check_intervals` checks against the
+    per-object outcomes)."""
+    readme = (REPO / "README.md").read_text()
+    report = (SMALL / "comparison" / "report.md").read_text()
+    strict = report.split("#### strict success: each model")[1].split("#### lifted")[0]
+    pairs = {(r[0], r[1]): r for r in _rows(strict.split("#### strict success: pairs")[1])}
+    models = {r[0]: r for r in _rows(strict.split("#### strict success: pairs")[0])}
+    decided = readme.split("**What it decides**")[1].split("\n\n", 2)[1]
+    checked = 0
+    for row in _rows(decided)[1:]:  # A - B | A | B | difference | A only / B only | Holm p | decision
+        theirs = pairs[(row[0], "all")]
+        assert row[1:] == [theirs[4], theirs[5], theirs[6], theirs[7], theirs[9], theirs[10]], row
+        checked += 1
+    rates = readme.split("Each rate per scenario with its 95 % interval")[1].split("\n###")[0]
+    for row in _rows(rates)[1:]:
+        assert row == models[row[0]], row
+        checked += 1
+    assert checked == 6 + 6
+
+
 def test_small_report_matches_its_json():
     report = SMALL / "report.md"
     if not report.exists():  # the run is still going (README "Results"); its tables are checked once it lands
