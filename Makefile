@@ -49,9 +49,10 @@ demo: install
 # again and checks them against the run's hashes), runs in the background, and commits the run
 # directory every 15 minutes and at each stage's end (`fedgrasp long-run`). Progress: git log -- $(SMALL_RUN).
 # Its 120 prism-simple scenes were too few (the report's sizing: 431 paired objects for a 0.10
-# difference, 305 had), so its evaluations grow to SMALL_SCENES with new scenes, playing only those.
+# difference, 305 had), so its evaluations grow to SMALL_SCENES with new scenes, playing only those:
+# 170 (426 objects) still left the sizing at 440, so 180.
 SMALL_RUN := docs/results/small/comparison
-SMALL_SCENES := 170
+SMALL_SCENES := 180
 small: install
 	mkdir -p runs
 	nohup $(VENV)/bin/fedgrasp long-run --run-dir $(SMALL_RUN) --label "small comparison" -- \
