@@ -23,7 +23,9 @@ def check_tiny_bandwidth_from(comparison: Path, run: Path, vit: Path, ycb_root: 
     none, low = result["points"]
     assert (none["codec"], low["codec"]) == ("none", "lowrank:2+fp16")
     assert json.loads((run / "backbones" / "fed-none.json").read_text())["reused_from"] == str(comparison)
-    assert none["wire"]["measured_on"] == "fed-none-wire" and low["wire"]["rounds"] == 2
+    # the comparison's own fed, whose proxy counted its bytes: read from its round log, not run again
+    assert none["wire"]["measured_on"] == str(comparison / "runs" / "fed") and none["wire"]["rounds"] == 2
+    assert low["wire"]["rounds"] == 2 and not (run / "runs" / "fed-none-wire").exists()
     layout = Layout.of(load_file(json.loads((comparison / "backbones" / "fed.json").read_text())["checkpoint"]))
     floats = [e for e in layout.entries if e.dtype == "float32"]
     whole, factors = 4 * sum(e.size for e in floats), 2 * sum(lowrank_sizes([e.shape for e in floats], 2).values())

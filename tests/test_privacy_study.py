@@ -35,6 +35,9 @@ def check_tiny_privacy_from(comparison: Path, run: Path, vit: Path, ycb_root: Pa
         else:
             calibration = json.loads((run / "calibration" / f"{r['backbone']}.json").read_text())
             assert r["clip_norm"] == calibration["clip_norm"] == statistics.median(calibration["norms"]) > 0
+            # round 1 of the comparison's own federation, read from its round log, not run again
+            assert calibration["round_1_of"] == str(comparison / "runs" / r["backbone"])
+            assert not (run / "calibration" / r["backbone"]).exists()
             assert r["epsilon_per_round"] == pytest.approx(google_epsilons(1.0, 2), rel=1e-9)  # tiny: 2 rounds
             lines = [json.loads(s) for s in (run / "runs" / tag / "metrics.jsonl").read_text().splitlines()[1:]]
             assert all(c["update_norm"] <= r["clip_norm"] * 1.001 for ln in lines for c in ln["clients"])

@@ -4,14 +4,14 @@ and what it costs in novel views and grasping, for fed (sites that hold differen
 Every point is a fed federation of the comparison's round count on the comparison's data
 (`--data-from` a comparison, or rendered here), its sites sending their updates in one codec of
 `compare.bandwidth_codecs`. `none` is the federation as the comparison runs it: with `--data-from`,
-the comparison's own model and readout, reused, and its bytes measured on a one-round federation of
-the same sites (the comparison's runs predate the proxy's byte counts; without a codec every round
-sends the same). Each point: the bytes each site pushed per round as the proxy counted them
+the comparison's own model and readout, reused, and its bytes read from the comparison's round log
+where its proxy counted them, else measured on a one-round federation of the same sites (the small
+comparison's runs predate the proxy's byte counts; without a codec every round sends the same). Each point: the bytes each site pushed per round as the proxy counted them
 (server/wire_log.py), novel views image by image and a grasp probe on held-out scenes with the
 comparison's policy (shared/studies/measured_point.py), both paired against `none`.
 
 Run directory:
-    data/         manifest.json       runs/  {tag}/ federations (and none-wire/)
+    data/         manifest.json       runs/  {tag}/ federations (fed-none-wire/: see above)
     backbones/    {tag}.json          points/  {tag}-nvs.json, {tag}/, {tag}-probe.json
     bandwidth.json, bandwidth.png, report.md, timings.json
 """
@@ -86,6 +86,14 @@ def point_stages(c: BandwidthStudy, p: Point, manifest: dict) -> None:
     measure(c, p.tag, backbone, manifest, reuse["readout"] if reuse else None)
 
 
+def counted_rounds(metrics: Path) -> list[dict]:
+    """The rounds of a round log whose bytes the proxy counted (none: no log, or one without counts)."""
+    if not metrics.is_file():
+        return []
+    lines = [json.loads(s) for s in metrics.read_text().splitlines() if s.strip()]
+    return [ln for ln in lines if "wire" in ln and ln["round"] > 0]
+
+
 def _run(c: BandwidthStudy, p: Point, manifest: dict, tag: str, rounds: int | None) -> Path:
     from shared.studies.comparison.federation_processes import run_federation
     from shared.studies.privacy import sites_dir, sites_of
@@ -105,14 +113,17 @@ def federate(c: BandwidthStudy, p: Point, manifest: dict) -> dict:
 
 def wire(c: BandwidthStudy, p: Point, manifest: dict, measured_apart: bool) -> dict:
     """Bytes per site per round as the proxy counted them: from the point's own federation, or (a
-    reused model) from a one-round federation of the same sites and codec."""
-    tag = f"{p.tag}-wire" if measured_apart else p.tag
+    reused model) from the comparison's round log where its proxy counted them, else from a one-round
+    federation of the same sites and codec."""
+    tag, run = p.tag, c.path("runs", p.tag)
     if measured_apart:
-        _run(c, p, manifest, tag, 1)
-    lines = [json.loads(s) for s in c.path("runs", tag, "metrics.jsonl").read_text().splitlines()]
-    rounds = [ln for ln in lines if "wire" in ln and ln["round"] > 0]
+        run = Path(c.comparison or "") / "runs" / BACKBONE
+        if not counted_rounds(run / "metrics.jsonl"):  # a comparison from before the proxy's counts
+            tag, run = f"{p.tag}-wire", c.path("runs", f"{p.tag}-wire")
+            _run(c, p, manifest, tag, 1)
+    rounds = counted_rounds(run / "metrics.jsonl")
     if not rounds:
-        raise UserError(f"{c.path('runs', tag)}: its rounds counted no bytes on the wire (no proxy log)")
+        raise UserError(f"{run}: its rounds counted no bytes on the wire (no proxy log)")
     sites = [sum(1 for x in ln["clients"] if x["status"] == "accepted") for ln in rounds]
     per_site = [ln["wire"]["pushed"] / n for ln, n in zip(rounds, sites, strict=True)]
     out = {
@@ -121,7 +132,7 @@ def wire(c: BandwidthStudy, p: Point, manifest: dict, measured_apart: bool) -> d
         "pushed_per_site": statistics.mean(per_site),
         "uploaded_per_site": statistics.mean(ln["wire"]["uploaded"] / n for ln, n in zip(rounds, sites, strict=True)),
         "pulled_per_site": statistics.mean(ln["wire"]["pulled"] / n for ln, n in zip(rounds, sites, strict=True)),
-        "measured_on": tag,
+        "measured_on": str(run),
     }
     atomic_write_json(c.path("points", f"{p.tag}-wire.json"), out)
     return out

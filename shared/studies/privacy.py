@@ -5,8 +5,9 @@ Every point is a federation of the comparison's round count W on the comparison'
 a comparison, or rendered here as it would be), at a noise multiplier z of `compare.privacy_noise`.
 z = 0 is the federation without DP: with `--data-from`, the comparison's own model and readout,
 reused. The clip norm C of each backbone is chosen before any DP run, from training updates only:
-the median update norm (every round log records them) of a one-round calibration federation
-without DP on the same sites. Each point then gets:
+the median update norm of round 1 of its federation without DP (every round log records the
+norms): read from the reused comparison's round log where it has them, else from that round run
+alone on the same sites. Each point then gets:
 
 - ε after every round at δ = 1e-5 (its round log; Flower's RDP accountant, server/privacy.py);
 - novel views on the test sets, image by image (paired against z = 0 of the same backbone);
@@ -18,7 +19,7 @@ without DP on the same sites. Each point then gets:
 
 Run directory:
     data/          manifest.json, attack/ (the unseen scenes per scenario)
-    calibration/   {backbone}/ (one round without DP), {backbone}.json (its norms and C)
+    calibration/   {backbone}.json (its norms and C; {backbone}/: that round, where it ran here)
     runs/          {backbone}-z{z}/ federations (z = 0 only without a comparison to reuse)
     backbones/     {tag}.json          points/  {tag}-nvs.json, {tag}/, {tag}-probe.json, {tag}-attack.json
     privacy.json, privacy.png, report.md, timings.json
@@ -116,25 +117,37 @@ def sites_dir(manifest: dict) -> Path:
 
 
 def calibrate(c: PrivacyStudy, backbone: str, manifest: dict) -> dict:
-    """C for `backbone`: the median norm of the updates of a one-round federation without DP."""
+    """C for `backbone`: the median norm of the updates of round 1 of its federation without DP: read
+    from the reused comparison's round log where it recorded them (round 1 of the same federation,
+    same sites, seeds and schedule), else run that round alone."""
     from shared.studies.comparison.federation_processes import run_federation
 
-    run = c.path("calibration", backbone)
-    run.parent.mkdir(parents=True, exist_ok=True)
-    w = c.setup.preset.compare.rounds  # round 1 as a W-round run has it (warm-up and drop as there)
-    run_federation(c.setup, f"{backbone}-calibration", sites_of(backbone), c.views, sites_dir(manifest), run,
-                   c.path("calibration", f"{backbone}.log"), rounds=1, schedule=(w, w))  # fmt: skip
-    norms = [
-        client["update_norm"]
-        for line in (run / "metrics.jsonl").read_text().splitlines()
-        for client in json.loads(line)["clients"]
-        if client.get("status") == "accepted"
-    ]
+    logged = c.comparison is not None and accepted_norms(Path(c.comparison) / "runs" / backbone / "metrics.jsonl")
+    if logged:
+        norms, source = logged, str(Path(c.comparison) / "runs" / backbone)
+    else:
+        run = c.path("calibration", backbone)
+        run.parent.mkdir(parents=True, exist_ok=True)
+        w = c.setup.preset.compare.rounds  # round 1 as a W-round run has it (warm-up and drop as there)
+        run_federation(c.setup, f"{backbone}-calibration", sites_of(backbone), c.views, sites_dir(manifest), run,
+                       c.path("calibration", f"{backbone}.log"), rounds=1, schedule=(w, w))  # fmt: skip
+        norms, source = accepted_norms(run / "metrics.jsonl"), str(run)
     if not norms:
-        raise UserError(f"the {backbone} calibration round recorded no update norms ({run / 'metrics.jsonl'})")
-    out = {"backbone": backbone, "norms": norms, "clip_norm": statistics.median(norms), "rule": "median update norm"}
+        raise UserError(f"the {backbone} calibration round recorded no update norms ({source}/metrics.jsonl)")
+    out = {"backbone": backbone, "norms": norms, "clip_norm": statistics.median(norms), "rule": "median update norm",
+           "round_1_of": source}  # fmt: skip
     atomic_write_json(c.path("calibration", f"{backbone}.json"), out)
     return out
+
+
+def accepted_norms(metrics: Path) -> list[float]:
+    """The update norms of round 1's accepted sites in a round log (none: no log, or one from before
+    the norms were recorded)."""
+    if not metrics.is_file():
+        return []
+    lines = [json.loads(s) for s in metrics.read_text().splitlines() if s.strip()]
+    first = next((ln for ln in lines if ln.get("round") == 1), {"clients": []})
+    return [x["update_norm"] for x in first["clients"] if x.get("status") == "accepted" and "update_norm" in x]
 
 
 def point_stages(c: PrivacyStudy, p: Point, manifest: dict, unseen: dict, clip: float) -> None:
