@@ -235,7 +235,8 @@ def planned_seconds(c: Convergence, points: list[Point], manifest: dict) -> dict
     if "pool: grasp evaluation" not in t or not eval_file.is_file():
         return None
     per_round = {n: t[f"{n}: backbone"] / c.reference for n in BACKBONES}
-    per_episode = t["pool: grasp evaluation"] / max(1, len(load_episodes(eval_file)))
+    evaluated = sum(v for k, v in t.items() if k.startswith("pool: grasp evaluation"))  # and its growths
+    per_episode = evaluated / max(1, len(load_episodes(eval_file)))
     nvs = min(v for k, v in t.items() if k.endswith(": novel views"))
     trunk: dict[tuple[str, int], int] = {}
     rounds = readouts = 0.0
