@@ -48,16 +48,13 @@ demo: install
 # directory is $(SMALL_RUN); this resumes what is committed there (a fresh clone renders the datasets
 # again and checks them against the run's hashes), runs in the background, and commits the run
 # directory every 15 minutes and at each stage's end (`fedgrasp long-run`). Progress: git log -- $(SMALL_RUN).
-# Its 120 prism-simple scenes were too few (the report's sizing: 431 paired objects for a 0.10
-# difference, 305 had), so its evaluations grow to SMALL_SCENES with new scenes, playing only those:
-# 170 (426 objects) still left the sizing at 440, so 180.
+# Its first 120 prism-simple scenes were too few (the report's sizing: 431 paired objects for a 0.10
+# difference, 305 had); its evaluations were grown with new scenes to the preset's 180 now.
 SMALL_RUN := docs/results/small/comparison
-SMALL_SCENES := 180
 small: install
 	mkdir -p runs
 	nohup $(VENV)/bin/fedgrasp long-run --run-dir $(SMALL_RUN) --label "small comparison" -- \
 		compare --preset small --run-dir $(SMALL_RUN) --resume --policy-config small-dgrasp-1v-pruned \
-		--grasp-scenes $(SMALL_SCENES) \
 		$(if $(YCB_ROOT),--ycb-root $(YCB_ROOT)) > runs/small-comparison.log 2>&1 &
 	@echo "small: running in the background (log: runs/small-comparison.log, the study's own: $(SMALL_RUN)/run.log)"
 

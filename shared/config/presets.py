@@ -114,16 +114,15 @@ PRESETS: dict[str, Preset] = {
         PolicyConfig(candidates=512, steps=32, batch=512),
         CompareConfig(
             rounds=10,
-            # sized to decide (shared/evaluation/paired.py): 120 prism-simple scenes are ~306 objects
-            # (2.55 per scene). ASSUMED, not measured: the models disagree on 25 % of objects and
-            # objects sharing a scene give a design effect of 1.5; then a paired difference of 0.10
-            # at power 0.8 needs 207 pairs by exact McNemar power (194 by the normal approximation
-            # this was first sized with), 311 with the design effect: 120 scenes are at the edge. The
-            # running comparison (docs/results/small/comparison) measures both; where they show too
-            # few scenes, its evaluations are extended with new scenes. 30 scenes in each other
-            # scenario; one repeat, since repeats of the same scenes add little (their outcomes agree
-            # closely) while new scenes are new evidence
-            grasp_scenes=120,
+            # sized to decide (shared/evaluation/paired.py) from what the comparison measured
+            # (docs/results/small/comparison/report.md, its sizing line): the models disagree on 35 % of
+            # prism-simple's objects and objects sharing a scene give a design effect of 1.49, so a
+            # paired difference of 0.10 at power 0.8 needs about 431 objects: 180 scenes (452; 2.5 per
+            # scene). It was first sized at 120 on assumptions (25 % and 1.5: 311 objects) and grown
+            # to 180 with new scenes once the run had measured them (`--grasp-scenes`). 30 scenes in
+            # each other scenario; one repeat, since repeats of the same scenes add little (their
+            # outcomes agree closely) while new scenes are new evidence
+            grasp_scenes=180,
             other_grasp_scenes=30,
             grasp_repeats=1,
             default_policy_repeats=2,
