@@ -122,9 +122,10 @@ def calibrate(c: PrivacyStudy, backbone: str, manifest: dict) -> dict:
     same sites, seeds and schedule), else run that round alone."""
     from shared.studies.comparison.federation_processes import run_federation
 
-    logged = c.comparison is not None and accepted_norms(Path(c.comparison) / "runs" / backbone / "metrics.jsonl")
-    if logged:
-        norms, source = logged, str(Path(c.comparison) / "runs" / backbone)
+    theirs = Path(c.comparison) / "runs" / backbone if c.comparison is not None else None
+    logged = accepted_norms(theirs / "metrics.jsonl") if theirs is not None else []
+    if theirs is not None and logged:
+        norms, source = logged, str(theirs)
     else:
         run = c.path("calibration", backbone)
         run.parent.mkdir(parents=True, exist_ok=True)
@@ -146,7 +147,7 @@ def accepted_norms(metrics: Path) -> list[float]:
     if not metrics.is_file():
         return []
     lines = [json.loads(s) for s in metrics.read_text().splitlines() if s.strip()]
-    first = next((ln for ln in lines if ln.get("round") == 1), {"clients": []})
+    first: dict = next((ln for ln in lines if ln.get("round") == 1), {"clients": []})
     return [x["update_norm"] for x in first["clients"] if x.get("status") == "accepted" and "update_norm" in x]
 
 
