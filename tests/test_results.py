@@ -83,12 +83,15 @@ def _tracked_bytes(folder: Path) -> int:
 
 
 def test_results_folder_stays_small():
-    """What git keeps of the results: the finished results under 5 MB; the run kept in the repository
-    (docs/results/small/comparison: models, the checkpoints a resume needs, journals) under 100 MB in
-    its current tree (its history's growth is the closing notes' `git count-objects`)."""
-    run = SMALL / "comparison"
-    assert _tracked_bytes(SMALL) - _tracked_bytes(run) < 5 * 2**20
-    assert _tracked_bytes(run) < 100 * 2**20
+    """What git keeps of the results: the finished results under 5 MB; each run kept in the
+    repository (a long run's directory: `location.json`, shared/studies/repository_run.py; models, the
+    checkpoints a resume needs, journals) under 100 MB in its current tree (its history's growth is the
+    closing notes' `git count-objects`)."""
+    runs = [d for d in SMALL.iterdir() if (d / "location.json").is_file()]
+    assert SMALL / "comparison" in runs
+    assert _tracked_bytes(SMALL) - sum(_tracked_bytes(run) for run in runs) < 5 * 2**20
+    for run in runs:
+        assert _tracked_bytes(run) < 100 * 2**20, run
 
 
 def test_language_table_matches_its_json():
