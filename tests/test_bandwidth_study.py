@@ -43,3 +43,13 @@ def check_tiny_bandwidth_from(comparison: Path, run: Path, vit: Path, ycb_root: 
     capsys.readouterr()
     assert fedgrasp([*args, "--resume"]) == 0
     assert json.loads((run / "bandwidth.json").read_text()) == result
+
+
+def test_bytes_come_from_a_round_log_only_where_the_proxy_counted_them(tmp_path):
+    from shared.studies.bandwidth import counted_rounds
+
+    log = tmp_path / "metrics.jsonl"
+    rows = [{"round": 0, "wire": {"pushed": 1}}, {"round": 1, "wire": {"pushed": 10}}, {"round": 2}]
+    log.write_text("\n".join(json.dumps(r) for r in rows) + "\n")
+    assert counted_rounds(log) == [rows[1]]  # round 0 (the start) and uncounted rounds left out
+    assert counted_rounds(tmp_path / "none.jsonl") == []

@@ -51,3 +51,31 @@ def check_tiny_privacy_from(comparison: Path, run: Path, vit: Path, ycb_root: Pa
     capsys.readouterr()
     assert fedgrasp([*args, "--resume"]) == 0  # every stage done: the same results
     assert json.loads((run / "privacy.json").read_text()) == result
+
+
+def test_round_one_norms_come_from_a_round_log_only_where_it_recorded_them(tmp_path):
+    from shared.studies.privacy import accepted_norms
+
+    def line(r, clients):
+        return json.dumps({"round": r, "clients": clients})
+
+    log = tmp_path / "metrics.jsonl"
+    log.write_text(
+        "\n".join(
+            [
+                line(0, []),
+                line(
+                    1,
+                    [
+                        {"status": "accepted", "update_norm": 2.0},
+                        {"status": "dropped", "update_norm": 9.0},
+                        {"status": "accepted", "update_norm": 1.0},
+                    ],
+                ),
+                line(2, [{"status": "accepted", "update_norm": 5.0}]),
+            ]
+        )  # fmt: skip
+    )
+    assert accepted_norms(log) == [2.0, 1.0]  # round 1's accepted sites, in order
+    log.write_text(line(0, []) + "\n" + line(1, [{"status": "accepted"}]) + "\n")  # a log from before the norms
+    assert accepted_norms(log) == [] and accepted_norms(tmp_path / "none.jsonl") == []
