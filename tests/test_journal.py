@@ -49,9 +49,13 @@ def test_journal_round_trip_and_torn_tail(tmp_path):
 
 def test_journal_of_other_settings_starts_afresh(tmp_path):
     path = tmp_path / "j.jsonl"
-    EpisodeJournal(path, {"policy": "a"}).add(outcome(0, 0))
-    assert len(EpisodeJournal(path, {"policy": "b"})) == 0
-    assert len(EpisodeJournal(path, {"policy": "b"})) == 0  # b's header replaced a's episodes
+    first = EpisodeJournal(path, {"policy": "a"})
+    first.add(outcome(0, 0))
+    assert not first.stale  # a new file
+    other = EpisodeJournal(path, {"policy": "b"})
+    assert len(other) == 0 and other.stale  # a's episodes dropped, and said so
+    again = EpisodeJournal(path, {"policy": "b"})
+    assert len(again) == 0 and not again.stale  # b's header replaced a's episodes
     path.write_bytes(b"\xff\xfe not json")
     assert len(EpisodeJournal(path, {"policy": "b"})) == 0
 
