@@ -65,15 +65,13 @@ def stage_suffix(grown: dict[str, int]) -> str:
     return f", grown to {' and '.join(parts)}" if parts else ""
 
 
-def reopen(out: Path, scenes: dict[str, int], played: dict[str, Any], journal_file: Path) -> bool:
-    """Turn the finished evaluation `out` back into its journal when it has fewer `scenes`; `played`:
-    the settings its next run plays with (what the journal must hold to be read). True when reopened."""
+def reopen(out: Path, had: dict[str, int], scenes: dict[str, int], played: dict[str, Any], journal_file: Path) -> bool:
+    """Turn the finished evaluation `out` of `had` scenes back into its journal when that is fewer than
+    `scenes`; `played`: the settings its next run plays with (what the journal must hold to be read).
+    True when reopened."""
     from shared.evaluation.journal import EpisodeJournal
     from shared.evaluation.outcomes import load_episodes
 
-    if not out.is_file():
-        return False
-    had = json.loads(out.read_text())["settings"]["scenes"]
     if had == scenes:
         return False
     fewer = [s for s in scenes if scenes[s] < had.get(s, 0)]

@@ -206,7 +206,8 @@ def reopen_evaluation(setup: Setup, out: Path) -> bool:
         return False
     old = json.loads(out.read_text())["settings"]
     base = {k: v for k, v in old.items() if k not in ("scenes", "repeats")}
-    return reopen(out, scene_counts(setup.preset), played_settings(setup, base, old["repeats"]), journal_path(out))
+    played = played_settings(setup, base, old["repeats"])
+    return reopen(out, old["scenes"], scene_counts(setup.preset), played, journal_path(out))
 
 
 def _evaluate(setup: Setup, factory, repeats: int, out: Path, settings: dict) -> dict:
