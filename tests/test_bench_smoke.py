@@ -27,7 +27,7 @@ CHECKS = {
     "bench_grasp.py": ("| tiny | 3 |", "| dgrasp | jacobian |", "| forward (no grad) |", "| what-if: 16 |"),
     "bench_nerf.py": ("(preset) |", "| tiny | fine |", "| tiny | field (whole call) |", "## Thread probe"),
     "bench_nvs.py": ("| tiny |", "## Images per second"),
-    "bench_policy.py": ("| by hand |", "| 2 processes at once |", "| policy, tiny 3-view model |", "## Profile"),
+    "bench_policy.py": ("| by hand |", "| 2 processes at once |", "| by hand, `small-dgrasp-1v-early` |", "| policy, tiny 3-view model |", "## Profile"),
     "bench_proxy.py": ("| alone |", "| beside 20 slow connections"),
     "bench_render.py": ("| tiny | 80x60 | 1 x 2 |", "| egl |", "| prism-simple --preset tiny |", "ycb-simple"),
     "bench_scale.py": ("| backbone |", "| readout |", "| policy |"),

@@ -171,19 +171,28 @@ def _profile_table(label: str, step: dict) -> list[str]:
     return [*lines, ""]
 
 
-def _plan_rows(cores: int, by_hand: bool, plans: int, sync: Path) -> list[str]:
-    """The plans table's rows: `plans` plans in one process on all cores, then in two processes at once on half
-    each. A smoke run (benchkit.SMOKE) runs only the two at once: the same child code, its start-together sync too."""
+EARLY_POLICY = "small-dgrasp-1v-early"  # the named policy that skips work (README, "Policy work that can be skipped")
+
+
+def _plan_runs(cores: int, by_hand: bool, plans: int, sync: Path, policy: str = "-") -> list[tuple]:
+    """(processes, seconds, plans, threads each) of `plans` plans in one process on all cores, then in two
+    processes at once on half each, with `policy` (`-`: the comparison's). A smoke run (benchkit.SMOKE) runs
+    only the two at once: the same child code, its start-together sync too."""
     runs = []
     if not benchkit.SMOKE:
-        one = _child("plans", cores, int(by_hand), plans)
+        one = _child("plans", cores, int(by_hand), plans, policy)
         runs.append(("1 process", one["seconds"], one["plans"], one["threads"]))
-    wall, outs = _plans_at_once([("plans", max(1, cores // 2), int(by_hand), plans)] * 2, sync)
+    wall, outs = _plans_at_once([("plans", max(1, cores // 2), int(by_hand), plans, policy)] * 2, sync)
     runs.append(("2 processes at once", wall, sum(o["plans"] for o in outs), outs[0]["threads"]))
+    return runs
+
+
+def _plan_rows(label: str, runs: list[tuple], before: float) -> list[str]:
+    """The plans table's rows of one configuration; `before`: plans per hour of autograd in one process."""
     return [
-        f"| {'by hand' if by_hand else 'autograd (before)'} | {label} | {per} | {count} | {seconds:.1f} | "
-        f"**{count * 3600 / seconds:,.0f}** | {seconds / count:.2f} |"
-        for label, seconds, count, per in runs
+        f"| {label} | {processes} | {per} | {count} | {seconds:.1f} | **{count * 3600 / seconds:,.0f}** | "
+        f"{seconds / count:.2f} | **{count * 3600 / seconds / before:.2f}** |"
+        for processes, seconds, count, per in runs
     ]
 
 
@@ -203,12 +212,19 @@ def test_value_step_by_hand_against_autograd(report, threads, tmp_path):
             f"| {'by hand' if by_hand else 'autograd (before)'} | {st['candidates']} | {1e3 * st['best_s']:,.0f} | "
             f"{1e3 * st['median_s']:,.0f} | **{steps[False]['best_s'] / st['best_s']:.2f}** | "
             f"{st['flops'] / st['candidates'] / 1e6:.1f} | {rate / 1e9:.1f} | {st['matmul_rate'] / 1e9:.1f} | "
-            f"**{rate / st['matmul_rate']:.2f}** | {st['threads']} |"
+            f"**{rate / st['matmul_rate']:.2f}** | {1e3 * st['matrix_products_s']:,.0f} | "
+            f"{1e3 * st['irreducible_s']:,.0f} | **{steps[False]['best_s'] / st['irreducible_s']:.2f}** | {st['threads']} |"
         )
     plans_n, scenes = (1, 1) if smoke else (4, 5)
-    plan_rows = []
+    runs = {}
     for by_hand in (True,) if smoke else (False, True):  # a smoke run only shows that each part still runs
-        plan_rows += _plan_rows(cores, by_hand, plans_n, tmp_path / str(by_hand))
+        runs["by hand" if by_hand else "autograd (before)"] = _plan_runs(
+            cores, by_hand, plans_n, tmp_path / str(by_hand)
+        )
+    runs[f"by hand, `{EARLY_POLICY}`"] = _plan_runs(cores, True, plans_n, tmp_path / "early", EARLY_POLICY)
+    first = next(iter(runs.values()))[0]
+    before = first[2] * 3600 / first[1]
+    plan_rows = [row for label, r in runs.items() for row in _plan_rows(label, r, before)]
     attempt_rows = []
     for by_hand, workers in ((True, 2),) if smoke else ((False, 1), (True, 1), (True, 2)):
         a = _child("attempts", cores, int(by_hand), scenes, workers)
@@ -224,19 +240,25 @@ def test_value_step_by_hand_against_autograd(report, threads, tmp_path):
         "model on 3 views, random weights; best and median of 7 after a warm-up, each configuration in a fresh process",
         "with `keep_freed_memory` (as every command). MFLOP and GFLOP/s counted as in the policy table; *of GEMM* =",
         "GFLOP/s over the same-shape matmul's (M = batch x 42 x 3, W = field width), measured in the same child.",
+        "*Products alone*: the step's own matrix products (every `mm`, `addmm`, `bmm`, `baddbmm` it runs, backward",
+        "included) replayed with nothing between them, same shapes and strides, best of 7. *+ exp, sin, samplers*: those",
+        "and the step's ELUs, sines, cosines and bilinear samples (forward and backward) replayed the same way: work",
+        "that no rewrite keeping the model's arithmetic removes, however fused. *Ceiling*: autograd's best over that",
+        "floor, the most such a rewrite of the step could gain.",
         "",
         "| value step | candidates | best ms | median ms | speed-up (best) | MFLOP per candidate | GFLOP/s | "
-        "same-shape matmul GFLOP/s | of GEMM | threads |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "same-shape matmul GFLOP/s | of GEMM | products alone ms | + exp, sin, samplers ms | ceiling | threads |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
         *rows,
         "",
         f"Plans with {policy} policy on the same observation, {plans_n} per process after one warm-up plan: one",
         f"process on all {cores} cores, or two processes at once on half each (what `--workers 2` runs). *plans/h* counts",
         "every process's plans over the wall time (two processes: the longer one's, timed plans started together once",
-        "both were warm); *s per plan* is machine time (wall / plans).",
+        "both were warm); *s per plan* is machine time (wall / plans); *x before*: plans/h over the first row's.",
+        f"The last rows run `{EARLY_POLICY}` instead, the named policy chosen on held-out scenes to skip work.",
         "",
-        "| value step | processes | threads each | plans | wall s | plans/h | machine s per plan |",
-        "|---|---|---:|---:|---:|---:|---:|",
+        "| value step | processes | threads each | plans | wall s | plans/h | machine s per plan | x before |",
+        "|---|---|---:|---:|---:|---:|---:|---:|",
         *plan_rows,
         "",
         f"A small evaluation: {scenes} prism-simple scenes of a held-out seed stream (5000, verification: not test,",
@@ -253,7 +275,10 @@ def test_value_step_by_hand_against_autograd(report, threads, tmp_path):
         *_profile_table("autograd (before)", steps[False]),
         *_profile_table("by hand", steps[True]),
     ]
-    assert all(st["best_s"] > 0 and st["flops"] > 0 for st in steps.values())
+    assert all(
+        st["best_s"] > 0 and st["flops"] > 0 and st["irreducible_s"] > 0 and st["matrix_products_s"] > 0
+        for st in steps.values()
+    )
 
 
 # --- part 1: the policy -----------------------------------------------------------------------------

@@ -5,8 +5,8 @@ Each configuration gets a fresh process with the allocator settings every comman
 two concurrent processes, are measured alike. Prints one JSON object on stdout.
 
     python value_step_child.py step    THREADS BY_HAND   -> ms per value step, FLOPs, profile rows
-    python value_step_child.py plans   THREADS BY_HAND N [DIR K] -> seconds of N plans (comparison's policy),
-                                   started once K processes are warm (each leaves a file in DIR)
+    python value_step_child.py plans   THREADS BY_HAND N POLICY [DIR K] -> seconds of N plans with the named policy
+                                   (`-`: the comparison's), started once K processes are warm (each leaves a file in DIR)
     python value_step_child.py attempts THREADS BY_HAND SCENES WORKERS -> a small evaluation's seconds and attempts
 """
 
@@ -54,9 +54,63 @@ def _value_fn(model, by_hand: bool):
         return observation_value_fn(model, obs["images"], obs["K"], obs["camera_from_world"], by_hand=by_hand)
 
 
-def _policy():
+def _policy(name: str | None = POLICY):
     base = get_preset(PRESET).policy
-    return base if POLICY is None else load_policy_config(POLICY, base)
+    return base if name is None else load_policy_config(name, base)
+
+
+MATRIX_PRODUCTS = ("mm", "addmm", "addmm_", "bmm", "baddbmm")
+# work that no rewrite keeping the model's arithmetic removes: the ELUs' exponentials, the encodings' sines and
+# cosines, the bilinear samples and their gradient (fused or not, each element is computed once)
+TRANSCENDENTAL = ("elu", "elu_", "sin", "cos", "grid_sampler_2d", "grid_sampler_2d_backward")
+
+
+def replayed(one, names: tuple[str, ...]) -> float:
+    """Best seconds of the ATen ops named `names` that one call of `one` runs (autograd's backward included),
+    replayed alone: the same ops on random operands of the same shapes and strides, nothing between them.
+    A rewrite that keeps this work cannot make the step faster than this: a floor, not a target."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    calls = []
+
+    def spec(a):
+        if isinstance(a, torch.Tensor):
+            return ("tensor", tuple(a.shape), a.stride(), a.dtype)
+        return ("value", a)
+
+    class Record(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            kwargs = kwargs or {}
+            if func.overloadpacket.__name__ in names:
+                calls.append((func, [spec(a) for a in args], {k: spec(v) for k, v in kwargs.items()}))
+            return func(*args, **kwargs)
+
+    with Record():
+        one()
+    g = torch.Generator().manual_seed(3)
+
+    def operand(s):
+        if s[0] == "value":
+            return s[1]
+        shape, stride, dtype = s[1:]
+        size = 1 + sum((n - 1) * st for n, st in zip(shape, stride, strict=True)) if all(shape) else 1
+        if dtype == torch.bool:
+            return torch.ones(size, dtype=dtype).as_strided(shape, stride)
+        return torch.rand(size, generator=g).sub_(0.5).as_strided(shape, stride)  # in [-0.5, 0.5): samplers in range
+
+    replay = [(f, [operand(a) for a in args], {k: operand(v) for k, v in kw.items()}) for f, args, kw in calls]
+
+    def ops():
+        for f, args, kw in replay:
+            f(*args, **kw)
+
+    ops()
+    times = []
+    for _ in range(STEPS):
+        t = time.perf_counter()
+        ops()
+        times.append(time.perf_counter() - t)
+    return min(times)
 
 
 def step(by_hand: bool) -> dict:
@@ -98,16 +152,19 @@ def step(by_hand: bool) -> dict:
         "best_s": min(times),
         "median_s": sorted(times)[len(times) // 2],
         "flops": counter.get_total_flops(),
+        "matrix_products_s": replayed(one, MATRIX_PRODUCTS),
+        "irreducible_s": replayed(one, MATRIX_PRODUCTS + TRANSCENDENTAL),
         "profiled_s": profiled,
         "profile": rows,
         "matmul_rate": benchkit.MatmulReference(0).rate(batch * 42 * 3, get_preset(PRESET).nerf.field.width),
     }
 
 
-def plans(by_hand: bool, n: int, sync: Path | None, together: int) -> dict:
-    """n plans after a warm-up one; with `sync`, the timed plans start once `together` processes are warm."""
+def plans(by_hand: bool, n: int, policy: str | None, sync: Path | None, together: int) -> dict:
+    """n plans with `policy` (None: the comparison's) after a warm-up one; with `sync`, the timed plans start
+    once `together` processes are warm."""
     model = _model()
-    cfg = _policy()
+    cfg = _policy(POLICY if policy is None or SMOKE else policy)
     optimise(_value_fn(model, by_hand), Workspace(), cfg, generator=torch.Generator().manual_seed(0))
     if sync is not None:
         (sync / f"ready-{os.getpid()}").touch()
@@ -158,8 +215,9 @@ if __name__ == "__main__":
     if mode == "step":
         out = step(by_hand)
     elif mode == "plans":
-        sync = Path(sys.argv[5]) if len(sys.argv) > 5 else None
-        out = plans(by_hand, int(sys.argv[4]), sync, int(sys.argv[6]) if sync else 1)
+        sync = Path(sys.argv[6]) if len(sys.argv) > 6 else None
+        policy = None if sys.argv[5] == "-" else sys.argv[5]
+        out = plans(by_hand, int(sys.argv[4]), policy, sync, int(sys.argv[7]) if sync else 1)
     else:
         out = attempts(by_hand, int(sys.argv[4]), int(sys.argv[5]))
     print(json.dumps({**out, "threads": torch.get_num_threads()}))
