@@ -168,7 +168,7 @@ def checked_data(c: Convergence, manifest: dict) -> None:
         return
     from shared.studies.comparison.compare import Comparison, render_data
 
-    comparison = Path(c.comparison)
+    comparison = Path(c.comparison).resolve()  # its manifest, when rendered again, keeps absolute paths
     prepare(comparison)
     theirs = Comparison(comparison, setup=c.setup, views=c.views, policy=c.policy)
     check_data(comparison, json.loads((comparison / "data" / "manifest.json").read_text()), lambda: render_data(theirs))
@@ -195,7 +195,7 @@ def data(c: Convergence, data_from: Path | None) -> dict:
     else:
         from scenarios.site_data import site_datasets
 
-        folder, setup = c.path("data"), c.setup
+        folder, setup = c.path("data").resolve(), c.setup  # absolute, as the comparison's (render_data)
         sites = {s: str(site_datasets(s, setup.preset, 0, folder / "sites", setup.ycb_root)[0]) for s in SCENARIOS}
         tests = render_test_sets(setup, folder)
         grasp = render_demonstrations(setup, folder / "grasp-prism-simple.mcap", DEMO_SEED)

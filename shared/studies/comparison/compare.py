@@ -219,7 +219,9 @@ def render_data(c: Comparison) -> dict:
     """The sites' training data (seed 0; `pooled` = the four files), test sets and the grasp set."""
     from scenarios.site_data import site_datasets
 
-    data, setup = c.path("data"), c.setup
+    # absolute: the manifest is committed with the run and relocated by path (repository_run.prepare), and a run
+    # directory given relative to the working folder would otherwise leave paths that depend on it
+    data, setup = c.path("data").resolve(), c.setup
     sites = {s: str(site_datasets(s, setup.preset, 0, data / "sites", setup.ycb_root)[0]) for s in SCENARIOS}
     tests = render_test_sets(setup, data)
     grasp = render_demonstrations(setup, data / "grasp-prism-simple.mcap", DEMO_SEED)
