@@ -65,10 +65,10 @@ MATRIX_PRODUCTS = ("mm", "addmm", "addmm_", "bmm", "baddbmm")
 TRANSCENDENTAL = ("elu", "elu_", "sin", "cos", "grid_sampler_2d", "grid_sampler_2d_backward")
 
 
-def replayed(one, names: tuple[str, ...]) -> float:
-    """Best seconds of the ATen ops named `names` that one call of `one` runs (autograd's backward included),
-    replayed alone: the same ops on random operands of the same shapes and strides, nothing between them.
-    A rewrite that keeps this work cannot make the step faster than this: a floor, not a target."""
+def replay_of(one, names: tuple[str, ...]):
+    """A function that runs the ATen ops named `names` that one call of `one` runs (autograd's backward
+    included), alone: the same ops on random operands of the same shapes and strides, nothing between them.
+    A rewrite that keeps this work cannot make the step faster than it: a floor, not a target."""
     from torch.utils._python_dispatch import TorchDispatchMode
 
     calls = []
@@ -88,15 +88,21 @@ def replayed(one, names: tuple[str, ...]) -> float:
     with Record():
         one()
     g = torch.Generator().manual_seed(3)
+    made: dict[tuple, torch.Tensor] = {}
 
     def operand(s):
+        """One buffer per (shape, strides, dtype), shared by every call that reads or writes one: the step's
+        chunks meet their operands in cache, and a replay over distinct buffers would time memory instead."""
         if s[0] == "value":
             return s[1]
-        shape, stride, dtype = s[1:]
-        size = 1 + sum((n - 1) * st for n, st in zip(shape, stride, strict=True)) if all(shape) else 1
-        if dtype == torch.bool:
-            return torch.ones(size, dtype=dtype).as_strided(shape, stride)
-        return torch.rand(size, generator=g).sub_(0.5).as_strided(shape, stride)  # in [-0.5, 0.5): samplers in range
+        if s not in made:
+            shape, stride, dtype = s[1:]
+            size = 1 + sum((n - 1) * st for n, st in zip(shape, stride, strict=True)) if all(shape) else 1
+            if dtype == torch.bool:
+                made[s] = torch.ones(size, dtype=dtype).as_strided(shape, stride)
+            else:  # in [-0.5, 0.5): sample positions inside the image
+                made[s] = torch.rand(size, generator=g).sub_(0.5).as_strided(shape, stride)
+        return made[s]
 
     replay = [(f, [operand(a) for a in args], {k: operand(v) for k, v in kw.items()}) for f, args, kw in calls]
 
@@ -105,12 +111,22 @@ def replayed(one, names: tuple[str, ...]) -> float:
             f(*args, **kw)
 
     ops()
-    times = []
-    for _ in range(STEPS):
-        t = time.perf_counter()
-        ops()
-        times.append(time.perf_counter() - t)
-    return min(times)
+    return ops
+
+
+def best_alternating(runs: dict, repeats: int, rounds: int = 3) -> dict:
+    """Sorted seconds of each function, run `repeats` times in a row, in turn with the others, `rounds` times: on
+    a machine whose speed drifts from minute to minute each round times all of them within seconds, so their
+    ratios hold, and each function still meets its own warm caches on the runs after its first."""
+    times: dict = {k: [] for k in runs}
+    for _ in range(rounds):
+        for k, run in runs.items():
+            run()
+            for _ in range(repeats):
+                t = time.perf_counter()
+                run()
+                times[k].append(time.perf_counter() - t)
+    return {k: sorted(v) for k, v in times.items()}
 
 
 def step(by_hand: bool) -> dict:
@@ -128,11 +144,10 @@ def step(by_hand: bool) -> dict:
     with FlopCounterMode(display=False) as counter:
         one()
     one()
-    times = []
-    for _ in range(STEPS):
-        t = time.perf_counter()
-        one()
-        times.append(time.perf_counter() - t)
+    runs = {"step": one, "products": replay_of(one, MATRIX_PRODUCTS)}
+    runs["irreducible"] = replay_of(one, MATRIX_PRODUCTS + TRANSCENDENTAL)
+    timed = best_alternating(runs, 1 if SMOKE else 3, 1 if SMOKE else 3)
+    times = timed["step"]
     with profile(activities=[ProfilerActivity.CPU]) as prof:
         t = time.perf_counter()
         for _ in range(PROFILED):
@@ -149,11 +164,11 @@ def step(by_hand: bool) -> dict:
     ]
     return {
         "candidates": batch,
-        "best_s": min(times),
+        "best_s": times[0],
         "median_s": sorted(times)[len(times) // 2],
         "flops": counter.get_total_flops(),
-        "matrix_products_s": replayed(one, MATRIX_PRODUCTS),
-        "irreducible_s": replayed(one, MATRIX_PRODUCTS + TRANSCENDENTAL),
+        "matrix_products_s": timed["products"][0],
+        "irreducible_s": timed["irreducible"][0],
         "profiled_s": profiled,
         "profile": rows,
         "matmul_rate": benchkit.MatmulReference(0).rate(batch * 42 * 3, get_preset(PRESET).nerf.field.width),
