@@ -40,7 +40,7 @@ PRESET = "tiny" if SMOKE else "small"
 POLICY = None if SMOKE else "small-dgrasp-1v-pruned"  # the comparison's policy (shared/config/compare.py)
 SCENE = ("prism-clutter", 0)
 HELD_OUT_SEED = seed_streams.VERIFICATION  # timing only: not the test, tuning, probe or diagnosis scenes
-STEPS = 1 if SMOKE else 7
+TIMED = (1, 1) if SMOKE else (3, 3)  # (runs in a row, rounds) of `best_alternating`: 9 timed runs of each
 PROFILED = 1 if SMOKE else 3
 
 
@@ -65,12 +65,13 @@ MATRIX_PRODUCTS = ("mm", "addmm", "addmm_", "bmm", "baddbmm")
 TRANSCENDENTAL = ("elu", "elu_", "sin", "cos", "grid_sampler_2d", "grid_sampler_2d_backward")
 
 
-def replay_of(one, names: tuple[str, ...]):
-    """A function that runs the ATen ops named `names` that one call of `one` runs (autograd's backward
-    included), alone: the same ops on random operands of the same shapes and strides, nothing between them.
-    A rewrite that keeps this work cannot make the step faster than it: a floor, not a target."""
+def replays_of(one, subsets: dict[str, tuple[str, ...]]) -> dict:
+    """For each subset of ATen op names, a function that runs those of the ops one call of `one` runs (autograd's
+    backward included), alone: the same ops on random operands of the same shapes and strides, nothing between
+    them (`one` is recorded once). A rewrite that keeps this work cannot make the step faster: a floor, not a target."""
     from torch.utils._python_dispatch import TorchDispatchMode
 
+    names = {n for subset in subsets.values() for n in subset}
     calls = []
 
     def spec(a):
@@ -106,12 +107,16 @@ def replay_of(one, names: tuple[str, ...]):
 
     replay = [(f, [operand(a) for a in args], {k: operand(v) for k, v in kw.items()}) for f, args, kw in calls]
 
-    def ops():
-        for f, args, kw in replay:
-            f(*args, **kw)
+    def only(subset: tuple[str, ...]):
+        chosen = [call for call in replay if call[0].overloadpacket.__name__ in subset]
 
-    ops()
-    return ops
+        def ops():
+            for f, args, kw in chosen:
+                f(*args, **kw)
+
+        return ops
+
+    return {label: only(subset) for label, subset in subsets.items()}
 
 
 def best_alternating(runs: dict, repeats: int, rounds: int = 3) -> dict:
@@ -144,9 +149,8 @@ def step(by_hand: bool) -> dict:
     with FlopCounterMode(display=False) as counter:
         one()
     one()
-    runs = {"step": one, "products": replay_of(one, MATRIX_PRODUCTS)}
-    runs["irreducible"] = replay_of(one, MATRIX_PRODUCTS + TRANSCENDENTAL)
-    timed = best_alternating(runs, 1 if SMOKE else 3, 1 if SMOKE else 3)
+    floors = replays_of(one, {"products": MATRIX_PRODUCTS, "irreducible": MATRIX_PRODUCTS + TRANSCENDENTAL})
+    timed = best_alternating({"step": one, **floors}, *TIMED)
     times = timed["step"]
     with profile(activities=[ProfilerActivity.CPU]) as prof:
         t = time.perf_counter()
@@ -179,7 +183,7 @@ def plans(by_hand: bool, n: int, policy: str | None, sync: Path | None, together
     """n plans with `policy` (None: the comparison's) after a warm-up one; with `sync`, the timed plans start
     once `together` processes are warm."""
     model = _model()
-    cfg = _policy(POLICY if policy is None or SMOKE else policy)
+    cfg = _policy(policy if policy and not SMOKE else POLICY)
     optimise(_value_fn(model, by_hand), Workspace(), cfg, generator=torch.Generator().manual_seed(0))
     if sync is not None:
         (sync / f"ready-{os.getpid()}").touch()
