@@ -1,9 +1,14 @@
-"""Run by hand on idle cores (python tests/bench/choose_settled_policy.py, ~30 min on 2 cores): does
-the comparison's policy do work whose result is already settled? Two candidates that skip some of
-it, against today's `small-dgrasp-1v-pruned`, with the pool readout of docs/results/small/comparison:
+"""Run by hand on idle cores (python tests/bench/choose_settled_policy.py ROUND, ~30 min on 2 cores a round):
+does the comparison's policy do work whose result is already settled? Candidates that skip some of it, against
+today's `small-dgrasp-1v-pruned`, with the pool readout of docs/results/small/comparison.
 
+Round 1 (docs/results/scale/settled-policy.json):
 - `quarter`: after every 4th step only the best quarter of the candidates goes on (today: half);
-- `early`: the best half goes on after every 2nd step (today: every 4th).
+- `early`: the best half goes on after every 2nd step (today: every 4th). Chosen: `small-dgrasp-1v-early`.
+
+Round 2 (docs/results/scale/settled-policy-2.json), both of round 1's passing at once and pruning still earlier:
+- `early-quarter`: the best quarter goes on after every 2nd step;
+- `every-step`: the best half goes on after every step.
 
 Today's pruning already makes the late steps cheap (16 candidates from step 20 on), so fewer steps
 would save little: the first segment of 512 candidates is half of a plan's candidate-steps. Chosen
@@ -11,11 +16,14 @@ on 20 prism-simple scenes of the tuning stream (seed 1000): the candidate with t
 candidate-steps per plan (the work, counted from the policy's own segments; wall seconds are
 reported beside it) whose paired difference in strict success against today's (90 %
 cluster-bootstrap interval, shared/evaluation/paired.py) has its lower end above -0.05; then
-checked on 20 fresh scenes of the tuning stream's second look (2000). Writes docs/results/scale/settled-policy.json;
-the chosen candidate ships as its own policy file only where both tests pass."""
+checked on 20 fresh scenes of a look at the tuning stream that no earlier round used (round 1: 2000, round 2:
+6000). The chosen candidate ships as its own policy file only where both tests pass. Round 2 keeps every
+evaluation's per-object outcomes (docs/results/scale/settled-policy-2/) and skips those already there, so an
+interrupted round resumes."""
 
 import dataclasses
 import json
+import os
 import sys
 import tempfile
 import time
@@ -38,13 +46,22 @@ from shared.grasp.model import load_grasp_model  # noqa: E402
 REPO = Path(__file__).resolve().parents[2]
 MODEL = REPO / "docs/results/small/comparison/grasp/pool/model.safetensors"
 SCENES, MARGIN = 20, 0.05
+WORKERS = int(os.environ.get("SETTLED_WORKERS", "2"))  # 1 beside a long run on the other core
 p = get_preset("small")
 today = load_policy_config("small-dgrasp-1v-pruned", p.policy)
-CANDIDATES = {
-    "today": today,
-    "quarter": dataclasses.replace(today, prune_keep=0.25),
-    "early": dataclasses.replace(today, prune_every=2),
+ROUNDS = {
+    "1": ({"quarter": {"prune_keep": 0.25}, "early": {"prune_every": 2}}, seed_streams.TUNING_SECOND, ""),
+    "2": (
+        {"early-quarter": {"prune_every": 2, "prune_keep": 0.25}, "every-step": {"prune_every": 1}},
+        seed_streams.TUNING_THIRD,
+        "-2",
+    ),
 }
+ROUND = sys.argv[1] if len(sys.argv) > 1 else "1"
+if ROUND not in ROUNDS:
+    sys.exit(f"choose_settled_policy: unknown round {ROUND!r} (known: {', '.join(ROUNDS)})")
+CHANGES, LOOK, SUFFIX = ROUNDS[ROUND]
+CANDIDATES = {"today": today, **{n: dataclasses.replace(today, **c) for n, c in CHANGES.items()}}
 
 
 def candidate_steps(cfg) -> int:
@@ -60,17 +77,21 @@ def candidate_steps(cfg) -> int:
     return total
 
 
-work = Path(tempfile.mkdtemp(prefix="settled-"))
+work = REPO / f"docs/results/scale/settled-policy{SUFFIX}" if SUFFIX else Path(tempfile.mkdtemp(prefix="settled-"))
+work.mkdir(parents=True, exist_ok=True)
 
 
 def play(name: str, stream: int) -> dict:
-    model, _ = load_grasp_model(MODEL)
-    t = time.perf_counter()
-    r = evaluate_scenarios(["prism-simple"], SCENES, 1, model_planner_factory(model, CANDIDATES[name]), stream,
-                           width=p.render.width, height=p.render.height, progress=False, workers=2)  # fmt: skip
-    seconds = time.perf_counter() - t
-    out = work / f"{name}-{stream}.json"
-    save_evaluation(out, r)
+    out, timing = work / f"{name}-{stream}.json", work / f"{name}-{stream}.seconds"
+    if not (out.exists() and timing.exists()):
+        model, _ = load_grasp_model(MODEL)
+        t = time.perf_counter()
+        r = evaluate_scenarios(["prism-simple"], SCENES, 1, model_planner_factory(model, CANDIDATES[name]), stream,
+                               width=p.render.width, height=p.render.height, progress=False, workers=WORKERS)  # fmt: skip
+        save_evaluation(out, r)
+        timing.write_text(f"{time.perf_counter() - t:.1f}\n")
+    seconds = float(timing.read_text())
+    r = json.loads(out.read_text())
     attempts = sum(len(o.attempts) for o in load_episodes(out))
     print(name, stream, f"{seconds:.0f} s", attempts, "attempts", r["mean"]["strict_success"]["mean"], flush=True)
     return {"seconds": seconds, "attempts": attempts, "file": out}
@@ -92,19 +113,20 @@ passing = [n for n, c in chosen_on.items() if c["low90"] is not None and c["low9
 chosen = min(passing, key=lambda n: chosen_on[n]["candidate_steps"]) if passing else None
 check = None
 if chosen is not None:
-    second = {name: play(name, seed_streams.TUNING_SECOND) for name in ("today", chosen)}
+    second = {name: play(name, LOOK) for name in ("today", chosen)}
     check = against_today(second, chosen)
 summary = {
     "what": "policy work that can be skipped: candidates against small-dgrasp-1v-pruned (paired strict success, "
     "90 % cluster-bootstrap interval), pool readout of docs/results/small/comparison, prism-simple",
+    "round": ROUND,
     "scenes": SCENES,
     "margin": MARGIN,
     "candidates": {n: dataclasses.asdict(c) for n, c in CANDIDATES.items()},
     "tuning": {"scene_seed": seed_streams.TUNING, "against_today": chosen_on},
     "chosen": chosen,
-    "second_look": None if check is None else {"scene_seed": seed_streams.TUNING_SECOND, "against_today": check},
+    "second_look": None if check is None else {"scene_seed": LOOK, "against_today": check},
     "ships": chosen is not None and check is not None and check["low90"] is not None and check["low90"] > -MARGIN,
 }
-out = REPO / "docs/results/scale/settled-policy.json"
+out = REPO / f"docs/results/scale/settled-policy{SUFFIX}.json"
 out.write_text(json.dumps(summary, indent=1, default=lambda x: x.item() if isinstance(x, np.generic) else str(x)))
 print(json.dumps({k: v for k, v in summary.items() if k != "candidates"}, indent=1, default=str))
