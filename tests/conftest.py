@@ -10,6 +10,21 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 
 
+def pytest_configure(config) -> None:
+    """Under `make test` (pytest-xdist), each worker on its own core(s) before any test imports torch."""
+    from suite_order import pin_this_worker
+
+    pin_this_worker()
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    """The longest test files first, so that the workers finish together (tests/suite_order.py)."""
+    from suite_order import file_seconds, longest_files_first
+
+    order = longest_files_first([item.nodeid for item in items], file_seconds())
+    items[:] = [items[i] for i in order]
+
+
 @pytest.fixture(scope="session")
 def ycb_root() -> Path:
     root = Path(os.environ.get("FEDGRASP_TEST_YCB_ROOT", REPO.parent / "shared" / "assets" / "ycb"))
