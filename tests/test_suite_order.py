@@ -15,7 +15,14 @@ def test_files_go_longest_first_and_keep_their_own_order():
     ids = ["tests/a.py::x", "tests/b.py::y", "tests/a.py::z", "tests/c.py::w", "tests/d.py::v", "tests/b.py::u"]
     order = [ids[i] for i in longest_files_first(ids, {"tests/b.py": 50.0, "tests/a.py": 10.0})]
     # b (50 s) before a (10 s); c and d unknown: last, in the order they came; within a file, as collected
-    assert order == ["tests/b.py::y", "tests/b.py::u", "tests/a.py::x", "tests/a.py::z", "tests/c.py::w", "tests/d.py::v"]
+    assert order == [
+        "tests/b.py::y",
+        "tests/b.py::u",
+        "tests/a.py::x",
+        "tests/a.py::z",
+        "tests/c.py::w",
+        "tests/d.py::v",
+    ]
     assert longest_files_first(ids, {}) == [0, 2, 1, 5, 3, 4]  # no durations: files grouped, first seen first
 
 
