@@ -6,10 +6,10 @@ scene seed. Each use has its own seed, and nothing else plays its scenes:
 
 - `TEST` (0): the reported results (`eval-grasp`, the studies' grasp evaluations), each test scene
   once per model and repeat.
-- `TUNING` (1000, with `TUNING_SECOND` 2000 and `TUNING_THIRD` 6000 for a second look): choosing a
-  policy's settings (the shipped `small-dgrasp-1v-pruned` was chosen on 1000); a policy change is
-  checked on these. A later round of choices on 1000 is checked on a look no earlier round used
-  (`tests/bench/choose_settled_policy.py`: round 1 on 2000, round 2 on 6000).
+- `TUNING` (1000, with `TUNING_SECOND` 2000, `TUNING_THIRD` 6000 and `TUNING_FOURTH` 7000 for a second
+  look): choosing a policy's settings (the shipped `small-dgrasp-1v-pruned` was chosen on 1000); a
+  policy change is checked on these. A later round of choices on 1000 is checked on a look no earlier
+  round used (`tests/bench/choose_settled_policy.py`: rounds 1, 2 and 3 on 2000, 6000 and 7000).
 - `PROBE` (3000): the convergence study's grasp probe at each budget.
 - `DIAGNOSIS` (4000): `diagnose` and the comparison's diagnosis stages (held-out episodes that
   explain a result; they used 1000, tuning's, until the streams were separated).
@@ -24,3 +24,4 @@ PROBE = 3000
 DIAGNOSIS = 4000
 VERIFICATION = 5000
 TUNING_THIRD = 6000
+TUNING_FOURTH = 7000

@@ -10,6 +10,11 @@ Round 2 (docs/results/scale/settled-policy-2.json), both of round 1's passing at
 - `early-quarter`: the best quarter goes on after every 2nd step;
 - `every-step`: the best half goes on after every step.
 
+Round 3 (docs/results/scale/settled-policy-3.json): round 2's `every-step`, chosen for the least work, lost on
+its second look (-0.09 [-0.17, +0.00]) and did not ship; `early-quarter`, which passed on the same tuning scenes
+(round 2's outcomes, reused), is checked alone on a look of its own. Three checks on fresh scenes have now been
+made for this one question, each at the 90 % level: the reader should weigh a pass accordingly.
+
 Today's pruning already makes the late steps cheap (16 candidates from step 20 on), so fewer steps
 would save little: the first segment of 512 candidates is half of a plan's candidate-steps. Chosen
 on 20 prism-simple scenes of the tuning stream (seed 1000): the candidate with the fewest
@@ -56,6 +61,7 @@ ROUNDS = {
         seed_streams.TUNING_THIRD,
         "-2",
     ),
+    "3": ({"early-quarter": {"prune_every": 2, "prune_keep": 0.25}}, seed_streams.TUNING_FOURTH, "-3"),
 }
 ROUND = sys.argv[1] if len(sys.argv) > 1 else "1"
 if ROUND not in ROUNDS:
