@@ -12,8 +12,11 @@ Round 2 (docs/results/scale/settled-policy-2.json), both of round 1's passing at
 
 Round 3 (docs/results/scale/settled-policy-3.json): round 2's `every-step`, chosen for the least work, lost on
 its second look (-0.09 [-0.17, +0.00]) and did not ship; `early-quarter`, which passed on the same tuning scenes
-(round 2's outcomes, reused), is checked alone on a look of its own. Three checks on fresh scenes have now been
-made for this one question, each at the 90 % level: the reader should weigh a pass accordingly.
+(round 2's outcomes, reused), is checked alone on a look of its own. On 20 scenes no object's outcome differed (43 objects,
+0 and 0 discordant), and 43 objects cannot bound a loss inside 0.05 (the interval for no discordant pair is
+[-0.067, +0.067]): undecided, not a loss. The check was then grown once to 40 scenes of the same look, a second
+stage decided after seeing the first (said here and in the JSON). Three checks on fresh scenes have now been made
+for this one question, one of them in two stages, each at the 90 % level: weigh a pass accordingly.
 
 Today's pruning already makes the late steps cheap (16 candidates from step 20 on), so fewer steps
 would save little: the first segment of 512 candidates is half of a plan's candidate-steps. Chosen
@@ -44,6 +47,7 @@ from shared.config.policy import load_policy_config  # noqa: E402
 from shared.config.presets import get_preset  # noqa: E402
 from shared.evaluation import paired, seed_streams  # noqa: E402
 from shared.evaluation.episode import evaluate_scenarios  # noqa: E402
+from shared.evaluation.journal import MemoryJournal  # noqa: E402
 from shared.evaluation.model_planner import model_planner_factory  # noqa: E402
 from shared.evaluation.outcomes import load_episodes, save_evaluation  # noqa: E402
 from shared.grasp.model import load_grasp_model  # noqa: E402
@@ -67,6 +71,10 @@ ROUND = sys.argv[1] if len(sys.argv) > 1 else "1"
 if ROUND not in ROUNDS:
     sys.exit(f"choose_settled_policy: unknown round {ROUND!r} (known: {', '.join(ROUNDS)})")
 CHANGES, LOOK, SUFFIX = ROUNDS[ROUND]
+# Round 3 only: an undecided check (its interval holds both 0 and -MARGIN) grows once to twice its scenes. Decided
+# AFTER round 3's 20-scene check came out undecided (see the docstring), so it is a second stage chosen on seeing
+# the first, not a design fixed in advance.
+EXTEND = ROUND == "3"
 CANDIDATES = {"today": today, **{n: dataclasses.replace(today, **c) for n, c in CHANGES.items()}}
 
 
@@ -87,15 +95,25 @@ work = REPO / f"docs/results/scale/settled-policy{SUFFIX}" if SUFFIX else Path(t
 work.mkdir(parents=True, exist_ok=True)
 
 
-def play(name: str, stream: int) -> dict:
-    out, timing = work / f"{name}-{stream}.json", work / f"{name}-{stream}.seconds"
+def play(name: str, stream: int, scenes: int = SCENES) -> dict:
+    """`name`'s evaluation of `scenes` scenes of `stream`; more scenes than SCENES play only the new ones (scene i
+    depends on the stream and i alone), the wall seconds of both runs added."""
+    tag = f"{name}-{stream}" + (f"-{scenes}" if scenes != SCENES else "")
+    out, timing = work / f"{tag}.json", work / f"{tag}.seconds"
     if not (out.exists() and timing.exists()):
+        journal, before = MemoryJournal(), 0.0
+        if scenes > SCENES:
+            first = play(name, stream)
+            for outcome in load_episodes(first["file"]):
+                journal.add(outcome)
+            before = first["seconds"]
         model, _ = load_grasp_model(MODEL)
         t = time.perf_counter()
-        r = evaluate_scenarios(["prism-simple"], SCENES, 1, model_planner_factory(model, CANDIDATES[name]), stream,
-                               width=p.render.width, height=p.render.height, progress=False, workers=WORKERS)  # fmt: skip
+        r = evaluate_scenarios(["prism-simple"], scenes, 1, model_planner_factory(model, CANDIDATES[name]), stream,
+                               width=p.render.width, height=p.render.height, progress=False, workers=WORKERS,
+                               journal=journal)  # fmt: skip
         save_evaluation(out, r)
-        timing.write_text(f"{time.perf_counter() - t:.1f}\n")
+        timing.write_text(f"{before + time.perf_counter() - t:.1f}\n")
     seconds = float(timing.read_text())
     r = json.loads(out.read_text())
     attempts = sum(len(o.attempts) for o in load_episodes(out))
@@ -121,6 +139,10 @@ check = None
 if chosen is not None:
     second = {name: play(name, LOOK) for name in ("today", chosen)}
     check = against_today(second, chosen)
+    if EXTEND and check["low90"] <= -MARGIN < 0 <= check["high90"]:  # undecided: neither within the margin nor a loss
+        first_check = check
+        second = {name: play(name, LOOK, 2 * SCENES) for name in ("today", chosen)}
+        check = {**against_today(second, chosen), "scenes": 2 * SCENES, "first_stage": first_check}
 summary = {
     "what": "policy work that can be skipped: candidates against small-dgrasp-1v-pruned (paired strict success, "
     "90 % cluster-bootstrap interval), pool readout of docs/results/small/comparison, prism-simple",
