@@ -29,13 +29,17 @@ lint: install
 	$(VENV)/bin/lint-imports --no-cache
 	$(VENV)/bin/mypy
 
+# One pytest-xdist worker per usable core, each pinned to it, whole files longest first (tests/suite_order.py).
+TEST_WORKERS ?= $(shell nproc)
+PARALLEL := -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder
+
 test: install
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q $(PARALLEL)
 
 # The edit loop's tier: everything but the tests marked slow (78 s on 2 idle cores before every bench got its
 # smoke run here, which added about 90 s on busy cores: tests/test_bench_smoke.py)
 test-fast: install
-	$(PY) -m pytest -q -m "not slow"
+	$(PY) -m pytest -q $(PARALLEL) -m "not slow"
 
 # The tiny pool / pool-fed / fed comparison into runs/demo (resumes an interrupted one); prints the report's tables.
 # Online, LPIPS's AlexNet is fetched first (the tiny ViT is not the thesis's ViT-B/16, so none is needed)
