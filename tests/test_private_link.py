@@ -240,3 +240,18 @@ def test_another_user_cannot_reach_a_sites_supernode(tmp_path):
             assert client.wait(timeout=30) == 143
     finally:
         stop(procs)
+
+
+def test_a_shared_package_in_the_working_directory_is_not_what_the_relay_runs(tmp_path, monkeypatch):
+    """The relay and the namespace probe are `python -P -m ...`: a `shared/` in the folder the server was started
+    from (a user's checkout, a download) is not imported in its place; without -P the probe below would fail on it."""
+    from shared.base.private_net import can_make_private
+
+    decoy = tmp_path / "shared" / "base"
+    decoy.mkdir(parents=True)
+    (tmp_path / "shared" / "__init__.py").write_text("raise SystemExit('the decoy shared package was imported')\n")
+    (decoy / "__init__.py").write_text("")
+    monkeypatch.chdir(tmp_path)
+    assert "decoy" not in (can_make_private() or "")
+    plain = subprocess.run([sys.executable, "-m", "shared.base.private_net", "--probe"], capture_output=True, text=True)
+    assert "decoy" in plain.stderr  # the same child without -P: the baseline, so the check above can fail

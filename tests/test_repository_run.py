@@ -225,6 +225,26 @@ def _mid_evaluation(run: Path) -> bool:
     )
 
 
+def test_long_run_starts_its_study_from_the_installed_code_not_the_working_folders(tmp_path):
+    """`fedgrasp long-run` runs its command as `python -P -m shared.commands`: a `shared/` package in the folder it
+    is started from (a user's copy, another checkout) is not imported in place of the installed one."""
+    import subprocess
+    import sys
+
+    git(tmp_path, "init", "-q")
+    git(tmp_path, "-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q", "--allow-empty", "-m", "init")
+    (tmp_path / "shared").mkdir()
+    (tmp_path / "docs").mkdir()
+    (tmp_path / "shared" / "__init__.py").write_text("raise SystemExit('the decoy shared package was imported')\n")
+    fedgrasp = Path(sys.executable).with_name("fedgrasp")
+    argv = [str(fedgrasp), "long-run", "--run-dir", "docs/r", "--every", "60", "--", "weights", "--list"]
+    done = subprocess.run(argv, cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0 and "decoy" not in done.stderr, done.stderr[-2000:]
+    plain = subprocess.run([sys.executable, "-m", "shared.commands", "weights", "--list"], cwd=tmp_path,
+                           capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert "decoy" in plain.stderr  # without -P the same child imports it: the check above can fail
+
+
 @pytest.mark.slow
 def test_a_comparison_stopped_twice_resumes_from_fresh_clones_to_the_uninterrupted_result(tmp_path, ycb_root):
     import gzip

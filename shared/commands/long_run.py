@@ -52,4 +52,4 @@ def run(args) -> int:
         f"long-run: fedgrasp {' '.join(command)}; committing {run_dir.relative_to(repo)} every {args.every} s",
         file=sys.stderr,
     )
-    return loop.run([sys.executable, "-m", "shared.commands", *command])
+    return loop.run([sys.executable, "-P", "-m", "shared.commands", *command])  # -P: not the working folder's `shared`
