@@ -234,15 +234,19 @@ def test_long_run_starts_its_study_from_the_installed_code_not_the_working_folde
     git(tmp_path, "init", "-q")
     git(tmp_path, "-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q", "--allow-empty", "-m", "init")
     (tmp_path / "shared").mkdir()
-    (tmp_path / "docs").mkdir()
     (tmp_path / "shared" / "__init__.py").write_text("raise SystemExit('the decoy shared package was imported')\n")
     fedgrasp = Path(sys.executable).with_name("fedgrasp")
+    # docs/ does not exist either: the run directory's nearest existing folder names the work tree
     argv = [str(fedgrasp), "long-run", "--run-dir", "docs/r", "--every", "60", "--", "weights", "--list"]
     done = subprocess.run(argv, cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0 and "decoy" not in done.stderr, done.stderr[-2000:]
     plain = subprocess.run([sys.executable, "-m", "shared.commands", "weights", "--list"], cwd=tmp_path,
                            capture_output=True, text=True, timeout=300)  # fmt: skip
     assert "decoy" in plain.stderr  # without -P the same child imports it: the check above can fail
+    outside = tmp_path.parent / f"{tmp_path.name}-not-git" / "a" / "b"
+    outside.parents[1].mkdir()
+    done = subprocess.run([*argv[:2], "--run-dir", str(outside), "--", "weights"], capture_output=True, text=True)
+    assert done.returncode == 2 and done.stderr.strip().endswith("is not inside a git work tree"), done.stderr
 
 
 @pytest.mark.slow

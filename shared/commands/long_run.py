@@ -42,7 +42,9 @@ def run(args) -> int:
     if not command:
         raise UserError("long-run: give the fedgrasp command to run after --")
     run_dir = args.run_dir.resolve()
-    top = git(run_dir.parent if not run_dir.exists() else run_dir, "rev-parse", "--show-toplevel", check=False)
+    # the run directory need not exist yet, nor its parents: its nearest folder that does says which work tree
+    nearest = next(p for p in (run_dir, *run_dir.parents) if p.is_dir())
+    top = git(nearest, "rev-parse", "--show-toplevel", check=False)
     if top.returncode != 0:
         raise UserError(f"long-run: {args.run_dir} is not inside a git work tree")
     repo = Path(top.stdout.strip())
