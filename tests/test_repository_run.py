@@ -225,6 +225,7 @@ def _mid_evaluation(run: Path) -> bool:
     )
 
 
+@pytest.mark.slow
 def test_long_run_starts_its_study_from_the_installed_code_not_the_working_folders(tmp_path):
     """`fedgrasp long-run` runs its command as `python -P -m shared.commands`: a `shared/` package in the folder it
     is started from (a user's copy, another checkout) is not imported in place of the installed one."""

@@ -48,6 +48,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from shared.base.processes import python_module
+
 CLONE_NEWUSER, CLONE_NEWNET = 0x10000000, 0x40000000  # linux/sched.h
 SIOCGIFFLAGS, SIOCSIFFLAGS, IFF_UP = 0x8913, 0x8914, 0x1  # linux/sockios.h, linux/if.h
 CHUNK = 1 << 16
@@ -106,8 +108,8 @@ def start_relay(args: list[str], log: Path, **popen) -> subprocess.Popen:
     """Start `python -m shared.base.private_net ARGS` (its complaints appended to `log`) and wait until it
     listens. Unavailable when it cannot create its namespace here; OSError when it fails otherwise."""
     with open(log, "ab") as sink:
-        proc = subprocess.Popen(  # -P: a `shared/` in the working folder is not imported in place of ours
-            [sys.executable, "-P", "-m", "shared.base.private_net", *args],
+        proc = subprocess.Popen(
+            [*python_module("shared.base.private_net"), *args],
             stdout=subprocess.PIPE,
             stderr=sink,
             text=True,
@@ -131,7 +133,7 @@ def can_make_private() -> str | None:
     """None where this user may create the namespace here; else why not (tried in a child process:
     `unshare` would move the caller itself, and refuses a process with threads)."""
     out = subprocess.run(
-        [sys.executable, "-P", "-m", "shared.base.private_net", "--probe"], capture_output=True, text=True, timeout=60
+        [*python_module("shared.base.private_net"), "--probe"], capture_output=True, text=True, timeout=60
     )
     if out.returncode == 0:
         return None

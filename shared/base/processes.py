@@ -1,5 +1,6 @@
-"""Stopping the processes a command started: its child's whole session, and the helpers Flower
-detaches from it (`flower-superexec --parent-pid PID`), so that nothing outlives a run."""
+"""Starting and stopping the processes a command starts: this Python on one of our modules, its child's
+whole session, and the helpers Flower detaches from it (`flower-superexec --parent-pid PID`), so that
+nothing outlives a run."""
 
 from __future__ import annotations
 
@@ -14,6 +15,12 @@ from pathlib import Path
 from typing import Any
 
 PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def python_module(module: str) -> list[str]:
+    """The command that runs `module` on this Python: `-P`, so that a package of the same name in the working
+    folder (a user's checkout, a download) is not imported in place of the installed code."""
+    return [sys.executable, "-P", "-m", module]
 
 
 def detached_helpers(pid: int) -> list[int]:

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from shared.base.cli import positive_int
+from shared.base.processes import python_module
 
 
 def add_parser(sub) -> None:
@@ -54,4 +55,4 @@ def run(args) -> int:
         f"long-run: fedgrasp {' '.join(command)}; committing {run_dir.relative_to(repo)} every {args.every} s",
         file=sys.stderr,
     )
-    return loop.run([sys.executable, "-P", "-m", "shared.commands", *command])  # -P: not the working folder's `shared`
+    return loop.run([*python_module("shared.commands"), *command])

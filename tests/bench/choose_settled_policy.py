@@ -25,15 +25,14 @@ candidate-steps per plan (the work, counted from the policy's own segments; wall
 reported beside it) whose paired difference in strict success against today's (90 %
 cluster-bootstrap interval, shared/evaluation/paired.py) has its lower end above -0.05; then
 checked on 20 fresh scenes of a look at the tuning stream that no earlier round used (round 1: 2000, round 2:
-6000). The chosen candidate ships as its own policy file only where both tests pass. Round 2 keeps every
-evaluation's per-object outcomes (docs/results/scale/settled-policy-2/) and skips those already there, so an
-interrupted round resumes."""
+6000). The chosen candidate ships as its own policy file only where both tests pass. Every round keeps its
+evaluations' per-object outcomes (docs/results/scale/settled-policy{,-2,-3}/; round 1's were not kept when it
+ran) and skips those already there, so an interrupted round resumes."""
 
 import dataclasses
 import json
 import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -91,7 +90,7 @@ def candidate_steps(cfg) -> int:
     return total
 
 
-work = REPO / f"docs/results/scale/settled-policy{SUFFIX}" if SUFFIX else Path(tempfile.mkdtemp(prefix="settled-"))
+work = REPO / f"docs/results/scale/settled-policy{SUFFIX}"
 work.mkdir(parents=True, exist_ok=True)
 
 
